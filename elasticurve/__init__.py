@@ -1,0 +1,11 @@
+"""elasticurve: equilibrium shapes of elastic rods confined to rigid curved surfaces."""
+
+from . import surfaces as surfaces
+from ._energy import energy as energy
+from ._reference import ReferenceCurve as ReferenceCurve
+from ._rod import Rod as Rod
+from ._scene import Scene as Scene
+from ._surface import Surface as Surface
+from ._surface import SurfaceGeometry as SurfaceGeometry
+from ._solve import Solution as Solution
+from ._solve import solve as solve

@@ -1,0 +1,93 @@
+"""Input checks that run in Python, before anything is traced or compiled.
+
+Every check raises `ValueError` naming the argument, the value it got and what was
+expected. Values that are JAX tracers (inside `jit`/`vmap`) cannot be inspected, so the
+checks skip them; `ec.sweep` checks its arrays before it batches them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+
+def is_concrete(x) -> bool:
+    """True when `x` holds a value we can look at now (not a tracer)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def require_x64() -> None:
+    """Fail loudly when JAX would silently compute in float32."""
+    if not jax.config.jax_enable_x64:
+        raise ValueError(
+            "elasticurve needs float64, but JAX is running in float32 "
+            "(jax_enable_x64 is False). Enable it before creating arrays: "
+            "`jax.config.update('jax_enable_x64', True)` or set the environment "
+            "variable JAX_ENABLE_X64=1."
+        )
+
+
+def as_real_array(name: str, value, *, shape=None):
+    """Return `value` as a float64 array; reject complex, boolean, NaN or infinite values."""
+    if not is_concrete(value):
+        return value
+    array = np.asarray(value)
+    if array.dtype == object or not (
+        np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)
+    ):
+        raise ValueError(f"{name} must be a real number, got {value!r} of type {array.dtype}.")
+    if shape is not None and array.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got shape {array.shape}.")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {value!r}.")
+    return np.asarray(array, dtype=np.float64)
+
+
+def positive(name: str, value):
+    """A finite, strictly positive real number."""
+    array = as_real_array(name, value)
+    if is_concrete(array) and not np.all(array > 0):
+        raise ValueError(f"{name} must be positive, got {float(np.min(array))!r}.")
+    return array
+
+
+def in_range(name: str, value, low: float, high: float, *, low_open: bool, high_open: bool):
+    """A finite real number in an interval; the message spells the interval."""
+    array = as_real_array(name, value)
+    if not is_concrete(array):
+        return array
+    ok_low = np.all(array > low) if low_open else np.all(array >= low)
+    ok_high = np.all(array < high) if high_open else np.all(array <= high)
+    if not (ok_low and ok_high):
+        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+        raise ValueError(f"{name} must lie in {interval}, got {value!r}.")
+    return array
+
+
+def node_count(name: str, value, minimum: int) -> int:
+    """A Python integer >= minimum (node counts are static: they fix array shapes)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {value!r}.")
+    if value < minimum:
+        raise ValueError(f"{name} must be at least {minimum} for this discretisation, got {value}.")
+    return int(value)
+
+
+def one_of(name: str, value, allowed) -> str:
+    """One of a fixed set of names."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {sorted(allowed)}, got {value!r}.")
+    return value
+
+
+def finite_float(name: str, value) -> float:
+    """A finite Python float, for static options such as tolerances."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}.") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{name} must be finite, got {value!r}.")
+    return number

@@ -1,0 +1,194 @@
+"""The reduced 1D energy eq.23a, normalised by Sigma = Y h W L / 8, on node arrays.
+
+    E/Sigma = (1/L) int_0^L ds [ (1 - 1/Lam^2)^2                                  stretch
+              + (h^2/3) (k_N - kbar sin(phi)/Lam^2)^2                             bend_n
+              + (h^2/3) 2/(1+nu) (tau_g - (taubar - dphi/ds)/Lam)^2               twist
+              + (W^2/3) (k_g - kbar cos(phi)/Lam^2)^2 ]                           bend_g
+
+s is the reference arc length. Twist convention: dphi/ds is taken per unit *reference*
+length and the reference geodesic torsion taubar_g = taubar - dphi/ds (eq.29) is rescaled
+to the current frame by 1/Lam, as eqs.20-22 rescale every reference quantity; eq.23
+prints dphi/ds per current length, which agrees when Lam = 1.
+
+Inextensible rods (`Rod(extensible=False)`) have no stretch term and Lam = 1 in the
+reference rescalings; Lam = 1 itself is imposed as a constraint by the solver
+(`constraint_values`), never by dropping the term alone (PHYSICS.md).
+
+`Problem` is the internal, solver-ready form of a scene at a fixed node count: the
+reference curvatures are evaluated once at the sample positions, so the energy itself
+never calls kbar(s) or taubar(s).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import _checks
+from . import _discretisation as disc_mod
+from ._curve_geometry import darboux
+from ._scene import Scene
+from ._surface import Surface
+
+ENERGY_PARTS = ("stretch", "bend_g", "bend_n", "twist")
+# Energies below ENERGY_FLOOR * energy_scale are resolved absolutely, not relatively.
+ENERGY_FLOOR = 1e-6
+# A stretch below this is a collapsed element: the curve has no tangent there.
+COLLAPSED_STRETCH = 1e-150
+
+
+class Problem(eqx.Module):
+    """A scene at a fixed node count and discretisation, ready for the solvers."""
+
+    surface: Surface
+    length: jax.Array
+    bend_n_modulus: jax.Array  # h^2/3
+    bend_g_modulus: jax.Array  # W^2/3
+    twist_factor: jax.Array  # 2/(1+nu)
+    kappa_first: jax.Array  # kbar at the first-order samples
+    tau_first: jax.Array
+    kappa_second: jax.Array  # kbar at the k_g samples
+    tether: jax.Array  # (2,)
+    heading: jax.Array
+    nu: jax.Array
+    youngs_modulus: jax.Array
+    nodes: int = eqx.field(static=True)
+    extensible: bool = eqx.field(static=True)
+    discretisation: object = eqx.field(static=True)
+
+    @property
+    def energy_scale(self):
+        """Bending energy of a unit-sized curvature mismatch, max(h, W)^2 kappa_s^2 / 3, with
+        kappa_s = max(|kbar|, |taubar|, 1/L): the floor of energy tolerances when E -> 0."""
+        curvature = jnp.maximum(
+            jnp.maximum(jnp.max(jnp.abs(self.kappa_first)), jnp.max(jnp.abs(self.tau_first))),
+            1.0 / self.length,
+        )
+        return jnp.maximum(self.bend_n_modulus, self.bend_g_modulus) * curvature**2
+
+    @property
+    def energy_floor(self):
+        """Absolute part of the energy tolerance: tolerances are rtol (|E| + floor), so E is
+        resolved to rtol relative down to energies a millionth of `energy_scale`."""
+        return ENERGY_FLOOR * self.energy_scale
+
+
+def make_problem(scene: Scene, nodes: int, discretisation) -> Problem:
+    length = scene.reference.length
+    h, w = scene.rod.cross_section(length)
+    s_first, s_second = discretisation.sample_positions(length, nodes)
+    return Problem(
+        surface=scene.surface,
+        length=length,
+        bend_n_modulus=h**2 / 3.0,
+        bend_g_modulus=w**2 / 3.0,
+        twist_factor=2.0 / (1.0 + scene.rod.nu),
+        kappa_first=scene.reference.kappa_at(s_first),
+        tau_first=scene.reference.tau_at(s_first),
+        kappa_second=scene.reference.kappa_at(s_second),
+        tether=scene.tether,
+        heading=scene.heading,
+        nu=scene.rod.nu,
+        youngs_modulus=scene.rod.youngs_modulus,
+        nodes=nodes,
+        extensible=scene.rod.extensible,
+        discretisation=discretisation,
+    )
+
+
+def evaluate(problem: Problem, nodes):
+    """Samples, surface geometry and Darboux quantities of the discrete curve.
+
+    `nodes` has shape (N, 3): columns u, v, phi. Returns (first, second) where each is a
+    tuple (samples, geometry, darboux); for collocation both are the same points.
+    """
+    w, phi = nodes[:, :2], nodes[:, 2]
+    first, second = problem.discretisation.samples(w, phi, problem.length)
+    geometry_fn = problem.surface.geometry
+    g_first = geometry_fn(first.w[:, 0], first.w[:, 1])
+    d_first = darboux(g_first, first.dw)
+    if second is first:
+        g_second = g_first
+    else:
+        g_second = geometry_fn(second.w[:, 0], second.w[:, 1])
+    d_second = darboux(g_second, second.dw, second.ddw)
+    return (first, g_first, d_first), (second, g_second, d_second)
+
+
+def densities(problem: Problem, evaluated):
+    """Energy densities per sample: dict part -> (m,) arrays, and the sample weights."""
+    (first, _, d1), (second, _, d2) = evaluated
+    if problem.extensible:
+        lam1, lam2 = d1.stretch, d2.stretch
+        stretch = (1.0 - 1.0 / lam1**2) ** 2
+    else:
+        lam1 = lam2 = 1.0
+        stretch = jnp.zeros_like(d1.stretch)
+    kappa1, tau1, kappa2 = problem.kappa_first, problem.tau_first, problem.kappa_second
+    bend_n = problem.bend_n_modulus * (d1.k_n - kappa1 * jnp.sin(first.phi) / lam1**2) ** 2
+    twist = (problem.bend_n_modulus * problem.twist_factor
+             * (d1.tau_g - (tau1 - first.dphi) / lam1) ** 2)
+    bend_g = problem.bend_g_modulus * (d2.k_g - kappa2 * jnp.cos(second.phi) / lam2**2) ** 2
+    parts = {"stretch": stretch, "bend_g": bend_g, "bend_n": bend_n, "twist": twist}
+    weights = {"stretch": first.weight, "bend_g": second.weight,
+               "bend_n": first.weight, "twist": first.weight}
+    return parts, weights
+
+
+def is_degenerate(evaluated):
+    """True where the curve meets a singular point of X or an element collapses (Lam = 0)."""
+    (_, g1, d1), (_, g2, d2) = evaluated
+    bad = jnp.any(g1.degenerate) | jnp.any(g2.degenerate)
+    return bad | jnp.any(d1.stretch <= COLLAPSED_STRETCH) | jnp.any(d2.stretch <= COLLAPSED_STRETCH)
+
+
+def energy_parts_of(problem: Problem, nodes):
+    """The four parts of E/Sigma as a dict of scalars."""
+    parts, weights = densities(problem, evaluate(problem, nodes))
+    return {k: jnp.sum(weights[k] * parts[k]) / problem.length for k in ENERGY_PARTS}
+
+
+def total_energy(problem: Problem, nodes):
+    """E/Sigma of the node array (N, 3); NaN where the discrete curve is degenerate.
+
+    NaN marks configurations where eq.23a is undefined (the curve meets a singular point
+    of the parametrisation, or two nodes coincide); solvers step back from them and report
+    a status instead.
+    """
+    evaluated = evaluate(problem, nodes)
+    parts, weights = densities(problem, evaluated)
+    value = sum(jnp.sum(weights[k] * parts[k]) for k in ENERGY_PARTS) / problem.length
+    return jnp.where(is_degenerate(evaluated), jnp.nan, value)
+
+
+def constraint_values(problem: Problem, nodes):
+    """Inextensibility Lam^2 - 1 at the first-order samples, and their weights / L."""
+    w, phi = nodes[:, :2], nodes[:, 2]
+    first, _ = problem.discretisation.samples(w, phi, problem.length)
+    g = problem.surface.geometry(first.w[:, 0], first.w[:, 1])
+    du, dv = first.dw[:, 0], first.dw[:, 1]
+    stretch_sq = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
+    return stretch_sq - 1.0, first.weight / problem.length
+
+
+def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCRETISATION):
+    """E/Sigma (eq.23a) of the curve with node values u, v, phi (each shape (N,)).
+
+    Differentiable with `jax.grad` in the node arrays and in every traced scene value.
+    `discretisation` must match the one the nodes came from ("fd2" or "chebyshev").
+    Returns NaN where the energy is undefined: the curve meets a singular point of the
+    parametrisation (a sphere pole) or two neighbouring nodes coincide.
+    """
+    _checks.require_x64()
+    _checks.one_of("discretisation", discretisation, disc_mod.DISCRETISATIONS)
+    disc = disc_mod.get(discretisation)
+    u, v, phi = jnp.asarray(u), jnp.asarray(v), jnp.asarray(phi)
+    for name, arr in (("u", u), ("v", v), ("phi", phi)):
+        if arr.ndim != 1:
+            raise ValueError(f"{name} must be a 1D array of node values, got shape {arr.shape}.")
+    if not (u.shape == v.shape == phi.shape):
+        raise ValueError(f"u, v and phi must have the same shape, got {u.shape}, {v.shape}, {phi.shape}.")
+    _checks.node_count("number of nodes", u.shape[0], disc.min_nodes)
+    problem = make_problem(scene, u.shape[0], disc)
+    return total_energy(problem, jnp.stack([u, v, phi], axis=1))

@@ -1,0 +1,73 @@
+"""Fields along a solved curve, at the nodes, for reporting and plotting.
+
+From node values (N, 3) this computes positions, the Darboux quantities from second-order
+(fd2) or spectral (chebyshev) nodal derivatives, the surface's H and K, the stretch, the
+axial stress (eq.48a) and the largest residual of the H and K constraints (eqs.24-25).
+
+The stretch is the quantity the energy and the inextensibility constraint use (edge
+midpoints for fd2), carried to the nodes by averaging, so an inextensible rod reports
+exactly 1 there. The axial stress of an extensible rod follows eq.48a,
+eta = Y / (2 (1 - nu^2)) Lam^-3 (1 - Lam^-2). For an inextensible rod the same role is
+played by the constraint's reaction: the multiplier lam of Lam^2 - 1 contributes
+d(lam (Lam^2 - 1))/dLam = 2 lam where the stretch term contributes dw/dLam, so
+eta = Y / (8 (1 - nu^2)) * 2 lam.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import _energy
+from ._curve_geometry import darboux
+
+
+def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_nodes):
+    disc = problem.discretisation
+    w, phi = nodes[:, :2], nodes[:, 2]
+    surface = problem.surface
+    geometry = surface.geometry(w[:, 0], w[:, 1])
+    dw, ddw = disc.node_derivatives(w, problem.length)
+    frame = darboux(geometry, dw, ddw)
+    xyz = geometry.position
+
+    evaluated = _energy.evaluate(problem, nodes)
+    (first, g_first, d_first), (_, g_second, d_second) = evaluated
+    stretch = disc.first_to_nodes(d_first.stretch)
+
+    youngs, nu = problem.youngs_modulus, problem.nu
+    if problem.extensible:
+        axial_stress = youngs / (2.0 * (1.0 - nu**2)) * stretch**-3 * (1.0 - stretch**-2)
+    else:
+        axial_stress = youngs / (8.0 * (1.0 - nu**2)) * 2.0 * disc.first_to_nodes(multipliers)
+
+    def residuals(g, d):
+        h_res = jnp.abs(d.k_n + d.k_n2 - 2.0 * g.mean_curvature)
+        k_res = jnp.abs(d.k_n * d.k_n2 - d.tau_g**2 - g.gaussian_curvature)
+        return jnp.max(h_res), jnp.max(k_res)
+
+    h_nodes, k_nodes = residuals(geometry, frame)
+    h_first, k_first = residuals(g_first, d_first)
+    parts, weights = _energy.densities(problem, evaluated)
+    energy_parts = {k: jnp.sum(weights[k] * parts[k]) / problem.length for k in _energy.ENERGY_PARTS}
+    return dict(
+        s=disc.nodes(problem.length, problem.nodes),
+        u=w[:, 0],
+        v=w[:, 1],
+        phi=phi,
+        xyz=xyz,
+        stretch=stretch,
+        k_g=frame.k_g,
+        k_n=frame.k_n,
+        k_n2=frame.k_n2,
+        tau_g=frame.tau_g,
+        H=geometry.mean_curvature,
+        K=geometry.gaussian_curvature,
+        axial_stress=axial_stress,
+        kappa_bar=kappa_nodes,
+        tau_bar=tau_nodes,
+        h_residual=jnp.maximum(h_nodes, h_first),
+        k_residual=jnp.maximum(k_nodes, k_first),
+        energy_parts=energy_parts,
+        energy=sum(energy_parts.values()),
+    )

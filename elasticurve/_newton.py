@@ -1,0 +1,246 @@
+"""Newton's method with an exact (banded or dense) Hessian, line search and saddle escape.
+
+Each iteration factors H + mu_pd D, with D = |diag H| (Jacobi scaling) and the tiny shift
+mu_pd = PD_SHIFT. Success means the diagonally scaled Hessian D^-1/2 H D^-1/2 has no
+eigenvalue below -PD_SHIFT: the step is the Newton step. Failure means negative
+curvature: the shift grows tenfold until the factorisation succeeds (a modified-Cholesky
+step) and a direction of negative curvature, found by inverse iteration with that factor,
+is added to the step. Without it a symmetric start would stay
+on its saddle for ever: there the gradient vanishes and every damped Newton step is zero.
+A backtracking line search on the quadratic model makes every accepted step decrease the
+objective.
+
+Convergence is judged by the Newton decrement, delta^2 = g^T H^-1 g, i.e. the gradient
+measured in the inverse-Hessian norm: delta^2 / 2 predicts E - E*, it is invariant to the
+choice of surface coordinates and to scaling of the unknowns, and one tolerance means the
+same for every node count. An iterate is accepted as the answer when H is positive
+definite to PD_SHIFT and delta^2 / 2 <= rtol (|E| + energy_floor). For inextensible rods
+the multipliers are updated each time the inner problem meets that test, until
+max |Lam^2 - 1| <= ctol.
+
+Every iteration evaluates value, gradient and Hessian once, at the current iterate, and
+the loop stops *at* an evaluated iterate, so the reported gradient, decrement and
+certificate always belong to the returned point.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _status
+
+# Smallest relative shift of the Jacobi-scaled Hessian. Zero modes (symmetries of the
+# surface, such as rotating a curve about the tether on a sphere) sit at rounding level,
+# ~1e-15, below it; the weakest physical mode of a fourth-order operator on N nodes is
+# ~N^-4 relative (6e-8 at N = 64, 1e-12 at N = 1024), above it up to N ~ 1000.
+PD_SHIFT = 1e-13
+INVERSE_ITERATIONS = 12
+MAX_HALVINGS = 40
+ARMIJO = 1e-4
+MAX_FAILURES = 3
+DEBUG = False
+
+
+class MinimiseResult(NamedTuple):
+    x: jax.Array
+    lam: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    objective: jax.Array
+    grad: jax.Array
+    decrement_sq: jax.Array  # g^T H^-1 g at x
+    min_eigenvalue: jax.Array  # of D^-1/2 H D^-1/2 at x
+    positive_definite: jax.Array
+
+
+def scaling(hessian):
+    d = jnp.abs(hessian.diagonal())
+    return jnp.maximum(d, 1e-30 * jnp.max(d) + 1e-300)
+
+
+def leftmost_direction(factor, hessian, scale, mask):
+    """Inverse iteration with the factor of H + mu D: the direction of most negative
+    curvature of the pencil (H, D), normalised in the D-norm, and its Rayleigh quotient."""
+    start = jnp.sin(jnp.arange(scale.shape[0]) * 1.234567 + 0.5) * mask
+
+    def body(_, y):
+        y = factor.solve(scale * y) * mask
+        return y / jnp.sqrt(jnp.sum(scale * y * y))
+
+    y = jax.lax.fori_loop(0, INVERSE_ITERATIONS, body, start / jnp.sqrt(jnp.sum(scale * start**2)))
+    return y, y @ hessian.matvec(y)
+
+
+def damped_factor(hessian, scale):
+    """Factor H + shift D with the smallest shift in PD_SHIFT * 10^k, k = 0, 1, ..., that
+    succeeds. Returns (factor, positive definite at PD_SHIFT?, shift).
+
+    The smallest working shift exceeds -lambda_min by at most a factor of ten, which keeps
+    inverse iteration with this factor sharply focused on the leftmost eigenvector. One
+    Cholesky in one loop body, so the factorisation is compiled once."""
+
+    def cond(carry):
+        _, ok, shift, _ = carry
+        return ~ok & (shift < 1e30)
+
+    def body(carry):
+        _, _, shift, attempt = carry
+        shift = jnp.where(attempt == 0, PD_SHIFT, 10.0 * shift)
+        factor, ok = hessian.add_diagonal(shift * scale).cholesky()
+        return factor, ok, shift, attempt + 1
+
+    factor0 = _identity_factor(hessian)
+    factor, _, shift, attempts = jax.lax.while_loop(
+        cond, body, (factor0, jnp.asarray(False), jnp.asarray(0.0), jnp.asarray(0)))
+    return factor, attempts == 1, shift
+
+
+def _identity_factor(hessian):
+    """A factor-shaped placeholder (the loop overwrites it before use)."""
+    return jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda h: h.cholesky()[0], hessian))
+
+
+def certificate(hessian, g, mask):
+    """(positive definite?, decrement^2, smallest eigenvalue of the scaled Hessian)."""
+    scale = scaling(hessian)
+    factor, pd, _ = damped_factor(hessian, scale)
+    _, min_eigenvalue = leftmost_direction(factor, hessian, scale, mask)
+    decrement_sq = g @ factor.solve(g)
+    return pd, jnp.where(pd, decrement_sq, jnp.inf), min_eigenvalue
+
+
+class _State(NamedTuple):
+    x: jax.Array
+    lam: jax.Array
+    iteration: jax.Array
+    failures: jax.Array
+    just_updated: jax.Array  # the multipliers changed in the previous iteration
+    done: jax.Array
+    status: jax.Array
+    # What was evaluated at x in the iteration that stopped (placeholders before that).
+    f: jax.Array
+    g: jax.Array
+    decrement_sq: jax.Array
+    min_eigenvalue: jax.Array
+    pd: jax.Array
+
+
+def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, rtol, ctol):
+    mask = objective.mask
+
+    def body(state: _State) -> _State:
+        x, lam = state.x, state.lam
+        (f, g), hessian = objective.value_grad_hessian(x, lam)
+        finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
+        scale = scaling(hessian)
+        factor, pd, shift = damped_factor(hessian, scale)
+        step = -factor.solve(g)
+        decrement_sq = -g @ step
+        tolerance = rtol * (jnp.abs(f) + energy_floor)
+        inner_converged = pd & (0.5 * decrement_sq <= tolerance)
+
+        if objective.constrained:
+            c, _ = objective.constraint(x)
+            constraint_ok = jnp.max(jnp.abs(c)) <= ctol
+        else:
+            constraint_ok = jnp.asarray(True)
+        converged = inner_converged & constraint_ok
+        out_of_budget = state.iteration >= max_iterations
+        stop = converged | ~finite | out_of_budget | (state.failures >= MAX_FAILURES)
+
+        # The leftmost eigenpair serves two ends: the escape direction when H is indefinite
+        # and the certificate when the loop stops. Computed only then.
+        direction, curvature = jax.lax.cond(
+            pd & ~stop,
+            lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
+            lambda: leftmost_direction(factor, hessian, scale, mask),
+        )
+        # Negative curvature: add the leftmost direction, pointing downhill, sized so that
+        # its quadratic model alone would release about the energy at stake.
+        use_direction = ~pd & (curvature < -PD_SHIFT)
+        direction = jnp.where(g @ direction > 0, -direction, direction)
+        size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_scale) / jnp.maximum(-curvature, 1e-300))
+        step = step + jnp.where(use_direction, size, 0.0) * direction
+
+        # Multipliers move when the inner problem has converged but the constraint has not;
+        # the iteration after an update always takes a Newton step at the new multipliers,
+        # because a decrement below tolerance says the energy is settled, not the constraint.
+        update_multipliers = (objective.constrained & inner_converged & ~constraint_ok
+                              & ~state.just_updated)
+        converged = converged & ~state.just_updated
+        stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
+        lam_next = objective.multiplier_update(x, lam) if objective.constrained else lam
+
+        slope = g @ step
+        curvature_along = step @ hessian.matvec(step)
+        near_minimum = pd & ((0.5 * decrement_sq <= 1e-6 * (jnp.abs(f) + energy_floor))
+                             | state.just_updated)
+        rounding = 1e-13 * (jnp.abs(f) + energy_floor)
+
+        def acceptable(t, f_new):
+            model = t * slope + 0.5 * t**2 * jnp.minimum(curvature_along, 0.0)
+            armijo = f_new - f <= ARMIJO * model
+            # Near the minimum the decrease is below rounding: accept a full Newton step
+            # that does not raise the objective by more than rounding.
+            full_step_ok = (t == 1.0) & near_minimum & (f_new <= f + rounding)
+            return jnp.isfinite(f_new) & (armijo | full_step_ok)
+
+        def ls_cond(carry):
+            t, f_new, k = carry
+            return (k == 0) | (~acceptable(t, f_new) & (k < MAX_HALVINGS))
+
+        def ls_body(carry):
+            t, _, k = carry
+            t = jnp.where(k == 0, 1.0, 0.5 * t)
+            return t, objective.value(x + t * step, lam), k + 1
+
+        def line_search():
+            t, f_new, _ = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), f, jnp.asarray(0)))
+            return t, acceptable(t, f_new)
+
+        skip_search = stop | update_multipliers
+        t, accepted = jax.lax.cond(skip_search, lambda: (jnp.asarray(0.0), jnp.asarray(False)), line_search)
+        x_next = jnp.where(accepted, x + t * step, x)
+        failures = jnp.where(accepted | update_multipliers, 0, state.failures + 1)
+
+        if DEBUG:
+            jax.debug.print("it {i} f {f:.6e} dec2 {d:.3e} pd {p} t {t:.3e} acc {a} upd {u} c {c:.3e} q {q:.3e} sh {sh:.1e}", q=curvature, sh=shift,
+                            i=state.iteration, f=f, d=decrement_sq, p=pd, t=t, a=accepted,
+                            u=update_multipliers, c=jnp.max(jnp.abs(c)) if objective.constrained else 0.0)
+        status = jnp.select(
+            [converged, ~finite, out_of_budget, state.failures >= MAX_FAILURES],
+            [_status.CONVERGED, _status.NONFINITE, _status.MAX_ITERATIONS, _status.STALLED],
+            _status.RUNNING,
+        )
+        return _State(
+            x=jnp.where(stop, x, x_next),
+            lam=jnp.where(update_multipliers & ~stop, lam_next, lam),
+            iteration=state.iteration + jnp.where(stop, 0, 1),
+            failures=failures,
+            just_updated=update_multipliers & ~stop,
+            done=stop,
+            status=status,
+            f=f,
+            g=g,
+            decrement_sq=jnp.where(pd, decrement_sq, jnp.inf),
+            min_eigenvalue=curvature,
+            pd=pd,
+        )
+
+    n_lam = lam0.shape[0]
+    state = _State(
+        x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(0),
+        just_updated=jnp.asarray(False), done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
+        g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), min_eigenvalue=jnp.asarray(0.0),
+        pd=jnp.asarray(False),
+    )
+    del n_lam
+    state = jax.lax.while_loop(lambda s: ~s.done, body, state)
+    return MinimiseResult(
+        x=state.x, lam=state.lam, iterations=state.iteration, status=state.status,
+        objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
+        min_eigenvalue=state.min_eigenvalue, positive_definite=state.pd,
+    )

@@ -1,0 +1,91 @@
+"""The function the solvers minimise, on a flat vector of node values.
+
+x is node-major, shape (3N,): x[3i:3i+3] = (u_i, v_i, phi_i). `mask` is 0 on the tether's
+u_0, v_0 (fixed) and 1 elsewhere. Extensible rods minimise E(x). Inextensible rods
+minimise the augmented Lagrangian
+
+    L(x; lam) = E(x) + sum_k w_k [ lam_k c_k(x) + (rho / 2) c_k(x)^2 ],   c_k = Lam_k^2 - 1,
+
+whose multipliers the solver updates (lam <- lam + rho c) until c = 0 to tolerance: an
+exact constraint at convergence, not a penalty. For extensible rods lam has length 0.
+A configuration that touches a singular point of the surface parametrisation, or where an
+element collapses (Lam = 0), has value NaN so that line searches step back from it.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import _energy
+from ._hessian import banded_hessian, dense_hessian
+from ._linalg import Dense
+
+
+class Objective(eqx.Module):
+    problem: _energy.Problem
+    tether_values: jax.Array  # (3N,) values that masked entries are pinned to
+    mask: jax.Array  # (3N,)
+    rho: jax.Array  # augmented-Lagrangian weight
+    linear_solver: str = eqx.field(static=True)  # "banded" or "dense"
+    block_nodes: int = eqx.field(static=True)
+
+    @property
+    def constrained(self) -> bool:
+        return not self.problem.extensible
+
+    @property
+    def n_constraints(self) -> int:
+        if not self.constrained:
+            return 0
+        s_first, _ = self.problem.discretisation.sample_positions(1.0, self.problem.nodes)
+        return s_first.shape[0]
+
+    def nodes(self, x):
+        # Pinned entries always come from tether_values, so no solver can move the tether.
+        x = jnp.where(self.mask > 0, x, self.tether_values)
+        return x.reshape(-1, 3)
+
+    def energy(self, x):
+        return _energy.total_energy(self.problem, self.nodes(x))
+
+    def constraint(self, x):
+        return _energy.constraint_values(self.problem, self.nodes(x))
+
+    def value(self, x, lam):
+        value = self.energy(x)
+        if self.constrained:
+            c, weight = self.constraint(x)
+            value = value + jnp.sum(weight * (lam * c + 0.5 * self.rho * c**2))
+        return value
+
+    def value_and_grad(self, x, lam):
+        value, grad = jax.value_and_grad(self.value)(x, lam)
+        return value, grad * self.mask
+
+    def value_grad_hessian(self, x, lam):
+        """((value, masked gradient), masked Hessian) from one linearisation of the
+        gradient: coloured Hessian-vector products when the discretisation is banded (kept
+        banded, or densified for a dense solve), else 3N products."""
+        value_and_grad = jax.value_and_grad(lambda y: self.value(y, lam))
+        bandwidth = self.problem.discretisation.bandwidth
+        if bandwidth is None:
+            return dense_hessian(value_and_grad, x, self.mask)
+        primal, banded = banded_hessian(value_and_grad, x, self.mask, bandwidth,
+                                        max(self.block_nodes, bandwidth))
+        if self.linear_solver == "dense":
+            return primal, Dense(banded.to_dense())
+        return primal, banded
+
+    def multiplier_update(self, x, lam):
+        """First-order update lam + rho c; the effective multiplier at convergence."""
+        c, _ = self.constraint(x)
+        return lam + self.rho * c
+
+
+def make_objective(problem, x0, *, rho, linear_solver, block_nodes):
+    n = problem.nodes
+    mask = jnp.ones((n, 3)).at[0, 0].set(0.0).at[0, 1].set(0.0).reshape(-1)
+    pinned = x0.reshape(n, 3).at[0, :2].set(problem.tether).reshape(-1)
+    return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), linear_solver, block_nodes)

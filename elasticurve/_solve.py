@@ -1,0 +1,262 @@
+"""The public fixed-tether solve and its result.
+
+`solve` checks its arguments in Python, then runs one jitted program: initial guess,
+minimisation (Newton or optax L-BFGS), second-order certificate and the solution fields.
+The node count, method, discretisation and tolerances are static; every value in the
+scene is traced, so a new value reuses the compiled program.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks, _status
+from . import _discretisation as disc_mod
+from ._energy import make_problem
+from ._initial_guess import geodesic_guess
+from ._fields import node_fields
+from ._newton import newton, PD_SHIFT
+from ._objective import make_objective
+from ._scene import Scene
+
+METHODS = ("newton", "lbfgs")
+LINEAR_SOLVERS = ("auto", "banded", "dense")
+# Augmented-Lagrangian weight for inextensibility, in units of E/Sigma. The extensible
+# stretch term has curvature 8 at Lam = 1; a comparable weight keeps Newton's steps well
+# scaled while each multiplier update cuts the constraint error by rho / bending ~ 1e3+.
+AL_WEIGHT = 10.0
+# Dense Cholesky beats the block-tridiagonal scan up to about this many unknowns (3N);
+# measured on this 2-core CPU: N = 32 dense 1.9 ms vs banded 2.6 ms, N = 64 7.6 vs 4.1 ms.
+DENSE_BELOW = 100
+
+
+class SolveOptions(NamedTuple):
+    """Static settings of one compiled solve (hashable)."""
+
+    nodes: int
+    method: str
+    discretisation: str
+    max_iterations: int
+    rtol: float
+    ctol: float
+    gtol: float
+    linear_solver: str
+    block_nodes: int
+    memory: int
+    precondition: bool
+
+
+class Solution(eqx.Module):
+    """An equilibrium and how it was obtained. Fields along the curve are per node.
+
+    converged is True only for a local minimum: the Newton decrement predicts an energy
+    error below tolerance, the Hessian is positive definite to rounding (min_eigenvalue
+    is the smallest eigenvalue of the diagonally scaled Hessian), and for inextensible
+    rods |Lam^2 - 1| <= ctol. `status` is an integer code; `message` says what it means.
+    """
+
+    energy: jax.Array
+    energy_parts: dict
+    u: jax.Array
+    v: jax.Array
+    phi: jax.Array
+    s: jax.Array
+    xyz: jax.Array
+    stretch: jax.Array
+    k_g: jax.Array
+    k_n: jax.Array
+    k_n2: jax.Array
+    tau_g: jax.Array
+    H: jax.Array
+    K: jax.Array
+    kappa_bar: jax.Array
+    tau_bar: jax.Array
+    axial_stress: jax.Array
+    h_residual: jax.Array
+    k_residual: jax.Array
+    converged: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    grad_norm: jax.Array
+    energy_error_estimate: jax.Array
+    min_eigenvalue: jax.Array
+    constraint_violation: jax.Array
+    multipliers: jax.Array
+    time: float
+    method: str = eqx.field(static=True)
+    discretisation: str = eqx.field(static=True)
+
+    @property
+    def message(self) -> str:
+        codes = np.atleast_1d(np.asarray(self.status))
+        if codes.size == 1:
+            return _status.message(codes[0])
+        return "; ".join(f"{_status.message(c)} ({int(np.sum(codes == c))})" for c in np.unique(codes))
+
+    @property
+    def nodes(self):
+        """Node values (N, 3): u, v, phi; accepted as `init` by `solve`."""
+        return jnp.stack([self.u, self.v, self.phi], axis=-1)
+
+    @property
+    def stretch_range(self):
+        return float(jnp.min(self.stretch)), float(jnp.max(self.stretch))
+
+    def summary(self) -> str:
+        parts = ", ".join(f"{k} {float(v):.6e}" for k, v in self.energy_parts.items())
+        lo, hi = self.stretch_range
+        return (
+            f"energy E/Sigma = {float(self.energy):.12e} ({parts})\n"
+            f"stretch in [{lo:.9f}, {hi:.9f}]\n"
+            f"{self.method} on {self.u.shape[-1]} nodes ({self.discretisation}): "
+            f"{int(self.iterations)} iterations, {self.time * 1e3:.1f} ms, "
+            f"|grad|_inf {float(self.grad_norm):.2e}, predicted energy error "
+            f"{float(self.energy_error_estimate):.1e}, min scaled Hessian eigenvalue "
+            f"{float(self.min_eigenvalue):.2e}\n"
+            f"status: {self.message}"
+        )
+
+
+def check_solve_arguments(scene, nodes, method, discretisation, linear_solver):
+    _checks.require_x64()
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be an elasticurve Scene, got {type(scene).__name__}.")
+    _checks.one_of("method", method, METHODS)
+    _checks.one_of("discretisation", discretisation, disc_mod.DISCRETISATIONS)
+    _checks.one_of("linear_solver", linear_solver, LINEAR_SOLVERS)
+    disc = disc_mod.get(discretisation)
+    _checks.node_count("nodes", nodes, disc.min_nodes)
+    return disc
+
+
+def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=1e-12, ctol=1e-10,
+                 gtol=None, linear_solver="auto", block_nodes=2, memory=10,
+                 precondition=True) -> SolveOptions:
+    if max_iterations is None:
+        max_iterations = 200 if method == "newton" else 20000
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
+        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations!r}.")
+    rtol = _checks.finite_float("rtol", rtol)
+    ctol = _checks.finite_float("ctol", ctol)
+    if rtol <= 0 or ctol <= 0:
+        raise ValueError(f"rtol and ctol must be positive, got rtol={rtol}, ctol={ctol}.")
+    gtol = 1e-9 if gtol is None else _checks.finite_float("gtol", gtol)
+    if linear_solver == "auto":
+        linear_solver = "dense" if 3 * nodes <= DENSE_BELOW or discretisation == "chebyshev" else "banded"
+    if not isinstance(precondition, bool):
+        raise ValueError(f"precondition must be True or False, got {precondition!r}.")
+    return SolveOptions(int(nodes), method, discretisation, int(max_iterations), rtol, ctol, gtol,
+                        linear_solver, int(block_nodes), int(memory), precondition)
+
+
+def check_initial_nodes(init, nodes):
+    if init is None:
+        return None
+    array = np.asarray(init, dtype=float) if _checks.is_concrete(init) else init
+    if array.shape != (nodes, 3):
+        raise ValueError(f"init must have shape (nodes, 3) = ({nodes}, 3) with columns u, v, phi, got {array.shape}.")
+    if _checks.is_concrete(array) and not np.all(np.isfinite(array)):
+        raise ValueError("init must be finite.")
+    return jnp.asarray(array)
+
+
+def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
+          discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None,
+          max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
+          gtol: float | None = None, linear_solver: str = "auto", precondition: bool = True,
+          warn: bool = True) -> Solution:
+    """Equilibrium of the rod in `scene` with the tether fixed.
+
+    Args:
+        scene: what to solve.
+        nodes: number of nodes N, both ends included.
+        method: "newton" (exact Hessian, the default) or "lbfgs" (optax L-BFGS).
+        discretisation: "fd2" (second-order finite differences) or "chebyshev".
+        init: optional starting nodes (N, 3) with columns u, v, phi; the tether replaces
+            node 0's (u, v). Default: the geodesic along `scene.heading`.
+        max_iterations: iteration budget (Newton 200, L-BFGS 20000 by default).
+        rtol: converged when the predicted energy error is below rtol (|E| + scale).
+        ctol: tolerance on |Lam^2 - 1| for inextensible rods.
+        gtol: plain L-BFGS (precondition=False) stops when |grad E|_inf <= gtol.
+        linear_solver: "auto", "banded" (block-tridiagonal Cholesky) or "dense".
+        precondition: L-BFGS works in variables preconditioned by one Cholesky factor of
+            the starting Hessian (default); False runs plain optax L-BFGS.
+        warn: emit a RuntimeWarning when the solve did not converge.
+    """
+    disc = check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
+    options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,
+                           ctol=ctol, gtol=gtol, linear_solver=linear_solver,
+                           precondition=precondition)
+    init = check_initial_nodes(init, nodes)
+    del disc
+    start = time.perf_counter()
+    raw = _solve_compiled(scene, init, options)
+    raw = jax.block_until_ready(raw)
+    elapsed = time.perf_counter() - start
+    solution = Solution(**raw, time=elapsed, method=method, discretisation=discretisation)
+    if warn and not bool(np.all(np.asarray(solution.converged))):
+        warnings.warn(f"elasticurve.solve did not converge: {solution.message}", RuntimeWarning, stacklevel=2)
+    return solution
+
+
+def solve_raw(scene: Scene, init, options: SolveOptions):
+    """The traced body of `solve`: a dict of arrays (vmappable, differentiable)."""
+    disc = disc_mod.get(options.discretisation)
+    problem = make_problem(scene, options.nodes, disc)
+    s_nodes = disc.nodes(scene.reference.length, options.nodes)
+    x0 = geodesic_guess(scene, s_nodes) if init is None else init
+    x0 = x0.reshape(-1)
+    objective = make_objective(problem, x0, rho=AL_WEIGHT, linear_solver=options.linear_solver,
+                               block_nodes=options.block_nodes)
+    lam0 = jnp.zeros(objective.n_constraints)
+    scale = problem.energy_scale
+    if options.method == "newton":
+        result = newton(objective, objective.tether_values, lam0, scale, problem.energy_floor,
+                        max_iterations=options.max_iterations, rtol=options.rtol, ctol=options.ctol)
+    else:
+        from ._lbfgs import lbfgs
+
+        result = lbfgs(objective, objective.tether_values, lam0, problem.energy_floor, max_iterations=options.max_iterations,
+                       gtol=options.gtol, rtol=options.rtol, ctol=options.ctol, memory=options.memory,
+                       precondition=options.precondition)
+    nodes_out = objective.nodes(result.x)
+    if objective.constrained:
+        c, _ = objective.constraint(result.x)
+        violation = jnp.max(jnp.abs(c))
+        multipliers = objective.multiplier_update(result.x, result.lam)
+    else:
+        violation = jnp.asarray(0.0)
+        multipliers = jnp.zeros(problem.kappa_first.shape)
+    fields = node_fields(problem, nodes_out, multipliers, scene.reference.kappa_at(s_nodes),
+                         scene.reference.tau_at(s_nodes))
+    energy_error = 0.5 * result.decrement_sq
+    tolerance = options.rtol * (jnp.abs(fields["energy"]) + problem.energy_floor)
+    minimum = result.positive_definite & (result.min_eigenvalue >= -PD_SHIFT)
+    certified = minimum & (energy_error <= tolerance) & (violation <= options.ctol)
+    degenerate = ~jnp.isfinite(objective.energy(result.x))
+    status = jnp.where(degenerate, _status.DEGENERATE, result.status)
+    status = jnp.where((status == _status.CONVERGED) & ~minimum, _status.SADDLE, status)
+    status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
+    status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
+    converged = (status == _status.CONVERGED) & certified
+    return dict(
+        fields,
+        converged=converged,
+        status=status,
+        iterations=result.iterations,
+        grad_norm=jnp.max(jnp.abs(result.grad)),
+        energy_error_estimate=energy_error,
+        min_eigenvalue=result.min_eigenvalue,
+        constraint_violation=violation,
+        multipliers=multipliers,
+    )
+
+
+_solve_compiled = jax.jit(solve_raw, static_argnames=("options",))

@@ -1,0 +1,149 @@
+"""Built-in surfaces with the paper's parametrisations (eqs.51, 53, 57, 58, 64).
+
+Each constructor returns a `Surface` whose parameters (radius, neck radius, pitch...) are
+traced values, so a sweep over them compiles once. Domains are the open boxes where the
+parametrisation is regular; periods mark angular coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+
+from . import _checks
+from ._surface import DEGENERATE_AREA, Surface, SurfaceGeometry
+
+TWO_PI = 2.0 * math.pi
+
+
+def _plane(u, v):
+    return jnp.stack([u, v, jnp.zeros_like(u)])
+
+
+def _plane_geometry(u, v):
+    zero, one = jnp.zeros_like(u), jnp.ones_like(u)
+    return SurfaceGeometry(
+        position=_vector(u, v, zero), x_u=_vector(one, zero, zero), x_v=_vector(zero, one, zero),
+        normal=_vector(zero, zero, one), a_uu=one, a_uv=zero, a_vv=one, b_uu=zero, b_uv=zero,
+        b_vv=zero, gamma_u_uu=zero, gamma_u_uv=zero, gamma_u_vv=zero, gamma_v_uu=zero,
+        gamma_v_uv=zero, gamma_v_vv=zero, area_element=one, mean_curvature=zero,
+        gaussian_curvature=zero, degenerate=jnp.zeros(u.shape, bool),
+    )
+
+
+def plane(closed_form: bool = True) -> Surface:
+    """The plane X = (u, v, 0)."""
+    return Surface(_plane, name="plane", closed_form=_plane_geometry if closed_form else None)
+
+
+def _vector(x, y, z):
+    return jnp.stack([x, y, z], axis=-1)
+
+
+def _sphere(u, v, radius):
+    return radius * jnp.stack([jnp.sin(u) * jnp.cos(v), jnp.sin(u) * jnp.sin(v), jnp.cos(u)])
+
+
+def _sphere_geometry(u, v, radius):
+    su, cu, sv, cv = jnp.sin(u), jnp.cos(u), jnp.sin(v), jnp.cos(v)
+    zero = jnp.zeros_like(u)
+    degenerate = ~(su**2 > DEGENERATE_AREA)
+    # X_u x X_v = R^2 sin(u) X/R: outward for sin u > 0, inward past a pole (as autodiff).
+    side = jnp.where(su < 0, -1.0, 1.0)
+    safe_su = jnp.where(degenerate, 1.0, su)
+    radial = _vector(su * cv, su * sv, cu)
+    return SurfaceGeometry(
+        position=radius * radial,
+        x_u=radius * _vector(cu * cv, cu * sv, -su), x_v=radius * _vector(-su * sv, su * cv, zero),
+        normal=side[..., None] * radial, a_uu=radius**2 + zero, a_uv=zero, a_vv=(radius * su) ** 2,
+        b_uu=-side * radius + zero, b_uv=zero, b_vv=-side * radius * su**2,
+        gamma_u_uu=zero, gamma_u_uv=zero, gamma_u_vv=-su * cu, gamma_v_uu=zero,
+        gamma_v_uv=cu / safe_su, gamma_v_vv=zero, area_element=radius**2 * jnp.abs(safe_su),
+        mean_curvature=-side / radius + zero, gaussian_curvature=1.0 / radius**2 + zero,
+        degenerate=degenerate,
+    )
+
+
+def sphere(radius=1.0, closed_form: bool = True) -> Surface:
+    """eq.51: X = R (sin u cos v, sin u sin v, cos u); u the polar angle, v the azimuth.
+
+    The normal X_u x X_v points outwards, so k_N = -1/R for every curve; the poles u = 0, pi
+    are singular points of the parametrisation.
+    """
+    radius = _checks.positive("radius", radius)
+    return Surface(_sphere, {"radius": radius}, name="sphere",
+                   domain=((0.0, math.pi), None), period=(None, TWO_PI),
+                   closed_form=_sphere_geometry if closed_form else None)
+
+
+def _cylinder(u, v, radius):
+    return jnp.stack([radius * jnp.cos(v), radius * jnp.sin(v), u])
+
+
+def _cylinder_geometry(u, v, radius):
+    sv, cv = jnp.sin(v), jnp.cos(v)
+    zero, one = jnp.zeros_like(u), jnp.ones_like(u)
+    return SurfaceGeometry(
+        position=_vector(radius * cv, radius * sv, u), x_u=_vector(zero, zero, one),
+        x_v=_vector(-radius * sv, radius * cv, zero), normal=_vector(-cv, -sv, zero),
+        a_uu=one, a_uv=zero, a_vv=radius**2 + zero, b_uu=zero, b_uv=zero, b_vv=radius + zero,
+        gamma_u_uu=zero, gamma_u_uv=zero, gamma_u_vv=zero, gamma_v_uu=zero, gamma_v_uv=zero,
+        gamma_v_vv=zero, area_element=radius + zero, mean_curvature=0.5 / radius + zero,
+        gaussian_curvature=zero, degenerate=jnp.zeros(u.shape, bool),
+    )
+
+
+def cylinder(radius=1.0, closed_form: bool = True) -> Surface:
+    """eq.57: X = (R cos v, R sin v, u); u runs along the axis, v around it.
+
+    The normal points towards the axis, so the circles u = const have k_N = +1/R.
+    """
+    radius = _checks.positive("radius", radius)
+    return Surface(_cylinder, {"radius": radius}, name="cylinder", period=(None, TWO_PI),
+                   closed_form=_cylinder_geometry if closed_form else None)
+
+
+def _catenoid(u, v, c):
+    return jnp.stack([c * jnp.sin(u) * jnp.cosh(v / c), c * jnp.cos(u) * jnp.cosh(v / c), v])
+
+
+def catenoid(c=1.0) -> Surface:
+    """eq.64: X = (c sin u cosh(v/c), c cos u cosh(v/c), v); neck radius c at v = 0."""
+    c = _checks.positive("c", c)
+    return Surface(_catenoid, {"c": c}, name="catenoid", period=(TWO_PI, None))
+
+
+def _helicoid(u, v, c):
+    return jnp.stack([u * jnp.cos(v), u * jnp.sin(v), c * v])
+
+
+def helicoid(c=1.0) -> Surface:
+    """eq.53: X = (u cos v, u sin v, c v); u the signed distance from the axis, c the pitch."""
+    c = _checks.positive("c", c)
+    return Surface(_helicoid, {"c": c}, name="helicoid")
+
+
+def _hyperbolic_paraboloid(u, v, c):
+    return jnp.stack([u, v, 0.5 * c * (u**2 - v**2)])
+
+
+def hyperbolic_paraboloid(c=1.0) -> Surface:
+    """eq.58: X = (u, v, c (u^2 - v^2) / 2); the paper uses c = 1."""
+    c = _checks.positive("c", c)
+    return Surface(_hyperbolic_paraboloid, {"c": c}, name="hyperbolic_paraboloid")
+
+
+def _torus(u, v, R, r):
+    ring = R + r * jnp.cos(v)
+    return jnp.stack([ring * jnp.cos(u), ring * jnp.sin(u), r * jnp.sin(v)])
+
+
+def torus(R=2.0, r=1.0) -> Surface:
+    """X = ((R + r cos v) cos u, (R + r cos v) sin u, r sin v); u around the axis, v around
+    the tube. Regular for R > r > 0; both coordinates have period 2 pi."""
+    R = _checks.positive("R", R)
+    r = _checks.positive("r", r)
+    if _checks.is_concrete(R) and _checks.is_concrete(r) and not float(R) > float(r):
+        raise ValueError(f"torus needs R > r so that it does not self-intersect, got R={float(R)}, r={float(r)}.")
+    return Surface(_torus, {"R": R, "r": r}, name="torus", period=(TWO_PI, TWO_PI))

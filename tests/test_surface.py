@@ -1,0 +1,129 @@
+"""Surface geometry: autodiff against textbook closed forms, built-in closed forms against
+autodiff, and clear errors for bad surface functions."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import elasticurve as ec
+from elasticurve import surfaces
+
+RNG = np.random.default_rng(0)
+GEOMETRY_FIELDS = [
+    "position", "x_u", "x_v", "normal", "a_uu", "a_uv", "a_vv", "b_uu", "b_uv", "b_vv",
+    "gamma_u_uu", "gamma_u_uv", "gamma_u_vv", "gamma_v_uu", "gamma_v_uv", "gamma_v_vv",
+    "area_element", "mean_curvature", "gaussian_curvature",
+]
+
+
+def points(n=40, u=(-2.0, 2.0), v=(-2.0, 2.0)):
+    return RNG.uniform(*u, n), RNG.uniform(*v, n)
+
+
+@pytest.mark.parametrize(
+    "surface, u_range, mean, gauss",
+    [
+        # Outward normal on eq.51: H = -1/R, K = 1/R^2.
+        (surfaces.sphere(1.7, closed_form=False), (0.3, 2.8),
+         lambda u, v: -1 / 1.7 + 0 * u, lambda u, v: 1 / 1.7**2 + 0 * u),
+        (surfaces.cylinder(0.6, closed_form=False), (-2, 2),
+         lambda u, v: 0.5 / 0.6 + 0 * u, lambda u, v: 0 * u),
+        (surfaces.catenoid(1.3), (-2, 2),
+         lambda u, v: 0 * u, lambda u, v: -1 / (1.3**2 * np.cosh(v / 1.3) ** 4)),
+        (surfaces.helicoid(0.8), (-2, 2),
+         lambda u, v: 0 * u, lambda u, v: -(0.8**2) / (0.8**2 + u**2) ** 2),
+        (surfaces.hyperbolic_paraboloid(), (-2, 2),
+         lambda u, v: (1 + v**2 - (1 + u**2)) / (2 * (1 + u**2 + v**2) ** 1.5),
+         lambda u, v: -1 / (1 + u**2 + v**2) ** 2),
+        (surfaces.torus(2.0, 0.5), (-3, 3),
+         lambda u, v: -(2.0 + 2 * 0.5 * np.cos(v)) / (2 * 0.5 * (2.0 + 0.5 * np.cos(v))),
+         lambda u, v: np.cos(v) / (0.5 * (2.0 + 0.5 * np.cos(v)))),
+        (surfaces.plane(closed_form=False), (-2, 2), lambda u, v: 0 * u, lambda u, v: 0 * u),
+    ],
+)
+def test_mean_and_gaussian_curvature_match_closed_forms(surface, u_range, mean, gauss):
+    u, v = points(u=u_range)
+    g = surface.geometry(u, v)
+    np.testing.assert_allclose(g.gaussian_curvature, gauss(u, v), rtol=1e-12, atol=1e-13)
+    # The sign of H depends on the normal; compare magnitudes for the closed forms whose
+    # normal orientation is fixed by the parametrisation (checked separately below).
+    np.testing.assert_allclose(np.abs(g.mean_curvature), np.abs(mean(u, v)), rtol=1e-12, atol=1e-13)
+
+
+def test_normal_orientation_and_sign_of_curvatures():
+    # Sphere eq.51: X_u x X_v points outwards, so b = -a/R and H = -1/R.
+    g = surfaces.sphere(2.0).geometry(0.7, 0.3)
+    np.testing.assert_allclose(g.normal, g.position / 2.0, atol=1e-15)
+    assert float(g.mean_curvature) == pytest.approx(-0.5)
+    # Cylinder eq.57: the normal points at the axis, circles have k_N = +1/R.
+    g = surfaces.cylinder(1.0).geometry(0.1, 0.3)
+    np.testing.assert_allclose(g.normal, [-math.cos(0.3), -math.sin(0.3), 0.0], atol=1e-15)
+    assert float(g.b_vv) == pytest.approx(1.0)
+
+
+def test_sphere_christoffel_symbols():
+    u, v = points(u=(0.2, 2.9))
+    g = surfaces.sphere(1.3, closed_form=False).geometry(u, v)
+    np.testing.assert_allclose(g.gamma_u_vv, -np.sin(u) * np.cos(u), atol=1e-13)
+    np.testing.assert_allclose(g.gamma_v_uv, np.cos(u) / np.sin(u), rtol=1e-12)
+    for name in ("gamma_u_uu", "gamma_u_uv", "gamma_v_uu", "gamma_v_vv"):
+        np.testing.assert_allclose(getattr(g, name), 0.0, atol=1e-13)
+
+
+@pytest.mark.parametrize("make", [
+    lambda closed: surfaces.plane(closed_form=closed),
+    lambda closed: surfaces.sphere(1.7, closed_form=closed),
+    lambda closed: surfaces.cylinder(0.6, closed_form=closed),
+])
+def test_builtin_closed_forms_match_autodiff(make):
+    u, v = points(u=(0.2, 2.9))
+    closed, general = make(True).geometry(u, v), make(False).geometry(u, v)
+    for field in GEOMETRY_FIELDS:
+        np.testing.assert_allclose(getattr(closed, field), getattr(general, field), rtol=1e-12,
+                                   atol=1e-13, err_msg=field)
+
+
+def test_user_surface_from_lambda_and_params_are_traced():
+    saddle = ec.Surface(lambda u, v: jnp.array([u, v, 0.5 * (u**2 - v**2)]))
+    u, v = points()
+    np.testing.assert_allclose(saddle.geometry(u, v).gaussian_curvature,
+                               surfaces.hyperbolic_paraboloid().geometry(u, v).gaussian_curvature, rtol=1e-13)
+    # A parameter is a traced leaf: the derivative of K with respect to it exists.
+    def gauss(radius):
+        return ec.Surface(lambda u, v, r: jnp.array([r * jnp.cos(v), r * jnp.sin(v), u]),
+                          {"r": radius}).geometry(0.0, 0.0).mean_curvature
+    assert float(jax.grad(gauss)(2.0)) == pytest.approx(-0.5 / 4.0)
+
+
+@pytest.mark.parametrize("fn, needle", [
+    (lambda u, v: jnp.array([u, v]), r"shape \(3,\)"),
+    (lambda u, v: jnp.array([u, v, u * v, v]), r"shape \(3,\)"),
+    (lambda u, v: jnp.array([u, v, u]).astype(jnp.complex128), "real"),
+    (lambda u, v: jnp.array([1, 2, 3]), "floating"),
+])
+def test_bad_surface_functions_are_rejected(fn, needle):
+    with pytest.raises(ValueError, match=needle):
+        ec.Surface(fn)
+
+
+def test_nan_derivatives_and_singular_tether_are_rejected():
+    bad = ec.Surface(lambda u, v: jnp.array([u, v, jnp.sqrt(u)]))  # d/du sqrt(u) is inf at 0
+    reference = ec.ReferenceCurve(kappa=1.0)
+    with pytest.raises(ValueError, match="non-finite derivatives|singular"):
+        ec.Scene(bad, reference, tether=(0.0, 0.0))
+    with pytest.raises(ValueError, match="outside the domain"):
+        ec.Scene(surfaces.sphere(), reference, tether=(0.0, 0.0))
+    # A parametrisation that is singular inside its (undeclared) domain.
+    pinched = ec.Surface(lambda u, v: jnp.array([u * jnp.cos(v), u * jnp.sin(v), 0.0 * u]))
+    with pytest.raises(ValueError, match="singular point"):
+        ec.Scene(pinched, reference, tether=(0.0, 0.3))
+
+
+def test_surface_parameters_are_checked():
+    for make, name in [(lambda: surfaces.sphere(-1.0), "radius"), (lambda: surfaces.cylinder(float("nan")), "radius"),
+                       (lambda: surfaces.catenoid(0.0), "c"), (lambda: surfaces.torus(1.0, 2.0), "R > r")]:
+        with pytest.raises(ValueError, match=name):
+            make()
