@@ -1,7 +1,9 @@
 """elasticurve: equilibrium shapes of elastic rods confined to rigid curved surfaces."""
 
 from . import surfaces as surfaces
+from ._discretisation import node_positions as node_positions
 from ._energy import energy as energy
+from ._fields import curve_fields as curve_fields
 from ._reference import ReferenceCurve as ReferenceCurve
 from ._rod import Rod as Rod
 from ._scene import Scene as Scene

@@ -12,13 +12,15 @@ phi (m,), dphi (m,) and quadrature weights (m,) in units of length.
   boundary conditions make its integrand vanish at both free ends, so dropping them costs
   O(ds^3). Each term touches at most three consecutive nodes, so the Hessian is banded
   with a half-bandwidth of two nodes.
-* `Chebyshev` (name "chebyshev"): collocation at Chebyshev-Gauss-Lobatto points with
-  Clenshaw-Curtis weights; spectral accuracy for smooth solutions, dense Hessian.
+* `Chebyshev` (name "chebyshev"): node values at Chebyshev-Gauss-Lobatto points define a
+  polynomial; the energy is integrated by Gauss-Legendre quadrature at 2N points.
+  Spectral accuracy for smooth solutions, dense Hessian.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -90,7 +92,15 @@ class FiniteDifference:
         ])
         return d1, d2
 
-    def first_to_nodes(self, values):
+    def constraint_samples(self, w, phi, length):
+        """Where inextensibility Lam = 1 is imposed: the edge midpoints, where the energy
+        evaluates the stretch (N-1 constraints)."""
+        return self.samples(w, phi, length)[0]
+
+    def constraint_count(self, n):
+        return n - 1
+
+    def constraint_to_nodes(self, values):
         """Edge-midpoint values to nodes: averages inside, linear extrapolation at the ends."""
         inner = 0.5 * (values[1:] + values[:-1])
         start = 1.5 * values[0] - 0.5 * values[1]
@@ -100,28 +110,37 @@ class FiniteDifference:
 
 @dataclasses.dataclass(frozen=True)
 class Chebyshev:
-    """Chebyshev collocation with Clenshaw-Curtis quadrature (spectral accuracy)."""
+    """Chebyshev collocation, energy integrated by Gauss-Legendre at twice the node count.
+
+    The unknowns are values at N Chebyshev-Gauss-Lobatto points (the polynomial
+    interpolant of degree N-1); the energy density is evaluated at 2N Gauss-Legendre points
+    from the interpolant and its exact derivatives. Integrating at the nodes themselves
+    (Clenshaw-Curtis) under-resolves the squared second derivatives, and the minimiser then
+    exploits that aliasing: convergence drops from spectral to about N^-6.
+    """
 
     name: str = "chebyshev"
     min_nodes: int = 5
     bandwidth: int | None = None  # dense Hessian
+    oversampling: int = 2
 
     def nodes(self, length, n):
         return length * jnp.asarray(_chebyshev_unit_nodes(n))
 
     def sample_positions(self, length, n):
-        s = self.nodes(length, n)
+        t, _ = _gauss_legendre_unit(self.oversampling * n)
+        s = length * jnp.asarray(t)
         return s, s
 
     def samples(self, w, phi, length):
         n = w.shape[0]
-        diff = jnp.asarray(_chebyshev_unit_matrix(n)) / length
-        weight = length * jnp.asarray(_clenshaw_curtis_unit_weights(n))
-        s = self.nodes(length, n)
-        dw = diff @ w
-        ddw = diff @ dw
-        dphi = diff @ phi
-        both = Samples(s=s, w=w, dw=dw, ddw=ddw, phi=phi, dphi=dphi, weight=weight)
+        t, weights = _gauss_legendre_unit(self.oversampling * n)
+        interp, d1, d2 = (jnp.asarray(m) for m in _chebyshev_to_points(n, tuple(t)))
+        s = length * jnp.asarray(t)
+        both = Samples(
+            s=s, w=interp @ w, dw=(d1 @ w) / length, ddw=(d2 @ w) / length**2,
+            phi=interp @ phi, dphi=(d1 @ phi) / length, weight=length * jnp.asarray(weights),
+        )
         return both, both
 
     def node_derivatives(self, w, length):
@@ -129,7 +148,20 @@ class Chebyshev:
         dw = diff @ w
         return dw, diff @ dw
 
-    def first_to_nodes(self, values):
+    def constraint_samples(self, w, phi, length):
+        """Where inextensibility is imposed: the N nodes. The curve's 2N - 2 free coordinates
+        can meet N conditions; Lam = 1 at all 2N quadrature points would overdetermine a
+        polynomial curve."""
+        n = w.shape[0]
+        diff = jnp.asarray(_chebyshev_unit_matrix(n)) / length
+        s = self.nodes(length, n)
+        return Samples(s=s, w=w, dw=diff @ w, ddw=None, phi=phi, dphi=diff @ phi,
+                       weight=length * jnp.asarray(_clenshaw_curtis_unit_weights(n)))
+
+    def constraint_count(self, n):
+        return n
+
+    def constraint_to_nodes(self, values):
         return values
 
 
@@ -139,6 +171,16 @@ DEFAULT_DISCRETISATION = "fd2"
 
 def get(name: str):
     return DISCRETISATIONS[name]
+
+
+def node_positions(nodes: int, length: float = 1.0, discretisation: str = DEFAULT_DISCRETISATION):
+    """Reference arc lengths s_i of the nodes: where user-supplied node values must sit."""
+    from . import _checks
+
+    _checks.one_of("discretisation", discretisation, DISCRETISATIONS)
+    disc = get(discretisation)
+    _checks.node_count("nodes", nodes, disc.min_nodes)
+    return np.asarray(disc.nodes(float(_checks.positive("length", length)), nodes))
 
 
 def _chebyshev_unit_nodes(n):
@@ -179,3 +221,35 @@ def _clenshaw_curtis_unit_weights(n):
             v -= 2.0 * np.cos(2 * k * theta[interior]) / (4 * k**2 - 1)
     w[interior] = 2.0 * v / m
     return 0.5 * w  # [-1, 1] -> [0, 1]
+
+
+@functools.lru_cache(maxsize=None)
+def _gauss_legendre_unit(m):
+    x, w = np.polynomial.legendre.leggauss(m)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
+def _barycentric_matrix(nodes, weights, points):
+    """Rows: Lagrange interpolation from `nodes` to `points` (barycentric form)."""
+    diff = points[:, None] - nodes[None, :]
+    exact = np.isclose(diff, 0.0, atol=1e-15)
+    diff = np.where(exact, 1.0, diff)
+    terms = weights[None, :] / diff
+    matrix = terms / terms.sum(axis=1, keepdims=True)
+    rows = exact.any(axis=1)
+    matrix[rows] = exact[rows].astype(float)
+    return matrix
+
+
+@functools.lru_cache(maxsize=None)
+def _chebyshev_to_points(n, points_key):
+    """Interpolation, first- and second-derivative matrices from the N Chebyshev nodes to
+    the given points on [0, 1] (points passed as a tuple key for caching)."""
+    points = np.asarray(points_key)
+    nodes = _chebyshev_unit_nodes(n)
+    weights = (-1.0) ** np.arange(n)
+    weights[0] *= 0.5
+    weights[-1] *= 0.5
+    interp = _barycentric_matrix(nodes, weights, points)
+    diff = _chebyshev_unit_matrix(n)
+    return interp, interp @ diff, interp @ diff @ diff

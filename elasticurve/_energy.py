@@ -163,13 +163,14 @@ def total_energy(problem: Problem, nodes):
 
 
 def constraint_values(problem: Problem, nodes):
-    """Inextensibility Lam^2 - 1 at the first-order samples, and their weights / L."""
+    """Inextensibility Lam^2 - 1 at the discretisation's constraint points, and their
+    weights / L (the weights make the augmented Lagrangian an integral)."""
     w, phi = nodes[:, :2], nodes[:, 2]
-    first, _ = problem.discretisation.samples(w, phi, problem.length)
-    g = problem.surface.geometry(first.w[:, 0], first.w[:, 1])
-    du, dv = first.dw[:, 0], first.dw[:, 1]
+    points = problem.discretisation.constraint_samples(w, phi, problem.length)
+    g = problem.surface.geometry(points.w[:, 0], points.w[:, 1])
+    du, dv = points.dw[:, 0], points.dw[:, 1]
     stretch_sq = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
-    return stretch_sq - 1.0, first.weight / problem.length
+    return stretch_sq - 1.0, points.weight / problem.length
 
 
 def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCRETISATION):

@@ -40,6 +40,13 @@ class _State(NamedTuple):
 
 
 def lbfgs(objective, x0, lam0, energy_floor, *, max_iterations, gtol, rtol, ctol, memory, precondition):
+    # optax mixes int32 and int64 counters internally; allow that under strict promotion.
+    with jax.numpy_dtype_promotion("standard"):
+        return _lbfgs(objective, x0, lam0, energy_floor, max_iterations=max_iterations, gtol=gtol,
+                      rtol=rtol, ctol=ctol, memory=memory, precondition=precondition)
+
+
+def _lbfgs(objective, x0, lam0, energy_floor, *, max_iterations, gtol, rtol, ctol, memory, precondition):
     solver = optax.lbfgs(memory_size=memory,
                          linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
     mask = objective.mask

@@ -64,7 +64,7 @@ def scaling(hessian):
 def leftmost_direction(factor, hessian, scale, mask):
     """Inverse iteration with the factor of H + mu D: the direction of most negative
     curvature of the pencil (H, D), normalised in the D-norm, and its Rayleigh quotient."""
-    start = jnp.sin(jnp.arange(scale.shape[0]) * 1.234567 + 0.5) * mask
+    start = jnp.sin(jnp.arange(scale.shape[0], dtype=float) * 1.234567 + 0.5) * mask
 
     def body(_, y):
         y = factor.solve(scale * y) * mask

@@ -39,8 +39,7 @@ class Objective(eqx.Module):
     def n_constraints(self) -> int:
         if not self.constrained:
             return 0
-        s_first, _ = self.problem.discretisation.sample_positions(1.0, self.problem.nodes)
-        return s_first.shape[0]
+        return self.problem.discretisation.constraint_count(self.problem.nodes)
 
     def nodes(self, x):
         # Pinned entries always come from tether_values, so no solver can move the tether.

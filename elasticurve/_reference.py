@@ -122,7 +122,7 @@ class ParametricCurve:
     def arc_length(self, t):
         """Length of r on [t_start, t] by composite Gauss-Legendre quadrature."""
         t = jnp.asarray(t, dtype=float)
-        edges = self.t_start + (t - self.t_start) * jnp.arange(_PANELS + 1) / _PANELS
+        edges = self.t_start + (t - self.t_start) * jnp.linspace(0.0, 1.0, _PANELS + 1)
         mid = 0.5 * (edges[1:] + edges[:-1])
         half = 0.5 * (edges[1:] - edges[:-1])
         points = mid[:, None] + half[:, None] * jnp.asarray(_GL_X)[None, :]
