@@ -1,6 +1,7 @@
 """elasticurve: equilibrium shapes of elastic rods confined to rigid curved surfaces."""
 
 from . import surfaces as surfaces
+from ._compilation import use_fast_compilation as use_fast_compilation
 from ._discretisation import node_positions as node_positions
 from ._energy import energy as energy
 from ._fields import curve_fields as curve_fields

@@ -26,6 +26,9 @@ def main(argv=None) -> int:
 
     import jax
 
+    import elasticurve
+
+    elasticurve.use_fast_compilation()
     jax.config.update("jax_enable_x64", True)
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)

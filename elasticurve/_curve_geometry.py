@@ -53,17 +53,24 @@ def conormal(g: SurfaceGeometry, du, dv):
     return -aw_v / g.area_element, aw_u / g.area_element
 
 
-def darboux(g: SurfaceGeometry, dw, ddw=None) -> Darboux:
-    """Stretch, k_N, k_N2, tau_g and (when ddw is given) k_g at each point."""
+def darboux(g: SurfaceGeometry, dw, ddw=None, umbilic: bool = False) -> Darboux:
+    """Stretch, k_N, k_N2, tau_g and (when ddw is given) k_g at each point.
+
+    `umbilic` (static) declares b = H a everywhere (sphere, plane): then every direction
+    has k_N = k_N2 = H and tau_g = 0, which are taken as such instead of computed."""
     du, dv = dw[..., 0], dw[..., 1]
     stretch_sq = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
     safe = stretch_sq > _TINY_STRETCH_SQ
     stretch_sq = jnp.where(safe, stretch_sq, 1.0)  # double-where: no NaN in value or gradient
     stretch = jnp.sqrt(stretch_sq)
-    n_u, n_v = conormal(g, du, dv)
-    k_n = _second_form(g, du, dv, du, dv) / stretch_sq
-    k_n2 = _second_form(g, n_u, n_v, n_u, n_v) / stretch_sq
-    tau_g = _second_form(g, du, dv, n_u, n_v) / stretch_sq
+    if umbilic:
+        k_n = k_n2 = g.mean_curvature
+        tau_g = jnp.zeros_like(g.mean_curvature)
+    else:
+        n_u, n_v = conormal(g, du, dv)
+        k_n = _second_form(g, du, dv, du, dv) / stretch_sq
+        k_n2 = _second_form(g, n_u, n_v, n_u, n_v) / stretch_sq
+        tau_g = _second_form(g, du, dv, n_u, n_v) / stretch_sq
     k_g = None
     if ddw is not None:
         acc_u = (ddw[..., 0] + g.gamma_u_uu * du**2 + 2.0 * g.gamma_u_uv * du * dv

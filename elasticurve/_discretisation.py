@@ -7,8 +7,9 @@ positions s (m,), coordinates w (m, 2), derivatives dw (m, 2) and ddw (m, 2), tw
 phi (m,), dphi (m,) and quadrature weights (m,) in units of length.
 
 * `FiniteDifference` (name "fd2"): second order. First-order terms at the N-1 edge
-  midpoints (midpoint rule, centred differences); k_g at the N-2 interior nodes with
-  centred first and second differences. The k_g term has no end half-cells: the natural
+  midpoints (midpoint rule, centred differences, fundamental forms averaged from the two
+  end nodes so the surface is evaluated once per node); k_g at the N-2 interior nodes
+  with centred first and second differences. The k_g term has no end half-cells: the natural
   boundary conditions make its integrand vanish at both free ends, so dropping them costs
   O(ds^3). Each term touches at most three consecutive nodes, so the Hessian is banded
   with a half-bandwidth of two nodes.
@@ -25,6 +26,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+
+from ._surface import midpoint_geometry, slice_geometry
 
 
 class Samples(NamedTuple):
@@ -92,13 +95,30 @@ class FiniteDifference:
         ])
         return d1, d2
 
+    def sample_geometry(self, surface, w, first, second):
+        """Surface geometry for both sample sets from one evaluation at the nodes: the
+        k_g samples are the interior nodes, the edge midpoints take averaged forms."""
+        del first, second
+        at_nodes = surface.geometry(w[:, 0], w[:, 1])
+        return midpoint_geometry(at_nodes), slice_geometry(at_nodes, slice(1, -1))
+
     def constraint_samples(self, w, phi, length):
         """Where inextensibility Lam = 1 is imposed: the edge midpoints, where the energy
         evaluates the stretch (N-1 constraints)."""
         return self.samples(w, phi, length)[0]
 
+    def constraint_geometry(self, surface, w, points):
+        del points
+        return midpoint_geometry(surface.geometry(w[:, 0], w[:, 1]))
+
     def constraint_count(self, n):
         return n - 1
+
+    def integrate_rate(self, rate, length, n):
+        """Node values phi (phi_0 = 0) whose edge differences are `rate` at the midpoints:
+        exact for the discrete twist term."""
+        ds = length / (n - 1)
+        return jnp.concatenate([jnp.zeros(1), jnp.cumsum(rate * ds)])
 
     def constraint_to_nodes(self, values):
         """Edge-midpoint values to nodes: averages inside, linear extrapolation at the ends."""
@@ -148,6 +168,15 @@ class Chebyshev:
         dw = diff @ w
         return dw, diff @ dw
 
+    def sample_geometry(self, surface, w, first, second):
+        del w, second
+        g = surface.geometry(first.w[:, 0], first.w[:, 1])
+        return g, g
+
+    def constraint_geometry(self, surface, w, points):
+        del points
+        return surface.geometry(w[:, 0], w[:, 1])
+
     def constraint_samples(self, w, phi, length):
         """Where inextensibility is imposed: the N nodes. The curve's 2N - 2 free coordinates
         can meet N conditions; Lam = 1 at all 2N quadrature points would overdetermine a
@@ -160,6 +189,16 @@ class Chebyshev:
 
     def constraint_count(self, n):
         return n
+
+    def integrate_rate(self, rate, length, n):
+        """Node values phi (phi_0 = 0) of the polynomial whose derivative best matches `rate`
+        at the quadrature points, in the quadrature's least-squares sense."""
+        t, weights = _gauss_legendre_unit(self.oversampling * n)
+        _, d1, _ = _chebyshev_to_points(n, tuple(t))
+        root_w = jnp.sqrt(jnp.asarray(weights))
+        matrix = root_w[:, None] * jnp.asarray(d1[:, 1:]) / length
+        rest, *_ = jnp.linalg.lstsq(matrix, root_w * rate)
+        return jnp.concatenate([jnp.zeros(1), rest])
 
     def constraint_to_nodes(self, values):
         return values

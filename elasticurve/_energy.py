@@ -56,6 +56,9 @@ class Problem(eqx.Module):
     nodes: int = eqx.field(static=True)
     extensible: bool = eqx.field(static=True)
     discretisation: object = eqx.field(static=True)
+    # kbar = 0 everywhere: phi enters only through the twist term, which phi' = taubar -
+    # Lam tau_g zeroes exactly, so phi is dropped from the unknowns (see `twist_rate`).
+    twist_eliminated: bool = eqx.field(static=True, default=False)
 
     @property
     def energy_scale(self):
@@ -74,7 +77,7 @@ class Problem(eqx.Module):
         return ENERGY_FLOOR * self.energy_scale
 
 
-def make_problem(scene: Scene, nodes: int, discretisation) -> Problem:
+def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: bool = False) -> Problem:
     length = scene.reference.length
     h, w = scene.rod.cross_section(length)
     s_first, s_second = discretisation.sample_positions(length, nodes)
@@ -94,6 +97,7 @@ def make_problem(scene: Scene, nodes: int, discretisation) -> Problem:
         nodes=nodes,
         extensible=scene.rod.extensible,
         discretisation=discretisation,
+        twist_eliminated=twist_eliminated,
     )
 
 
@@ -104,15 +108,12 @@ def evaluate(problem: Problem, nodes):
     tuple (samples, geometry, darboux); for collocation both are the same points.
     """
     w, phi = nodes[:, :2], nodes[:, 2]
-    first, second = problem.discretisation.samples(w, phi, problem.length)
-    geometry_fn = problem.surface.geometry
-    g_first = geometry_fn(first.w[:, 0], first.w[:, 1])
-    d_first = darboux(g_first, first.dw)
-    if second is first:
-        g_second = g_first
-    else:
-        g_second = geometry_fn(second.w[:, 0], second.w[:, 1])
-    d_second = darboux(g_second, second.dw, second.ddw)
+    disc = problem.discretisation
+    first, second = disc.samples(w, phi, problem.length)
+    g_first, g_second = disc.sample_geometry(problem.surface, w, first, second)
+    umbilic = problem.surface.umbilic
+    d_first = darboux(g_first, first.dw, umbilic=umbilic)
+    d_second = darboux(g_second, second.dw, second.ddw, umbilic=umbilic)
     return (first, g_first, d_first), (second, g_second, d_second)
 
 
@@ -126,10 +127,16 @@ def densities(problem: Problem, evaluated):
         lam1 = lam2 = 1.0
         stretch = jnp.zeros_like(d1.stretch)
     kappa1, tau1, kappa2 = problem.kappa_first, problem.tau_first, problem.kappa_second
-    bend_n = problem.bend_n_modulus * (d1.k_n - kappa1 * jnp.sin(first.phi) / lam1**2) ** 2
-    twist = (problem.bend_n_modulus * problem.twist_factor
-             * (d1.tau_g - (tau1 - first.dphi) / lam1) ** 2)
-    bend_g = problem.bend_g_modulus * (d2.k_g - kappa2 * jnp.cos(second.phi) / lam2**2) ** 2
+    if problem.twist_eliminated:
+        # kbar = 0: the bending terms do not see phi and the twist term is minimised to zero.
+        bend_n = problem.bend_n_modulus * d1.k_n**2
+        twist = jnp.zeros_like(d1.k_n)
+        bend_g = problem.bend_g_modulus * d2.k_g**2
+    else:
+        bend_n = problem.bend_n_modulus * (d1.k_n - kappa1 * jnp.sin(first.phi) / lam1**2) ** 2
+        twist = (problem.bend_n_modulus * problem.twist_factor
+                 * (d1.tau_g - (tau1 - first.dphi) / lam1) ** 2)
+        bend_g = problem.bend_g_modulus * (d2.k_g - kappa2 * jnp.cos(second.phi) / lam2**2) ** 2
     parts = {"stretch": stretch, "bend_g": bend_g, "bend_n": bend_n, "twist": twist}
     weights = {"stretch": first.weight, "bend_g": second.weight,
                "bend_n": first.weight, "twist": first.weight}
@@ -162,12 +169,20 @@ def total_energy(problem: Problem, nodes):
     return jnp.where(is_degenerate(evaluated), jnp.nan, value)
 
 
+def twist_rate(problem: Problem, nodes):
+    """The phi' that zeroes the twist term, taubar - Lam tau_g, at the first-order samples
+    (reference arc length); with kbar = 0 this is the exact minimiser over phi."""
+    (first, _, d1), _ = evaluate(problem, nodes)
+    lam = d1.stretch if problem.extensible else 1.0
+    return problem.tau_first - lam * d1.tau_g
+
+
 def constraint_values(problem: Problem, nodes):
     """Inextensibility Lam^2 - 1 at the discretisation's constraint points, and their
     weights / L (the weights make the augmented Lagrangian an integral)."""
     w, phi = nodes[:, :2], nodes[:, 2]
     points = problem.discretisation.constraint_samples(w, phi, problem.length)
-    g = problem.surface.geometry(points.w[:, 0], points.w[:, 1])
+    g = problem.discretisation.constraint_geometry(problem.surface, w, points)
     du, dv = points.dw[:, 0], points.dw[:, 1]
     stretch_sq = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
     return stretch_sq - 1.0, points.weight / problem.length

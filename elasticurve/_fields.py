@@ -35,7 +35,7 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
     (first, g_first, d_first), (_, g_second, d_second) = evaluated
     # The stretch where the discretisation measures it (and constrains it), at the nodes.
     points = disc.constraint_samples(w, phi, problem.length)
-    stretch_points = darboux(surface.geometry(points.w[:, 0], points.w[:, 1]), points.dw).stretch
+    stretch_points = darboux(disc.constraint_geometry(surface, w, points), points.dw).stretch
     stretch = disc.constraint_to_nodes(stretch_points)
 
     youngs, nu = problem.youngs_modulus, problem.nu

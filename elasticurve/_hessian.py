@@ -1,10 +1,11 @@
 """Hessians of node-local objectives, dense or banded.
 
-The objective is a function of a flat node-major vector x (3N,). With a discretisation
-whose terms couple nodes at most `bandwidth` apart, the Hessian is banded: colour node j
-by j mod (2*bandwidth + 1); all columns of one colour and one component have disjoint
-row supports, so one Hessian-vector product per (colour, component) recovers them all.
-That is 3 (2*bandwidth + 1) forward-over-reverse products, independent of N.
+The objective is a function of a flat node-major vector x (C N,), C unknowns per node
+(3: u, v, phi; 2 when phi has been eliminated). With a discretisation whose terms couple
+nodes at most `bandwidth` apart, the Hessian is banded: colour node j by
+j mod (2*bandwidth + 1); all columns of one colour and one component have disjoint row
+supports, so one Hessian-vector product per (colour, component) recovers them all. That
+is C (2*bandwidth + 1) forward-over-reverse products, independent of N.
 
 Fixed unknowns (the tether's u_0, v_0) are removed by masking: their rows and columns are
 replaced by the identity, so the Newton step leaves them where they are.
@@ -18,7 +19,6 @@ import numpy as np
 
 from ._linalg import BlockTridiagonal, Dense
 
-COMPONENTS = 3  # u, v, phi per node
 
 
 def _linearised(value_and_grad_fn, x, mask):
@@ -35,13 +35,13 @@ def dense_hessian(value_and_grad_fn, x, mask):
     return primal, Dense(matrix)
 
 
-def _block_indices(n, bandwidth, block_nodes):
+def _block_indices(n, bandwidth, block_nodes, components):
     """Gather indices that read block-tridiagonal blocks out of coloured HVPs."""
     colours = 2 * bandwidth + 1
     g = block_nodes
     k = -(-n // g)
     il = np.arange(g)
-    comp = np.arange(COMPONENTS)
+    comp = np.arange(components)
 
     def table(row_offset):
         # shape (K, g, 3, g, 3): row node i, row comp a, column node j, column comp b
@@ -50,7 +50,7 @@ def _block_indices(n, bandwidth, block_nodes):
         j = kb * g + il[None, None, None, :, None]
         a = comp[None, None, :, None, None]
         b = comp[None, None, None, None, :]
-        shape = (k, g, COMPONENTS, g, COMPONENTS)
+        shape = (k, g, components, g, components)
         i, j, a, b = (np.broadcast_to(z, shape) for z in (i, j, a, b))
         valid = (np.abs(i - j) <= bandwidth) & (i < n) & (j < n)
         return (j % colours, b, np.minimum(i, n - 1), a, valid, i, j)
@@ -58,9 +58,11 @@ def _block_indices(n, bandwidth, block_nodes):
     return table(0), table(g), k
 
 
-def banded_hessian(value_and_grad_fn, x, mask, bandwidth, block_nodes):
-    """((value, masked grad), block-tridiagonal masked Hessian) from 3 (2*bandwidth+1)
-    Hessian-vector products."""
+def banded_hessian(value_and_grad_fn, x, mask, bandwidth, block_nodes, components):
+    """((value, masked grad), block-tridiagonal masked Hessian) from
+    components * (2*bandwidth+1) Hessian-vector products; x holds `components` unknowns
+    per node."""
+    COMPONENTS = components  # noqa: N806 (reads as the constant it is within this call)
     n = x.shape[0] // COMPONENTS
     if block_nodes < bandwidth:
         raise ValueError(f"block_nodes must be >= bandwidth ({bandwidth}), got {block_nodes}.")
@@ -74,7 +76,7 @@ def banded_hessian(value_and_grad_fn, x, mask, bandwidth, block_nodes):
     hvp = jax.vmap(hvp_fn)(tangents)
     hvp = hvp.reshape(colours, COMPONENTS, n, COMPONENTS)  # [colour, col comp, row node, row comp]
 
-    diag_idx, lower_idx, k = _block_indices(n, bandwidth, block_nodes)
+    diag_idx, lower_idx, k = _block_indices(n, bandwidth, block_nodes, components)
     mask_nodes = jnp.concatenate([mask, jnp.zeros(k * block_nodes * COMPONENTS - mask.shape[0])])
     mask_nodes = mask_nodes.reshape(k * block_nodes, COMPONENTS)
     size = block_nodes * COMPONENTS

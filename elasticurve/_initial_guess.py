@@ -46,12 +46,19 @@ def geodesic(surface, tether, heading, s):
         acc_v = g.gamma_v_uu * du**2 + 2.0 * g.gamma_v_uv * du * dv + g.gamma_v_vv * dv**2
         return jnp.concatenate([dw, -jnp.stack([acc_u, acc_v])])
 
+    # Classical RK4 written as a loop over its four stages, so that the surface geometry
+    # inside `rhs` is traced (and compiled) once rather than four times.
+    stage_offsets = jnp.array([0.0, 0.5, 0.5, 1.0])
+    stage_weights = jnp.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+
     def rk4(state, h):
-        k1 = rhs(state)
-        k2 = rhs(state + 0.5 * h * k1)
-        k3 = rhs(state + 0.5 * h * k2)
-        k4 = rhs(state + h * k3)
-        return state + h * (k1 + 2 * k2 + 2 * k3 + k4) / 6.0
+        def stage(i, carry):
+            slope, total = carry
+            slope = rhs(state + stage_offsets[i] * h * slope)
+            return slope, total + stage_weights[i] * slope
+
+        _, total = jax.lax.fori_loop(0, 4, stage, (jnp.zeros_like(state), jnp.zeros_like(state)))
+        return state + h * total
 
     def interval(state, ds):
         h = ds / SUBSTEPS

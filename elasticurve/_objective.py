@@ -1,7 +1,8 @@
 """The function the solvers minimise, on a flat vector of node values.
 
-x is node-major, shape (3N,): x[3i:3i+3] = (u_i, v_i, phi_i). `mask` is 0 on the tether's
-u_0, v_0 (fixed) and 1 elsewhere. Extensible rods minimise E(x). Inextensible rods
+x is node-major, shape (3N,): x[3i:3i+3] = (u_i, v_i, phi_i), or (2N,) with (u_i, v_i)
+when the scene has kbar = 0 and phi has been eliminated (`Problem.twist_eliminated`).
+`mask` is 0 on the tether's u_0, v_0 (fixed) and 1 elsewhere. Extensible rods minimise E(x). Inextensible rods
 minimise the augmented Lagrangian
 
     L(x; lam) = E(x) + sum_k w_k [ lam_k c_k(x) + (rho / 2) c_k(x)^2 ],   c_k = Lam_k^2 - 1,
@@ -32,6 +33,10 @@ class Objective(eqx.Module):
     block_nodes: int = eqx.field(static=True)
 
     @property
+    def components(self) -> int:
+        return 2 if self.problem.twist_eliminated else 3
+
+    @property
     def constrained(self) -> bool:
         return not self.problem.extensible
 
@@ -43,8 +48,11 @@ class Objective(eqx.Module):
 
     def nodes(self, x):
         # Pinned entries always come from tether_values, so no solver can move the tether.
-        x = jnp.where(self.mask > 0, x, self.tether_values)
-        return x.reshape(-1, 3)
+        x = jnp.where(self.mask > 0, x, self.tether_values).reshape(-1, self.components)
+        if self.problem.twist_eliminated:
+            # phi does not enter the reduced energy; a zero column keeps one energy code path.
+            x = jnp.concatenate([x, jnp.zeros((x.shape[0], 1))], axis=1)
+        return x
 
     def energy(self, x):
         return _energy.total_energy(self.problem, self.nodes(x))
@@ -72,7 +80,7 @@ class Objective(eqx.Module):
         if bandwidth is None:
             return dense_hessian(value_and_grad, x, self.mask)
         primal, banded = banded_hessian(value_and_grad, x, self.mask, bandwidth,
-                                        max(self.block_nodes, bandwidth))
+                                        max(self.block_nodes, bandwidth), self.components)
         if self.linear_solver == "dense":
             return primal, Dense(banded.to_dense())
         return primal, banded
@@ -84,7 +92,10 @@ class Objective(eqx.Module):
 
 
 def make_objective(problem, x0, *, rho, linear_solver, block_nodes):
+    """The objective of `problem`, pinned at the tether; x0 holds (N, 3) or flat node values."""
     n = problem.nodes
-    mask = jnp.ones((n, 3)).at[0, 0].set(0.0).at[0, 1].set(0.0).reshape(-1)
-    pinned = x0.reshape(n, 3).at[0, :2].set(problem.tether).reshape(-1)
+    components = 2 if problem.twist_eliminated else 3
+    x0 = x0.reshape(n, -1)[:, :components]
+    mask = jnp.ones((n, components)).at[0, 0].set(0.0).at[0, 1].set(0.0).reshape(-1)
+    pinned = x0.at[0, :2].set(problem.tether).reshape(-1)
     return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), linear_solver, block_nodes)

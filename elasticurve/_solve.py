@@ -19,7 +19,7 @@ import numpy as np
 
 from . import _checks, _status
 from . import _discretisation as disc_mod
-from ._energy import make_problem
+from ._energy import make_problem, twist_rate
 from ._initial_guess import geodesic_guess
 from ._fields import node_fields
 from ._newton import newton, PD_SHIFT
@@ -51,6 +51,14 @@ class SolveOptions(NamedTuple):
     block_nodes: int
     memory: int
     precondition: bool
+    twist_eliminated: bool = False  # kbar = 0 everywhere: phi solved in closed form
+    fields: tuple | None = None  # per-node fields to return; None means all of them
+
+
+# Per-node fields a solve can return (`fields=` chooses a subset); u, v, phi, s, energy and
+# the solver statistics always come back.
+NODE_FIELDS = ("xyz", "stretch", "k_g", "k_n", "k_n2", "tau_g", "H", "K", "kappa_bar", "tau_bar",
+               "axial_stress")
 
 
 class Solution(eqx.Module):
@@ -111,10 +119,13 @@ class Solution(eqx.Module):
 
     def summary(self) -> str:
         parts = ", ".join(f"{k} {float(v):.6e}" for k, v in self.energy_parts.items())
-        lo, hi = self.stretch_range
+        stretch = "stretch not requested"
+        if self.stretch is not None:
+            lo, hi = self.stretch_range
+            stretch = f"stretch in [{lo:.9f}, {hi:.9f}]"
         return (
             f"energy E/Sigma = {float(self.energy):.12e} ({parts})\n"
-            f"stretch in [{lo:.9f}, {hi:.9f}]\n"
+            f"{stretch}\n"
             f"{self.method} on {self.u.shape[-1]} nodes ({self.discretisation}): "
             f"{int(self.iterations)} iterations, {self.time * 1e3:.1f} ms, "
             f"|grad|_inf {float(self.grad_norm):.2e}, predicted energy error "
@@ -138,7 +149,10 @@ def check_solve_arguments(scene, nodes, method, discretisation, linear_solver):
 
 def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=1e-12, ctol=1e-10,
                  gtol=None, linear_solver="auto", block_nodes=2, memory=10,
-                 precondition=True) -> SolveOptions:
+                 precondition=True, scene=None, specialise=True, fields=None) -> SolveOptions:
+    """Static settings of a solve. With `scene` and `specialise`, the choices that depend on
+    the scene's concrete values are made here (see `scene_variant`); without a scene, or
+    under tracing, the general path is used."""
     if max_iterations is None:
         max_iterations = 200 if method == "newton" else 20000
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
@@ -152,8 +166,25 @@ def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=1e-
         linear_solver = "dense" if 3 * nodes <= DENSE_BELOW or discretisation == "chebyshev" else "banded"
     if not isinstance(precondition, bool):
         raise ValueError(f"precondition must be True or False, got {precondition!r}.")
+    if not isinstance(specialise, bool):
+        raise ValueError(f"specialise must be True or False, got {specialise!r}.")
+    twist_eliminated = specialise and scene is not None and scene_is_straight(scene)
+    if fields is not None:
+        if isinstance(fields, str) or not all(isinstance(f, str) for f in fields):
+            raise ValueError(f"fields must be a sequence of field names, got {fields!r}.")
+        unknown = sorted(set(fields) - set(NODE_FIELDS))
+        if unknown:
+            raise ValueError(f"fields has unknown name(s) {unknown}; known: {list(NODE_FIELDS)}.")
+        fields = tuple(f for f in NODE_FIELDS if f in set(fields))
     return SolveOptions(int(nodes), method, discretisation, int(max_iterations), rtol, ctol, gtol,
-                        linear_solver, int(block_nodes), int(memory), precondition)
+                        linear_solver, int(block_nodes), int(memory), precondition, twist_eliminated,
+                        fields)
+
+
+def scene_is_straight(scene) -> bool:
+    """kbar = 0 everywhere, known now: a constant curvature whose concrete value is zero."""
+    kappa = scene.reference.kappa
+    return scene.reference.kappa_fn is None and _checks.is_concrete(kappa) and float(kappa) == 0.0
 
 
 def check_initial_nodes(init, nodes):
@@ -171,7 +202,7 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
           discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None,
           max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
           gtol: float | None = None, linear_solver: str = "auto", precondition: bool = True,
-          warn: bool = True) -> Solution:
+          specialise: bool = True, fields=None, warn: bool = True) -> Solution:
     """Equilibrium of the rod in `scene` with the tether fixed.
 
     Args:
@@ -188,14 +219,21 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
         linear_solver: "auto", "banded" (block-tridiagonal Cholesky) or "dense".
         precondition: L-BFGS works in variables preconditioned by one Cholesky factor of
             the starting Hessian (default); False runs plain optax L-BFGS.
+        specialise: compile only what the scene needs (e.g. kbar = 0 eliminates phi);
+            False runs the general path, for checking.
+        fields: names of the per-node fields to compute (default all, see NODE_FIELDS);
+            the others are None in the result.
         warn: emit a RuntimeWarning when the solve did not converge.
     """
     disc = check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
     options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,
                            ctol=ctol, gtol=gtol, linear_solver=linear_solver,
-                           precondition=precondition)
+                           precondition=precondition, scene=scene, specialise=specialise,
+                           fields=fields)
     init = check_initial_nodes(init, nodes)
     del disc
+    if not specialise:
+        scene = scene.replace(surface=scene.surface.general())
     start = time.perf_counter()
     raw = _solve_compiled(scene, init, options)
     raw = jax.block_until_ready(raw)
@@ -209,7 +247,7 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
 def solve_raw(scene: Scene, init, options: SolveOptions):
     """The traced body of `solve`: a dict of arrays (vmappable, differentiable)."""
     disc = disc_mod.get(options.discretisation)
-    problem = make_problem(scene, options.nodes, disc)
+    problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
     s_nodes = disc.nodes(scene.reference.length, options.nodes)
     x0 = geodesic_guess(scene, s_nodes) if init is None else init
     x0 = x0.reshape(-1)
@@ -227,6 +265,10 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
                        gtol=options.gtol, rtol=options.rtol, ctol=options.ctol, memory=options.memory,
                        precondition=options.precondition)
     nodes_out = objective.nodes(result.x)
+    if options.twist_eliminated:
+        rate = twist_rate(problem, nodes_out)
+        phi = disc.integrate_rate(rate, scene.reference.length, options.nodes)
+        nodes_out = nodes_out.at[:, 2].set(phi)
     if objective.constrained:
         c, _ = objective.constraint(result.x)
         violation = jnp.max(jnp.abs(c))
@@ -246,6 +288,9 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
     converged = (status == _status.CONVERGED) & certified
+    if options.fields is not None:
+        # Unrequested fields are not returned, so XLA does not compute them.
+        fields = {k: (v if k not in NODE_FIELDS or k in options.fields else None) for k, v in fields.items()}
     return dict(
         fields,
         converged=converged,

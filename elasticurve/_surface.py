@@ -119,6 +119,29 @@ def geometry_from_derivatives(position, x_u, x_v, x_uu, x_uv, x_vv) -> SurfaceGe
     )
 
 
+def slice_geometry(g: SurfaceGeometry, index) -> SurfaceGeometry:
+    """The geometry at a subset of points (index applies to the leading axis)."""
+    return SurfaceGeometry(*(field[index] for field in g))
+
+
+def midpoint_geometry(g: SurfaceGeometry) -> SurfaceGeometry:
+    """Geometry between consecutive points of a curve, from the average of the fundamental
+    forms at the two ends (second order in the spacing). H, K and the area element are
+    recomputed from the averaged forms, so the H and K identities of the Darboux frame hold
+    to rounding with respect to them."""
+    degenerate_ends = g.degenerate[1:] | g.degenerate[:-1]
+    avg = SurfaceGeometry(*(0.5 * (field[1:] + field[:-1]) for field in g._replace(degenerate=g.a_uu)))
+    det_a = avg.a_uu * avg.a_vv - avg.a_uv**2
+    degenerate = degenerate_ends | ~(det_a > 0)
+    safe_det = jnp.where(degenerate, 1.0, det_a)
+    return avg._replace(
+        area_element=jnp.sqrt(safe_det),
+        mean_curvature=0.5 * (avg.a_vv * avg.b_uu - 2.0 * avg.a_uv * avg.b_uv + avg.a_uu * avg.b_vv) / safe_det,
+        gaussian_curvature=(avg.b_uu * avg.b_vv - avg.b_uv**2) / safe_det,
+        degenerate=degenerate,
+    )
+
+
 class Surface(eqx.Module):
     """A parametrised surface X(u, v).
 
@@ -132,6 +155,8 @@ class Surface(eqx.Module):
         period: `(period_u, period_v)`; `None` for a non-periodic coordinate.
         closed_form: optional `geometry(u, v, **params) -> SurfaceGeometry` that replaces
             the autodiff path (the built-ins test theirs against autodiff).
+        umbilic: declare that every point is umbilic (b = H a: spheres and planes), so the
+            solver takes k_N = H and tau_g = 0 without computing them.
     """
 
     position_fn: Callable = eqx.field(static=True)
@@ -140,9 +165,10 @@ class Surface(eqx.Module):
     domain: tuple = eqx.field(static=True)
     period: tuple = eqx.field(static=True)
     closed_form: Callable | None = eqx.field(static=True)
+    umbilic: bool = eqx.field(static=True)  # b = H a everywhere: k_N = H, tau_g = 0
 
     def __init__(self, position, params=None, *, name="surface", domain=None, period=None,
-                 closed_form=None):
+                 closed_form=None, umbilic=False):
         if not callable(position):
             raise ValueError(f"position must be a callable X(u, v) -> shape (3,), got {position!r}.")
         params = {} if params is None else dict(params)
@@ -157,7 +183,17 @@ class Surface(eqx.Module):
         self.domain = _normalise_domain(domain)
         self.period = _normalise_period(period)
         self.closed_form = closed_form
+        if not isinstance(umbilic, bool):
+            raise ValueError(f"umbilic must be True or False, got {umbilic!r}.")
+        self.umbilic = umbilic
         _check_output_shape(self)
+
+    def general(self) -> "Surface":
+        """The same surface on the general autodiff path (no closed-form geometry)."""
+        if self.closed_form is None and not self.umbilic:
+            return self
+        return Surface(self.position_fn, self.params, name=self.name, domain=self.domain,
+                       period=self.period, closed_form=None, umbilic=False)
 
     def position(self, u, v):
         """X(u, v) for scalar u, v: shape (3,)."""

@@ -3,6 +3,11 @@
 Each constructor returns a `Surface` whose parameters (radius, neck radius, pitch...) are
 traced values, so a sweep over them compiles once. Domains are the open boxes where the
 parametrisation is regular; periods mark angular coordinates.
+
+Every built-in carries its geometry in closed form (fundamental forms, Christoffel
+symbols, H, K), which skips the nested autodiff of X: the energy's Hessian would otherwise
+differentiate X four times. `closed_form=False` gives the general autodiff path, and the
+tests check the two against each other.
 """
 
 from __future__ import annotations
@@ -34,7 +39,8 @@ def _plane_geometry(u, v):
 
 def plane(closed_form: bool = True) -> Surface:
     """The plane X = (u, v, 0)."""
-    return Surface(_plane, name="plane", closed_form=_plane_geometry if closed_form else None)
+    return Surface(_plane, name="plane", closed_form=_plane_geometry if closed_form else None,
+                   umbilic=closed_form)
 
 
 def _vector(x, y, z):
@@ -74,7 +80,7 @@ def sphere(radius=1.0, closed_form: bool = True) -> Surface:
     radius = _checks.positive("radius", radius)
     return Surface(_sphere, {"radius": radius}, name="sphere",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
-                   closed_form=_sphere_geometry if closed_form else None)
+                   closed_form=_sphere_geometry if closed_form else None, umbilic=closed_form)
 
 
 def _cylinder(u, v, radius):
@@ -108,30 +114,77 @@ def _catenoid(u, v, c):
     return jnp.stack([c * jnp.sin(u) * jnp.cosh(v / c), c * jnp.cos(u) * jnp.cosh(v / c), v])
 
 
-def catenoid(c=1.0) -> Surface:
+def _catenoid_geometry(u, v, c):
+    su, cu = jnp.sin(u), jnp.cos(u)
+    ch, sh = jnp.cosh(v / c), jnp.sinh(v / c)
+    zero, one = jnp.zeros_like(u), jnp.ones_like(u)
+    return SurfaceGeometry(
+        position=_vector(c * su * ch, c * cu * ch, v), x_u=_vector(c * cu * ch, -c * su * ch, zero),
+        x_v=_vector(su * sh, cu * sh, one), normal=_vector(-su / ch, -cu / ch, sh / ch),
+        a_uu=(c * ch) ** 2, a_uv=zero, a_vv=ch**2, b_uu=c + zero, b_uv=zero, b_vv=-1.0 / c + zero,
+        gamma_u_uu=zero, gamma_u_uv=sh / (c * ch), gamma_u_vv=zero, gamma_v_uu=-c * sh / ch,
+        gamma_v_uv=zero, gamma_v_vv=sh / (c * ch), area_element=c * ch**2, mean_curvature=zero,
+        gaussian_curvature=-1.0 / (c**2 * ch**4), degenerate=jnp.zeros(u.shape, bool),
+    )
+
+
+def catenoid(c=1.0, closed_form: bool = True) -> Surface:
     """eq.64: X = (c sin u cosh(v/c), c cos u cosh(v/c), v); neck radius c at v = 0."""
     c = _checks.positive("c", c)
-    return Surface(_catenoid, {"c": c}, name="catenoid", period=(TWO_PI, None))
+    return Surface(_catenoid, {"c": c}, name="catenoid", period=(TWO_PI, None),
+                   closed_form=_catenoid_geometry if closed_form else None)
 
 
 def _helicoid(u, v, c):
     return jnp.stack([u * jnp.cos(v), u * jnp.sin(v), c * v])
 
 
-def helicoid(c=1.0) -> Surface:
+def _helicoid_geometry(u, v, c):
+    sv, cv = jnp.sin(v), jnp.cos(v)
+    zero, one = jnp.zeros_like(u), jnp.ones_like(u)
+    rho_sq = u**2 + c**2
+    rho = jnp.sqrt(rho_sq)
+    return SurfaceGeometry(
+        position=_vector(u * cv, u * sv, c * v), x_u=_vector(cv, sv, zero), x_v=_vector(-u * sv, u * cv, c + zero),
+        normal=_vector(c * sv / rho, -c * cv / rho, u / rho), a_uu=one, a_uv=zero, a_vv=rho_sq,
+        b_uu=zero, b_uv=-c / rho, b_vv=zero, gamma_u_uu=zero, gamma_u_uv=zero, gamma_u_vv=-u,
+        gamma_v_uu=zero, gamma_v_uv=u / rho_sq, gamma_v_vv=zero, area_element=rho, mean_curvature=zero,
+        gaussian_curvature=-(c**2) / rho_sq**2, degenerate=jnp.zeros(u.shape, bool),
+    )
+
+
+def helicoid(c=1.0, closed_form: bool = True) -> Surface:
     """eq.53: X = (u cos v, u sin v, c v); u the signed distance from the axis, c the pitch."""
     c = _checks.positive("c", c)
-    return Surface(_helicoid, {"c": c}, name="helicoid")
+    return Surface(_helicoid, {"c": c}, name="helicoid",
+                   closed_form=_helicoid_geometry if closed_form else None)
 
 
 def _hyperbolic_paraboloid(u, v, c):
     return jnp.stack([u, v, 0.5 * c * (u**2 - v**2)])
 
 
-def hyperbolic_paraboloid(c=1.0) -> Surface:
+def _hyperbolic_paraboloid_geometry(u, v, c):
+    zero, one = jnp.zeros_like(u), jnp.ones_like(u)
+    w_sq = 1.0 + c**2 * (u**2 + v**2)  # det a
+    w = jnp.sqrt(w_sq)
+    return SurfaceGeometry(
+        position=_vector(u, v, 0.5 * c * (u**2 - v**2)), x_u=_vector(one, zero, c * u),
+        x_v=_vector(zero, one, -c * v), normal=_vector(-c * u / w, c * v / w, 1.0 / w),
+        a_uu=1.0 + (c * u) ** 2, a_uv=-(c**2) * u * v, a_vv=1.0 + (c * v) ** 2,
+        b_uu=c / w, b_uv=zero, b_vv=-c / w,
+        gamma_u_uu=c**2 * u / w_sq, gamma_u_uv=zero, gamma_u_vv=-(c**2) * u / w_sq,
+        gamma_v_uu=-(c**2) * v / w_sq, gamma_v_uv=zero, gamma_v_vv=c**2 * v / w_sq,
+        area_element=w, mean_curvature=c**3 * (v**2 - u**2) / (2.0 * w**3),
+        gaussian_curvature=-(c**2) / w_sq**2, degenerate=jnp.zeros(u.shape, bool),
+    )
+
+
+def hyperbolic_paraboloid(c=1.0, closed_form: bool = True) -> Surface:
     """eq.58: X = (u, v, c (u^2 - v^2) / 2); the paper uses c = 1."""
     c = _checks.positive("c", c)
-    return Surface(_hyperbolic_paraboloid, {"c": c}, name="hyperbolic_paraboloid")
+    return Surface(_hyperbolic_paraboloid, {"c": c}, name="hyperbolic_paraboloid",
+                   closed_form=_hyperbolic_paraboloid_geometry if closed_form else None)
 
 
 def _torus(u, v, R, r):
@@ -139,11 +192,27 @@ def _torus(u, v, R, r):
     return jnp.stack([ring * jnp.cos(u), ring * jnp.sin(u), r * jnp.sin(v)])
 
 
-def torus(R=2.0, r=1.0) -> Surface:
+def _torus_geometry(u, v, R, r):
+    su, cu, sv, cv = jnp.sin(u), jnp.cos(u), jnp.sin(v), jnp.cos(v)
+    zero = jnp.zeros_like(u)
+    ring = R + r * cv
+    return SurfaceGeometry(
+        position=_vector(ring * cu, ring * su, r * sv), x_u=_vector(-ring * su, ring * cu, zero),
+        x_v=_vector(-r * sv * cu, -r * sv * su, r * cv), normal=_vector(cu * cv, su * cv, sv),
+        a_uu=ring**2, a_uv=zero, a_vv=r**2 + zero, b_uu=-ring * cv, b_uv=zero, b_vv=-r + zero,
+        gamma_u_uu=zero, gamma_u_uv=-r * sv / ring, gamma_u_vv=zero, gamma_v_uu=ring * sv / r,
+        gamma_v_uv=zero, gamma_v_vv=zero, area_element=ring * r,
+        mean_curvature=-(ring + r * cv) / (2.0 * ring * r), gaussian_curvature=cv / (ring * r),
+        degenerate=jnp.zeros(u.shape, bool),
+    )
+
+
+def torus(R=2.0, r=1.0, closed_form: bool = True) -> Surface:
     """X = ((R + r cos v) cos u, (R + r cos v) sin u, r sin v); u around the axis, v around
     the tube. Regular for R > r > 0; both coordinates have period 2 pi."""
     R = _checks.positive("R", R)
     r = _checks.positive("r", r)
     if _checks.is_concrete(R) and _checks.is_concrete(r) and not float(R) > float(r):
         raise ValueError(f"torus needs R > r so that it does not self-intersect, got R={float(R)}, r={float(r)}.")
-    return Surface(_torus, {"R": R, "r": r}, name="torus", period=(TWO_PI, TWO_PI))
+    return Surface(_torus, {"R": R, "r": r}, name="torus", period=(TWO_PI, TWO_PI),
+                   closed_form=_torus_geometry if closed_form else None)

@@ -7,6 +7,9 @@ import jax
 import matplotlib
 import pytest
 
+import elasticurve
+
+elasticurve.use_fast_compilation()  # before the first JAX computation: 2-3x faster compiles
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 matplotlib.use("Agg")

@@ -1,0 +1,304 @@
+"""Energy error against warm run time, for every discretisation x solver, on four scenes.
+
+Writes benchmarks/results/error_vs_time.csv, error_vs_time.png (log-log, one line per
+discretisation x solver, one panel per scene) and error_vs_time_targets.md (the issue-3
+targets, met or missed, with their numbers).
+
+Scenes: the sphere latitude (E* = 0), the sphere great circle (closed form), the
+incompatible helix on the unit cylinder and a helix on the hyperbolic paraboloid (E* from
+a converged Chebyshev solve at 48 nodes, cross-checked against Richardson extrapolation of
+the finite-difference energies).
+
+Solvers: Newton (exact Hessian: banded fd2, dense chebyshev), optax L-BFGS preconditioned
+by one Cholesky factor (the default L-BFGS) and plain, scipy L-BFGS-B driving the same
+energy with JAX gradients, and jaxopt's LBFGS when it is installed (not a dependency).
+
+Run:  python benchmarks/error_vs_time.py          (full, ~20-40 minutes on 2 cores)
+      python benchmarks/error_vs_time.py --quick  (a smoke run)
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import statistics
+import sys
+import time
+
+import elasticurve as ec
+
+ec.use_fast_compilation()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+from elasticurve import surfaces  # noqa: E402
+from elasticurve._energy import make_problem  # noqa: E402
+from elasticurve._initial_guess import geodesic_guess  # noqa: E402
+from elasticurve._objective import make_objective  # noqa: E402
+from elasticurve._solve import AL_WEIGHT, _solve_compiled, make_options  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+GAMMA, NU = 0.1, 0.5
+C = GAMMA**2 / 3
+
+
+def scenes():
+    t = math.pi / 3
+    kbar_gc = 0.8
+    x = (1 + C * kbar_gc) / (1 + C * kbar_gc**2)
+    return {
+        "sphere latitude": (
+            ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1 / math.sin(t)), ec.Rod(gamma=GAMMA, nu=NU),
+                     tether=(t, 0.0), heading=math.pi / 2), 0.0),
+        "sphere great circle": (
+            ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=kbar_gc), ec.Rod(gamma=GAMMA, nu=NU),
+                     tether=(math.pi / 2, 0.0), heading=math.pi / 2), (1 - x) ** 2 + C * (1 - kbar_gc * x) ** 2),
+        "cylinder helix 0.7/0.4": (
+            ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=GAMMA, nu=NU),
+                     tether=(0.0, 0.0), heading=math.atan2(0.7, 0.4)), None),
+        "saddle helix -1.2/-0.3": (
+            ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.2, tau=-0.3),
+                     ec.Rod(gamma=GAMMA, nu=NU), tether=(0.0, 0.0), heading=0.5), None),
+    }
+
+
+def timed_solves(scene, nodes, repeats, **kwargs):
+    """First call (compile + solve) and the median of `repeats` warm calls."""
+    start = time.perf_counter()
+    sol = ec.solve(scene, nodes=nodes, warn=False, **kwargs)
+    first = time.perf_counter() - start
+    warm = []
+    for _ in range(repeats):
+        sol = ec.solve(scene, nodes=nodes, warn=False, **kwargs)
+        warm.append(sol.time)
+    return sol, first, statistics.median(warm)
+
+
+def compiled_bytes(scene, nodes, **kwargs):
+    """Peak device-buffer estimate of the compiled solve: arguments + outputs + temporaries."""
+    options = make_options(nodes, kwargs.get("method", "newton"), kwargs.get("discretisation", "fd2"),
+                           precondition=kwargs.get("precondition", True), scene=scene)
+    stats = _solve_compiled.lower(scene, None, options=options).compile().memory_analysis()
+    if stats is None:
+        return float("nan")
+    return stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+
+
+def energy_function(scene, nodes):
+    """The solver's objective on free variables, jitted, and the geodesic start."""
+    disc = ec._discretisation.get("fd2")
+    problem = make_problem(scene, nodes, disc)
+    x0 = geodesic_guess(scene, disc.nodes(scene.reference.length, nodes)).reshape(-1)
+    objective = make_objective(problem, x0, rho=AL_WEIGHT, linear_solver="banded", block_nodes=2)
+    lam = jnp.zeros(0)
+    free = np.asarray(objective.mask) > 0
+    pinned = np.asarray(objective.tether_values)
+
+    def full(y):
+        return jnp.asarray(pinned).at[np.flatnonzero(free)].set(y)
+
+    value_and_grad = jax.jit(jax.value_and_grad(lambda y: objective.value(full(y), lam)))
+    return value_and_grad, pinned[free], full, objective
+
+
+def scipy_row(scene, nodes, gtol, max_iterations):
+    from scipy.optimize import minimize
+
+    value_and_grad, y0, full, objective = energy_function(scene, nodes)
+    start = time.perf_counter()
+    value_and_grad(y0)[0].block_until_ready()
+    compile_time = time.perf_counter() - start
+
+    def fun(y):
+        f, g = value_and_grad(jnp.asarray(y))
+        return float(f), np.asarray(g)
+
+    start = time.perf_counter()
+    res = minimize(fun, np.asarray(y0), jac=True, method="L-BFGS-B",
+                   options={"maxiter": max_iterations, "maxfun": 10 * max_iterations, "gtol": gtol, "ftol": 0.0})
+    elapsed = time.perf_counter() - start
+    _, g = value_and_grad(jnp.asarray(res.x))
+    energy = float(objective.energy(full(jnp.asarray(res.x))))
+    return dict(energy=energy, grad_norm=float(np.max(np.abs(g))), iterations=int(res.nit),
+                converged=bool(np.max(np.abs(g)) <= gtol), warm_time=elapsed, compile_time=compile_time,
+                peak_bytes=float("nan"))
+
+
+def jaxopt_row(scene, nodes, gtol, max_iterations):
+    try:
+        import jaxopt
+    except ImportError:
+        return None
+    value_and_grad, y0, full, objective = energy_function(scene, nodes)
+    solver = jaxopt.LBFGS(fun=value_and_grad, value_and_grad=True, maxiter=max_iterations, tol=gtol)
+    run = jax.jit(solver.run)
+    start = time.perf_counter()
+    out = run(jnp.asarray(y0))
+    out.params.block_until_ready()
+    first = time.perf_counter() - start
+    warm = []
+    for _ in range(3):
+        start = time.perf_counter()
+        out = run(jnp.asarray(y0))
+        out.params.block_until_ready()
+        warm.append(time.perf_counter() - start)
+    _, g = value_and_grad(out.params)
+    energy = float(objective.energy(full(out.params)))
+    elapsed = statistics.median(warm)
+    return dict(energy=energy, grad_norm=float(jnp.max(jnp.abs(g))), iterations=int(out.state.iter_num),
+                converged=bool(jnp.max(jnp.abs(g)) <= gtol), warm_time=elapsed, compile_time=first - elapsed,
+                peak_bytes=float("nan"))
+
+
+def solver_grid(quick):
+    fd_nodes = [16, 32, 64] if quick else [16, 32, 64, 128, 256, 512, 1024]
+    cheb_nodes = [6, 8, 12] if quick else [6, 8, 12, 16, 24, 32, 48, 64]
+    return [
+        ("newton", "fd2", fd_nodes, {}),
+        ("newton", "chebyshev", cheb_nodes, {}),
+        ("lbfgs (preconditioned)", "fd2", fd_nodes, {"method": "lbfgs"}),
+        ("lbfgs (preconditioned)", "chebyshev", cheb_nodes, {"method": "lbfgs"}),
+        ("lbfgs (plain optax)", "fd2", fd_nodes[:3] if quick else fd_nodes[:5],
+         {"method": "lbfgs", "precondition": False, "max_iterations": 20000}),
+    ]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args(argv)
+    repeats = 2 if args.quick else args.repeats
+    os.makedirs(RESULTS, exist_ok=True)
+    rows = []
+    references = {}
+    for name, (scene, exact) in scenes().items():
+        if exact is None:
+            fine = ec.solve(scene, nodes=48, discretisation="chebyshev")
+            exact = float(fine.energy)
+            fd = [float(ec.solve(scene, nodes=n).energy) for n in (256, 512)]
+            richardson = (4 * fd[1] - fd[0]) / 3
+            references[name] = (exact, richardson)
+            print(f"{name}: E* = {exact:.15e} (chebyshev 48), Richardson fd2 256/512 {richardson:.15e}", flush=True)
+        for label, disc, node_list, kwargs in solver_grid(args.quick):
+            for nodes in node_list:
+                kw = {"discretisation": disc} | kwargs
+                reps = 1 if "precondition" in kwargs else repeats
+                sol, first, warm = timed_solves(scene, nodes, reps, **kw)
+                row = dict(scene=name, solver=label, discretisation=disc, nodes=nodes, energy=float(sol.energy),
+                           grad_norm=float(sol.grad_norm), iterations=int(sol.iterations),
+                           converged=bool(sol.converged), warm_time=warm, compile_time=first - warm,
+                           peak_bytes=compiled_bytes(scene, nodes, **kw))
+                rows.append(row | _errors(row["energy"], exact))
+                print(_line(rows[-1]), flush=True)
+        for nodes in ([16, 32] if args.quick else [16, 32, 64]):
+            for label, fn in (("scipy L-BFGS-B", scipy_row), ("jaxopt LBFGS", jaxopt_row)):
+                out = fn(scene, nodes, 1e-7, 200000 if label.startswith("scipy") else 20000)
+                if out is None:
+                    continue
+                row = dict(scene=name, solver=label, discretisation="fd2", nodes=nodes) | out
+                rows.append(row | _errors(row["energy"], exact))
+                print(_line(rows[-1]), flush=True)
+    write_csv(rows)
+    plot(rows)
+    write_targets(rows, references)
+
+
+def _errors(energy, exact):
+    error = abs(energy - exact)
+    return {"reference": exact, "error": error, "relative_error": error / abs(exact) if exact else float("nan")}
+
+
+def _line(row):
+    return (f"{row['scene']:24s} {row['solver']:24s} {row['discretisation']:9s} N={row['nodes']:5d} "
+            f"err={row['error']:.2e} |g|={row['grad_norm']:.1e} it={row['iterations']:6d} "
+            f"warm={row['warm_time'] * 1e3:9.2f} ms compile={row['compile_time']:.2f} s conv={row['converged']}")
+
+
+FIELDS = ["scene", "solver", "discretisation", "nodes", "energy", "reference", "error", "relative_error",
+          "grad_norm", "iterations", "converged", "warm_time", "compile_time", "peak_bytes"]
+
+
+def write_csv(rows):
+    with open(os.path.join(RESULTS, "error_vs_time.csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: row[k] for k in FIELDS})
+
+
+def plot(rows):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(r["scene"] for r in rows))
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.3), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        lines = {}
+        for r in rows:
+            if r["scene"] == name:
+                lines.setdefault(f"{r['solver']} / {r['discretisation']}", []).append(r)
+        for label, rs in lines.items():
+            rs = sorted(rs, key=lambda r: r["nodes"])
+            err = [max(r["error"], 1e-17) for r in rs]
+            ax.loglog([r["warm_time"] for r in rs], err, marker="o", ms=3, label=label)
+        ax.set_title(name)
+        ax.set_xlabel("warm wall time per solve [s]")
+        ax.set_ylabel("|E - E*| (floored at 1e-17)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize="x-small")
+    fig.tight_layout()
+    fig.savefig(os.path.join(RESULTS, "error_vs_time.png"), dpi=120)
+
+
+def write_targets(rows, references):
+    def find(scene, solver, disc, nodes):
+        for r in rows:
+            if (r["scene"], r["solver"], r["discretisation"], r["nodes"]) == (scene, solver, disc, nodes):
+                return r
+        return None
+
+    helix = "cylinder helix 0.7/0.4"
+    lines = ["# Issue-3 targets (warm, float64, this 2-core CPU)", ""]
+    n64 = find(helix, "newton", "fd2", 64)
+    n1024 = find(helix, "newton", "fd2", 1024)
+    if n64:
+        lines.append(f"- 64-node fixed-tether Newton solve (fd2, default tolerance): median "
+                     f"{n64['warm_time'] * 1e3:.2f} ms (target <= 10 ms): {'met' if n64['warm_time'] <= 0.01 else 'missed'}")
+    if n1024:
+        lines.append(f"- 1024 nodes: {n1024['warm_time'] * 1e3:.1f} ms (target <= 200 ms): "
+                     f"{'met' if n1024['warm_time'] <= 0.2 else 'missed'}")
+    for nodes in (16, 32, 64):
+        sp = find(helix, "scipy L-BFGS-B", "fd2", nodes)
+        nw = find(helix, "newton", "fd2", nodes)
+        if sp and nw:
+            lines.append(f"- {nodes} nodes: scipy L-BFGS-B {sp['warm_time']:.3f} s to |g|_inf = {sp['grad_norm']:.1e} "
+                         f"({sp['iterations']} iterations); Newton {nw['warm_time'] * 1e3:.2f} ms to "
+                         f"|g|_inf = {nw['grad_norm']:.1e}: {sp['warm_time'] / nw['warm_time']:.0f}x "
+                         f"(target >= 50x at the same gradient norm; Newton's is smaller)")
+    fast = [r for r in rows if r["scene"] == helix and r["relative_error"] <= 1e-8]
+    if fast:
+        best = min(fast, key=lambda r: r["warm_time"])
+        lines.append(f"- 1e-8 relative energy error on the cylinder helix: fastest {best['solver']} / "
+                     f"{best['discretisation']} N={best['nodes']}: {best['warm_time'] * 1e3:.2f} ms, error "
+                     f"{best['relative_error']:.1e} (target <= 20 ms): {'met' if best['warm_time'] <= 0.02 else 'missed'}")
+    lines.append("")
+    lines.append("Reference energies (Chebyshev 48 nodes vs Richardson extrapolation of fd2 at 256/512):")
+    for name, (cheb, rich) in references.items():
+        lines.append(f"- {name}: {cheb:.15e} vs {rich:.15e} (relative difference {abs(cheb / rich - 1):.1e})")
+    with open(os.path.join(RESULTS, "error_vs_time_targets.md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
