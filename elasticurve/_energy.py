@@ -33,7 +33,7 @@ from ._surface import Surface
 
 ENERGY_PARTS = ("stretch", "bend_g", "bend_n", "twist")
 # Energies below ENERGY_FLOOR * energy_scale are resolved absolutely, not relatively.
-ENERGY_FLOOR = 1e-6
+ENERGY_FLOOR = 1e-4
 # A stretch below this is a collapsed element: the curve has no tangent there.
 COLLAPSED_STRETCH = 1e-150
 
@@ -73,7 +73,8 @@ class Problem(eqx.Module):
     @property
     def energy_floor(self):
         """Absolute part of the energy tolerance: tolerances are rtol (|E| + floor), so E is
-        resolved to rtol relative down to energies a millionth of `energy_scale`."""
+        resolved to rtol relative down to energies 1e-4 of `energy_scale`, and absolutely
+        (to rtol 1e-4 energy_scale) below that."""
         return ENERGY_FLOOR * self.energy_scale
 
 

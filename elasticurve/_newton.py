@@ -42,6 +42,7 @@ MAX_HALVINGS = 40
 ARMIJO = 1e-4
 MAX_FAILURES = 3
 DEBUG = False
+RETRACT = True
 
 
 class MinimiseResult(NamedTuple):
@@ -118,6 +119,7 @@ class _State(NamedTuple):
     iteration: jax.Array
     failures: jax.Array
     just_updated: jax.Array  # the multipliers changed in the previous iteration
+    escape_size: jax.Array  # trust radius for the negative-curvature direction (0: unset)
     done: jax.Array
     status: jax.Array
     # What was evaluated at x in the iteration that stopped (placeholders before that).
@@ -158,11 +160,14 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
             lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
             lambda: leftmost_direction(factor, hessian, scale, mask),
         )
-        # Negative curvature: add the leftmost direction, pointing downhill, sized so that
-        # its quadratic model alone would release about the energy at stake.
+        # Negative curvature: add the leftmost direction, pointing downhill. Its length is
+        # a trust radius in the D-norm: first the length whose quadratic model would release
+        # the energy at stake, then twice the length the last line search accepted, so a
+        # slow slide along a nearly flat unstable direction speeds up instead of crawling.
         use_direction = ~pd & (curvature < -PD_SHIFT)
         direction = jnp.where(g @ direction > 0, -direction, direction)
-        size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_scale) / jnp.maximum(-curvature, 1e-300))
+        model_size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_floor) / jnp.maximum(-curvature, 1e-300))
+        size = jnp.where(state.escape_size > 0, state.escape_size, model_size)
         step = step + jnp.where(use_direction, size, 0.0) * direction
 
         # Multipliers move when the inner problem has converged but the constraint has not;
@@ -193,17 +198,30 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
             return (k == 0) | (~acceptable(t, f_new) & (k < MAX_HALVINGS))
 
         def ls_body(carry):
-            t, _, k = carry
+            # Each trial step is tried straight and retracted (see Objective.retract); the
+            # lower energy wins, so the retraction can only help.
+            t, _, _, k = carry
             t = jnp.where(k == 0, 1.0, 0.5 * t)
-            return t, objective.value(x + t * step, lam), k + 1
+            straight = x + t * step
+            f_straight = objective.value(straight, lam)
+            if not RETRACT:
+                return t, f_straight, straight, k + 1
+            retracted = objective.retract(x, t * step)
+            f_retracted = objective.value(retracted, lam)
+            better = jnp.isfinite(f_retracted) & ~(f_retracted >= f_straight)
+            return (t, jnp.where(better, f_retracted, f_straight), jnp.where(better, retracted, straight),
+                    k + 1)
 
         def line_search():
-            t, f_new, _ = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), f, jnp.asarray(0)))
-            return t, acceptable(t, f_new)
+            t, f_new, trial, _ = jax.lax.while_loop(
+                lambda carry: ls_cond((carry[0], carry[1], carry[3])), ls_body,
+                (jnp.asarray(1.0), f, x, jnp.asarray(0)))
+            return t, acceptable(t, f_new), trial
 
         skip_search = stop | update_multipliers
-        t, accepted = jax.lax.cond(skip_search, lambda: (jnp.asarray(0.0), jnp.asarray(False)), line_search)
-        x_next = jnp.where(accepted, x + t * step, x)
+        t, accepted, trial = jax.lax.cond(
+            skip_search, lambda: (jnp.asarray(0.0), jnp.asarray(False), x), line_search)
+        x_next = jnp.where(accepted, trial, x)
         failures = jnp.where(accepted | update_multipliers, 0, state.failures + 1)
 
         if DEBUG:
@@ -221,6 +239,8 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
             iteration=state.iteration + jnp.where(stop, 0, 1),
             failures=failures,
             just_updated=update_multipliers & ~stop,
+            escape_size=jnp.where(use_direction & accepted, 2.0 * t * size,
+                                  jnp.where(use_direction, 0.25 * size, 0.0)),
             done=stop,
             status=status,
             f=f,
@@ -233,7 +253,7 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
     n_lam = lam0.shape[0]
     state = _State(
         x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(0),
-        just_updated=jnp.asarray(False), done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
+        just_updated=jnp.asarray(False), escape_size=jnp.asarray(0.0), done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
         g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), min_eigenvalue=jnp.asarray(0.0),
         pd=jnp.asarray(False),
     )

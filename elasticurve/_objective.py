@@ -85,10 +85,80 @@ class Objective(eqx.Module):
             return primal, Dense(banded.to_dense())
         return primal, banded
 
+    def edge_stretch(self, x):
+        """Stretch of every edge (fd2): the quantity the stiff stretch term, or the
+        inextensibility constraint, acts on."""
+        nodes = self.nodes(x)
+        w = nodes[:, :2]
+        disc = self.problem.discretisation
+        points = disc.constraint_samples(w, nodes[:, 2], self.problem.length)
+        g = disc.constraint_geometry(self.problem.surface, w, points)
+        du, dv = points.dw[:, 0], points.dw[:, 1]
+        return jnp.sqrt(g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2)
+
+    def retract(self, x, step):
+        """x + step, with every edge's stretch set to its linearised prediction.
+
+        A straight Newton step rotates edges and so lengthens them by O(angle^2); where
+        stretching is stiff (small gamma, or the inextensibility penalty) that spurious
+        stretch dominates the energy change and the line search crawls along the curved
+        valley Lam = const. Marching from the tether, each new edge keeps the direction of
+        the step's edge but the length that makes its stretch equal Lam + dLam[step]
+        (three scalar Newton iterations against the averaged metric). The change is second
+        order in the step, so Newton's quadratic convergence is kept. fd2 only.
+        """
+        if self.problem.discretisation.bandwidth is None:
+            return x + step
+        n, c = self.problem.nodes, self.components
+        target, d_target = jax.jvp(self.edge_stretch, (x,), (step,))
+        target = target + d_target
+        moved = (x + step).reshape(n, c)
+        w_new = moved[:, :2]
+        edges = w_new[1:] - w_new[:-1]
+        ds = self.problem.length / (n - 1)
+        surface = self.problem.surface
+
+        def metric_at(w):
+            g = surface.geometry(w[0], w[1])
+            return jnp.array([[g.a_uu, g.a_uv], [g.a_uv, g.a_vv]])
+
+        def march(carry, inputs):
+            w_i, a_i = carry
+            edge, want = inputs
+            direction = edge / jnp.maximum(jnp.sqrt(edge @ edge), 1e-300)
+
+            def newton(_, sigma):
+                a_next = metric_at(w_i + sigma * direction)
+                quad = direction @ (0.5 * (a_i + a_next)) @ direction
+                stretch = sigma * jnp.sqrt(quad) / ds
+                return sigma - (stretch - want) * ds / jnp.sqrt(quad)
+
+            sigma = jax.lax.fori_loop(0, 3, newton, jnp.sqrt(edge @ edge))
+            sigma = jnp.where(jnp.isfinite(sigma) & (sigma > 0), sigma, jnp.sqrt(edge @ edge))
+            w_next = w_i + sigma * direction
+            return (w_next, metric_at(w_next)), w_next
+
+        w0 = w_new[0]
+        _, rest = jax.lax.scan(march, (w0, metric_at(w0)), (edges, target))
+        retracted = moved.at[1:, :2].set(rest).reshape(-1)
+        return jnp.where(self.mask > 0, retracted, x + step)
+
     def multiplier_update(self, x, lam):
         """First-order update lam + rho c; the effective multiplier at convergence."""
         c, _ = self.constraint(x)
         return lam + self.rho * c
+
+
+# Augmented-Lagrangian weight, relative to the bending energy scale of the scene. The
+# multiplier error shrinks by ~ bending / (rho + bending) per update, so a weight 1e3
+# times the bending scale converges the constraint in a few updates, and because it
+# scales with the bending terms the iteration count does not depend on gamma.
+AL_RELATIVE_WEIGHT = 1e3
+
+
+def al_weight(problem):
+    """The inextensibility weight rho used by `solve` for this problem."""
+    return AL_RELATIVE_WEIGHT * problem.energy_scale
 
 
 def make_objective(problem, x0, *, rho, linear_solver, block_nodes):

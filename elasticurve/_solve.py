@@ -19,18 +19,17 @@ import numpy as np
 
 from . import _checks, _status
 from . import _discretisation as disc_mod
-from ._energy import make_problem, twist_rate
-from ._initial_guess import geodesic_guess
+from ._energy import constraint_values as _energy_constraint_stretch
+from ._energy import make_problem, total_energy, twist_rate
+from ._initial_guess import STARTS, best_start, geodesic_guess
 from ._fields import node_fields
 from ._newton import newton, PD_SHIFT
-from ._objective import make_objective
+from ._objective import al_weight, make_objective
 from ._scene import Scene
 
 METHODS = ("newton", "lbfgs")
 LINEAR_SOLVERS = ("auto", "banded", "dense")
-# Augmented-Lagrangian weight for inextensibility, in units of E/Sigma. The extensible
-# stretch term has curvature 8 at Lam = 1; a comparable weight keeps Newton's steps well
-# scaled while each multiplier update cuts the constraint error by rho / bending ~ 1e3+.
+# Kept for callers that build objectives themselves; `solve` uses `al_weight(problem)`.
 AL_WEIGHT = 10.0
 # Dense Cholesky beats the block-tridiagonal scan up to about this many unknowns (3N);
 # measured on this 2-core CPU: N = 32 dense 1.9 ms vs banded 2.6 ms, N = 64 7.6 vs 4.1 ms.
@@ -53,6 +52,7 @@ class SolveOptions(NamedTuple):
     precondition: bool
     twist_eliminated: bool = False  # kbar = 0 everywhere: phi solved in closed form
     fields: tuple | None = None  # per-node fields to return; None means all of them
+    start: str = "auto"  # initial guess when no init is given (see _initial_guess)
 
 
 # Per-node fields a solve can return (`fields=` chooses a subset); u, v, phi, s, energy and
@@ -149,7 +149,8 @@ def check_solve_arguments(scene, nodes, method, discretisation, linear_solver):
 
 def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=1e-12, ctol=1e-10,
                  gtol=None, linear_solver="auto", block_nodes=2, memory=10,
-                 precondition=True, scene=None, specialise=True, fields=None) -> SolveOptions:
+                 precondition=True, scene=None, specialise=True, fields=None,
+                 start="auto") -> SolveOptions:
     """Static settings of a solve. With `scene` and `specialise`, the choices that depend on
     the scene's concrete values are made here (see `scene_variant`); without a scene, or
     under tracing, the general path is used."""
@@ -176,9 +177,10 @@ def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=1e-
         if unknown:
             raise ValueError(f"fields has unknown name(s) {unknown}; known: {list(NODE_FIELDS)}.")
         fields = tuple(f for f in NODE_FIELDS if f in set(fields))
+    _checks.one_of("start", start, STARTS)
     return SolveOptions(int(nodes), method, discretisation, int(max_iterations), rtol, ctol, gtol,
                         linear_solver, int(block_nodes), int(memory), precondition, twist_eliminated,
-                        fields)
+                        fields, start)
 
 
 def scene_is_straight(scene) -> bool:
@@ -202,7 +204,7 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
           discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None,
           max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
           gtol: float | None = None, linear_solver: str = "auto", precondition: bool = True,
-          specialise: bool = True, fields=None, warn: bool = True) -> Solution:
+          specialise: bool = True, fields=None, start: str = "auto", warn: bool = True) -> Solution:
     """Equilibrium of the rod in `scene` with the tether fixed.
 
     Args:
@@ -211,7 +213,11 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
         method: "newton" (exact Hessian, the default) or "lbfgs" (optax L-BFGS).
         discretisation: "fd2" (second-order finite differences) or "chebyshev".
         init: optional starting nodes (N, 3) with columns u, v, phi; the tether replaces
-            node 0's (u, v). Default: the geodesic along `scene.heading`.
+            node 0's (u, v).
+        start: without init, "auto" (default) starts from the lowest-energy of three shots
+            along `scene.heading`: the geodesic and the two curves that follow the
+            reference curvature as far as the surface allows; "geodesic" keeps to the
+            geodesic.
         max_iterations: iteration budget (Newton 200, L-BFGS 20000 by default).
         rtol: converged when the predicted energy error is below rtol (|E| + scale).
         ctol: tolerance on |Lam^2 - 1| for inextensible rods.
@@ -229,7 +235,7 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
     options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,
                            ctol=ctol, gtol=gtol, linear_solver=linear_solver,
                            precondition=precondition, scene=scene, specialise=specialise,
-                           fields=fields)
+                           fields=fields, start=start)
     init = check_initial_nodes(init, nodes)
     del disc
     if not specialise:
@@ -249,9 +255,14 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
     disc = disc_mod.get(options.discretisation)
     problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
     s_nodes = disc.nodes(scene.reference.length, options.nodes)
-    x0 = geodesic_guess(scene, s_nodes) if init is None else init
+    if init is not None:
+        x0 = init
+    elif options.start == "geodesic":
+        x0 = geodesic_guess(scene, s_nodes)
+    else:
+        x0 = best_start(scene, s_nodes, lambda nodes: total_energy(problem, nodes))
     x0 = x0.reshape(-1)
-    objective = make_objective(problem, x0, rho=AL_WEIGHT, linear_solver=options.linear_solver,
+    objective = make_objective(problem, x0, rho=al_weight(problem), linear_solver=options.linear_solver,
                                block_nodes=options.block_nodes)
     lam0 = jnp.zeros(objective.n_constraints)
     scale = problem.energy_scale
@@ -287,6 +298,12 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
     status = jnp.where((status == _status.CONVERGED) & ~minimum, _status.SADDLE, status)
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
+    if init is None:
+        # A unit-speed start must have discrete stretch close to 1; far from it, the chart
+        # is too singular for the node spacing and a failure is explained by that.
+        c0, _ = _energy_constraint_stretch(problem, objective.nodes(objective.tether_values))
+        unresolved = ~(jnp.max(jnp.abs(c0)) < 0.5)
+        status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
     converged = (status == _status.CONVERGED) & certified
     if options.fields is not None:
         # Unrequested fields are not returned, so XLA does not compute them.

@@ -9,6 +9,7 @@ SADDLE = 4
 DEGENERATE = 5
 CONSTRAINT = 6
 TOLERANCE = 7
+UNRESOLVED_START = 8
 
 MESSAGES = {
     RUNNING: "not run",
@@ -20,6 +21,9 @@ MESSAGES = {
     DEGENERATE: "curve meets a singular point of the surface parametrisation or an element collapsed",
     CONSTRAINT: "inextensibility constraint not met to tolerance",
     TOLERANCE: "solver stopped, but the exact-Hessian check finds the energy error above tolerance",
+    UNRESOLVED_START: ("the starting geodesic is not resolved by the nodes (its discrete stretch is far "
+                       "from 1): the parametrisation is nearly singular along it, e.g. a heading tangent "
+                       "to a tiny circle round a sphere pole; change the heading or tether, or pass init"),
 }
 
 

@@ -51,7 +51,8 @@ def test_integrated_geodesic_on_saddle_has_k_g_vanishing_at_second_order():
     errors = []
     for n in (33, 65, 129):
         s = np.linspace(0.0, 1.0, n)
-        w, _ = ec._initial_guess.geodesic(scene.surface, scene.tether, scene.heading, s)
+        w, _, _ = ec._initial_guess.shoot(scene.surface, scene.tether, scene.heading, s,
+                                          np.ones(n), 0.0)
         f = ec.curve_fields(scene, w[:, 0], w[:, 1], np.zeros(n))
         errors.append(float(np.max(np.abs(f["k_g"][1:-1]))))
     order = np.polyfit(np.log([33, 65, 129]), np.log(errors), 1)[0]

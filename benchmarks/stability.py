@@ -1,0 +1,153 @@
+"""Stiff, extreme and long scenes: does every solve converge, and what does it cost?
+
+Writes benchmarks/results/stability.md and stability.csv: one row per scene with
+converged, status, iterations, warm time, energy, final gradient norm, largest H/K
+residual, stretch range and whether anything is NaN. Checks the targets: every row
+converges; iterations at gamma = 1e-4 at most 3x those at gamma = 1e-1; no NaN; the
+inextensible stretch within 1e-8 of 1.
+
+Run:  python benchmarks/stability.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+
+import elasticurve as ec
+
+ec.use_fast_compilation()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+from elasticurve import surfaces  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def grid(quick=False):
+    """(group, label, scene, nodes)."""
+    rows = []
+    cyl, saddle = surfaces.cylinder(), surfaces.hyperbolic_paraboloid()
+    helix = ec.ReferenceCurve(kappa=0.7, tau=0.4)
+    saddle_helix = ec.ReferenceCurve(kappa=-1.2, tau=-0.3)
+    gammas = [1e-1, 1e-4] if quick else [1e-1, 1e-2, 1e-3, 1e-4]
+    for surface, ref, tether, heading in [(cyl, helix, (0.0, 0.0), math.atan2(0.7, 0.4)),
+                                          (saddle, saddle_helix, (0.0, 0.0), 0.5)]:
+        for extensible in (True, False):
+            for gamma in gammas:
+                scene = ec.Scene(surface, ref, ec.Rod(gamma=gamma, nu=0.5, extensible=extensible),
+                                 tether=tether, heading=heading)
+                rows.append(("gamma", f"{surface.name} gamma={gamma:g} {'ext' if extensible else 'inext'}",
+                             scene, 64))
+    for nu in [-0.9, 0.0, 0.25, 0.5]:
+        rows.append(("nu", f"cylinder helix nu={nu}",
+                     ec.Scene(cyl, helix, ec.Rod(gamma=0.1, nu=nu), heading=math.atan2(0.7, 0.4)), 64))
+    for kappa in [0.0, 0.01, 1.0, 10.0, 50.0]:
+        for tau in ([0.4] if quick else [0.4, 10.0]):
+            rows.append(("kappa/tau", f"cylinder kbar={kappa} taubar={tau}",
+                         ec.Scene(cyl, ec.ReferenceCurve(kappa=kappa, tau=tau), ec.Rod(gamma=0.1, nu=0.5),
+                                  heading=math.atan2(kappa, tau)), 128 if kappa >= 10 else 64))
+    rows.append(("kappa/tau", "saddle kbar=1 taubar=10",
+                 ec.Scene(saddle, ec.ReferenceCurve(kappa=1.0, tau=10.0), ec.Rod(gamma=0.1, nu=0.5),
+                          heading=0.3), 128))
+    long_nodes = 256
+    rows.append(("long", "cylinder circle L=20 (3 wraps)",
+                 ec.Scene(cyl, ec.ReferenceCurve(kappa=1.0, length=20.0), ec.Rod(gamma=0.1 / 20, nu=0.5),
+                          heading=math.pi / 2), long_nodes))
+    rows.append(("long", "cylinder helix 0.7/0.4 L=20",
+                 ec.Scene(cyl, ec.ReferenceCurve(kappa=0.7, tau=0.4, length=20.0), ec.Rod(gamma=0.1 / 20, nu=0.5),
+                          heading=math.atan2(0.7, 0.4)), long_nodes))
+    t = math.pi / 3
+    rows.append(("long", "sphere latitude L=20 (3.7 wraps)",
+                 ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1 / math.sin(t), length=20.0),
+                          ec.Rod(gamma=0.1 / 20, nu=0.5), tether=(t, 0.0), heading=math.pi / 2), long_nodes))
+    rows.append(("long", "sphere kbar=1.5 L=20 inext",
+                 ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.5, tau=0.2, length=20.0),
+                          ec.Rod(gamma=0.1 / 20, nu=0.5, extensible=False), tether=(1.0, 0.0), heading=1.2),
+                 long_nodes))
+    for heading in (0.0, math.pi / 2):
+        rows.append(("pole", f"sphere tether 1e-6 from the pole, heading {heading:.2f}",
+                     ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1, nu=0.5),
+                              tether=(1e-6, 0.0), heading=heading), 64))
+    for v0 in (8.0, -8.0):
+        rows.append(("catenoid", f"catenoid kbar=1 at v0={v0}",
+                     ec.Scene(surfaces.catenoid(), ec.ReferenceCurve(kappa=1.0), ec.Rod(gamma=0.1, nu=0.5),
+                              tether=(0.0, v0), heading=0.0), 64))
+    for nodes in ([256, 1024] if quick else [256, 1024, 2048]):
+        for extensible in (True, False):
+            rows.append(("nodes", f"cylinder helix N={nodes} {'ext' if extensible else 'inext'}",
+                         ec.Scene(cyl, helix, ec.Rod(gamma=0.1, nu=0.5, extensible=extensible),
+                                  heading=math.atan2(0.7, 0.4)), nodes))
+    return rows
+
+
+def measure(scene, nodes):
+    ec.solve(scene, nodes=nodes, warn=False)  # compile
+    sol = ec.solve(scene, nodes=nodes, warn=False)
+    arrays = [np.asarray(getattr(sol, k)) for k in ("u", "v", "phi", "stretch", "k_g", "k_n", "tau_g", "xyz")]
+    lam = np.asarray(sol.stretch)
+    return dict(
+        converged=bool(sol.converged), status=int(sol.status), message=sol.message,
+        iterations=int(sol.iterations), time_ms=1e3 * sol.time, energy=float(sol.energy),
+        grad_norm=float(sol.grad_norm), energy_error_estimate=float(sol.energy_error_estimate),
+        hk_residual=max(float(sol.h_residual), float(sol.k_residual)),
+        stretch_min=float(lam.min()), stretch_max=float(lam.max()),
+        any_nan=not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(float(sol.energy)),
+        inextensible=not scene.rod.extensible,
+    )
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    os.makedirs(RESULTS, exist_ok=True)
+    rows = []
+    for group, label, scene, nodes in grid(args.quick):
+        row = dict(group=group, scene=label, nodes=nodes) | measure(scene, nodes)
+        rows.append(row)
+        print(f"{label:52s} N={nodes:5d} conv={row['converged']!s:5s} it={row['iterations']:4d} "
+              f"{row['time_ms']:8.1f} ms E={row['energy']:.3e} |g|={row['grad_norm']:.1e} "
+              f"H/K={row['hk_residual']:.0e} Lam=[{row['stretch_min']:.6f},{row['stretch_max']:.6f}] "
+              f"nan={row['any_nan']} {'' if row['converged'] else row['message']}", flush=True)
+    with open(os.path.join(RESULTS, "stability.csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    write_markdown(rows)
+
+
+def write_markdown(rows):
+    lines = ["| scene | N | converged | iterations | time (ms) | energy | grad norm | H/K residual | stretch range |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['nodes']} | {'yes' if r['converged'] else 'NO: ' + r['message']} "
+                     f"| {r['iterations']} | {r['time_ms']:.1f} | {r['energy']:.4e} | {r['grad_norm']:.1e} "
+                     f"| {r['hk_residual']:.0e} | [{r['stretch_min']:.8f}, {r['stretch_max']:.8f}] |")
+    targets = ["", "Targets:"]
+    targets.append(f"- every row converges: {sum(r['converged'] for r in rows)}/{len(rows)}")
+    targets.append(f"- no NaN anywhere: {'yes' if not any(r['any_nan'] for r in rows) else 'NO'}")
+    for prefix in ("cylinder", "hyperbolic_paraboloid"):
+        for kind in ("ext", "inext"):
+            stiff = [r for r in rows if r["scene"] == f"{prefix} gamma=0.0001 {kind}"]
+            soft = [r for r in rows if r["scene"] == f"{prefix} gamma=0.1 {kind}"]
+            if stiff and soft:
+                ratio = stiff[0]["iterations"] / max(soft[0]["iterations"], 1)
+                targets.append(f"- {prefix} {kind}: iterations at gamma=1e-4 / gamma=1e-1 = "
+                               f"{stiff[0]['iterations']}/{soft[0]['iterations']} = {ratio:.2f} (target <= 3)")
+    inext = [r for r in rows if r["inextensible"]]
+    worst = max(max(abs(r["stretch_min"] - 1), abs(r["stretch_max"] - 1)) for r in inext)
+    targets.append(f"- inextensible rows: largest |stretch - 1| = {worst:.1e} (target <= 1e-8)")
+    with open(os.path.join(RESULTS, "stability.md"), "w") as handle:
+        handle.write("\n".join(lines + targets) + "\n")
+    print("\n".join(targets))
+
+
+if __name__ == "__main__":
+    main()
