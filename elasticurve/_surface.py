@@ -314,22 +314,27 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
         if not _checks.is_concrete(p):
             return
     u_f, v_f = float(u), float(v)
-    if not surface.in_domain(u_f, v_f):
-        raise ValueError(
-            f"{name} ({u_f}, {v_f}) lies outside the domain of surface {surface.name!r}: "
-            f"u in {surface.domain[0]}, v in {surface.domain[1]} (open intervals)."
-        )
     geometry = _geometry_at(surface, u_f, v_f)
+    derivatives = [geometry.x_u, geometry.x_v, geometry.second_form, geometry.christoffel]
+    if not all(bool(np.all(np.isfinite(np.asarray(a)))) for a in derivatives[:2]):
+        raise ValueError(
+            f"surface {surface.name!r} has non-finite derivatives at {name} ({u_f}, {v_f}); "
+            "its position function must be twice differentiable there."
+        )
     if bool(geometry.degenerate):
         raise ValueError(
             f"{name} ({u_f}, {v_f}) is a singular point of surface {surface.name!r}: "
             "X_u x X_v = 0 there, so the normal is undefined. Move the point off it."
         )
-    values = [geometry.x_u, geometry.x_v, geometry.second_form, geometry.christoffel]
-    if not all(bool(np.all(np.isfinite(np.asarray(a)))) for a in values):
+    if not all(bool(np.all(np.isfinite(np.asarray(a)))) for a in derivatives[2:]):
         raise ValueError(
             f"surface {surface.name!r} has non-finite derivatives at {name} ({u_f}, {v_f}); "
             "its position function must be twice differentiable there."
+        )
+    if not surface.in_domain(u_f, v_f):
+        raise ValueError(
+            f"{name} ({u_f}, {v_f}) lies outside the domain of surface {surface.name!r}: "
+            f"u in {surface.domain[0]}, v in {surface.domain[1]} (open intervals)."
         )
 
 

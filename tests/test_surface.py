@@ -118,8 +118,10 @@ def test_nan_derivatives_and_singular_tether_are_rejected():
     reference = ec.ReferenceCurve(kappa=1.0)
     with pytest.raises(ValueError, match="non-finite derivatives|singular"):
         ec.Scene(bad, reference, tether=(0.0, 0.0))
+    with pytest.raises(ValueError, match="singular point"):
+        ec.Scene(surfaces.sphere(), reference, tether=(0.0, 0.0))  # the pole
     with pytest.raises(ValueError, match="outside the domain"):
-        ec.Scene(surfaces.sphere(), reference, tether=(0.0, 0.0))
+        ec.Scene(surfaces.sphere(), reference, tether=(3.5, 0.0))
     # A parametrisation that is singular inside its (undeclared) domain.
     pinched = ec.Surface(lambda u, v: jnp.array([u * jnp.cos(v), u * jnp.sin(v), 0.0 * u]))
     with pytest.raises(ValueError, match="singular point"):
