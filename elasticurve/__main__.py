@@ -3,7 +3,9 @@
 The default scene is the paper's incompatible helix (kbar = 0.7, taubar = 0.4) on the unit
 cylinder, gamma = 0.1, nu = 0.5, extensible, tethered at (0, 0) and started along the
 heading of the helix's own pitch. The CLI is an application, so unlike the library it
-switches JAX to float64 itself and turns on the persistent compilation cache.
+switches JAX to float64 itself, turns on the persistent compilation cache and keeps an
+exported copy of its solve program (elasticurve._export_cache), so that a second run
+neither traces nor compiles.
 """
 
 from __future__ import annotations
@@ -49,10 +51,12 @@ def main(argv=None) -> int:
         tether=(0.0, 0.0),
         heading=math.atan2(kappa, tau),
     )
+    from elasticurve._export_cache import solve_cached
+
     start = time.perf_counter()
-    first = ec.solve(scene, nodes=args.nodes, method=args.method)
+    first = solve_cached(scene, nodes=args.nodes, method=args.method, cache_dir=args.cache_dir or None)
     first_time = time.perf_counter() - start
-    warm = ec.solve(scene, nodes=args.nodes, method=args.method)
+    warm = solve_cached(scene, nodes=args.nodes, method=args.method, cache_dir=args.cache_dir or None)
 
     print("elasticurve default scene: helix kbar = 0.7, taubar = 0.4 on the unit cylinder, "
           "gamma = 0.1, nu = 0.5, extensible")

@@ -199,7 +199,8 @@ def test_bad_solve_arguments_are_rejected(kwargs, needle):
     (lambda: ec.Rod(gamma=0.1, h=0.1, W=0.1), "not both"),
     (lambda: ec.Scene(surfaces.plane(), ec.ReferenceCurve(), tether=(0.0, float("inf"))), "tether"),
     (lambda: ec.Scene(surfaces.plane(), ec.ReferenceCurve(), tether=(0.0, 0.0, 1.0)), "tether"),
-    (lambda: ec.Scene(surfaces.sphere(), ec.ReferenceCurve(), tether=(math.pi, 0.0)), "domain"),
+    (lambda: ec.Scene(surfaces.sphere(), ec.ReferenceCurve(), tether=(math.pi, 0.0)), "singular point"),
+    (lambda: ec.Scene(surfaces.sphere(), ec.ReferenceCurve(), tether=(4.0, 0.0)), "domain"),
     (lambda: ec.Scene(surfaces.plane(), ec.ReferenceCurve(), heading=float("nan")), "heading"),
 ])
 def test_bad_scene_values_are_rejected(make, needle):
