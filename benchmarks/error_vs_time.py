@@ -40,8 +40,8 @@ jax.config.update("jax_enable_x64", True)
 from elasticurve import surfaces  # noqa: E402
 from elasticurve._energy import make_problem  # noqa: E402
 from elasticurve._initial_guess import geodesic_guess  # noqa: E402
-from elasticurve._objective import make_objective  # noqa: E402
-from elasticurve._solve import AL_WEIGHT, _solve_compiled, make_options  # noqa: E402
+from elasticurve._objective import al_weight, make_objective  # noqa: E402
+from elasticurve._solve import _solve_compiled, make_options  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -96,7 +96,7 @@ def energy_function(scene, nodes):
     disc = ec._discretisation.get("fd2")
     problem = make_problem(scene, nodes, disc)
     x0 = geodesic_guess(scene, disc.nodes(scene.reference.length, nodes)).reshape(-1)
-    objective = make_objective(problem, x0, rho=AL_WEIGHT, linear_solver="banded", block_nodes=2)
+    objective = make_objective(problem, x0, rho=al_weight(problem), linear_solver="banded", block_nodes=2)
     lam = jnp.zeros(0)
     free = np.asarray(objective.mask) > 0
     pinned = np.asarray(objective.tether_values)
@@ -242,7 +242,7 @@ def plot(rows):
 
     names = list(dict.fromkeys(r["scene"] for r in rows))
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.3), squeeze=False)
-    for ax, name in zip(axes[0], names):
+    for ax, name in zip(axes[0], names, strict=True):
         lines = {}
         for r in rows:
             if r["scene"] == name:
@@ -272,8 +272,9 @@ def write_targets(rows, references):
     n64 = find(helix, "newton", "fd2", 64)
     n1024 = find(helix, "newton", "fd2", 1024)
     if n64:
+        verdict = "met" if n64["warm_time"] <= 0.01 else "missed"
         lines.append(f"- 64-node fixed-tether Newton solve (fd2, default tolerance): median "
-                     f"{n64['warm_time'] * 1e3:.2f} ms (target <= 10 ms): {'met' if n64['warm_time'] <= 0.01 else 'missed'}")
+                     f"{n64['warm_time'] * 1e3:.2f} ms (target <= 10 ms): {verdict}")
     if n1024:
         lines.append(f"- 1024 nodes: {n1024['warm_time'] * 1e3:.1f} ms (target <= 200 ms): "
                      f"{'met' if n1024['warm_time'] <= 0.2 else 'missed'}")
@@ -288,9 +289,10 @@ def write_targets(rows, references):
     fast = [r for r in rows if r["scene"] == helix and r["relative_error"] <= 1e-8]
     if fast:
         best = min(fast, key=lambda r: r["warm_time"])
+        verdict = "met" if best["warm_time"] <= 0.02 else "missed"
         lines.append(f"- 1e-8 relative energy error on the cylinder helix: fastest {best['solver']} / "
                      f"{best['discretisation']} N={best['nodes']}: {best['warm_time'] * 1e3:.2f} ms, error "
-                     f"{best['relative_error']:.1e} (target <= 20 ms): {'met' if best['warm_time'] <= 0.02 else 'missed'}")
+                     f"{best['relative_error']:.1e} (target <= 20 ms): {verdict}")
     lines.append("")
     lines.append("Reference energies (Chebyshev 48 nodes vs Richardson extrapolation of fd2 at 256/512):")
     for name, (cheb, rich) in references.items():

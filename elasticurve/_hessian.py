@@ -20,7 +20,6 @@ import numpy as np
 from ._linalg import BlockTridiagonal, Dense
 
 
-
 def _linearised(value_and_grad_fn, x, mask):
     """(value, masked grad) at x and the map t -> H t, from one linearisation."""
     (value, grad), tangent_fn = jax.linearize(value_and_grad_fn, x)

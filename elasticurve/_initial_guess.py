@@ -127,7 +127,9 @@ def twist_angle(surface, w, dw, ddw, s, kappa, tau):
     curvature_angle = jnp.unwrap(jnp.arctan2(sign * frame.k_n, sign * frame.k_g))
     rate = tau - frame.tau_g * frame.stretch
     twist = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (rate[1:] + rate[:-1]) * jnp.diff(s))])
-    bent = (jnp.abs(kappa) > 1e-12) & (frame.k_n**2 + frame.k_g**2 > 1e-24)
+    # Where the shot barely curves compared with kbar, the direction of (k_g, k_N) is noise
+    # and would wind phi by whole turns; the twist rule decides there instead.
+    bent = (jnp.abs(kappa) > 1e-12) & (frame.k_n**2 + frame.k_g**2 > (1e-3 * kappa) ** 2)
     return jnp.where(bent, curvature_angle, twist + jnp.where(bent[0], curvature_angle[0], 0.0))
 
 

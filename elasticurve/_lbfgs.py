@@ -26,7 +26,6 @@ import optax
 from . import _status
 from ._newton import MinimiseResult, certificate, damped_factor, scaling
 
-
 DEBUG = False
 
 

@@ -37,7 +37,10 @@ from . import _status
 # ~1e-15, below it; the weakest physical mode of a fourth-order operator on N nodes is
 # ~N^-4 relative (6e-8 at N = 64, 1e-12 at N = 1024), above it up to N ~ 1000.
 PD_SHIFT = 1e-13
-INVERSE_ITERATIONS = 12
+INVERSE_ITERATIONS = 12  # for the certificate, once per solve
+ESCAPE_ITERATIONS = 4  # for the escape direction, in the loop: the factor's shift is within
+# ten times -lambda_min, so a few steps already point along the unstable mode; under vmap
+# every branch of the loop runs for every element, so this count is paid each iteration.
 MAX_HALVINGS = 40
 ARMIJO = 1e-4
 MAX_FAILURES = 3
@@ -55,6 +58,19 @@ class MinimiseResult(NamedTuple):
     decrement_sq: jax.Array  # g^T H^-1 g at x
     min_eigenvalue: jax.Array  # of D^-1/2 H D^-1/2 at x
     positive_definite: jax.Array
+    carry: object = None  # NewtonCarry to continue from x (Newton only)
+
+
+class NewtonCarry(NamedTuple):
+    """What an iteration hands the next one besides the iterate and multipliers: a solve
+    stopped by its iteration budget and continued from its nodes with this carry takes the
+    steps the uninterrupted solve would have taken (the sweep's per-call caps rely on it)."""
+    escape_size: jax.Array
+    failures: jax.Array
+
+    @staticmethod
+    def fresh():
+        return NewtonCarry(escape_size=jnp.asarray(0.0), failures=jnp.asarray(0))
 
 
 def scaling(hessian):
@@ -62,7 +78,7 @@ def scaling(hessian):
     return jnp.maximum(d, 1e-30 * jnp.max(d) + 1e-300)
 
 
-def leftmost_direction(factor, hessian, scale, mask):
+def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIONS):
     """Inverse iteration with the factor of H + mu D: the direction of most negative
     curvature of the pencil (H, D), normalised in the D-norm, and its Rayleigh quotient."""
     start = jnp.sin(jnp.arange(scale.shape[0], dtype=float) * 1.234567 + 0.5) * mask
@@ -71,7 +87,7 @@ def leftmost_direction(factor, hessian, scale, mask):
         y = factor.solve(scale * y) * mask
         return y / jnp.sqrt(jnp.sum(scale * y * y))
 
-    y = jax.lax.fori_loop(0, INVERSE_ITERATIONS, body, start / jnp.sqrt(jnp.sum(scale * start**2)))
+    y = jax.lax.fori_loop(0, iterations, body, start / jnp.sqrt(jnp.sum(scale * start**2)))
     return y, y @ hessian.matvec(y)
 
 
@@ -99,9 +115,14 @@ def damped_factor(hessian, scale):
     return factor, attempts == 1, shift
 
 
+def _zeros_like_shapes(tree):
+    """Placeholders for loop carries (the loops overwrite them before use)."""
+    return jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), tree)
+
+
 def _identity_factor(hessian):
-    """A factor-shaped placeholder (the loop overwrites it before use)."""
-    return jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda h: h.cholesky()[0], hessian))
+    """A factor-shaped placeholder for the shift search."""
+    return _zeros_like_shapes(jax.eval_shape(lambda h: h.cholesky()[0], hessian))
 
 
 def certificate(hessian, g, mask):
@@ -126,11 +147,12 @@ class _State(NamedTuple):
     f: jax.Array
     g: jax.Array
     decrement_sq: jax.Array
-    min_eigenvalue: jax.Array
     pd: jax.Array
+    hessian: object
+    factor: object
 
 
-def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, rtol, ctol):
+def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, rtol, ctol, carry=None):
     mask = objective.mask
 
     def body(state: _State) -> _State:
@@ -153,12 +175,12 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
         out_of_budget = state.iteration >= max_iterations
         stop = converged | ~finite | out_of_budget | (state.failures >= MAX_FAILURES)
 
-        # The leftmost eigenpair serves two ends: the escape direction when H is indefinite
-        # and the certificate when the loop stops. Computed only then.
+        # The escape direction when H is indefinite (the certificate is computed once,
+        # after the loop, from the factor carried out of it).
         direction, curvature = jax.lax.cond(
-            pd & ~stop,
+            pd,
             lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
-            lambda: leftmost_direction(factor, hessian, scale, mask),
+            lambda: leftmost_direction(factor, hessian, scale, mask, ESCAPE_ITERATIONS),
         )
         # Negative curvature: add the leftmost direction, pointing downhill. Its length is
         # a trust radius in the D-norm: first the length whose quadratic model would release
@@ -225,7 +247,8 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
         failures = jnp.where(accepted | update_multipliers, 0, state.failures + 1)
 
         if DEBUG:
-            jax.debug.print("it {i} f {f:.6e} dec2 {d:.3e} pd {p} t {t:.3e} acc {a} upd {u} c {c:.3e} q {q:.3e} sh {sh:.1e}", q=curvature, sh=shift,
+            jax.debug.print("it {i} f {f:.6e} dec2 {d:.3e} pd {p} t {t:.3e} acc {a} upd {u} c {c:.3e} "
+                            "q {q:.3e} sh {sh:.1e}", q=curvature, sh=shift,
                             i=state.iteration, f=f, d=decrement_sq, p=pd, t=t, a=accepted,
                             u=update_multipliers, c=jnp.max(jnp.abs(c)) if objective.constrained else 0.0)
         status = jnp.select(
@@ -237,30 +260,39 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
             x=jnp.where(stop, x, x_next),
             lam=jnp.where(update_multipliers & ~stop, lam_next, lam),
             iteration=state.iteration + jnp.where(stop, 0, 1),
-            failures=failures,
+            # On stopping, keep what this iteration was entered with: a continuation
+            # re-enters it from the same x.
+            failures=jnp.where(stop, state.failures, failures),
             just_updated=update_multipliers & ~stop,
-            escape_size=jnp.where(use_direction & accepted, 2.0 * t * size,
-                                  jnp.where(use_direction, 0.25 * size, 0.0)),
+            escape_size=jnp.where(stop, state.escape_size,
+                                  jnp.where(use_direction & accepted, 2.0 * t * size,
+                                            jnp.where(use_direction, 0.25 * size, 0.0))),
             done=stop,
             status=status,
             f=f,
             g=g,
             decrement_sq=jnp.where(pd, decrement_sq, jnp.inf),
-            min_eigenvalue=curvature,
             pd=pd,
+            hessian=hessian,
+            factor=factor,
         )
 
-    n_lam = lam0.shape[0]
+    # Shapes of the Hessian and its factor, for the loop carry (placeholders until used).
+    hessian_shape = jax.eval_shape(lambda: objective.value_grad_hessian(x0, lam0)[1])
+    carry = NewtonCarry.fresh() if carry is None else carry
     state = _State(
-        x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(0),
-        just_updated=jnp.asarray(False), escape_size=jnp.asarray(0.0), done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
-        g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), min_eigenvalue=jnp.asarray(0.0),
-        pd=jnp.asarray(False),
+        x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(carry.failures),
+        just_updated=jnp.asarray(False), escape_size=jnp.asarray(carry.escape_size, float),
+        done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
+        g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), pd=jnp.asarray(False),
+        hessian=_zeros_like_shapes(hessian_shape),
+        factor=_identity_factor(hessian_shape),
     )
-    del n_lam
     state = jax.lax.while_loop(lambda s: ~s.done, body, state)
+    _, min_eigenvalue = leftmost_direction(state.factor, state.hessian, scaling(state.hessian), mask)
     return MinimiseResult(
         x=state.x, lam=state.lam, iterations=state.iteration, status=state.status,
         objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
-        min_eigenvalue=state.min_eigenvalue, positive_definite=state.pd,
+        min_eigenvalue=min_eigenvalue, positive_definite=state.pd,
+        carry=NewtonCarry(escape_size=state.escape_size, failures=state.failures),
     )

@@ -21,16 +21,14 @@ from . import _checks, _status
 from . import _discretisation as disc_mod
 from ._energy import constraint_values as _energy_constraint_stretch
 from ._energy import make_problem, total_energy, twist_rate
-from ._initial_guess import STARTS, best_start, geodesic_guess
 from ._fields import node_fields
-from ._newton import newton, PD_SHIFT
+from ._initial_guess import STARTS, best_start, geodesic_guess
+from ._newton import PD_SHIFT, NewtonCarry, newton
 from ._objective import al_weight, make_objective
 from ._scene import Scene
 
 METHODS = ("newton", "lbfgs")
 LINEAR_SOLVERS = ("auto", "banded", "dense")
-# Kept for callers that build objectives themselves; `solve` uses `al_weight(problem)`.
-AL_WEIGHT = 10.0
 # Dense Cholesky beats the block-tridiagonal scan up to about this many unknowns (3N);
 # measured on this 2-core CPU: N = 32 dense 1.9 ms vs banded 2.6 ms, N = 64 7.6 vs 4.1 ms.
 DENSE_BELOW = 100
@@ -250,17 +248,31 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
     return solution
 
 
-def solve_raw(scene: Scene, init, options: SolveOptions):
-    """The traced body of `solve`: a dict of arrays (vmappable, differentiable)."""
+def starting_nodes(scene: Scene, problem, options: SolveOptions):
+    """The start `solve_raw` takes when it is given no init: nodes (N, 3)."""
+    s_nodes = problem.discretisation.nodes(scene.reference.length, options.nodes)
+    if options.start == "geodesic":
+        return geodesic_guess(scene, s_nodes)
+    return best_start(scene, s_nodes, lambda nodes: total_energy(problem, nodes))
+
+
+def start_is_unresolved(problem, nodes, tether):
+    """A unit-speed start has discrete stretch close to 1; far from it (|Lam^2 - 1| >= 0.5)
+    the chart is too singular for the node spacing, which then explains a failure."""
+    c0, _ = _energy_constraint_stretch(problem, nodes.reshape(problem.nodes, 3).at[0, :2].set(tether))
+    return ~(jnp.max(jnp.abs(c0)) < 0.5)
+
+
+def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carry=False):
+    """The traced body of `solve`: a dict of arrays (vmappable, differentiable).
+
+    `carry` (a NewtonCarry) continues a Newton solve stopped by its budget from its nodes
+    `init`; with `return_carry`, the result is (dict, NewtonCarry) for the next call.
+    """
     disc = disc_mod.get(options.discretisation)
     problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
     s_nodes = disc.nodes(scene.reference.length, options.nodes)
-    if init is not None:
-        x0 = init
-    elif options.start == "geodesic":
-        x0 = geodesic_guess(scene, s_nodes)
-    else:
-        x0 = best_start(scene, s_nodes, lambda nodes: total_energy(problem, nodes))
+    x0 = starting_nodes(scene, problem, options) if init is None else init
     x0 = x0.reshape(-1)
     objective = make_objective(problem, x0, rho=al_weight(problem), linear_solver=options.linear_solver,
                                block_nodes=options.block_nodes)
@@ -268,11 +280,13 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
     scale = problem.energy_scale
     if options.method == "newton":
         result = newton(objective, objective.tether_values, lam0, scale, problem.energy_floor,
-                        max_iterations=options.max_iterations, rtol=options.rtol, ctol=options.ctol)
+                        max_iterations=options.max_iterations, rtol=options.rtol, ctol=options.ctol,
+                        carry=carry)
     else:
         from ._lbfgs import lbfgs
 
-        result = lbfgs(objective, objective.tether_values, lam0, problem.energy_floor, max_iterations=options.max_iterations,
+        result = lbfgs(objective, objective.tether_values, lam0, problem.energy_floor,
+                       max_iterations=options.max_iterations,
                        gtol=options.gtol, rtol=options.rtol, ctol=options.ctol, memory=options.memory,
                        precondition=options.precondition)
     nodes_out = objective.nodes(result.x)
@@ -299,16 +313,13 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
     if init is None:
-        # A unit-speed start must have discrete stretch close to 1; far from it, the chart
-        # is too singular for the node spacing and a failure is explained by that.
-        c0, _ = _energy_constraint_stretch(problem, objective.nodes(objective.tether_values))
-        unresolved = ~(jnp.max(jnp.abs(c0)) < 0.5)
+        unresolved = start_is_unresolved(problem, x0, scene.tether)
         status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
     converged = (status == _status.CONVERGED) & certified
     if options.fields is not None:
         # Unrequested fields are not returned, so XLA does not compute them.
         fields = {k: (v if k not in NODE_FIELDS or k in options.fields else None) for k, v in fields.items()}
-    return dict(
+    raw = dict(
         fields,
         converged=converged,
         status=status,
@@ -319,6 +330,9 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
         constraint_violation=violation,
         multipliers=multipliers,
     )
+    if return_carry:
+        return raw, (NewtonCarry.fresh() if result.carry is None else result.carry)
+    return raw
 
 
 _solve_compiled = jax.jit(solve_raw, static_argnames=("options",))

@@ -88,7 +88,7 @@ def test_energy_gradient_matches_central_differences(discretisation, extensible)
     rng = np.random.default_rng(1)
     for _ in range(6):
         d = rng.normal(size=x.shape)
-        fd = richardson(lambda t: float(energy(x + t * d)), 1e-5)
+        fd = richardson(lambda t, d=d: float(energy(x + t * d)), 1e-5)
         assert float(np.sum(grad * d)) == pytest.approx(fd, rel=1e-7, abs=1e-12)
 
 
