@@ -8,7 +8,9 @@ from ._fields import curve_fields as curve_fields
 from ._reference import ReferenceCurve as ReferenceCurve
 from ._rod import Rod as Rod
 from ._scene import Scene as Scene
-from ._surface import Surface as Surface
-from ._surface import SurfaceGeometry as SurfaceGeometry
 from ._solve import Solution as Solution
 from ._solve import solve as solve
+from ._surface import Surface as Surface
+from ._surface import SurfaceGeometry as SurfaceGeometry
+from ._sweep import SweepResult as SweepResult
+from ._sweep import sweep as sweep

@@ -132,3 +132,4 @@ def _equal_aspect(ax, points):
     radius = 0.5 * float(np.max(points.max(axis=0) - points.min(axis=0)))
     for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
         setter(c - radius, c + radius)
+from ._sweep_plot import phase_diagram, sweep_line  # noqa: E402, F401 (re-exported)

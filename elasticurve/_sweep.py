@@ -1,0 +1,719 @@
+"""Parameter sweeps: many scenes of one structure solved by one compiled, vmapped program.
+
+A sweep varies traced values of a template scene (curvature, torsion, sizes, Poisson ratio,
+tether, heading, surface parameters) over a grid (outer product of 1D axes) or over zipped
+arrays of one length. Every array leaf of the scene is batched, shape (n, ...) with n the
+number of elements in C order, whichever values are swept: the compiled program depends
+only on the scene's structure (its functions and flags), the node count N, the solver
+options, the chunk size B and the devices, so any later sweep of the same scene reuses it.
+
+The program solves B elements at once (`jax.vmap` over `solve_raw`), each from the start
+`ec.solve` would take (the lowest-energy shot along the heading) or from given nodes
+(B, N, 3). A vmapped `while_loop` runs until its slowest member stops, so by default each
+call runs at most `pass_iterations` Newton iterations: elements that stop free their slot
+for the next element, elements that reach the cap go on from their nodes in the next call.
+For extensible rods with Newton the continued trajectory is the uninterrupted one (an
+iteration depends only on the current nodes and the small carry it hands on, the trust
+radius of the negative-curvature escape and the count of failed steps, which the sweep
+keeps per slot), so results equal `ec.solve`'s element by element; inextensible rods
+restart their multipliers at each call, which changes the iteration count, not the answer.
+The last, partial call is padded with copies of live slots, never recompiled. With several
+devices each call is split over them (`shard_map`).
+
+Shapes: a grid sweep over axes of lengths (m_1, ..., m_k) has result arrays of shape
+(m_1, ..., m_k); a zipped sweep of length n has shape (n,); per-node fields add (N,) or
+(N, 3) for xyz.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks, _status
+from . import _discretisation as disc_mod
+from . import surfaces as builtin_surfaces
+from ._energy import ENERGY_PARTS, make_problem
+from ._newton import NewtonCarry
+from ._scene import Scene
+from ._solve import check_solve_arguments, make_options, solve_raw, start_is_unresolved, starting_nodes
+
+MODES = ("grid", "zip")
+# Per-node outputs of solve_raw; everything else it returns is one number per element.
+NODE_FIELDS = ("u", "v", "phi", "s", "xyz", "stretch", "k_g", "k_n", "k_n2", "tau_g", "H", "K",
+               "kappa_bar", "tau_bar", "axial_stress", "multipliers")
+SCALAR_FIELDS = ("energy", "converged", "status", "iterations", "grad_norm", "energy_error_estimate",
+                 "min_eigenvalue", "constraint_violation", "h_residual", "k_residual")
+# Elements per call and iterations per call, from benchmarks/sweep.py (25 x 40 cylinder
+# grid, 64 nodes): a vmapped slot costs about the same per iteration from 8 slots up, while
+# the share of slots idling behind the slowest element grows with the chunk (efficiency
+# 0.67 at 16, 0.4 at 64); a cap of 20 (a divisor of the default budget of 200) costs nothing
+# on that grid and keeps one element that runs to the budget from holding its chunk.
+DEFAULT_CHUNK = 16
+DEFAULT_PASS_ITERATIONS = 20
+_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                   "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/backend_compile_duration")
+
+
+class SweepResult(eqx.Module):
+    """Solutions of a sweep, as arrays shaped like the sweep (`shape`).
+
+    `params` echoes what was swept: for a grid, each axis's 1D values (tether: (m, 2)); for
+    a zipped sweep, the arrays of length n; values computed by a callable, their arrays of
+    the sweep's shape. `names` lists the swept names in axis order. `fields` holds the
+    chosen per-node fields, shape + (N,) (xyz: shape + (N, 3)). Statistics: `time` is the
+    wall time without compilation, `compile_time` the tracing and compilation inside the
+    sweep, `compilations` how many times the batched program was compiled (0 when an
+    earlier sweep compiled it), `calls` the calls of the batched program, and
+    `efficiency` the useful share of the iterations the batched loops executed
+    (sum of iterations over chunk size x sum over calls of the slowest slot).
+    """
+
+    params: dict
+    energy: np.ndarray
+    energy_parts: dict
+    converged: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    grad_norm: np.ndarray
+    energy_error_estimate: np.ndarray
+    min_eigenvalue: np.ndarray
+    constraint_violation: np.ndarray
+    h_residual: np.ndarray
+    k_residual: np.ndarray
+    max_stretch: np.ndarray
+    min_stretch: np.ndarray
+    fields: dict
+    scenes: Scene  # every leaf (n, ...): the element scenes in C order
+    time: float
+    compile_time: float
+    compilations: int
+    calls: int
+    efficiency: float
+    names: tuple = eqx.field(static=True)
+    mode: str = eqx.field(static=True)
+    shape: tuple = eqx.field(static=True)
+    nodes: int = eqx.field(static=True)
+    method: str = eqx.field(static=True)
+    discretisation: str = eqx.field(static=True)
+    chunk_size: int = eqx.field(static=True)
+    pass_iterations: int = eqx.field(static=True)
+    warm_start: bool = eqx.field(static=True)
+    devices: int = eqx.field(static=True)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=int))
+
+    @property
+    def message(self) -> str:
+        codes, counts = np.unique(self.status, return_counts=True)
+        return "; ".join(f"{_status.message(c)} ({n})" for c, n in zip(codes, counts, strict=True))
+
+    def value(self, name: str) -> np.ndarray:
+        """A swept value at every element, shape `shape` (tether: shape + (2,))."""
+        if name not in self.params:
+            raise ValueError(f"{name!r} was not swept; swept: {list(self.params)}.")
+        values = np.asarray(self.params[name])
+        if self.mode == "zip" or name not in self.names:
+            return values
+        axis = self.names.index(name)
+        index = np.indices(self.shape)[axis]
+        return values[index]
+
+    def scene_at(self, index) -> Scene:
+        """The scene of one element (`index` a tuple into `shape`, or a flat integer)."""
+        flat = index if np.isscalar(index) else int(np.ravel_multi_index(tuple(index), self.shape))
+        return jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf[flat]), self.scenes)
+
+    def nodes_at(self, index) -> np.ndarray:
+        """Solved nodes (N, 3) of one element, u, v, phi: an `init` for `ec.solve`."""
+        index = np.unravel_index(index, self.shape) if np.isscalar(index) else tuple(index)
+        return np.stack([self.fields[k][index] for k in ("u", "v", "phi")], axis=-1)
+
+    def summary(self) -> str:
+        n = self.size
+        done = int(np.sum(self.converged))
+        finite = self.energy[np.isfinite(self.energy)]
+        energy = f"energy in [{finite.min():.3e}, {finite.max():.3e}]" if finite.size else "no finite energy"
+        return (f"sweep over {' x '.join(self.names)} ({self.mode}, shape {self.shape}): {done} of {n} "
+                f"converged; {energy}\n"
+                f"{self.method} on {self.nodes} nodes: {int(np.sum(self.iterations))} iterations, "
+                f"{self.time:.2f} s after {self.compile_time:.1f} s compilation "
+                f"({self.compilations} compiled), {self.calls} calls of {self.chunk_size} slots, "
+                f"loop efficiency {self.efficiency:.0%}\nstatus: {self.message}")
+
+
+# --------------------------------------------------------------------------- parameters
+
+def _set(path):
+    """Replace one leaf of a batched scene."""
+    return lambda scene, values: eqx.tree_at(path, scene, values)
+
+
+def _set_gamma(scene, values):
+    return eqx.tree_at(lambda s: (s.rod.size_h, s.rod.size_w), scene, (values, values))
+
+
+def _set_tether_component(column):
+    def apply(scene, values):
+        tether = np.array(scene.tether, copy=True)
+        tether[:, column] = values
+        return eqx.tree_at(lambda s: s.tether, scene, tether)
+
+    return apply
+
+
+def _finite(name, x):
+    return _checks.as_real_array(name, x)
+
+
+def _positive(name, x):
+    return _checks.positive(name, x)
+
+
+def _poisson(name, x):
+    return _checks.in_range(name, x, -1.0, 0.5, low_open=True, high_open=False)
+
+
+# name -> (element shape, check of one value, how to set it, what it is)
+_SCENE_PARAMETERS = {
+    "kappa": ((), _finite, _set(lambda s: s.reference.kappa), "reference curvature kbar"),
+    "tau": ((), _finite, _set(lambda s: s.reference.tau), "reference torsion taubar"),
+    "length": ((), _positive, _set(lambda s: s.reference.length), "reference length L"),
+    "gamma": ((), _positive, _set_gamma, "aspect ratio h/L = W/L"),
+    "gamma_h": ((), _positive, _set(lambda s: s.rod.size_h), "aspect ratio h/L"),
+    "gamma_w": ((), _positive, _set(lambda s: s.rod.size_w), "aspect ratio W/L"),
+    "h": ((), _positive, _set(lambda s: s.rod.size_h), "absolute thickness h"),
+    "W": ((), _positive, _set(lambda s: s.rod.size_w), "absolute width W"),
+    "nu": ((), _poisson, _set(lambda s: s.rod.nu), "Poisson ratio"),
+    "Y": ((), _positive, _set(lambda s: s.rod.youngs_modulus), "Young's modulus"),
+    "heading": ((), _finite, _set(lambda s: s.heading), "initial heading"),
+    "tether": ((2,), _finite, _set(lambda s: s.tether), "tether (u0, v0)"),
+    "u0": ((), _finite, _set_tether_component(0), "tether u0"),
+    "v0": ((), _finite, _set_tether_component(1), "tether v0"),
+}
+_CONFLICTS = (("gamma", "gamma_h"), ("gamma", "gamma_w"), ("tether", "u0"), ("tether", "v0"))
+
+
+def _surface_parameter(scene, name):
+    """The surface-parameter key for a swept name ("radius" or "surface.radius"), or None."""
+    key = name[len("surface."):] if name.startswith("surface.") else name
+    if key in scene.surface.params and (name.startswith("surface.") or name not in _SCENE_PARAMETERS):
+        return key
+    return None
+
+
+def _check_name(scene, name):
+    if not isinstance(name, str):
+        raise ValueError(f"sweep parameter names must be strings, got {name!r}.")
+    if _surface_parameter(scene, name) is not None:
+        return
+    if name not in _SCENE_PARAMETERS:
+        surface_names = [f"{k!r}" for k in scene.surface.params]
+        known = ", ".join(f"{k!r} ({entry[3]})" for k, entry in _SCENE_PARAMETERS.items())
+        raise ValueError(
+            f"unknown sweep parameter {name!r}; scene values are {known}; surface parameters of "
+            f"{scene.surface.name!r}: [{', '.join(surface_names)}] (also as 'surface.<name>').")
+    rod, reference = scene.rod, scene.reference
+    if name == "kappa" and not reference.constant_kappa:
+        raise ValueError("cannot sweep 'kappa': the scene's reference curvature is a function of s.")
+    if name == "tau" and not reference.constant_tau:
+        raise ValueError("cannot sweep 'tau': the scene's reference torsion is a function of s.")
+    if name in ("gamma", "gamma_h", "gamma_w") and rod.absolute_sizes:
+        raise ValueError(f"cannot sweep {name!r}: the scene's rod has absolute sizes; sweep 'h' and 'W'.")
+    if name in ("h", "W") and not rod.absolute_sizes:
+        raise ValueError(f"cannot sweep {name!r}: the scene's rod has aspect ratios; sweep 'gamma', "
+                         "'gamma_h' or 'gamma_w', or build the rod with Rod(h=..., W=...).")
+
+
+def _element_shape(scene, name):
+    return _SCENE_PARAMETERS[name][0] if name in _SCENE_PARAMETERS else ()
+
+
+def _validate(scene, name, values, shape=None):
+    """Values of one swept parameter as a float array, every element checked; an error
+    names the parameter, the element and its value (the scalar checks of _checks say
+    what is allowed). `shape` is the sweep's shape for computed values, else None."""
+    label = f"sweep parameter {name!r}"
+    elem = _element_shape(scene, name)
+    try:
+        array = np.asarray(values)
+    except Exception:  # ragged nesting and the like
+        raise ValueError(f"{label} must be an array of real numbers, got {values!r}.") from None
+    if array.dtype == object or not (np.issubdtype(array.dtype, np.floating)
+                                     or np.issubdtype(array.dtype, np.integer)):
+        raise ValueError(f"{label} must hold real numbers, got dtype {array.dtype}.")
+    want = shape + elem if shape is not None else None
+    if want is not None and array.shape != want:
+        raise ValueError(f"{label} must have shape {want}, got {array.shape}.")
+    if want is None and (array.ndim != 1 + len(elem) or array.shape[1:] != elem or array.shape[0] == 0):
+        spelled = "(m,)" if not elem else f"(m, {', '.join(map(str, elem))})"
+        raise ValueError(f"{label} must have shape {spelled} with m >= 1, got {array.shape}.")
+    array = np.asarray(array, dtype=np.float64)
+    check = _SCENE_PARAMETERS[name][1] if name in _SCENE_PARAMETERS else _finite
+    flat = array.reshape((-1,) + elem)
+    try:
+        check(label, flat)
+    except ValueError:
+        for i, value in enumerate(flat):
+            check(f"{label} (element {i})", value)
+        raise
+    return array
+
+
+def _resolve(scene, params, mode):
+    """(names, shape, echo, flat): swept names in axis order, the sweep's shape, the values
+    to echo, and per-element values (n, ...) in C order for every swept or computed name."""
+    if not isinstance(params, dict) or not params:
+        raise ValueError(f"params must be a non-empty dict of name -> array, got {params!r}.")
+    for name in params:
+        _check_name(scene, name)
+    for a, b in _CONFLICTS:
+        if a in params and b in params:
+            raise ValueError(f"sweep {a!r} or {b!r}, not both.")
+    keys = [_surface_parameter(scene, n) or n for n in params]
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"params names one value twice: {list(params)}.")
+    computed = {n: v for n, v in params.items() if callable(v)}
+    swept = {n: v for n, v in params.items() if not callable(v)}
+    if not swept:
+        raise ValueError("params must contain at least one array; callables compute values from them.")
+    checked = {name: _validate(scene, name, values) for name, values in swept.items()}
+    names = tuple(swept)
+    if mode == "grid":
+        shape = tuple(a.shape[0] for a in checked.values())
+        index = np.indices(shape).reshape(len(shape), -1)
+        flat = {n: checked[n][index[i]] for i, n in enumerate(names)}
+    else:
+        lengths = {n: a.shape[0] for n, a in checked.items()}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"zipped sweep parameters must have one length, got {lengths}.")
+        shape = (next(iter(lengths.values())),)
+        flat = dict(checked)
+    n = int(np.prod(shape, dtype=int))
+    echo = {name: checked[name].copy() for name in names}
+    full = {name: a.reshape(shape + a.shape[1:]) for name, a in flat.items()}
+    for name, fn in computed.items():
+        elem = _element_shape(scene, name)
+        try:
+            out = fn({k: v.copy() for k, v in full.items()})
+        except Exception as error:
+            raise ValueError(f"callable for sweep parameter {name!r} failed: {error}") from error
+        try:
+            out = np.broadcast_to(out, shape + elem)
+        except (TypeError, ValueError):
+            raise ValueError(f"callable for sweep parameter {name!r} must return an array of shape "
+                             f"{shape + elem}, got {np.shape(out)}.") from None
+        array = _validate(scene, name, out, shape)
+        echo[name] = array.copy()
+        flat[name] = array.reshape((n,) + elem)
+    return names, shape, echo, flat
+
+
+def _batched_scene(scene, flat, n):
+    """The template scene with every array leaf repeated n times, swept values set."""
+    def repeat(leaf):
+        leaf = np.asarray(leaf)
+        return np.array(np.broadcast_to(leaf, (n,) + leaf.shape))
+
+    batched = jax.tree_util.tree_map(repeat, scene)
+    for name, values in flat.items():
+        key = _surface_parameter(scene, name)
+        if key is not None:
+            batched = eqx.tree_at(lambda s, key=key: s.surface.params[key], batched, values)
+        else:
+            batched = _SCENE_PARAMETERS[name][2](batched, values)
+    return batched
+
+
+def _check_surfaces_and_tethers(scene, batched, flat):
+    """Tether inside the domain and at a regular point, for every element; built-in
+    surfaces re-run their constructor's checks on each swept parameter value."""
+    surface = scene.surface
+    surface_swept = [_surface_parameter(scene, n) for n in flat if _surface_parameter(scene, n)]
+    if surface_swept and surface.position_fn.__module__ == builtin_surfaces.__name__:
+        constructor = getattr(builtin_surfaces, surface.name, None)
+        if callable(constructor):
+            combos = np.unique(np.stack([np.asarray(batched.surface.params[k], dtype=float)
+                                         for k in surface.params], axis=1), axis=0)
+            for combo in combos:
+                try:
+                    constructor(**{k: float(x) for k, x in zip(surface.params, combo, strict=True)})
+                except ValueError as error:
+                    raise ValueError(f"sweep over surface parameters {surface_swept}: {error}") from None
+    tether_swept = any(n in flat for n in ("tether", "u0", "v0"))
+    if not (tether_swept or surface_swept):
+        return  # the template scene's constructor checked its tether
+    tether = np.asarray(batched.tether)
+    (u_lo, u_hi), (v_lo, v_hi) = surface.domain
+    inside = (tether[:, 0] > u_lo) & (tether[:, 0] < u_hi) & (tether[:, 1] > v_lo) & (tether[:, 1] < v_hi)
+    if not np.all(inside):
+        i = int(np.argmin(inside))
+        raise ValueError(f"sweep element {i}: tether ({tether[i, 0]}, {tether[i, 1]}) lies outside the "
+                         f"domain of surface {surface.name!r}: u in {surface.domain[0]}, "
+                         f"v in {surface.domain[1]} (open intervals).")
+    geometry = _tether_geometry(batched.surface, jnp.asarray(tether))
+    values = [geometry.x_u, geometry.x_v, geometry.second_form, geometry.christoffel]
+    finite = np.all(np.stack([np.all(np.isfinite(np.asarray(a)).reshape(len(tether), -1), axis=1)
+                              for a in values]), axis=0)
+    bad = np.asarray(geometry.degenerate) | ~finite
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        values = {k: float(np.asarray(v)[i]) for k, v in batched.surface.params.items()}
+        raise ValueError(f"sweep element {i}: tether ({tether[i, 0]}, {tether[i, 1]}) is a singular point "
+                         f"of surface {surface.name!r} (or its derivatives are not finite there) with "
+                         f"parameters {values}.")
+
+
+@jax.jit
+def _tether_geometry(surfaces, tether):
+    return jax.vmap(lambda surface, t: surface.geometry(t[0], t[1]))(surfaces, tether)
+
+
+# --------------------------------------------------------------------------- the program
+
+def _solve_chunk(scenes, init, cold, carry, options):
+    """Solve B scenes (every leaf batched) from `init` (B, N, 3) continuing with the
+    Newton `carry` (B,), or from solve_raw's own start where `cold` (B,) is True. Returns
+    solve_raw's dict with a leading axis B, `unresolved_start` (B,) for cold elements whose
+    start the nodes do not resolve, and the carry for continuing (`carry_*` keys)."""
+    disc = disc_mod.get(options.discretisation)
+
+    def one(scene, x0, use_start, carry):
+        # solve_raw takes either its own start or an init; a batch mixes both, so the
+        # start is made here, with solve_raw's own functions, and selected per element.
+        problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
+        start = starting_nodes(scene, problem, options)
+        carry = jax.tree_util.tree_map(lambda fresh, c: jnp.where(use_start, fresh, c), NewtonCarry.fresh(), carry)
+        out, carry = solve_raw(scene, jnp.where(use_start, start, x0), options, carry=carry, return_carry=True)
+        unresolved = start_is_unresolved(problem, start, scene.tether)
+        return dict(out, unresolved_start=use_start & unresolved, carry_escape_size=carry.escape_size,
+                    carry_failures=carry.failures)
+
+    return jax.vmap(one)(scenes, init, cold, carry)
+
+
+_solve_chunk_compiled = jax.jit(_solve_chunk, static_argnames=("options",))
+
+
+def _solve_sharded(scenes, init, cold, carry, options, mesh):
+    """`_solve_chunk` with the batch split over the devices of `mesh`. Each device runs
+    its own vmapped loops on its share: it waits only for its own slowest element and
+    needs no collective, where jit's automatic partitioning of the same program keeps one
+    loop over all devices (an all-reduce of the stopping test every iteration).
+    check_vma is off because the solver linearises with tangents that do not vary over
+    devices, which shard_map's type check rejects although all the work is per device.
+    On CPU host devices XLA (jax 0.10.2) runs the shards one after another, so the split
+    saves no time there; it does on several accelerators."""
+    spec = jax.sharding.PartitionSpec("sweep")
+    per_device = jax.shard_map(lambda a, b, c, d: _solve_chunk(a, b, c, d, options), mesh=mesh,
+                               in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
+    return per_device(scenes, init, cold, carry)
+
+
+_solve_sharded_compiled = jax.jit(_solve_sharded, static_argnames=("options", "mesh"))
+_PROGRAM_NAMES = ("_solve_chunk", "_solve_sharded")
+
+
+class _CompileMonitor:
+    """Sums tracing and compilation time while a sweep runs, and counts compilations of
+    the batched program (jax.monitoring reports each with the function's name)."""
+
+    def __init__(self):
+        self.seconds = 0.0
+        self.compilations = 0
+
+    def __call__(self, event, duration, **kwargs):
+        if event in _COMPILE_EVENTS:
+            self.seconds += duration
+            name = str(kwargs.get("fun_name", ""))
+            if event == _COMPILE_EVENTS[-1] and any(p in name for p in _PROGRAM_NAMES):
+                self.compilations += 1
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self)
+
+
+# --------------------------------------------------------------------------- scheduling
+
+def _snake_order(shape):
+    """C-order traversal with every other line reversed, in every dimension (a reflected
+    mixed-radix Gray code): consecutive elements are grid neighbours."""
+    index = np.indices(shape).reshape(len(shape), -1)
+    out = index.copy()
+    for axis in range(1, len(shape)):
+        outer = np.ravel_multi_index(tuple(index[:axis]), shape[:axis]) if axis > 0 else 0
+        out[axis] = np.where(outer % 2 == 1, shape[axis] - 1 - index[axis], index[axis])
+    return np.ravel_multi_index(tuple(out), shape)
+
+
+def _lanes(order, count):
+    """Split a traversal into `count` contiguous lanes of near-equal length."""
+    return [list(part) for part in np.array_split(order, count) if len(part)]
+
+
+def _devices(devices):
+    """The devices a sweep spreads over: all local ones by default."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices must name at least one device.")
+    return devices
+
+
+def _call(mesh, scenes, init, cold, carry, options):
+    """One call of the batched program, on one device or split over a mesh."""
+    if mesh is None:
+        return _solve_chunk_compiled(scenes, init, cold, carry, options=options)
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sweep"))
+    scenes, init, cold, carry = jax.device_put((scenes, init, cold, carry), sharding)
+    return _solve_sharded_compiled(scenes, init, cold, carry, options=options, mesh=mesh)
+
+
+def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *, mode: str = "grid",
+          fields=("u", "v", "phi"), chunk_size: int = DEFAULT_CHUNK, pass_iterations="auto",
+          warm_start: bool = False, init=None, start: str = "auto", progress: bool = True, devices=None,
+          discretisation: str = disc_mod.DEFAULT_DISCRETISATION, max_iterations: int | None = None,
+          rtol: float = 1e-12, ctol: float = 1e-10, gtol: float | None = None,
+          linear_solver: str = "auto", precondition: bool = True, warn: bool = True) -> SweepResult:
+    """Solve `scene` for every combination of swept values, batched through `jax.vmap`.
+
+    Args:
+        scene: the template; values not swept keep the template's.
+        params: name -> values. Names: "kappa", "tau", "length", "gamma" (or "gamma_h",
+            "gamma_w"; "h", "W" for absolute sizes), "nu", "Y", "heading", "tether" (values
+            (m, 2)) or its components "u0", "v0", and the surface's parameters by name
+            ("radius", or "surface.radius"). A value may be a callable: it receives the
+            swept values as arrays of the sweep's shape and returns this parameter's values
+            (e.g. heading=lambda p: np.arctan2(p["kappa"], p["tau"])).
+        nodes, method, discretisation, max_iterations, rtol, ctol, gtol, linear_solver,
+            precondition: as for `ec.solve`; max_iterations is each element's total budget.
+        mode: "grid" (outer product of the arrays, in the order given) or "zip".
+        fields: per-node fields to keep ("u", "v", "phi", "xyz", "stretch", ...; "all").
+        chunk_size: elements solved at once, 16 by default (rounded up to a multiple of the
+            device count).
+        pass_iterations: iteration cap of one call of the batched program; elements that
+            reach it go on in the next call, so one slow element does not hold a whole
+            chunk. "auto": 20 for Newton, no cap for L-BFGS (a restart would discard its
+            memory). None: each chunk runs to completion.
+        warm_start: start each element from its neighbour's solution (continuation along a
+            snake through the grid, in chunk_size lanes) instead of the geodesic guess:
+            follows one branch of solutions, which may not be the one a cold start finds.
+        init: starting nodes (N, 3) for every element, or shape + (N, 3) per element.
+        start: the start of elements without init, as for `ec.solve` ("auto", "geodesic").
+        progress: show a tqdm progress bar with an ETA.
+        devices: devices to spread each chunk over (default: all local devices).
+        warn: emit one RuntimeWarning when some elements did not converge.
+
+    Every element gets a status; failures (non-convergence, non-finite energies, saddles)
+    never stop the sweep.
+    """
+    check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
+    _checks.one_of("mode", mode, MODES)
+    fields = _check_fields(fields)
+    chunk_size = _checks.node_count("chunk_size", chunk_size, 1)
+    if not isinstance(warm_start, bool):
+        raise ValueError(f"warm_start must be True or False, got {warm_start!r}.")
+    budget = make_options(nodes, method, discretisation, max_iterations=max_iterations).max_iterations
+    cap = _pass_cap(pass_iterations, method, budget)
+    # No scene: the general program, whatever the values (solve specialises kbar = 0 scenes).
+    options = make_options(nodes, method, discretisation, max_iterations=cap, rtol=rtol, ctol=ctol,
+                           gtol=gtol, linear_solver=linear_solver, precondition=precondition, start=start)
+    names, shape, echo, flat = _resolve(scene, params, mode)
+    n = int(np.prod(shape, dtype=int))
+    batched = _batched_scene(scene, flat, n)
+    _check_surfaces_and_tethers(scene, batched, flat)
+    starts = _check_init(init, shape, nodes)
+    devices = _devices(devices)
+    n_devices = len(devices)
+    chunk = -(-chunk_size // n_devices) * n_devices
+    mesh = None
+    if n_devices > 1:
+        if options.linear_solver == "dense" and linear_solver == "auto" and discretisation == "fd2":
+            # Dense triangular solves hang when several CPU devices run them at once (XLA
+            # CPU runtime, jax 0.10.2); the banded solver agrees with them to rounding.
+            options = options._replace(linear_solver="banded")
+        if options.linear_solver == "dense":
+            raise ValueError("sweeps over several devices need the banded linear solver (dense "
+                             "triangular solves hang on concurrent CPU devices); use discretisation="
+                             "'fd2' with linear_solver='auto' or 'banded', or devices=jax.devices()[:1].")
+        mesh = jax.sharding.Mesh(np.array(devices), ("sweep",))
+
+    with _CompileMonitor() as monitor:
+        start_time = time.perf_counter()
+        out, stats = _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh,
+                          progress, fields)
+        elapsed = time.perf_counter() - start_time
+
+    def shaped(a):
+        return a.reshape(shape + a.shape[1:])
+
+    result = SweepResult(
+        params=echo,
+        energy=shaped(out["energy"]),
+        energy_parts={k: shaped(out["energy_parts"][k]) for k in ENERGY_PARTS},
+        converged=shaped(out["converged"]),
+        status=shaped(out["status"]),
+        iterations=shaped(out["iterations"]),
+        grad_norm=shaped(out["grad_norm"]),
+        energy_error_estimate=shaped(out["energy_error_estimate"]),
+        min_eigenvalue=shaped(out["min_eigenvalue"]),
+        constraint_violation=shaped(out["constraint_violation"]),
+        h_residual=shaped(out["h_residual"]),
+        k_residual=shaped(out["k_residual"]),
+        max_stretch=shaped(out["max_stretch"]),
+        min_stretch=shaped(out["min_stretch"]),
+        fields={k: shaped(out[k]) for k in fields},
+        scenes=batched,
+        time=max(elapsed - monitor.seconds, 0.0),
+        compile_time=monitor.seconds,
+        compilations=monitor.compilations,
+        calls=stats["calls"],
+        efficiency=stats["efficiency"],
+        names=names, mode=mode, shape=shape, nodes=nodes, method=method,
+        discretisation=discretisation, chunk_size=chunk, pass_iterations=cap, warm_start=warm_start,
+        devices=n_devices,
+    )
+    if warn and not np.all(result.converged):
+        failed = int(np.sum(~result.converged))
+        warnings.warn(f"elasticurve.sweep: {failed} of {n} elements did not converge: {result.message}",
+                      RuntimeWarning, stacklevel=2)
+    return result
+
+
+def _check_fields(fields):
+    if fields == "all":
+        return NODE_FIELDS
+    if isinstance(fields, str):
+        fields = (fields,)
+    fields = tuple(fields)
+    for name in fields:
+        _checks.one_of("fields entry", name, NODE_FIELDS)
+    # u, v, phi are always kept: they are the nodes a later solve or sweep can start from.
+    return tuple(dict.fromkeys(("u", "v", "phi") + fields))
+
+
+def _pass_cap(pass_iterations, method, budget):
+    """Iterations per call. "auto" takes the largest divisor of the budget up to
+    DEFAULT_PASS_ITERATIONS, so that every element gets exactly its budget; an explicit cap
+    that does not divide it rounds the budget up to whole calls."""
+    if isinstance(pass_iterations, str) and pass_iterations == "auto":
+        if method != "newton":
+            return budget
+        return max(d for d in range(1, min(DEFAULT_PASS_ITERATIONS, budget) + 1) if budget % d == 0)
+    if pass_iterations is None:
+        return budget
+    cap = _checks.node_count("pass_iterations", pass_iterations, 1)
+    return min(cap, budget)
+
+
+def _check_init(init, shape, nodes):
+    if init is None:
+        return None
+    array = _checks.as_real_array("init", init)
+    if array.shape == (nodes, 3):
+        array = np.broadcast_to(array, shape + (nodes, 3))
+    if array.shape != shape + (nodes, 3):
+        raise ValueError(f"init must have shape ({nodes}, 3) or {shape + (nodes, 3)}, got {array.shape}.")
+    return array.reshape((-1, nodes, 3))
+
+
+def _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh, progress, fields):
+    """Drive the batched program over all elements: a pool of `chunk` slots; a slot whose
+    element has finished takes the next element (the next of its lane, for warm starts);
+    a slot whose element reached the per-call cap keeps it and goes on from its nodes."""
+    from tqdm import tqdm
+
+    nodes = options.nodes
+    lanes = _lanes(_snake_order(shape), min(chunk, n)) if warm_start else [list(range(n))]
+    lane_of_slot = np.arange(chunk) if warm_start else np.zeros(chunk, int)
+    element = np.full(chunk, -1)
+    x0 = np.zeros((chunk, nodes, 3))
+    cold = np.ones(chunk, bool)
+    carry = NewtonCarry(escape_size=np.zeros(chunk), failures=np.zeros(chunk, np.int64))
+    spent = np.zeros(chunk, np.int64)
+    unresolved = np.zeros(chunk, bool)  # the element's cold start was not resolved
+    last = {}  # lane -> (nodes, converged) of its latest finished element
+    out = None
+    calls, executed, useful = 0, 0, 0
+
+    def take_next(slot):
+        lane = lane_of_slot[slot]
+        if lane >= len(lanes) or not lanes[lane]:
+            return
+        e = lanes[lane].pop(0)
+        element[slot], spent[slot], unresolved[slot] = e, 0, False
+        if warm_start and lane in last:
+            x0[slot], cold[slot] = last[lane][0], not last[lane][1]
+        elif starts is not None:
+            x0[slot], cold[slot] = starts[e], False
+        else:
+            cold[slot] = True
+
+    with tqdm(total=n, disable=not progress, unit="scene", desc="sweep", smoothing=0.1) as bar:
+        bar.set_postfix_str("compiling")
+        while True:
+            for slot in np.flatnonzero(element < 0):
+                take_next(slot)
+            live = np.flatnonzero(element >= 0)
+            if live.size == 0:
+                break
+            # Idle slots copy a live slot's inputs, so they never run longer than it does.
+            source = np.where(element >= 0, np.arange(chunk), live[0])
+            ids = element[source]
+            scenes = jax.tree_util.tree_map(lambda leaf, ids=ids: leaf[ids], batched)
+            raw = _call(mesh, scenes, x0[source], cold[source], NewtonCarry(*(c[source] for c in carry)), options)
+            raw = jax.device_get(raw)
+            calls += 1
+            its = np.asarray(raw["iterations"])
+            executed += chunk * int(its.max())
+            useful += int(its[live].sum())
+            if out is None:
+                out = _allocate(raw, n, fields)
+            total = spent + its
+            unresolved[:] = np.where(cold[source], raw["unresolved_start"], unresolved)
+            # As solve_raw does for its own start: a failure from an unresolved start says so.
+            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved
+                                     & ~((raw["status"] == _status.MAX_ITERATIONS) & (total < budget)),
+                                     _status.UNRESOLVED_START, raw["status"])
+            more = (raw["status"] == _status.MAX_ITERATIONS) & (total < budget)
+            solved = np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
+            going, done = live[more[live]], live[~more[live]]
+            x0[going], cold[going], spent[going] = solved[going], False, total[going]
+            carry.escape_size[going] = raw["carry_escape_size"][going]
+            carry.failures[going] = raw["carry_failures"][going]
+            _store(out, raw, done, element[done], fields)
+            out["iterations"][element[done]] = total[done]
+            for slot in done:
+                last[lane_of_slot[slot]] = (solved[slot], bool(raw["converged"][slot]))
+            element[done] = -1
+            bar.set_postfix_str(f"{int(np.sum(out['converged']))} converged", refresh=False)
+            bar.update(done.size)
+    return out, dict(calls=calls, efficiency=useful / executed if executed else 1.0)
+
+
+def _allocate(raw, n, fields):
+    out = {k: np.zeros((n,) + np.shape(raw[k])[1:], np.asarray(raw[k]).dtype)
+           for k in SCALAR_FIELDS + fields}
+    out["energy_parts"] = {k: np.zeros(n) for k in ENERGY_PARTS}
+    out["max_stretch"], out["min_stretch"] = np.zeros(n), np.zeros(n)
+    return out
+
+
+def _store(out, raw, slots, elements, fields):
+    for k in SCALAR_FIELDS + fields:
+        out[k][elements] = raw[k][slots]
+    for k in ENERGY_PARTS:
+        out["energy_parts"][k][elements] = raw["energy_parts"][k][slots]
+    out["max_stretch"][elements] = np.max(raw["stretch"][slots], axis=-1)
+    out["min_stretch"][elements] = np.min(raw["stretch"][slots], axis=-1)

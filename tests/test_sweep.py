@@ -1,0 +1,271 @@
+"""Parameter sweeps: batched results equal a loop over ec.solve, one compilation, failures
+stay per element, checks before batching, progress, plots, and CPU devices in a subprocess.
+
+Every sweep here uses the cylinder at 32 nodes with max_iterations=12, pass_iterations=6 and
+chunk_size=4, so they all share one compiled program: elements needing 7-12 iterations run
+over two calls, the ones needing more fail.
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+
+import elasticurve as ec
+from elasticurve import plot, surfaces
+from elasticurve._sweep import _snake_order, _solve_chunk_compiled
+
+NODES, BUDGET, PASS, CHUNK = 32, 12, 6, 4
+HEADING = 1.0517
+KAPPAS, TAUS = [0.1, 0.7, 2.0], [-1.0, 0.4]
+
+
+def template(**rod):
+    return ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4),
+                    ec.Rod(**({"gamma": 0.1, "nu": 0.5} | rod)), tether=(0.0, 0.0), heading=HEADING)
+
+
+def run(params, **kwargs):
+    options = dict(nodes=NODES, max_iterations=BUDGET, pass_iterations=PASS, chunk_size=CHUNK, progress=False,
+                   warn=False)
+    return ec.sweep(template(), params, **(options | kwargs))
+
+
+def loop_solve(scene, init=None):
+    return ec.solve(scene, nodes=NODES, max_iterations=BUDGET, init=init, warn=False)
+
+
+# The sharded sweep runs in a separate process (XLA reads the device count at start-up);
+# it starts when this module does, so that it compiles while the other tests run.
+SHARDED_SCRIPT = textwrap.dedent(f"""
+    import json, elasticurve as ec
+    ec.use_fast_compilation()
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4),
+                     ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading={HEADING})
+    r = ec.sweep(scene, {{"kappa": [0.1, 0.7, 2.0], "tau": [0.4, 0.4, -1.0]}}, mode="zip",
+                 nodes={NODES}, max_iterations={BUDGET}, pass_iterations={PASS}, chunk_size={CHUNK},
+                 progress=False, warn=False)
+    print(json.dumps(dict(devices=r.devices, count=jax.device_count(), energy=r.energy.tolist(),
+                          iterations=r.iterations.tolist())))
+""")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def sharded_process():
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, JAX_ENABLE_X64="1", XLA_FLAGS=flags.strip())
+    process = subprocess.Popen([sys.executable, "-c", SHARDED_SCRIPT], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    yield process
+    if process.returncode is None:  # the test did not collect it
+        process.kill()
+        process.communicate()
+
+
+@pytest.fixture(scope="module")
+def grid():
+    cache_before = _solve_chunk_compiled._cache_size()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = ec.sweep(template(), {"kappa": KAPPAS, "tau": TAUS}, nodes=NODES, max_iterations=BUDGET,
+                          pass_iterations=PASS, chunk_size=CHUNK, progress=False)
+    return result, caught, _solve_chunk_compiled._cache_size() - cache_before
+
+
+@pytest.fixture(scope="module")
+def loop(grid):
+    result, _, _ = grid
+    solutions = {}
+    for i, j in np.ndindex(result.shape):
+        scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=KAPPAS[i], tau=TAUS[j]),
+                         ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=HEADING)
+        solutions[i, j] = loop_solve(scene)
+    return solutions
+
+
+def assert_matches(result, index, sol):
+    assert int(result.status[index]) == int(sol.status), index
+    assert int(result.iterations[index]) == int(sol.iterations), index
+    assert bool(result.converged[index]) == bool(sol.converged), index
+    if not np.isfinite(float(sol.energy)):
+        assert not np.isfinite(result.energy[index])
+        return
+    # Batched and single solves differ at rounding level (batched LAPACK calls), which a
+    # converged solve forgets and an unfinished one carries along its path.
+    rel, atol = (1e-9, 1e-7) if bool(sol.converged) else (1e-6, 1e-4)
+    assert result.energy[index] == pytest.approx(float(sol.energy), rel=rel, abs=1e-300)
+    for part, value in sol.energy_parts.items():
+        floor = 1e-14 * float(sol.energy)
+        assert result.energy_parts[part][index] == pytest.approx(float(value), rel=100 * rel, abs=floor)
+    np.testing.assert_allclose(result.nodes_at(index), np.asarray(sol.nodes), atol=atol)
+
+
+def test_grid_result_shapes_and_params_echo(grid):
+    result, _, _ = grid
+    assert result.shape == (3, 2) and result.names == ("kappa", "tau") and result.mode == "grid"
+    for name in ("energy", "converged", "iterations", "status", "max_stretch"):
+        assert getattr(result, name).shape == (3, 2), name
+    assert set(result.energy_parts) == {"stretch", "bend_g", "bend_n", "twist"}
+    np.testing.assert_array_equal(result.params["kappa"], KAPPAS)
+    np.testing.assert_array_equal(result.params["tau"], TAUS)
+    np.testing.assert_array_equal(result.value("kappa")[:, 1], KAPPAS)
+    assert result.fields["u"].shape == (3, 2, NODES)
+    assert result.iterations.dtype.kind == "i" and result.converged.dtype == bool
+
+
+def test_grid_equals_python_loop_over_solve(grid, loop):
+    result, _, _ = grid
+    for index, sol in loop.items():
+        assert_matches(result, index, sol)
+    # The scene mix is what the test is for: one-call, two-call and failed elements.
+    its = result.iterations
+    assert np.any(its <= PASS) and np.any((its > PASS) & result.converged) and np.any(~result.converged)
+
+
+def test_failed_elements_keep_their_status_and_the_sweep_goes_on(grid):
+    result, caught, _ = grid
+    failed = ~result.converged
+    assert np.all(result.status[failed] == 1) and np.all(result.iterations[failed] == BUDGET)
+    assert np.all(result.status[~failed] == 0)
+    messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert len(messages) == 1 and f"{int(failed.sum())} of 6 elements did not converge" in messages[0]
+
+
+def test_one_compilation_for_the_whole_sweep(grid):
+    result, _, new_entries = grid
+    # Six elements on four slots: the last call is padded, not recompiled.
+    assert result.compilations == 1 and new_entries <= 1 and result.calls >= 2
+    assert result.compile_time > 0 and 0 < result.efficiency <= 1
+    before = _solve_chunk_compiled._cache_size()
+    again = run({"kappa": [0.5, 0.6, 0.8, 0.9, 1.1], "tau": [0.1] * 5}, mode="zip")
+    assert again.compilations == 0 and _solve_chunk_compiled._cache_size() == before
+    assert again.shape == (5,) and np.all(again.converged)
+
+
+def test_zipped_sweep_of_every_kind_of_value_equals_solve(grid):
+    values = dict(kappa=[0.7, 0.9, 1.0e160], tau=[0.4, 0.0, 0.2], gamma=[0.1, 0.05, 0.1],
+                  nu=[0.5, 0.3, 0.0], tether=[[0.0, 0.0], [0.3, 1.0], [0.0, 0.0]],
+                  radius=[1.0, 1.5, 1.0], length=[1.0, 1.2, 1.0])
+    heading = {"heading": lambda p: np.arctan2(p["kappa"], np.maximum(p["tau"], 0.1))}  # computed
+    result = run(values | heading, mode="zip")
+    assert result.compilations == 0  # the same program as the grid's: every leaf is batched
+    assert result.shape == (3,) and result.params["tether"].shape == (3, 2)
+    assert int(result.status[2]) > 0 and not result.converged[2]  # E overflows: a status, no exception
+    for i in range(3):
+        heading = math.atan2(values["kappa"][i], max(values["tau"][i], 0.1))
+        assert result.params["heading"][i] == pytest.approx(heading)
+        scene = ec.Scene(surfaces.cylinder(radius=values["radius"][i]),
+                         ec.ReferenceCurve(kappa=values["kappa"][i], tau=values["tau"][i],
+                                           length=values["length"][i]),
+                         ec.Rod(gamma=values["gamma"][i], nu=values["nu"][i]),
+                         tether=values["tether"][i], heading=heading)
+        assert_matches(result, i, loop_solve(scene))
+
+
+def test_warm_start_continues_from_the_neighbour(grid):
+    taus = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
+    result = run({"tau": taus}, warm_start=True)  # four lanes of two neighbours each
+    previous = None
+    for j, tau in enumerate(taus):
+        scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=tau),
+                         ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=HEADING)
+        sol = loop_solve(scene, init=previous if j % 2 else None)
+        assert_matches(result, j, sol)
+        previous = np.asarray(sol.nodes)
+    warm, cold = result.iterations[1::2], result.iterations[0::2]
+    assert np.all(warm <= cold) and warm.sum() < cold.sum()
+
+
+def test_snake_order_visits_neighbours():
+    order = _snake_order((3, 4, 2))
+    index = np.stack(np.unravel_index(order, (3, 4, 2)), axis=1)
+    assert sorted(order) == list(range(24))
+    assert np.all(np.abs(np.diff(index, axis=0)).sum(axis=1) == 1)
+
+
+def test_fields_and_init(grid):
+    result, _, _ = grid
+    start = result.fields  # the grid's solutions as starting nodes: converged ones stop at once
+    init = np.stack([start[k] for k in ("u", "v", "phi")], axis=-1)
+    again = run({"kappa": KAPPAS, "tau": TAUS}, init=init, fields=("xyz", "stretch"))
+    assert again.fields["xyz"].shape == (3, 2, NODES, 3) and again.fields["stretch"].shape == (3, 2, NODES)
+    assert np.all(again.iterations[result.converged] <= 1)
+    np.testing.assert_allclose(again.energy[result.converged], result.energy[result.converged], rtol=1e-10)
+    np.testing.assert_allclose(again.max_stretch, again.fields["stretch"].max(axis=-1))
+
+
+def test_progress_bar_with_eta(grid, capsys):
+    run({"kappa": [0.7, 0.71], "tau": [0.4, 0.4]}, mode="zip", progress=True)
+    err = capsys.readouterr().err
+    assert "sweep" in err and "2/2" in err and "<" in err and "scene/s" in err
+
+
+@pytest.mark.parametrize("params, kwargs, match", [
+    ({"nu": [0.3, 0.7]}, {}, r"'nu' \(element 1\) must lie in \(-1.0, 0.5\], got .*0.7"),
+    ({"gamma": [0.1, -0.2]}, {}, r"'gamma' \(element 1\) must be positive, got .*-0.2"),
+    ({"kappa": [0.1, np.nan]}, {}, r"'kappa' \(element 1\) must be finite"),
+    ({"kappa": [[0.1, 0.2]]}, {}, r"'kappa' must have shape \(m,\)"),
+    ({"kappa": ["a"]}, {}, r"'kappa' must hold real numbers"),
+    ({"curvature": [0.1]}, {}, r"unknown sweep parameter 'curvature'.*'radius'"),
+    ({"h": [0.1]}, {}, r"cannot sweep 'h'.*aspect ratios"),
+    ({"gamma": [0.1], "gamma_h": [0.1]}, {}, r"sweep 'gamma' or 'gamma_h', not both"),
+    ({"kappa": [0.1, 0.2], "tau": [0.1]}, {"mode": "zip"}, r"one length"),
+    ({"radius": [1.0, -1.0]}, {}, r"'radius' \(element 1\)|radius must be positive"),
+    ({"kappa": [0.1], "heading": lambda p: np.ones(5)}, {}, r"callable for sweep parameter 'heading'"),
+    ({"kappa": [0.1]}, {"mode": "outer"}, r"mode must be one of"),
+    ({"kappa": [0.1]}, {"fields": ("velocity",)}, r"fields entry must be one of"),
+])
+def test_bad_sweeps_are_rejected_before_batching(params, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ec.sweep(template(), params, nodes=NODES, progress=False, **kwargs)
+
+
+def test_tethers_are_checked_on_the_swept_surface():
+    sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0), tether=(1.0, 0.0))
+    with pytest.raises(ValueError, match=r"element 1: tether \(-0.1, 0.0\) lies outside the domain"):
+        ec.sweep(sphere, {"u0": [0.5, -0.1]}, nodes=NODES, progress=False)
+    with pytest.raises(ValueError, match=r"element 0: tether .* singular point"):
+        ec.sweep(sphere, {"u0": [1e-14, 0.5]}, nodes=NODES, progress=False)
+    with pytest.raises(ValueError, match=r"cannot sweep 'kappa'.*function of s"):
+        ec.sweep(sphere.replace(reference=ec.ReferenceCurve(kappa=lambda s: 1.0 + s)), {"kappa": [1.0]},
+                 nodes=NODES, progress=False)
+
+
+def test_phase_diagram_and_line_plot(grid, tmp_path):
+    result, _, _ = grid
+    for color in ("energy", "max_stretch", "status", "iterations"):
+        ax = plot.phase_diagram(result, color=color)
+        assert ax.get_xlabel() and ax.get_ylabel()
+        assert len(ax.collections) >= 1
+        ax.figure.savefig(tmp_path / f"phase_{color}.png")
+        assert (tmp_path / f"phase_{color}.png").stat().st_size > 1000
+        plt.close(ax.figure)
+    fig, axes = plt.subplots(1, 2)
+    assert plot.phase_diagram(result, x="tau", y="kappa", ax=axes[0], colorbar=False) is axes[0]
+    line = run({"tau": [0.0, 0.2, 0.4]})
+    assert plot.sweep_line(line, y="max_stretch", ax=axes[1]) is axes[1]
+    assert len(axes[1].lines) == 1 and axes[1].get_xlabel() == "$\\bar\\tau$"
+    with pytest.raises(ValueError, match="needs 2 swept"):
+        plot.phase_diagram(line)
+    plt.close(fig)
+
+
+def test_sharded_sweep_over_two_cpu_devices(grid, sharded_process):
+    out, err = sharded_process.communicate(timeout=300)
+    assert sharded_process.returncode == 0, err[-2000:]
+    report = json.loads(out.strip().splitlines()[-1])
+    assert report["count"] == 2 and report["devices"] == 2
+    result, _, _ = grid
+    # Two devices use the banded solver where one uses the dense one: equal to rounding.
+    index = [(0, 1), (1, 1), (2, 0)]
+    np.testing.assert_allclose(report["energy"], [result.energy[i] for i in index], rtol=1e-9)
+    assert report["iterations"] == [int(result.iterations[i]) for i in index]
