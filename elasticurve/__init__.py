@@ -14,3 +14,7 @@ from ._surface import Surface as Surface
 from ._surface import SurfaceGeometry as SurfaceGeometry
 from ._sweep import SweepResult as SweepResult
 from ._sweep import sweep as sweep
+from ._tether import TetherPath as TetherPath
+from ._tether import TetherResult as TetherResult
+from ._tether import equilibrium_energy as equilibrium_energy
+from ._tether import optimize_tether as optimize_tether

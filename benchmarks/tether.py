@@ -1,0 +1,213 @@
+"""Free the tether: the gradient loop (`ec.optimize_tether`) against downhill simplex.
+
+For each of the paper's optimised scenes, minimise E*(u0, v0) twice from the same start
+inside the same box, with the same inner solver (`solve_raw`, Newton, same node count and
+tolerances):
+
+* gradient: `ec.optimize_tether` (trust-region Newton on the exact envelope gradient and
+  implicit Hessian, inner solves warm-started by dx*/dp);
+* Nelder-Mead: `scipy.optimize.minimize(method="Nelder-Mead", bounds=box)`, each
+  evaluation one inner solve, warm-started from the solution nearest the new point.
+
+Reported per scene: final energy, inner solves, wall time (compile excluded, stated
+apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy.
+Writes benchmarks/results/tether.csv, tether.md and tether_paths.png.
+
+    python benchmarks/tether.py                # full size (64 nodes)
+    python benchmarks/tether.py --nodes 32     # reduced size for development
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import pathlib
+import time
+
+import equinox as eqx
+
+import elasticurve as ec
+
+ec.use_fast_compilation()
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.optimize  # noqa: E402
+
+from elasticurve import surfaces  # noqa: E402
+from elasticurve._solve import make_options, solve_raw  # noqa: E402
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+INEXTENSIBLE = ec.Rod(gamma=0.1, nu=0.0, extensible=False)  # the paper's helicoid runs
+EXTENSIBLE = ec.Rod(gamma=0.1, nu=0.5)  # the paper's hyperbolic-paraboloid runs
+
+
+def spiral(t):
+    return jnp.stack([t * jnp.cos(t), t * jnp.sin(t), t])
+
+
+def scenes(nodes):
+    """(name, scene, box, init, headings, note) for each benchmark scene."""
+    s = np.asarray(ec.node_positions(nodes, 1.0))
+    helix_start = 0.6
+    # The helix kbar = taubar = 0.5 lies on the helicoid as the coordinate curve u = 1;
+    # start from that shape moved to u0 = 0.6 (u = u0, v = s / sqrt(1 + u0^2), phi = 0)
+    # so that the inner solve begins on the branch that the compatible state belongs to.
+    helix_init = np.stack([np.full(nodes, helix_start), s / math.sqrt(1 + helix_start**2),
+                           np.zeros(nodes)], 1)
+    spiral_reference = ec.ReferenceCurve.from_space_curve(spiral, 0.0, 1.0)
+    return [
+        ("conical spiral on helicoid", ec.Scene(surfaces.helicoid(), spiral_reference, INEXTENSIBLE,
+                                                tether=(0.5, 0.0), heading=0.0),
+         ((-2.0, 2.0), (-math.pi, math.pi)), None,
+         "inextensible, nu = 0; t in [0, 1]"),
+        ("planar kbar=-1.1 on hyperbolic paraboloid",
+         ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.1), EXTENSIBLE,
+                  tether=(0.1, 0.1), heading=0.0),
+         ((-1.0, 1.0), (-1.0, 1.0)), None, "extensible, gamma 0.1, nu 0.5"),
+        ("helix kbar=-1.2 taubar=-0.3 on hyperbolic paraboloid",
+         ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.2, tau=-0.3), EXTENSIBLE,
+                  tether=(0.1, 0.1), heading=0.0),
+         ((-1.0, 1.0), (-1.0, 1.0)), None, "extensible, gamma 0.1, nu 0.5"),
+        ("helix kbar=taubar=0.5 on helicoid (optimum u0=1)",
+         ec.Scene(surfaces.helicoid(), ec.ReferenceCurve(kappa=0.5, tau=0.5), INEXTENSIBLE,
+                  tether=(helix_start, 0.0), heading=math.pi / 2),
+         ((0.2, 2.0), (-math.pi, math.pi)), helix_init, "inextensible, nu = 0; init = helix u = u0"),
+    ]
+
+
+class Evaluator:
+    """E*(u0, v0) by one inner solve, warm-started from the nearest evaluated point."""
+
+    def __init__(self, scene, nodes, init):
+        self.scene = scene
+        self.options = make_options(nodes, "newton", "fd2")
+        self.solve = jax.jit(lambda sc, x0: solve_raw(sc, x0, self.options))
+        self.points, self.nodes, self.energies = [], [], []
+        if init is None:
+            init = np.asarray(ec.solve(scene, nodes, warn=False).nodes)  # the geodesic guess's minimum
+        self.first_init = np.asarray(init)
+
+    def __call__(self, p):
+        p = np.asarray(p, dtype=float)
+        if self.points:
+            k = int(np.argmin([np.sum((p - q) ** 2) for q in self.points]))
+            init = self.nodes[k].copy()
+            init[:, :2] += p - self.points[k]
+        else:
+            init = self.first_init.copy()
+            init[:, :2] += p - np.asarray(self.scene.tether)
+        scene = eqx.tree_at(lambda sc: sc.tether, self.scene, jnp.asarray(p))
+        raw = self.solve(scene, jnp.asarray(init))
+        energy = float(raw["energy"]) if int(raw["status"]) == 0 else math.inf
+        self.points.append(p)
+        self.nodes.append(np.stack([np.asarray(raw["u"]), np.asarray(raw["v"]), np.asarray(raw["phi"])], 1))
+        self.energies.append(energy)
+        return energy if math.isfinite(energy) else 1e3
+
+
+def run_gradient(scene, nodes, box, init):
+    kwargs = dict(box=box, init=init, max_steps=60, warn=False)
+    start = time.perf_counter()
+    ec.optimize_tether(scene, nodes, **kwargs)  # compile
+    compile_time = time.perf_counter() - start
+    start = time.perf_counter()
+    result = ec.optimize_tether(scene, nodes, **kwargs)
+    return result, time.perf_counter() - start, compile_time
+
+
+def run_nelder_mead(scene, nodes, box, init):
+    warm = Evaluator(scene, nodes, init)
+    warm(np.asarray(scene.tether))  # compile
+    evaluate = Evaluator(scene, nodes, init)
+    start = time.perf_counter()
+    out = scipy.optimize.minimize(evaluate, np.asarray(scene.tether), method="Nelder-Mead", bounds=box,
+                                  options=dict(xatol=1e-8, fatol=1e-16, maxfev=2000, adaptive=False))
+    elapsed = time.perf_counter() - start
+    return out, evaluate, elapsed
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--nodes", type=int, default=64)
+    parser.add_argument("--only", type=int, nargs="*", help="indices of scenes to run")
+    args = parser.parse_args()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    rows, paths = [], []
+    for index, (name, scene, box, init, note) in enumerate(scenes(args.nodes)):
+        if args.only and index not in args.only:
+            continue
+        print(f"== {name} ({note})", flush=True)
+        result, grad_time, compile_time = run_gradient(scene, args.nodes, box, init)
+        print(result.summary(), flush=True)
+        nm, evaluations, nm_time = run_nelder_mead(scene, args.nodes, box, init)
+        energies = np.asarray(evaluations.energies)
+        best_so_far = np.minimum.accumulate(np.where(np.isfinite(energies), energies, np.inf))
+        target = float(result.energy) + 1e-9 * abs(float(result.energy)) + 1e-22
+        reached = np.flatnonzero(best_so_far <= target)
+        nm_to_match = int(reached[0]) + 1 if reached.size else None
+        k = int(np.argmin(np.where(np.isfinite(energies), energies, np.inf)))
+        print(f"Nelder-Mead: E {energies[k]:.12e} at {evaluations.points[k]}, {len(energies)} solves "
+              f"({nm.message}); reached the gradient energy after {nm_to_match} solves", flush=True)
+        rows.append(dict(
+            scene=name, note=note, nodes=args.nodes, start_u0=float(scene.tether[0]),
+            start_v0=float(scene.tether[1]),
+            box=str(box), gradient_energy=float(result.energy), gradient_u0=float(result.tether[0]),
+            gradient_v0=float(result.tether[1]), gradient_inner_solves=result.inner_solves,
+            gradient_time_s=grad_time, gradient_compile_s=compile_time, gradient_status=int(result.status),
+            gradient_message=result.message, nm_energy=float(energies[k]),
+            nm_u0=float(evaluations.points[k][0]),
+            nm_v0=float(evaluations.points[k][1]), nm_inner_solves=len(energies), nm_time_s=nm_time,
+            nm_solves_to_match=nm_to_match, solve_ratio=len(energies) / result.inner_solves,
+            energy_ratio=float(result.energy) / float(energies[k]) if energies[k] != 0 else math.nan))
+        accepted = np.asarray(result.path.accepted)
+        paths.append((name, box, np.asarray(result.path.tether)[accepted], np.asarray(evaluations.points)))
+    write(rows, paths, args.nodes)
+
+
+def write(rows, paths, nodes):
+    suffix = "" if nodes == 64 else f"_n{nodes}"
+    with open(RESULTS / f"tether{suffix}.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = [f"Tether optimisation, {nodes} nodes (fd2, Newton inner solves, rtol 1e-12). Wall times exclude "
+             "compilation; the machine was shared.", "",
+             "| scene | method | E*/Sigma | (u0, v0) | inner solves | wall time [s] | status |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | gradient | {r['gradient_energy']:.10e} | ({r['gradient_u0']:.5f}, "
+                     f"{r['gradient_v0']:.5f}) | {r['gradient_inner_solves']} | {r['gradient_time_s']:.2f} | "
+                     f"{r['gradient_message'].split(':')[0]} |")
+        lines.append(f"| | Nelder-Mead | {r['nm_energy']:.10e} | ({r['nm_u0']:.5f}, {r['nm_v0']:.5f}) | "
+                     f"{r['nm_inner_solves']} (matched gradient E after {r['nm_solves_to_match']}) | "
+                     f"{r['nm_time_s']:.2f} | |")
+    (RESULTS / f"tether{suffix}.md").write_text("\n".join(lines) + "\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(paths), figsize=(4.2 * len(paths), 4.0), squeeze=False)
+    for ax, (name, box, grad_path, nm_points) in zip(axes[0], paths, strict=True):
+        ax.plot(nm_points[:, 0], nm_points[:, 1], ".", color="0.6", ms=3, label="Nelder-Mead evaluations")
+        ax.plot(grad_path[:, 0], grad_path[:, 1], "o-", color="C3", ms=4, label="gradient loop (accepted)")
+        ax.plot(*grad_path[0], "ks", ms=6, label="start")
+        (u_lo, u_hi), (v_lo, v_hi) = box
+        ax.add_patch(plt.Rectangle((u_lo, v_lo), u_hi - u_lo, v_hi - v_lo, fill=False, ls="--", color="0.3"))
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("u0")
+        ax.set_ylabel("v0")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(RESULTS / f"tether_paths{suffix}.png", dpi=120)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,335 @@
+"""The outer problem over the tether: envelope gradients, the loose-solve correction,
+symmetry orbits, the trust-region loop (interior minimum, box boundary, periodic wrap)
+and the multi-start over headings.
+
+Surfaces here carry closed-form geometry (the catenoid and the hyperbolic paraboloid are
+written as Monge-style derivatives below) so that each compiled program costs seconds;
+every test uses 32 nodes and module-scoped compiled functions.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import elasticurve as ec
+from elasticurve import _tether, surfaces
+from elasticurve._solve import make_options, solve_raw
+from elasticurve._surface import geometry_from_derivatives
+
+N = 32
+INEXTENSIBLE = ec.Rod(gamma=0.1, nu=0.0, extensible=False)
+EXTENSIBLE = ec.Rod(gamma=0.1, nu=0.5)
+
+
+def _stack(a, b, c):
+    return jnp.stack([a, b, c], axis=-1)
+
+
+def _catenoid(u, v, c):
+    return jnp.stack([c * jnp.sin(u) * jnp.cosh(v / c), c * jnp.cos(u) * jnp.cosh(v / c), v])
+
+
+def _catenoid_geometry(u, v, c):
+    """eq.64 with X and its first and second derivatives written out."""
+    su, cu, ch, sh = jnp.sin(u), jnp.cos(u), jnp.cosh(v / c), jnp.sinh(v / c)
+    z = jnp.zeros_like(u)
+    return geometry_from_derivatives(
+        _stack(c * su * ch, c * cu * ch, v), _stack(c * cu * ch, -c * su * ch, z),
+        _stack(su * sh, cu * sh, z + 1.0), _stack(-c * su * ch, -c * cu * ch, z),
+        _stack(cu * sh, -su * sh, z), _stack(su * ch / c, cu * ch / c, z))
+
+
+def catenoid(c=1.0):
+    return ec.Surface(_catenoid, {"c": c}, name="catenoid (closed form)", period=(2 * math.pi, None),
+                      closed_form=_catenoid_geometry)
+
+
+def _paraboloid(u, v, c):
+    return jnp.stack([u, v, 0.5 * c * (u**2 - v**2)])
+
+
+def _paraboloid_geometry(u, v, c):
+    """eq.58 with its derivatives written out."""
+    z, o = jnp.zeros_like(u), jnp.ones_like(u)
+    return geometry_from_derivatives(_stack(u, v, 0.5 * c * (u**2 - v**2)), _stack(o, z, c * u),
+                                     _stack(z, o, -c * v), _stack(z, z, c * o), _stack(z, z, z),
+                                     _stack(z, z, -c * o))
+
+
+def hyperbolic_paraboloid(c=1.0):
+    return ec.Surface(_paraboloid, {"c": c}, name="hyperbolic paraboloid (closed form)",
+                      closed_form=_paraboloid_geometry)
+
+
+def value_and_grad_program():
+    """E* and its gradient with respect to the whole scene, one compiled program per
+    surface and rod type."""
+    return jax.jit(jax.value_and_grad(lambda scene: ec.equilibrium_energy(scene, N, has_aux=True),
+                                      has_aux=True))
+
+
+@pytest.fixture(scope="module")
+def energy_and_grad():
+    return value_and_grad_program()
+
+
+def central_difference(f, x, h):
+    """Richardson-extrapolated central difference (error O(h^4))."""
+    d1 = (f(x + h) - f(x - h)) / (2 * h)
+    d2 = (f(x + 2 * h) - f(x - 2 * h)) / (4 * h)
+    return (4 * d1 - d2) / 3
+
+
+# Leaves of a scene: (name, getter) for the finite-difference checks.
+LEAVES = [
+    ("v0", lambda s: s.tether[1]),
+    ("kappa", lambda s: s.reference.kappa),
+    ("tau", lambda s: s.reference.tau),
+    ("length", lambda s: s.reference.length),
+    ("gamma_h", lambda s: s.rod.size_h),
+    ("gamma_w", lambda s: s.rod.size_w),
+    ("nu", lambda s: s.rod.nu),
+    ("c", lambda s: s.surface.params["c"]),
+]
+
+
+def _set(scene, name, getter, value):
+    if name == "v0":
+        return eqx.tree_at(lambda s: s.tether, scene, scene.tether.at[1].set(value))
+    return eqx.tree_at(getter, scene, jnp.full_like(getter(scene), value))
+
+
+def test_gradient_matches_finite_differences_of_tight_solves(energy_and_grad):
+    """Inextensible rod on the catenoid: the envelope gradient includes the constraint's
+    reaction (the multiplier term); compare with Richardson-extrapolated central
+    differences of converged solves, for the tether and every traced value."""
+    scene = ec.Scene(catenoid(), ec.ReferenceCurve(kappa=0.8, tau=0.2, length=1.0),
+                     ec.Rod(gamma=0.1, nu=0.3, extensible=False), tether=(0.4, 0.35), heading=0.2)
+    (energy, aux), grad = energy_and_grad(scene)
+    assert int(aux["status"]) == 0
+    for name, getter in LEAVES:
+        x = float(getter(scene))
+        h = 1e-3 * max(abs(x), 0.1)
+
+        def f(value, name=name, getter=getter):
+            return float(energy_and_grad(_set(scene, name, getter, value))[0][0])
+
+        reference = central_difference(f, x, h)
+        got = float(getter(grad))
+        assert abs(got - reference) <= 1e-5 * abs(reference), (name, got, reference)
+    # The heading only picks the branch.
+    assert float(grad.heading) == 0.0
+
+
+def test_catenoid_rotation_is_a_symmetry_orbit(energy_and_grad):
+    """Rotating about the catenoid's axis moves u0: dE*/du0 vanishes, dE*/dv0 does not."""
+    scene = ec.Scene(catenoid(), ec.ReferenceCurve(kappa=1.2, tau=0.3), INEXTENSIBLE, tether=(2.0, 0.5),
+                     heading=0.7)
+    (_, aux), grad = energy_and_grad(scene)
+    assert int(aux["status"]) == 0
+    du, dv = (float(g) for g in grad.tether)
+    assert abs(dv) > 1e-4 * abs(float(grad.reference.kappa))
+    assert abs(du) <= 1e-9 * abs(dv)
+
+
+@pytest.fixture(scope="module")
+def sphere_program():
+    return value_and_grad_program()
+
+
+def test_sphere_great_circle_gradient_is_analytic_and_symmetric(sphere_program):
+    """Inextensible great-circle arc, kbar < 1: E = (h^2/3)(1/R - kbar)^2 with h = gamma L
+    (PHYSICS.md). Its derivatives in kbar, gamma_h, R and L are known; every rotation of the
+    sphere is a symmetry, so both tether components of the gradient vanish."""
+    kbar, gamma = 0.6, 0.1
+    scene = ec.Scene(surfaces.sphere(1.0), ec.ReferenceCurve(kappa=kbar, tau=0.0), INEXTENSIBLE,
+                     tether=(1.0, 0.3), heading=0.4)
+    (energy, aux), grad = sphere_program(scene)
+    c = gamma**2 / 3
+    assert int(aux["status"]) == 0
+    assert float(energy) == pytest.approx(c * (1 - kbar) ** 2, rel=1e-10)
+    assert float(grad.reference.kappa) == pytest.approx(-2 * c * (1 - kbar), rel=1e-8)
+    assert float(grad.rod.size_h) == pytest.approx(2 * gamma / 3 * (1 - kbar) ** 2, rel=1e-8)
+    assert float(grad.surface.params["radius"]) == pytest.approx(-2 * c * (1 - kbar), rel=1e-8)
+    assert float(grad.reference.length) == pytest.approx(2 * gamma**2 / 3 * (1 - kbar) ** 2, rel=1e-8)
+    assert abs(float(grad.rod.size_w)) < 1e-12
+    assert np.max(np.abs(np.asarray(grad.tether))) < 1e-9 * abs(float(grad.reference.kappa))
+
+
+@pytest.fixture(scope="module")
+def correction_program():
+    """Gradient of the surrogate in the scene at given nodes, with and without the
+    one-solve correction (the correction is a traced switch, so one compile)."""
+    options = make_options(N, "newton", "fd2")
+
+    def gradients(scene, x, lam, switch):
+        objective, _ = _tether._objective(scene, x, options)
+        delta = switch * _tether._linearisation(scene, x, lam, options)["delta"]
+        return jax.grad(lambda s: _tether._surrogate(s, x, lam, delta, options))(scene)
+
+    solve = jax.jit(lambda scene: solve_raw(scene, None, options))
+    return jax.jit(gradients), solve
+
+
+def test_loose_inner_solve_is_corrected_to_second_order(correction_program):
+    """Evaluate the gradient at the minimiser of a neighbouring scene (kbar + d), an inner
+    error of O(d) along a physical direction: the plain envelope gradient errs by O(d),
+    the corrected one by O(d^2)."""
+    gradients, solve = correction_program
+    scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=1.2, tau=0.3), EXTENSIBLE,
+                     tether=(0.0, 0.0), heading=0.5)
+    lam = jnp.zeros(0)
+    exact = gradients(scene, _tether.raw_nodes(solve(scene)).reshape(-1), lam, 0.0)
+
+    def errors(d):
+        neighbour = eqx.tree_at(lambda s: s.reference.kappa, scene, scene.reference.kappa + d)
+        x = _tether.raw_nodes(solve(neighbour)).reshape(-1)
+        out = []
+        for switch in (0.0, 1.0):
+            g = gradients(scene, x, lam, switch)
+            out.append(max(abs(float(getter(g)) / float(getter(exact)) - 1) for _, getter in LEAVES[1:7]))
+        return out
+
+    plain_1, corrected_1 = errors(1e-3)
+    plain_2, corrected_2 = errors(1e-4)
+    assert plain_1 > 1e-2 and plain_2 / plain_1 == pytest.approx(0.1, rel=0.1)  # first order
+    assert corrected_2 / corrected_1 == pytest.approx(0.01, rel=0.1)  # second order
+    assert corrected_2 < 1e-4 * plain_2 * 1e3 and corrected_2 < 2e-5
+
+
+def test_cylinder_translation_and_rotation_are_symmetry_orbits(correction_program):
+    """Axial translation (u) and rotation about the axis (v) of the cylinder: both tether
+    components of the envelope gradient (the surrogate at the minimiser, as in
+    `equilibrium_energy`) vanish for the paper's incompatible helix, an extensible rod."""
+    gradients, solve = correction_program
+    scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), EXTENSIBLE,
+                     tether=(0.3, 1.0), heading=math.atan2(0.7, 0.4))
+    raw = solve(scene)
+    assert int(raw["status"]) == 0 and float(raw["energy"]) > 0
+    grad = gradients(scene, _tether.raw_nodes(raw).reshape(-1), jnp.zeros(0), 1.0)
+    assert np.max(np.abs(np.asarray(grad.tether))) < 1e-9 * abs(float(grad.reference.kappa))
+
+
+@pytest.fixture(scope="module")
+def catenoid_runs():
+    """Two headings at once (vmap): one compiled outer loop for the three tests below."""
+    scene = ec.Scene(catenoid(), ec.ReferenceCurve(kappa=0.8, tau=0.0), INEXTENSIBLE, tether=(6.2, 0.3))
+    headings = (0.0, 0.15)
+    free = ec.optimize_tether(scene, N, headings=headings, max_steps=14, warn=False)
+    boxed = ec.optimize_tether(scene, N, headings=headings, max_steps=14, box=(None, (0.2, 0.5)), warn=False)
+    return scene, free, boxed
+
+
+def test_outer_loop_descends_to_the_compatible_tether(catenoid_runs):
+    """kbar = 0.8 on the catenoid has a zero-energy tether near v0 = 0.693: the loop gets
+    there from v0 = 0.3, every accepted step lowers E*, and u0 (a symmetry orbit) stays."""
+    scene, result, _ = catenoid_runs
+    assert isinstance(result.solution, ec.Solution) and bool(result.solution.converged)
+    start_energy = float(result.starts.path.energy[0, 0])
+    assert float(result.energy) < 1e-7 * start_energy
+    assert float(result.tether[1]) == pytest.approx(0.693, abs=2e-3)
+    assert float(result.tether[0]) == pytest.approx(6.2, abs=1e-4)
+    assert float(result.solution.u[0]) == pytest.approx(float(result.tether[0]), abs=0.0)
+    accepted = np.asarray(result.path.energy)[np.asarray(result.path.accepted)]
+    assert np.all(np.diff(accepted) < 0)
+    assert result.inner_solves == int(np.sum(result.starts.inner_solves))
+    assert result.path.tether.shape == (int(np.asarray(result.starts.inner_solves)[
+        int(np.argmin(np.asarray(result.starts.energy)))]), 2)
+
+
+def test_multi_start_returns_every_heading_and_the_lowest(catenoid_runs):
+    _, result, _ = catenoid_runs
+    energies = np.asarray(result.starts.energy)
+    assert energies.shape == (2,) and np.asarray(result.headings).shape == (2,)
+    assert float(result.energy) == np.min(energies)
+    assert result.starts.solution.u.shape == (2, N)
+    assert "starts" in result.summary()
+
+
+def test_boundary_stop_is_reported_not_a_minimum(catenoid_runs):
+    """With v0 confined to [0.2, 0.5], E* keeps falling out of the box: the loop stops on
+    the face v0 = 0.5 with the gradient pointing outwards, and says so."""
+    _, _, result = catenoid_runs
+    assert int(result.status) == _tether.BOUNDARY and not bool(result.converged)
+    assert "no interior minimum" in result.message
+    assert float(result.tether[1]) == 0.5 and bool(result.on_boundary[1])
+    assert float(result.gradient[1]) < 0  # E* decreases for larger v0
+    assert result.inner_solves <= 10
+
+
+def test_trust_region_step_solves_the_subproblem():
+    """Exact 2D trust region: the Newton step when it fits, else a boundary step no worse
+    than any point sampled on the boundary circle."""
+    g = jnp.array([1.0, -2.0])
+    h = jnp.array([[2.0, 0.3], [0.3, 1.0]])
+    metric = jnp.array([[1.0, 0.2], [0.2, 2.0]])
+    newton = -jnp.linalg.solve(h, g)
+    np.testing.assert_allclose(_tether.trust_region_step(g, h, metric, 100.0), newton, rtol=1e-12)
+    for hess in (h, jnp.array([[-1.0, 0.2], [0.2, 0.5]])):
+        s = _tether.trust_region_step(g, hess, metric, 0.5)
+        assert float(s @ metric @ s) == pytest.approx(0.25, rel=1e-9)
+        gn, hn = np.asarray(g), np.asarray(hess)
+        angles = np.linspace(0, 2 * np.pi, 721)
+        ring = np.linalg.solve(np.linalg.cholesky(np.asarray(metric)).T, 0.5 * np.stack([np.cos(angles),
+                                                                                         np.sin(angles)]))
+        ring_model = gn @ ring + 0.5 * np.sum(ring * (hn @ ring), axis=0)
+        sn = np.asarray(s)
+        assert gn @ sn + 0.5 * sn @ hn @ sn <= np.min(ring_model) + 1e-12
+
+
+def test_periodic_wrap_and_box_checks():
+    np.testing.assert_allclose(_tether.wrap(jnp.array([7.0, -0.5]), jnp.array([2 * math.pi, 0.0])),
+                               [7.0 - 2 * math.pi, -0.5])
+    scene = ec.Scene(hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.1), EXTENSIBLE, tether=(0.1, 0.1))
+    with pytest.raises(ValueError, match="outside the box"):
+        ec.optimize_tether(scene, N, box=((0.2, 1.0), None))
+    with pytest.raises(ValueError, match="min < max"):
+        ec.optimize_tether(scene, N, box=((1.0, -1.0), None))
+    sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=0.5), EXTENSIBLE, tether=(1.0, 0.0))
+    with pytest.raises(ValueError, match="open domain"):
+        ec.optimize_tether(sphere, N, box=((0.0, 2.0), None))
+    with pytest.raises(ValueError, match="init or headings"):
+        ec.optimize_tether(scene, N, headings=(0.0, 1.0), init=np.zeros((N, 3)))
+    lo, hi, periods, _ = _tether._box(sphere, None, 1e-3)
+    np.testing.assert_allclose(lo, [1e-3, -np.inf])
+    np.testing.assert_allclose(periods, [0.0, 2 * math.pi])
+
+
+@pytest.mark.slow
+def test_hyperbolic_paraboloid_stops_on_the_box():
+    """The paper's planar rod kbar = -1.1 on the hyperbolic paraboloid: E* has no interior
+    minimum, so a box-bounded loop ends on the box with status 1 (never runs away)."""
+    scene = ec.Scene(hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.1), EXTENSIBLE, tether=(0.1, 0.1))
+    result = ec.optimize_tether(scene, N, box=((-0.5, 0.5), (-0.5, 0.5)), max_steps=30, warn=False)
+    assert int(result.status) == _tether.BOUNDARY
+    assert bool(np.any(np.asarray(result.on_boundary)))
+    assert float(result.energy) < float(result.path.energy[0])
+
+
+@pytest.mark.slow
+def test_single_start_equals_the_batched_start():
+    scene = ec.Scene(catenoid(), ec.ReferenceCurve(kappa=0.8, tau=0.0), INEXTENSIBLE, tether=(6.2, 0.3),
+                     heading=0.15)
+    single = ec.optimize_tether(scene, N, max_steps=14, warn=False)
+    batched = ec.optimize_tether(scene, N, headings=(0.0, 0.15), max_steps=14, warn=False)
+    np.testing.assert_allclose(float(single.energy), float(batched.starts.energy[1]), rtol=1e-12)
+    np.testing.assert_allclose(single.tether, batched.starts.tether[1], rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_real_loose_solve_gradient_is_corrected():
+    """A genuinely loose inner solve (a two-iteration budget) with the correction is
+    closer to the tight gradient than without."""
+    scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=1.2, tau=0.3), EXTENSIBLE,
+                     tether=(0.0, 0.0), heading=0.5)
+    tight = jax.grad(lambda s: ec.equilibrium_energy(s, N))(scene)
+    errors = []
+    for correction in (False, True):
+        loose = jax.grad(lambda s, c=correction: ec.equilibrium_energy(s, N, max_iterations=3,
+                                                                         correction=c))(scene)
+        errors.append(abs(float(loose.reference.kappa) - float(tight.reference.kappa)))
+    assert errors[1] < 0.1 * errors[0]
