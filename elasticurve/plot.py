@@ -1,8 +1,20 @@
-"""Pictures of solutions: the curve on its surface, and fields along the curve.
+"""Pictures of solutions: the curve on its surface, the reference space curve, and fields
+along the curve.
+
+* `curve_3d`: one or several solved curves on a translucent, shaded patch of their surface,
+  coloured by a field along the curve (the axial stress of eq.48a by default), the tether
+  marked with a black dot, and a colour bar.
+* `three_views`: the paper's front, top and elevated views in one figure, optionally with
+  the reference space curve on the left (as in the paper's Figs. 7, 9 and 10).
+* `reference_3d`: the stress-free space curve of a `ReferenceCurve`, rebuilt from kbar(s)
+  and taubar(s) by integrating the Frenet-Serret equations.
+* `profiles`: k_g, k_N, tau_g, stretch and phi against reference arc length, each with the
+  reference value it is compared with in eq.23 drawn beside it.
 
 Every function takes `ax=None` (a new figure is made) and returns the axes it drew on, so
 figures compose in notebooks and scripts. Nothing here forces a backend; headless use
-needs only `matplotlib.use("Agg")` before pyplot is imported.
+needs only `matplotlib.use("Agg")` before pyplot is imported. Inputs are per-node arrays
+(N,) and positions (N, 3) of an `ec.Solution`; everything is converted to NumPy first.
 """
 
 from __future__ import annotations
@@ -13,13 +25,25 @@ import numpy as np
 VIEWS = {"front": (0.0, -90.0), "top": (90.0, -90.0), "elevated": (30.0, -60.0)}
 
 FIELD_LABELS = {
-    "axial_stress": "axial stress $\\eta / Y$",
+    "axial_stress": "axial stress $\\eta / Y$ (eq.48a)",
     "stretch": "stretch $\\Lambda$",
     "k_g": "$k_g$",
     "k_n": "$k_N$",
+    "k_n2": "$k_{N,2}$",
     "tau_g": "$\\tau_g$",
     "phi": "$\\phi$",
+    "k": "$\\sqrt{k_g^2 + k_N^2}$",
+    "u": "$u$",
+    "v": "$v$",
 }
+
+# Fields whose sign matters: drawn with a diverging colour map centred on zero.
+SIGNED_FIELDS = ("axial_stress", "k_g", "k_n", "k_n2", "tau_g")
+
+SURFACE_COLOUR = (0.55, 0.68, 0.85)
+# Below this the largest |value| of a signed field counts as zero for the colour scale,
+# so that rounding noise (a stress of 1e-15 on a compatible curve) is drawn as white.
+ZERO_FLOOR = 1e-12
 
 
 def _pyplot():
@@ -28,108 +52,440 @@ def _pyplot():
     return plt
 
 
-def _surface_patch(surface, u, v, margin, resolution):
-    """A grid on the surface around the curve's (u, v) range, padded by `margin`."""
-    u, v = np.asarray(u), np.asarray(v)
-    span_u = max(float(np.ptp(u)), 1e-3)
-    span_v = max(float(np.ptp(v)), 1e-3)
-    pad = margin * max(span_u, span_v)
-    (u_lo, u_hi), (v_lo, v_hi) = surface.domain
-    lo_u, hi_u = max(u.min() - pad, u_lo + 1e-6), min(u.max() + pad, u_hi - 1e-6)
-    lo_v, hi_v = max(v.min() - pad, v_lo + 1e-6), min(v.max() + pad, v_hi - 1e-6)
-    grid_u, grid_v = np.meshgrid(np.linspace(lo_u, hi_u, resolution), np.linspace(lo_v, hi_v, resolution))
-    xyz = np.asarray(surface.positions(grid_u, grid_v))
-    return xyz[..., 0], xyz[..., 1], xyz[..., 2]
+def _as_list(solution):
+    if isinstance(solution, (list, tuple)):
+        if not solution:
+            raise ValueError("solution must be a Solution or a non-empty list of them, got an empty list.")
+        return list(solution)
+    return [solution]
 
 
-def curve_3d(solution, surface, ax=None, *, color="axial_stress", view="elevated", margin=0.4,
-             resolution=40, colorbar=True, cmap="coolwarm", linewidth=3.0):
+def _values(solution, color):
+    """Per-node values of `color` (a field name, or an array of N values)."""
+    if isinstance(color, str):
+        if color == "k":
+            return np.hypot(np.asarray(solution.k_g), np.asarray(solution.k_n))
+        if not hasattr(solution, color):
+            raise ValueError(f"color must name a per-node field of the solution (e.g. 'axial_stress', "
+                             f"'stretch', 'k_g'), got {color!r}.")
+        return np.asarray(getattr(solution, color), dtype=float)
+    values = np.asarray(color, dtype=float)
+    if values.shape != np.asarray(solution.u).shape:
+        raise ValueError(f"color values must have one value per node, shape {np.asarray(solution.u).shape}, "
+                         f"got {values.shape}.")
+    return values
+
+
+def colour_norm(values, color=None, vmin=None, vmax=None):
+    """The colour scale for per-node `values`: symmetric about zero for signed fields
+    (axial stress, curvatures), the data range otherwise; never of zero width."""
+    plt = _pyplot()
+    values = np.concatenate([np.ravel(v) for v in values]) if isinstance(values, list) else np.ravel(values)
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        finite = np.zeros(1)
+    if vmin is not None or vmax is not None:
+        lo = float(finite.min()) if vmin is None else float(vmin)
+        hi = float(finite.max()) if vmax is None else float(vmax)
+        return plt.Normalize(lo, hi)
+    if color in SIGNED_FIELDS:
+        limit = max(float(np.max(np.abs(finite))), ZERO_FLOOR)
+        return plt.Normalize(-limit, limit)
+    lo, hi = float(finite.min()), float(finite.max())
+    if hi - lo <= ZERO_FLOOR * max(1.0, abs(hi)):
+        pad = max(1e-9 * max(1.0, abs(hi)), ZERO_FLOOR)
+        lo, hi = lo - pad, hi + pad
+    return plt.Normalize(lo, hi)
+
+
+def _default_cmap(color):
+    return "coolwarm" if color in SIGNED_FIELDS or not isinstance(color, str) else "viridis"
+
+
+def surface_patch(surface, solutions, margin=0.5, resolution=40, patch=None):
+    """Grid coordinates (X, Y, Z), each (resolution, resolution), of the surface around the
+    curves' (u, v) range, padded on every side by `margin` times the curves' 3D extent.
+
+    `patch = ((u_min, u_max), (v_min, v_max))` gives the range explicitly instead.
+    """
+    solutions = _as_list(solutions)
+    if patch is None:
+        u = np.concatenate([np.asarray(s.u, dtype=float) for s in solutions])
+        v = np.concatenate([np.asarray(s.v, dtype=float) for s in solutions])
+        xyz = np.concatenate([np.asarray(s.xyz, dtype=float) for s in solutions])
+        # A failed solve can leave non-finite nodes: size the patch by the finite ones.
+        finite = np.isfinite(u) & np.isfinite(v) & np.all(np.isfinite(xyz), axis=1)
+        if not np.any(finite):
+            raise ValueError("no finite node to draw: every solution has non-finite coordinates.")
+        u, v, xyz = u[finite], v[finite], xyz[finite]
+        extent = max(float(np.max(np.ptp(xyz, axis=0))), 1e-3)
+        # Convert the padding (a length) into each coordinate with the mean |X_u|, |X_v|.
+        speed_u, speed_v = _coordinate_speeds(surface, u, v)
+        pad_u, pad_v = margin * extent / speed_u, margin * extent / speed_v
+        u_range = [u.min() - pad_u, u.max() + pad_u]
+        v_range = [v.min() - pad_v, v.max() + pad_v]
+        for rng, period in ((u_range, surface.period[0]), (v_range, surface.period[1])):
+            if period is not None and rng[1] - rng[0] > period:
+                centre = 0.5 * (rng[0] + rng[1])
+                rng[0], rng[1] = centre - 0.5 * period, centre + 0.5 * period
+        (u_lo, u_hi), (v_lo, v_hi) = surface.domain
+        # Stay inside the open domain: its boundary can be a singular point (a pole).
+        u_range = [max(u_range[0], u_lo + 1e-3), min(u_range[1], u_hi - 1e-3)]
+        v_range = [max(v_range[0], v_lo + 1e-3), min(v_range[1], v_hi - 1e-3)]
+    else:
+        (u_range, v_range) = patch
+    grid_u, grid_v = np.meshgrid(np.linspace(*u_range, resolution), np.linspace(*v_range, resolution))
+    points = np.asarray(surface.positions(grid_u, grid_v))
+    return points[..., 0], points[..., 1], points[..., 2]
+
+
+def _coordinate_speeds(surface, u, v):
+    """Mean |X_u| and |X_v| at the given points, by central differences of X."""
+    h = 1e-5
+    pick = np.linspace(0, u.size - 1, min(u.size, 8)).astype(int)
+    up, vp = u[pick], v[pick]
+    x_u = (np.asarray(surface.positions(up + h, vp)) - np.asarray(surface.positions(up - h, vp))) / (2 * h)
+    x_v = (np.asarray(surface.positions(up, vp + h)) - np.asarray(surface.positions(up, vp - h))) / (2 * h)
+    speed_u = float(np.mean(np.linalg.norm(x_u, axis=-1)))
+    speed_v = float(np.mean(np.linalg.norm(x_v, axis=-1)))
+    return max(speed_u, 1e-3), max(speed_v, 1e-3)
+
+
+def draw_surface(ax, xs, ys, zs, *, alpha=0.35, colour=SURFACE_COLOUR, grid=True):
+    """A translucent, shaded surface patch, with faint coordinate lines when `grid`."""
+    from matplotlib.colors import LightSource
+
+    patch = ax.plot_surface(xs, ys, zs, color=colour, alpha=alpha, shade=True,
+                            lightsource=LightSource(azdeg=315, altdeg=50), linewidth=0.0,
+                            antialiased=True, rstride=1, cstride=1, zorder=1)
+    if grid:
+        stride = max(1, xs.shape[0] // 12)
+        ax.plot_wireframe(xs, ys, zs, rstride=stride, cstride=stride, color=(0.25, 0.3, 0.4, 0.25),
+                          linewidth=0.4, zorder=2)
+    return patch
+
+
+def _draw_curve(ax, solution, values, norm, cmap, linewidth, plain_colour):
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    xyz = np.asarray(solution.xyz, dtype=float)
+    if values is None:
+        (line,) = ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color=plain_colour, linewidth=linewidth,
+                          zorder=5, solid_capstyle="round")
+        return line
+    segments = np.stack([xyz[:-1], xyz[1:]], axis=1)
+    lines = Line3DCollection(segments, cmap=cmap, norm=norm, linewidths=linewidth, zorder=5,
+                             capstyle="round")
+    lines.set_array(0.5 * (values[1:] + values[:-1]))
+    # A thin dark outline under the coloured line keeps pale colours readable on the patch.
+    ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color="0.15", linewidth=linewidth + 1.2, zorder=4)
+    ax.add_collection(lines)
+    return lines
+
+
+def curve_3d(solution, surface, ax=None, *, color="axial_stress", view="elevated", margin=0.5,
+             resolution=40, colorbar=True, cmap=None, linewidth=3.0, vmin=None, vmax=None,
+             patch=None, surface_alpha=0.35, grid=True, labels=None, ticks=True, tether=True,
+             legend=True):
     """The solved curve on a translucent patch of its surface, coloured by a field.
 
     Args:
-        solution: an `ec.Solution` (or anything with u, v, xyz and the named field).
+        solution: an `ec.Solution`, or a list of them drawn on one patch with one colour scale.
         surface: the scene's surface.
-        color: name of a per-node field of the solution ("axial_stress", "stretch",
-            "k_g", ...) or None for a plain curve.
-        view: "front", "top", "elevated" or an (elevation, azimuth) pair.
-        margin: surface patch padding, as a fraction of the curve's (u, v) extent.
+        color: a per-node field of the solution ("axial_stress" (eq.48a), "stretch", "k_g",
+            "k_n", "tau_g", "phi", "k" for sqrt(k_g^2 + k_N^2)), an array of N values, or
+            None for plain lines (one colour per solution).
+        view: "front", "top", "elevated" or an (elevation, azimuth) pair in degrees.
+        margin: padding of the surface patch around the curves, as a fraction of their
+            3D extent; `patch = ((u_min, u_max), (v_min, v_max))` sets it explicitly.
+        vmin, vmax: colour-scale limits; by default signed fields get a scale symmetric
+            about zero (so zero stress is white) and others their data range.
+        labels: names, one per solution: a legend for plain lines, text at the free ends
+            for coloured ones (`legend=False` leaves the legend to the caller).
+        ticks: False hides the axis ticks and panes for a clean picture.
+        tether: mark node 0, the tether, with a black dot (as in the paper's figures).
+
+    Returns the 3D axes; `ax.colorbar_` is the colour bar (or None) and `ax.mappable_`
+    the coloured line collection (or None).
     """
     plt = _pyplot()
-    from matplotlib.collections import LineCollection  # noqa: F401 (documented dependency)
-    from mpl_toolkits.mplot3d.art3d import Line3DCollection
-
+    solutions = _as_list(solution)
     if ax is None:
-        fig = plt.figure(figsize=(5, 5))
-        ax = fig.add_subplot(projection="3d")
-    xs, ys, zs = _surface_patch(surface, solution.u, solution.v, margin, resolution)
-    ax.plot_surface(xs, ys, zs, color="0.75", alpha=0.25, linewidth=0, antialiased=True, shade=True)
-    xyz = np.asarray(solution.xyz)
-    segments = np.stack([xyz[:-1], xyz[1:]], axis=1)
-    if color is None:
-        ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color="C0", linewidth=linewidth)
+        fig = plt.figure(figsize=(5.2, 4.6))
+        ax = fig.add_subplot(projection="3d", computed_zorder=False)
     else:
-        values = np.asarray(getattr(solution, color))
-        mid = 0.5 * (values[1:] + values[:-1])
-        limit = float(np.max(np.abs(values))) if color == "axial_stress" else None
-        norm = plt.Normalize(-limit, limit) if limit else plt.Normalize(values.min(), values.max())
-        lines = Line3DCollection(segments, cmap=cmap, norm=norm, linewidths=linewidth)
-        lines.set_array(mid)
-        ax.add_collection(lines)
-        if colorbar:
-            ax.figure.colorbar(lines, ax=ax, shrink=0.6, pad=0.1, label=FIELD_LABELS.get(color, color))
-    ax.scatter(*xyz[0], color="black", s=30, depthshade=False, label="tether")
-    _equal_aspect(ax, np.concatenate([xyz, np.stack([xs.ravel(), ys.ravel(), zs.ravel()], 1)]))
+        ax.computed_zorder = False  # draw order: patch, then curves, then tethers
+    xs, ys, zs = surface_patch(surface, solutions, margin, resolution, patch)
+    draw_surface(ax, xs, ys, zs, alpha=surface_alpha, grid=grid)
+
+    values = None if color is None else [_values(s, color) for s in solutions]
+    name = color if isinstance(color, str) else None
+    cmap = _default_cmap(name if color is not None else None) if cmap is None else cmap
+    norm = None if values is None else colour_norm(values, name, vmin, vmax)
+    mappable = None
+    for i, sol in enumerate(solutions):
+        artist = _draw_curve(ax, sol, None if values is None else values[i], norm, cmap, linewidth,
+                             plain_colour=f"C{i}")
+        if labels is not None and values is None:
+            artist.set_label(labels[i])
+        mappable = artist if values is not None else mappable
+        if tether:
+            ax.scatter(*np.asarray(sol.xyz, dtype=float)[0], color="black", s=36, depthshade=False, zorder=6,
+                       label="tether" if i == 0 else None)
+    if labels is not None and values is not None:
+        for i, sol in enumerate(solutions):
+            end = np.asarray(sol.xyz, dtype=float)[-1]
+            ax.text(*end, f" {labels[i]}", fontsize=8, zorder=7)
+    if labels is not None and values is None and legend:
+        ax.legend(loc="upper left", fontsize=8, frameon=False)
+
+    points = np.concatenate([np.asarray(s.xyz, dtype=float) for s in solutions]
+                            + [np.stack([xs.ravel(), ys.ravel(), zs.ravel()], axis=1)])
+    _equal_aspect(ax, points)
     elevation, azimuth = VIEWS[view] if isinstance(view, str) else view
     ax.view_init(elev=elevation, azim=azimuth)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    ax.set_zlabel("z")
+    _style_axes(ax, elevation, ticks)
+    ax.colorbar_ = None
+    ax.mappable_ = mappable
+    if colorbar and mappable is not None:
+        ax.colorbar_ = ax.figure.colorbar(mappable, ax=ax, shrink=0.65, pad=0.08,
+                                          label=FIELD_LABELS.get(name, name or "value"))
+        ax.colorbar_.formatter.set_powerlimits((-2, 3))
+        ax.colorbar_.update_ticks()
     return ax
 
 
-def three_views(solution, surface, *, color="axial_stress", title=None, **kwargs):
-    """The paper's front, top and elevated views side by side; returns the three axes."""
+def _style_axes(ax, elevation, ticks):
+    from matplotlib.ticker import MaxNLocator
+
+    if not ticks:
+        ax.set_axis_off()
+        return
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(3))
+        axis.pane.set_alpha(0.0)
+        axis._axinfo["grid"]["color"] = (0.8, 0.8, 0.8, 0.6)
+    ax.tick_params(labelsize=7, pad=-1)
+    labels = {"x": ax.set_xlabel, "y": ax.set_ylabel, "z": ax.set_zlabel}
+    for name, setter in labels.items():
+        setter(name, fontsize=8, labelpad=-6)
+    # A nearly flat direction has no room for tick labels: one tick at its centre.
+    for axis, thin, limits in zip((ax.xaxis, ax.yaxis, ax.zaxis), getattr(ax, "thin_axes_", (False,) * 3),
+                                  (ax.get_xlim(), ax.get_ylim(), ax.get_zlim()), strict=True):
+        if thin:
+            axis.set_ticks([round(0.5 * (limits[0] + limits[1]), 2)])
+    # An axis seen end-on only clutters the picture: hide it in the front and top views.
+    if abs(elevation) < 1e-6:
+        ax.set_yticks([])
+        ax.set_ylabel("")
+    if abs(abs(elevation) - 90.0) < 1e-6:
+        ax.set_zticks([])
+        ax.set_zlabel("")
+
+
+def three_views(solution, surface, *, color="axial_stress", title=None, reference=None, fig=None,
+                figsize=None, **kwargs):
+    """The paper's front, top and elevated views side by side, sharing one colour scale.
+
+    Args:
+        solution, surface, color: as in `curve_3d` (solution may be a list).
+        title: figure title.
+        reference: an `ec.ReferenceCurve` (or a list, one per solution) to draw the
+            stress-free space curve in an extra panel on the left, as the paper does.
+        fig: a figure to draw into (default: a new one).
+        **kwargs: passed on to `curve_3d` (margin, vmin, vmax, labels, ticks...).
+
+    Returns the list of axes: [reference panel if any,] front, top, elevated.
+    """
     plt = _pyplot()
-    fig = plt.figure(figsize=(13, 4.4))
+    panels = 3 + (reference is not None)
+    if fig is None:
+        fig = plt.figure(figsize=figsize or (3.8 * panels + 0.9, 4.0))
+    solutions = _as_list(solution)
+    if color is not None and "vmin" not in kwargs and "vmax" not in kwargs:
+        norm = colour_norm([_values(s, color) for s in solutions], color if isinstance(color, str) else None)
+        kwargs = dict(kwargs, vmin=norm.vmin, vmax=norm.vmax)
     axes = []
-    for i, name in enumerate(("front", "top", "elevated")):
-        ax = fig.add_subplot(1, 3, i + 1, projection="3d")
-        curve_3d(solution, surface, ax=ax, color=color, view=name, colorbar=(i == 2), **kwargs)
-        ax.set_title(name)
+    # Panels side by side, with a strip on the right for the shared colour bar.
+    width = (0.93 if color is not None else 1.0) / panels
+
+    bottom = 0.1 if color is None and kwargs.get("labels") is not None else 0.02  # room for a legend
+
+    def panel(i):
+        return fig.add_axes((i * width, bottom, width, 0.88 - bottom), projection="3d", computed_zorder=False)
+
+    if reference is not None:
+        ax = panel(0)
+        reference_3d(reference, ax=ax, view="elevated")
+        ax.set_title("reference space curve", fontsize=10)
         axes.append(ax)
+    for i, name in enumerate(("front", "top", "elevated")):
+        ax = panel(panels - 3 + i)
+        curve_3d(solution, surface, ax=ax, color=color, view=name, colorbar=False, legend=False, **kwargs)
+        ax.set_title(name, fontsize=10)
+        axes.append(ax)
+    if color is None and kwargs.get("labels") is not None:
+        handles, names = axes[-1].get_legend_handles_labels()
+        fig.legend(handles, names, loc="lower center", ncol=min(len(names), 5), fontsize=8, frameon=False)
+    if color is not None:
+        bar = fig.colorbar(axes[-1].mappable_, cax=fig.add_axes((0.945, 0.18, 0.012, 0.6)),
+                           label=FIELD_LABELS.get(color, color) if isinstance(color, str) else "value")
+        bar.formatter.set_powerlimits((-2, 3))
+        bar.update_ticks()
+        axes[-1].colorbar_ = bar
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, fontsize=11)
     return axes
 
 
-def profiles(solution, ax=None, *, fields=("k_g", "k_n", "tau_g", "stretch", "phi")):
-    """Fields against reference arc length, with the reference curvature and torsion beside
-    them (kbar for k_g and k_N, taubar for tau_g, 1 for the stretch). Returns the axes."""
+def reference_space_curve(reference, nodes=201):
+    """Positions (nodes, 3) and arc lengths (nodes,) of the stress-free curve with
+    curvature kbar(s) and torsion taubar(s), from the Frenet-Serret equations
+    T' = k N, N' = -k T + tau B, B' = -tau N (RK4), starting at the origin along x with
+    the principal normal along y."""
+    length = float(np.asarray(reference.length))
+    s = np.linspace(0.0, length, nodes)
+    # RK4 needs kbar and taubar at the half steps too.
+    fine = np.linspace(0.0, length, 2 * nodes - 1)
+    kappa, tau = (np.asarray(a, dtype=float) for a in reference_values(reference, fine))
+
+    def rhs(state, k, t):
+        _, tangent, normal, binormal = state
+        return np.stack([tangent, k * normal, -k * tangent + t * binormal, -t * normal])
+
+    state = np.stack([np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]),
+                      np.array([0.0, 0.0, 1.0])])
+    positions = [state[0]]
+    h = s[1] - s[0]
+    for i in range(nodes - 1):
+        k0, k1, k2 = kappa[2 * i], kappa[2 * i + 1], kappa[2 * i + 2]
+        t0, t1, t2 = tau[2 * i], tau[2 * i + 1], tau[2 * i + 2]
+        a = rhs(state, k0, t0)
+        b = rhs(state + 0.5 * h * a, k1, t1)
+        c = rhs(state + 0.5 * h * b, k1, t1)
+        d = rhs(state + h * c, k2, t2)
+        state = state + h * (a + 2 * b + 2 * c + d) / 6.0
+        positions.append(state[0])
+    return np.asarray(positions), s
+
+
+def reference_values(reference, s):
+    """kbar and taubar of a `ReferenceCurve` at arc lengths `s`, in one compiled call
+    (curvature callables, e.g. from `from_space_curve`, are slow op by op)."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.jit(lambda r, x: (r.kappa_at(x), r.tau_at(x)))(reference, jnp.asarray(s, dtype=float))
+
+
+def reference_3d(reference, ax=None, *, view="elevated", nodes=201, linewidth=2.5, colour="0.2",
+                 ticks=True):
+    """The reference (stress-free) space curve of an `ec.ReferenceCurve` or `ec.Scene`, or
+    a list of them; its start (where the tether goes) is marked. Returns the 3D axes."""
     plt = _pyplot()
     if ax is None:
-        fig, ax = plt.subplots(len(fields), 1, figsize=(6, 1.6 * len(fields)), sharex=True)
-    axes = np.atleast_1d(ax)
-    s = np.asarray(solution.s)
-    reference = {
-        "k_g": np.abs(np.asarray(solution.kappa_bar)),
-        "k_n": np.abs(np.asarray(solution.kappa_bar)),
-        "tau_g": np.asarray(solution.tau_bar),
-        "stretch": np.ones_like(s),
-    }
-    for axis, name in zip(axes, fields):
-        axis.plot(s, np.asarray(getattr(solution, name)), color="C0", label=FIELD_LABELS.get(name, name))
-        if name in reference:
-            label = {"k_g": "$|\\bar k|$", "k_n": "$|\\bar k|$", "tau_g": "$\\bar\\tau$", "stretch": "1"}[name]
-            axis.plot(s, reference[name], color="0.5", linestyle="--", label=label)
-        axis.set_ylabel(FIELD_LABELS.get(name, name))
-        axis.legend(loc="best", fontsize="small")
-    axes[-1].set_xlabel("reference arc length $s$")
+        fig = plt.figure(figsize=(4.6, 4.6))
+        ax = fig.add_subplot(projection="3d", computed_zorder=False)
+    references = list(reference) if isinstance(reference, (list, tuple)) else [reference]
+    points = []
+    for i, ref in enumerate(references):
+        ref = getattr(ref, "reference", ref)  # a Scene gives its reference curve
+        xyz, _ = reference_space_curve(ref, nodes)
+        line_colour = colour if len(references) == 1 else f"C{i}"
+        ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color=line_colour, linewidth=linewidth, zorder=5)
+        ax.scatter(*xyz[0], color="black", s=30, depthshade=False, zorder=6)
+        points.append(xyz)
+    _equal_aspect(ax, np.concatenate(points))
+    elevation, azimuth = VIEWS[view] if isinstance(view, str) else view
+    ax.view_init(elev=elevation, azim=azimuth)
+    _style_axes(ax, elevation, ticks)
     return ax
 
 
-def _equal_aspect(ax, points):
-    centre = 0.5 * (points.max(axis=0) + points.min(axis=0))
-    radius = 0.5 * float(np.max(points.max(axis=0) - points.min(axis=0)))
-    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
-        setter(c - radius, c + radius)
+def reference_terms(solution):
+    """What each field is compared with in eq.23, per node: kbar cos(phi) / Lam^2 for k_g,
+    kbar sin(phi) / Lam^2 for k_N, (taubar - dphi/ds) / Lam for tau_g (dphi/ds per unit
+    reference length, second-order differences), |kbar| / Lam^2 for the total curvature k,
+    1 for the stretch and 0 for the axial stress."""
+    s = np.asarray(solution.s, dtype=float)
+    phi = np.asarray(solution.phi, dtype=float)
+    lam = np.asarray(solution.stretch, dtype=float)
+    kappa = np.asarray(solution.kappa_bar, dtype=float)
+    tau = np.asarray(solution.tau_bar, dtype=float)
+    dphi = np.gradient(phi, s, edge_order=2)
+    return {
+        "k_g": kappa * np.cos(phi) / lam**2,
+        "k_n": kappa * np.sin(phi) / lam**2,
+        "tau_g": (tau - dphi) / lam,
+        "k": np.abs(kappa) / lam**2,
+        "stretch": np.ones_like(s),
+        "axial_stress": np.zeros_like(s),
+    }
+
+
+REFERENCE_LABELS = {
+    "k_g": "$\\bar k\\cos\\phi/\\Lambda^2$",
+    "k_n": "$\\bar k\\sin\\phi/\\Lambda^2$",
+    "tau_g": "$(\\bar\\tau - \\phi')/\\Lambda$",
+    "k": "$|\\bar k|/\\Lambda^2$",
+    "stretch": "$\\Lambda = 1$",
+    "axial_stress": "0",
+}
+
+
+def profiles(solution, ax=None, *, fields=("k_g", "k_n", "tau_g", "stretch", "phi"), reference=True,
+             label=None, color=None):
+    """Fields against reference arc length s, one panel each.
+
+    Beside each field the reference value it is measured against in eq.23 is drawn dashed
+    (see `reference_terms`): the energy density is zero exactly where the two coincide
+    and the stretch is 1. phi has no reference value (it is free). Call again with
+    `ax=` the returned axes to overlay another solution (give `label` and `color`).
+    Extra field names: "k" (sqrt(k_g^2 + k_N^2)), "k_n2", "axial_stress", "u", "v".
+
+    Returns the array of axes, one per field.
+    """
+    plt = _pyplot()
+    if ax is None:
+        fig, ax = plt.subplots(len(fields), 1, figsize=(6.4, 1.55 * len(fields) + 0.5), sharex=True,
+                               layout="constrained")
+    axes = np.atleast_1d(ax)
+    if axes.size != len(fields):
+        raise ValueError(f"profiles needs one axis per field ({len(fields)}), got {axes.size}.")
+    s = np.asarray(solution.s, dtype=float)
+    terms = reference_terms(solution) if reference else {}
+    colour = "C0" if color is None else color
+    for axis, name in zip(axes.ravel(), fields, strict=True):
+        values = _values(solution, name)
+        # The stretch is drawn as Lam - 1: its departures from 1 are often parts in a million.
+        shift = 1.0 if name == "stretch" else 0.0
+        axis.plot(s, values - shift, color=colour, linewidth=1.8, label=label or "equilibrium")
+        if name in terms:
+            axis.plot(s, terms[name] - shift, color="0.3" if color is None else colour, linestyle="--",
+                      linewidth=1.2, alpha=0.8,
+                      label=("reference " if label is None else f"{label}: ") + REFERENCE_LABELS[name])
+        axis.set_ylabel("$\\Lambda - 1$" if name == "stretch" else FIELD_LABELS.get(name, name), fontsize=9)
+        axis.tick_params(labelsize=8)
+        axis.legend(loc="best", fontsize=7, frameon=False)
+        axis.grid(alpha=0.3)
+    axes.ravel()[-1].set_xlabel("reference arc length $s$")
+    return ax
+
+
+def _equal_aspect(ax, points, zoom=1.0):
+    """Equal scale on x, y and z, with a box fitted to the data (thin directions kept
+    visible)."""
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if points.size == 0:
+        return
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    span = hi - lo
+    biggest = max(float(span.max()), 1e-9)
+    thin = span < 0.25 * biggest  # too short a box side for more than one tick label
+    span = np.maximum(span, 0.08 * biggest)
+    centre = 0.5 * (lo + hi)
+    for setter, c, w in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre, span, strict=True):
+        setter(c - 0.5 * w, c + 0.5 * w)
+    ax.set_box_aspect(span, zoom=zoom)
+    ax.thin_axes_ = thin
 from ._sweep_plot import phase_diagram, sweep_line  # noqa: E402, F401 (re-exported)

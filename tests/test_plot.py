@@ -1,43 +1,211 @@
-"""Plot helpers draw on the Agg backend, take ax=None and return their axes."""
+"""Plot helpers draw on the Agg backend, take ax=None and return their axes.
+
+Beyond "it draws", the checks here are on what the pictures mean: the colour scale of the
+axial stress is centred on zero, the three views are the paper's, the dashed reference
+lines of the profiles are the terms eq.23 compares each field with (they coincide with
+the fields on a compatible, zero-energy rod), and the reference space curve rebuilt from
+kbar and taubar is the right circle or helix.
+"""
 
 import math
+import types
 
 import matplotlib
 import matplotlib.pyplot as plt
+import numpy as np
 import pytest
 
 import elasticurve as ec
 from elasticurve import plot, surfaces
+
+NODES = 32
 
 
 @pytest.fixture(scope="module")
 def solved():
     scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1),
                      heading=math.atan2(0.7, 0.4))
-    return scene, ec.solve(scene, nodes=32)
+    return scene, ec.solve(scene, nodes=NODES)
+
+
+@pytest.fixture(scope="module")
+def compatible(solved):
+    """The geodesic helix kbar = 25/26, taubar = 5/26: zero energy (same compiled solve)."""
+    scene, _ = solved
+    scene = scene.replace(reference=ec.ReferenceCurve(kappa=25 / 26, tau=5 / 26), heading=math.atan(5.0))
+    return scene, ec.solve(scene, nodes=NODES)
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+def _copy(solution, **changes):
+    """A plain stand-in for a Solution with some fields replaced (the plots only read fields)."""
+    names = ("u", "v", "phi", "s", "xyz", "stretch", "k_g", "k_n", "k_n2", "tau_g", "kappa_bar", "tau_bar",
+             "axial_stress")
+    fields = {name: np.array(getattr(solution, name)) for name in names}
+    fields.update(changes)
+    return types.SimpleNamespace(**fields)
 
 
 def test_backend_is_headless():
     assert matplotlib.get_backend().lower() == "agg"
 
 
-def test_curve_3d_returns_axes_and_draws_the_curve(solved, tmp_path):
+def test_curve_3d_returns_axes_and_draws_patch_curve_tether_and_colour_bar(solved, tmp_path):
     scene, sol = solved
     ax = plot.curve_3d(sol, scene.surface)
     assert ax.name == "3d"
-    assert len(ax.collections) >= 2  # surface patch and the coloured curve
+    kinds = [type(c).__name__ for c in ax.collections]
+    assert "Poly3DCollection" in kinds  # the surface patch
+    assert "Line3DCollection" in kinds  # the coloured curve (and the patch's grid lines)
+    assert "Path3DCollection" in kinds  # the tether dot
+    tether = next(c for c in ax.collections if type(c).__name__ == "Path3DCollection")
+    assert tether.get_label() == "tether"
+    assert ax.colorbar_ is not None and "eq.48a" in ax.colorbar_.ax.get_ylabel()
     ax.figure.savefig(tmp_path / "curve.png")
-    assert (tmp_path / "curve.png").stat().st_size > 1000
+    assert (tmp_path / "curve.png").stat().st_size > 5000
     fig = plt.figure()
     own = fig.add_subplot(projection="3d")
     assert plot.curve_3d(sol, scene.surface, ax=own, color=None) is own
-    plt.close("all")
+    assert own.colorbar_ is None
 
 
-def test_three_views_and_profiles(solved):
+def test_axial_stress_scale_is_symmetric_about_zero(solved):
     scene, sol = solved
-    axes = plot.three_views(sol, scene.surface, title="test")
+    ax = plot.curve_3d(sol, scene.surface, colorbar=False)
+    norm = ax.mappable_.norm
+    assert norm.vmin == pytest.approx(-norm.vmax)
+    assert norm.vmax == pytest.approx(float(np.max(np.abs(np.asarray(sol.axial_stress)))))
+    # A non-signed field gets its data range.
+    ax = plot.curve_3d(sol, scene.surface, color="stretch", colorbar=False)
+    assert ax.mappable_.norm.vmin == pytest.approx(float(np.min(sol.stretch)))
+
+
+def test_rounding_level_stress_is_drawn_as_zero(compatible):
+    scene, sol = compatible
+    assert float(np.max(np.abs(np.asarray(sol.axial_stress)))) < plot.ZERO_FLOOR
+    ax = plot.curve_3d(sol, scene.surface, colorbar=False)
+    assert ax.mappable_.norm.vmax == plot.ZERO_FLOOR  # noise does not fill the colour map
+
+
+def test_curve_3d_colours_by_any_field_or_array_and_several_solutions(solved, compatible):
+    scene, sol = solved
+    _, other = compatible
+    ax = plot.curve_3d([sol, other], scene.surface, color="k_g", labels=["a", "b"])
+    assert ax.mappable_ is not None
+    ax = plot.curve_3d(sol, scene.surface, color=np.linspace(0.0, 1.0, NODES), colorbar=False)
+    assert ax.mappable_.norm.vmax == pytest.approx(1.0)
+    ax = plot.curve_3d([sol, other], scene.surface, color=None, labels=["a", "b"])
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["a", "tether", "b"]
+    with pytest.raises(ValueError, match="color"):
+        plot.curve_3d(sol, scene.surface, color="no_such_field")
+    with pytest.raises(ValueError, match="one value per node"):
+        plot.curve_3d(sol, scene.surface, color=np.zeros(3))
+
+
+def test_non_finite_nodes_do_not_break_the_picture(solved):
+    scene, sol = solved
+    broken = _copy(sol)
+    broken.xyz[-3:] = np.nan
+    broken.u[-3:] = np.nan
+    ax = plot.curve_3d(broken, scene.surface)
+    assert all(np.all(np.isfinite(lim)) for lim in (ax.get_xlim(), ax.get_ylim(), ax.get_zlim()))
+
+
+def test_surface_patch_surrounds_the_curve_inside_the_domain(solved):
+    scene, sol = solved
+    xs, ys, zs = plot.surface_patch(scene.surface, sol)
+    xyz = np.asarray(sol.xyz)
+    assert zs.min() < xyz[:, 2].min() and zs.max() > xyz[:, 2].max()
+    np.testing.assert_allclose(np.hypot(xs, ys), 1.0, atol=1e-12)  # on the unit cylinder
+    sphere = surfaces.sphere()
+    u, v = np.array([0.01, 0.5]), np.array([0.0, 0.1])
+    fake = types.SimpleNamespace(u=u, v=v, xyz=np.asarray(sphere.positions(u, v)))
+    xs, ys, zs = plot.surface_patch(sphere, fake, margin=2.0)
+    assert np.all(np.isfinite(zs)) and zs.max() < 1.0  # clipped short of the pole u = 0
+
+
+def test_three_views_are_the_papers_with_one_colour_bar(solved):
+    scene, sol = solved
+    # The CLI's call: positional solution and surface, keyword colour and title.
+    axes = plot.three_views(sol, scene.surface, color="axial_stress", title="test")
     assert [a.get_title() for a in axes] == ["front", "top", "elevated"]
+    for ax, name in zip(axes, ("front", "top", "elevated"), strict=True):
+        assert (ax.elev, ax.azim) == pytest.approx(plot.VIEWS[name])
+    fig = axes[0].figure
+    assert fig._suptitle.get_text() == "test"
+    bars = [a for a in fig.axes if a not in axes]
+    assert len(bars) == 1 and "eq.48a" in bars[0].get_ylabel()
+    norms = {(a.mappable_.norm.vmin, a.mappable_.norm.vmax) for a in axes}
+    assert len(norms) == 1  # the three views share one scale
+
+
+def test_three_views_with_reference_and_plain_lines(solved):
+    scene, sol = solved
+    axes = plot.three_views(sol, scene.surface, reference=scene.reference)
+    assert [a.get_title() for a in axes] == ["reference space curve", "front", "top", "elevated"]
+    axes = plot.three_views([sol, sol], scene.surface, color=None, labels=["one", "two"])
+    assert len(axes) == 3
+    assert axes[0].figure.legends  # one legend for the figure, not one per panel
+    assert all(a.get_legend() is None for a in axes)
+
+
+def test_profiles_draw_each_field_beside_its_eq23_reference(solved):
+    _, sol = solved
     axes = plot.profiles(sol)
     assert len(axes) == 5
-    plt.close("all")
+    lines = [len(a.get_lines()) for a in axes]
+    assert lines == [2, 2, 2, 2, 1]  # phi has no reference value
+    k_g, reference = (line.get_ydata() for line in axes[0].get_lines())
+    np.testing.assert_allclose(k_g, np.asarray(sol.k_g))
+    terms = plot.reference_terms(sol)
+    expected = np.asarray(sol.kappa_bar) * np.cos(np.asarray(sol.phi)) / np.asarray(sol.stretch) ** 2
+    np.testing.assert_allclose(reference, expected)
+    np.testing.assert_allclose(terms["k_n"], np.asarray(sol.kappa_bar) * np.sin(np.asarray(sol.phi))
+                               / np.asarray(sol.stretch) ** 2)
+    # The stretch panel shows Lam - 1 against 0.
+    np.testing.assert_allclose(axes[3].get_lines()[0].get_ydata(), np.asarray(sol.stretch) - 1.0)
+    assert plot.profiles(sol, ax=axes) is axes  # overlay on the same axes
+    assert len(axes[0].get_lines()) == 4
+    with pytest.raises(ValueError, match="one axis per field"):
+        plot.profiles(sol, ax=axes[:2])
+
+
+def test_profiles_coincide_with_their_references_on_a_compatible_rod(compatible):
+    _, sol = compatible
+    assert float(sol.energy) < 1e-20
+    terms = plot.reference_terms(sol)
+    for name in ("k_g", "k_n", "tau_g"):
+        # Node values use one-sided differences at the ends: second-order accurate.
+        np.testing.assert_allclose(np.asarray(getattr(sol, name)), terms[name], atol=2e-3)
+    axes = plot.profiles(sol, fields=("k", "axial_stress"))
+    assert len(axes) == 2
+
+
+def test_reference_space_curve_is_the_circle_and_the_helix():
+    # kbar = 1, taubar = 0, length pi: half of the unit circle, from the origin along x.
+    xyz, s = plot.reference_space_curve(ec.ReferenceCurve(kappa=1.0, tau=0.0, length=math.pi), nodes=101)
+    np.testing.assert_allclose(xyz[-1], [0.0, 2.0, 0.0], atol=1e-6)  # RK4, h = pi/100
+    np.testing.assert_allclose(np.hypot(xyz[:, 0], xyz[:, 1] - 1.0), 1.0, atol=1e-6)
+    # A helix: constant distance kbar / (kbar^2 + taubar^2) from its axis.
+    kappa, tau = 0.7, 0.4
+    xyz, _ = plot.reference_space_curve(ec.ReferenceCurve(kappa=kappa, tau=tau, length=6.0), nodes=301)
+    radius = kappa / (kappa**2 + tau**2)
+    axis = np.array([tau, 0.0, kappa]) / math.hypot(kappa, tau)  # the Darboux vector at s = 0
+    centre = np.array([0.0, radius, 0.0])
+    offset = xyz - centre
+    distance = np.linalg.norm(offset - np.outer(offset @ axis, axis), axis=1)
+    np.testing.assert_allclose(distance, radius, atol=1e-6)
+
+
+def test_reference_3d_returns_axes_for_one_or_several_curves():
+    ax = plot.reference_3d(ec.ReferenceCurve(kappa=0.5, tau=0.5))
+    assert ax.name == "3d" and len(ax.get_lines()) == 1
+    fig = plt.figure()
+    own = fig.add_subplot(projection="3d")
+    assert plot.reference_3d([ec.ReferenceCurve(kappa=1.0), ec.ReferenceCurve(kappa=0.5)], ax=own) is own
+    assert len(own.get_lines()) == 2
