@@ -28,6 +28,7 @@ jax.config.update("jax_enable_x64", True)
 from elasticurve import surfaces  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+COARSE_NODES = 32  # a failed row is retried from a solve at this many nodes
 
 
 def grid(quick=False):
@@ -87,9 +88,9 @@ def grid(quick=False):
     return rows
 
 
-def measure(scene, nodes):
-    ec.solve(scene, nodes=nodes, warn=False)  # compile
-    sol = ec.solve(scene, nodes=nodes, warn=False)
+def measure(scene, nodes, init=None):
+    ec.solve(scene, nodes=nodes, init=init, warn=False)  # compile
+    sol = ec.solve(scene, nodes=nodes, init=init, warn=False)
     arrays = [np.asarray(getattr(sol, k)) for k in ("u", "v", "phi", "stretch", "k_g", "k_n", "tau_g", "xyz")]
     lam = np.asarray(sol.stretch)
     return dict(
@@ -116,6 +117,14 @@ def main(argv=None):
               f"{row['time_ms']:8.1f} ms E={row['energy']:.3e} |g|={row['grad_norm']:.1e} "
               f"H/K={row['hk_residual']:.0e} Lam=[{row['stretch_min']:.6f},{row['stretch_max']:.6f}] "
               f"nan={row['any_nan']} {'' if row['converged'] else row['message']}", flush=True)
+        if not row["converged"] and nodes > COARSE_NODES:
+            # The documented remedy: solve coarse, resample, solve fine (README).
+            coarse = ec.solve(scene, nodes=COARSE_NODES, warn=False)
+            retry = measure(scene, nodes, init=ec.resample(coarse, nodes))
+            rows.append(dict(group=group, scene=f"{label}, coarse-to-fine from {COARSE_NODES} nodes",
+                             nodes=nodes) | retry)
+            print(f"  coarse-to-fine from {COARSE_NODES}: conv={retry['converged']} it={retry['iterations']} "
+                  f"E={retry['energy']:.3e} {'' if retry['converged'] else retry['message']}", flush=True)
     with open(os.path.join(RESULTS, "stability.csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -131,7 +140,11 @@ def write_markdown(rows):
                      f"| {r['iterations']} | {r['time_ms']:.1f} | {r['energy']:.4e} | {r['grad_norm']:.1e} "
                      f"| {r['hk_residual']:.0e} | [{r['stretch_min']:.8f}, {r['stretch_max']:.8f}] |")
     targets = ["", "Targets:"]
-    targets.append(f"- every row converges: {sum(r['converged'] for r in rows)}/{len(rows)}")
+    first = [r for r in rows if "coarse-to-fine" not in r["scene"]]
+    retried = [r for r in rows if "coarse-to-fine" in r["scene"]]
+    targets.append(f"- every row converges: {sum(r['converged'] for r in first)}/{len(first)} from the default "
+                   f"start; {sum(r['converged'] for r in retried)}/{len(retried)} of the failed ones from a "
+                   f"coarse-to-fine start")
     targets.append(f"- no NaN anywhere: {'yes' if not any(r['any_nan'] for r in rows) else 'NO'}")
     for prefix in ("cylinder", "hyperbolic_paraboloid"):
         for kind in ("ext", "inext"):

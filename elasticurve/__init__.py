@@ -3,6 +3,7 @@
 from . import surfaces as surfaces
 from ._compilation import use_fast_compilation as use_fast_compilation
 from ._discretisation import node_positions as node_positions
+from ._discretisation import resample as resample
 from ._energy import energy as energy
 from ._fields import curve_fields as curve_fields
 from ._reference import ReferenceCurve as ReferenceCurve

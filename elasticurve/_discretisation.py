@@ -222,6 +222,20 @@ def node_positions(nodes: int, length: float = 1.0, discretisation: str = DEFAUL
     return np.asarray(disc.nodes(float(_checks.positive("length", length)), nodes))
 
 
+def resample(solution, nodes: int, discretisation: str = DEFAULT_DISCRETISATION):
+    """A solution's nodes carried to another node count or discretisation: (u, v, phi)
+    interpolated linearly in reference arc length onto `node_positions(nodes, L,
+    discretisation)`, shape (nodes, 3). Used as `init=`, it starts a fine solve from a
+    coarse one (coarse-to-fine), which reaches minima a fine solve from the geodesic start
+    can miss: the coarse energy landscape has fewer narrow valleys to fall into."""
+    s_old = np.asarray(solution.s)
+    if s_old.ndim != 1:
+        raise ValueError(f"solution must be one solve (s of shape (N,)), got s of shape {s_old.shape}.")
+    s_new = node_positions(nodes, float(s_old[-1]), discretisation)
+    columns = (np.asarray(solution.u), np.asarray(solution.v), np.asarray(solution.phi))
+    return np.stack([np.interp(s_new, s_old, column) for column in columns], axis=1)
+
+
 def _chebyshev_unit_nodes(n):
     """Chebyshev-Gauss-Lobatto points mapped to [0, 1], increasing."""
     j = np.arange(n)

@@ -34,6 +34,9 @@ from ._surface import Surface
 ENERGY_PARTS = ("stretch", "bend_g", "bend_n", "twist")
 # Energies below ENERGY_FLOOR * energy_scale are resolved absolutely, not relatively.
 ENERGY_FLOOR = 1e-4
+# The stretching energy (1 - Lam^-2)^2 has its inflection at Lam^2 = 5/3 (Lam ~ 1.29):
+# beyond it the energy is concave, and bounded as Lam grows (see Objective.admissible).
+CONVEX_STRETCH_SQ = 5.0 / 3.0
 # A stretch below this is a collapsed element: the curve has no tangent there.
 COLLAPSED_STRETCH = 1e-150
 

@@ -207,6 +207,10 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
                              | state.just_updated)
         rounding = 1e-13 * (jnp.abs(f) + energy_floor)
 
+        def merit(y):
+            # Steps that tear an element (Objective.admissible) count as infinitely bad.
+            return jnp.where(objective.admissible(y), objective.value(y, lam), jnp.inf)
+
         def acceptable(t, f_new):
             model = t * slope + 0.5 * t**2 * jnp.minimum(curvature_along, 0.0)
             armijo = f_new - f <= ARMIJO * model
@@ -225,11 +229,11 @@ def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, r
             t, _, _, k = carry
             t = jnp.where(k == 0, 1.0, 0.5 * t)
             straight = x + t * step
-            f_straight = objective.value(straight, lam)
+            f_straight = merit(straight)
             if not RETRACT:
                 return t, f_straight, straight, k + 1
             retracted = objective.retract(x, t * step)
-            f_retracted = objective.value(retracted, lam)
+            f_retracted = merit(retracted)
             better = jnp.isfinite(f_retracted) & ~(f_retracted >= f_straight)
             return (t, jnp.where(better, f_retracted, f_straight), jnp.where(better, retracted, straight),
                     k + 1)

@@ -67,6 +67,16 @@ class Objective(eqx.Module):
             value = value + jnp.sum(weight * (lam * c + 0.5 * self.rho * c**2))
         return value
 
+    def admissible(self, x):
+        """False where some element is stretched past the convex range of eq.23a's
+        stretching energy. (1 - Lam^-2)^2 is concave beyond Lam^2 = 5/3 and bounded as Lam
+        grows, so past that point one element can take an unbounded stretch at a bounded
+        cost: the discrete rod tears. Newton's line search refuses such trial steps."""
+        if self.constrained:
+            return jnp.asarray(True)
+        c, _ = self.constraint(x)
+        return jnp.max(c) <= _energy.CONVEX_STRETCH_SQ - 1.0
+
     def value_and_grad(self, x, lam):
         value, grad = jax.value_and_grad(self.value)(x, lam)
         return value, grad * self.mask

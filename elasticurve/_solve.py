@@ -19,8 +19,8 @@ import numpy as np
 
 from . import _checks, _status
 from . import _discretisation as disc_mod
+from ._energy import CONVEX_STRETCH_SQ, make_problem, total_energy, twist_rate
 from ._energy import constraint_values as _energy_constraint_stretch
-from ._energy import make_problem, total_energy, twist_rate
 from ._fields import node_fields
 from ._initial_guess import STARTS, best_start, geodesic_guess
 from ._newton import PD_SHIFT, NewtonCarry, newton
@@ -312,6 +312,10 @@ def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carr
     status = jnp.where((status == _status.CONVERGED) & ~minimum, _status.SADDLE, status)
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
+    if problem.extensible:
+        stretch_sq_minus_one, _ = _energy_constraint_stretch(problem, nodes_out)
+        torn = jnp.max(stretch_sq_minus_one) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
+        status = jnp.where(torn & (status != _status.NONFINITE) & (status != _status.DEGENERATE), _status.TORN, status)
     if init is None:
         unresolved = start_is_unresolved(problem, x0, scene.tether)
         status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)

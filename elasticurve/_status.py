@@ -10,6 +10,7 @@ DEGENERATE = 5
 CONSTRAINT = 6
 TOLERANCE = 7
 UNRESOLVED_START = 8
+TORN = 9
 
 MESSAGES = {
     RUNNING: "not run",
@@ -24,6 +25,9 @@ MESSAGES = {
     UNRESOLVED_START: ("the starting geodesic is not resolved by the nodes (its discrete stretch is far "
                        "from 1): the parametrisation is nearly singular along it, e.g. a heading tangent "
                        "to a tiny circle round a sphere pole; change the heading or tether, or pass init"),
+    TORN: ("an element is stretched past Lam = sqrt(5/3) ~ 1.29, where eq.23a's stretching energy (1 - Lam^-2)^2 "
+           "turns concave and stays bounded: the discrete rod tears there, which is not a state of the rod "
+           "(the scene asks for strains beyond the model's range)"),
 }
 
 

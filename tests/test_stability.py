@@ -74,6 +74,54 @@ def test_a_start_the_nodes_cannot_resolve_fails_with_its_reason():
     assert np.isfinite(float(sol.energy))
 
 
+def _edge_stretch_sq(scene, sol):
+    from elasticurve._discretisation import get
+    from elasticurve._energy import constraint_values, make_problem
+
+    problem = make_problem(scene, int(sol.u.shape[0]), get("fd2"))
+    c, _ = constraint_values(problem, jnp.stack([sol.u, sol.v, sol.phi], axis=1))
+    return np.asarray(c) + 1.0
+
+
+def test_a_torn_element_is_reported_not_converged():
+    """(1 - Lam^-2)^2 is concave past Lam^2 = 5/3 and bounded: one element stretched far
+    past it costs a bounded energy, a tear of the discrete rod, never a converged state."""
+    scene = cylinder_scene()
+    s = np.linspace(0.0, 1.0, 32)
+    init = np.stack([0.4 * s, 0.9 * s, np.zeros(32)], axis=1)
+    init[20:, :2] += np.array([0.0, 1.5])  # one element 1.5 + 1/31 long in reference 1/31
+    with pytest.warns(RuntimeWarning, match="tears"):
+        sol = ec.solve(scene, nodes=32, init=init, max_iterations=1)
+    assert int(sol.status) == ec._status.TORN and not bool(sol.converged)
+
+
+def test_extreme_torsion_on_the_saddle_never_converges_torn():
+    """taubar = 10 on the hyperbolic paraboloid drives Newton towards a tear at 64 nodes;
+    the line search refuses to cross Lam^2 = 5/3, and the result either converges inside
+    the convex range or says that it could not."""
+    scene = ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=1.0, tau=10.0),
+                     ec.Rod(gamma=0.1, nu=0.5), heading=0.3)
+    sol = ec.solve(scene, nodes=64, warn=False)
+    stretch_sq = _edge_stretch_sq(scene, sol)
+    assert np.max(stretch_sq) <= 5.0 / 3.0 + 1e-12
+    assert bool(sol.converged) or int(sol.status) == ec._status.TORN, sol.message
+    assert np.all(np.isfinite(np.asarray(sol.stretch)))
+
+
+def test_coarse_to_fine_start_reaches_the_untorn_minimum():
+    """The same scene solved at 32 nodes and resampled (ec.resample) as the 64-node start
+    converges, within 1 % of the coarse energy (the discretisation error at 32 nodes)."""
+    scene = ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=1.0, tau=10.0),
+                     ec.Rod(gamma=0.1, nu=0.5), heading=0.3)
+    coarse = ec.solve(scene, nodes=32)
+    init = ec.resample(coarse, 64)
+    assert init.shape == (64, 3) and init[0, 0] == float(coarse.u[0]) and init[-1, 2] == float(coarse.phi[-1])
+    fine = ec.solve(scene, nodes=64, init=init)
+    assert_clean(fine)
+    assert float(fine.energy) == pytest.approx(float(coarse.energy), rel=1e-2)
+    assert np.max(_edge_stretch_sq(scene, fine)) < 1.01
+
+
 def test_long_rods_wrapping_several_times():
     t = math.pi / 3
     latitude = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1 / math.sin(t), length=20.0),
