@@ -1,8 +1,8 @@
 """Energy error against warm run time, for every discretisation x solver, on four scenes.
 
-Writes benchmarks/results/error_vs_time.csv, error_vs_time.png (log-log, one line per
-discretisation x solver, one panel per scene) and error_vs_time_targets.md (the issue-3
-targets, met or missed, with their numbers).
+Writes benchmarks/results/error_vs_time.csv, error_vs_time.md (the same rows as tables),
+error_vs_time.png (log-log, one line per discretisation x solver, one panel per scene) and
+error_vs_time_targets.md (the issue-3 targets, met or missed, with their numbers).
 
 Scenes: the sphere latitude (E* = 0), the sphere great circle (closed form), the
 incompatible helix on the unit cylinder and a helix on the hyperbolic paraboloid (E* from
@@ -81,14 +81,19 @@ def timed_solves(scene, nodes, repeats, **kwargs):
     return sol, first, statistics.median(warm)
 
 
-def compiled_bytes(scene, nodes, **kwargs):
-    """Peak device-buffer estimate of the compiled solve: arguments + outputs + temporaries."""
+def compile_cost(scene, nodes, **kwargs):
+    """(seconds to trace and compile the solve, peak device-buffer estimate of the compiled
+    program: arguments + outputs + temporaries). An explicit lower().compile() compiles
+    afresh even when jit's cache holds the program (the reference solves fill it)."""
     options = make_options(nodes, kwargs.get("method", "newton"), kwargs.get("discretisation", "fd2"),
                            precondition=kwargs.get("precondition", True), scene=scene)
-    stats = _solve_compiled.lower(scene, None, options=options).compile().memory_analysis()
+    start = time.perf_counter()
+    compiled = _solve_compiled.lower(scene, None, options=options).compile()
+    seconds = time.perf_counter() - start
+    stats = compiled.memory_analysis()
     if stats is None:
-        return float("nan")
-    return stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+        return seconds, float("nan")
+    return seconds, stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
 
 
 def energy_function(scene, nodes):
@@ -191,11 +196,12 @@ def main(argv=None):
             for nodes in node_list:
                 kw = {"discretisation": disc} | kwargs
                 reps = 1 if "precondition" in kwargs else repeats
-                sol, first, warm = timed_solves(scene, nodes, reps, **kw)
+                sol, _, warm = timed_solves(scene, nodes, reps, **kw)
+                compile_time, peak_bytes = compile_cost(scene, nodes, **kw)
                 row = dict(scene=name, solver=label, discretisation=disc, nodes=nodes, energy=float(sol.energy),
                            grad_norm=float(sol.grad_norm), iterations=int(sol.iterations),
-                           converged=bool(sol.converged), warm_time=warm, compile_time=first - warm,
-                           peak_bytes=compiled_bytes(scene, nodes, **kw))
+                           converged=bool(sol.converged), warm_time=warm, compile_time=compile_time,
+                           peak_bytes=peak_bytes)
                 rows.append(row | _errors(row["energy"], exact))
                 print(_line(rows[-1]), flush=True)
         for nodes in ([16, 32] if args.quick else [16, 32, 64]):
@@ -207,6 +213,7 @@ def main(argv=None):
                 rows.append(row | _errors(row["energy"], exact))
                 print(_line(rows[-1]), flush=True)
     write_csv(rows)
+    write_table(rows)
     plot(rows)
     write_targets(rows, references)
 
@@ -232,6 +239,25 @@ def write_csv(rows):
         writer.writeheader()
         for row in rows:
             writer.writerow({k: row[k] for k in FIELDS})
+
+
+def write_table(rows):
+    """Every row as a markdown table, one block per scene."""
+    lines = []
+    for name in dict.fromkeys(r["scene"] for r in rows):
+        lines += [f"### {name}", "",
+                  "| solver | discretisation | N | energy error | relative | grad norm | iterations | converged "
+                  "| warm (ms) | compile (s) | peak memory (MB) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in (r for r in rows if r["scene"] == name):
+            rel = "-" if r["relative_error"] != r["relative_error"] else f"{r['relative_error']:.1e}"
+            mem = "-" if r["peak_bytes"] != r["peak_bytes"] else f"{r['peak_bytes'] / 1e6:.2f}"
+            lines.append(f"| {r['solver']} | {r['discretisation']} | {r['nodes']} | {r['error']:.1e} | {rel} "
+                         f"| {r['grad_norm']:.1e} | {r['iterations']} | {'yes' if r['converged'] else 'no'} "
+                         f"| {r['warm_time'] * 1e3:.2f} | {r['compile_time']:.2f} | {mem} |")
+        lines.append("")
+    with open(os.path.join(RESULTS, "error_vs_time.md"), "w") as handle:
+        handle.write("\n".join(lines))
 
 
 def plot(rows):
