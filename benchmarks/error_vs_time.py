@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import os
 import statistics
+import subprocess
 import sys
 import time
 
@@ -69,31 +71,26 @@ def scenes():
     }
 
 
-def timed_solves(scene, nodes, repeats, **kwargs):
-    """First call (compile + solve) and the median of `repeats` warm calls."""
-    start = time.perf_counter()
-    sol = ec.solve(scene, nodes=nodes, warn=False, **kwargs)
-    first = time.perf_counter() - start
-    warm = []
-    for _ in range(repeats):
-        sol = ec.solve(scene, nodes=nodes, warn=False, **kwargs)
-        warm.append(sol.time)
-    return sol, first, statistics.median(warm)
-
-
-def compile_cost(scene, nodes, **kwargs):
-    """(seconds to trace and compile the solve, peak device-buffer estimate of the compiled
-    program: arguments + outputs + temporaries). An explicit lower().compile() compiles
-    afresh even when jit's cache holds the program (the reference solves fill it)."""
+def timed_solve(scene, nodes, repeats, **kwargs):
+    """Compile the solve once, explicitly (lower + compile: trace and compile seconds, and
+    the program's peak device-buffer estimate, arguments + outputs + temporaries), then the
+    median of `repeats` warm calls of that program: the call `ec.solve` makes.
+    Returns (raw result, warm seconds, compile seconds, peak bytes)."""
     options = make_options(nodes, kwargs.get("method", "newton"), kwargs.get("discretisation", "fd2"),
-                           precondition=kwargs.get("precondition", True), scene=scene)
+                           max_iterations=kwargs.get("max_iterations"), precondition=kwargs.get("precondition", True),
+                           scene=scene)
     start = time.perf_counter()
     compiled = _solve_compiled.lower(scene, None, options=options).compile()
-    seconds = time.perf_counter() - start
+    compile_time = time.perf_counter() - start
     stats = compiled.memory_analysis()
-    if stats is None:
-        return seconds, float("nan")
-    return seconds, stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+    peak = (float("nan") if stats is None else
+            stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes)
+    warm = []
+    for _ in range(repeats + 1):  # the first call also loads the program: not counted
+        start = time.perf_counter()
+        raw = jax.block_until_ready(compiled(scene, None))
+        warm.append(time.perf_counter() - start)
+    return raw, statistics.median(warm[1:]), compile_time, peak
 
 
 def energy_function(scene, nodes):
@@ -175,47 +172,74 @@ def solver_grid(quick):
     ]
 
 
+def solve_scene(index, quick, repeats):
+    """Every solver and node count on scene `index`: (rows, references)."""
+    rows = []
+    references = {}
+    name, (scene, exact) = list(scenes().items())[index]
+    if exact is None:
+        fine = ec.solve(scene, nodes=48, discretisation="chebyshev")
+        exact = float(fine.energy)
+        fd = [float(ec.solve(scene, nodes=n).energy) for n in (256, 512)]
+        richardson = (4 * fd[1] - fd[0]) / 3
+        references[name] = (exact, richardson)
+        print(f"{name}: E* = {exact:.15e} (chebyshev 48), Richardson fd2 256/512 {richardson:.15e}", flush=True)
+    for label, disc, node_list, kwargs in solver_grid(quick):
+        for nodes in node_list:
+            kw = {"discretisation": disc} | kwargs
+            reps = 1 if "precondition" in kwargs else repeats
+            raw, warm, compile_time, peak_bytes = timed_solve(scene, nodes, reps, **kw)
+            row = dict(scene=name, solver=label, discretisation=disc, nodes=nodes, energy=float(raw["energy"]),
+                       grad_norm=float(raw["grad_norm"]), iterations=int(raw["iterations"]),
+                       converged=bool(raw["converged"]), warm_time=warm, compile_time=compile_time,
+                       peak_bytes=peak_bytes)
+            rows.append(row | _errors(row["energy"], exact))
+            print(_line(rows[-1]), flush=True)
+            # Compiled programs hold executable memory maps; ~100 in one process
+            # exhaust the kernel's map count (LLVM "Cannot allocate memory").
+            jax.clear_caches()
+    for nodes in ([16, 32] if quick else [16, 32, 64]):
+        for label, fn in (("scipy L-BFGS-B", scipy_row), ("jaxopt LBFGS", jaxopt_row)):
+            out = fn(scene, nodes, 1e-7, 200000 if label.startswith("scipy") else 20000)
+            if out is None:
+                continue
+            row = dict(scene=name, solver=label, discretisation="fd2", nodes=nodes) | out
+            rows.append(row | _errors(row["energy"], exact))
+            print(_line(rows[-1]), flush=True)
+    return rows, references
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--scene", type=int, help=argparse.SUPPRESS)  # child: one scene
+    parser.add_argument("--part", help=argparse.SUPPRESS)  # child: where to write its rows
     args = parser.parse_args(argv)
     repeats = 2 if args.quick else args.repeats
     os.makedirs(RESULTS, exist_ok=True)
-    rows = []
-    references = {}
-    for name, (scene, exact) in scenes().items():
-        if exact is None:
-            fine = ec.solve(scene, nodes=48, discretisation="chebyshev")
-            exact = float(fine.energy)
-            fd = [float(ec.solve(scene, nodes=n).energy) for n in (256, 512)]
-            richardson = (4 * fd[1] - fd[0]) / 3
-            references[name] = (exact, richardson)
-            print(f"{name}: E* = {exact:.15e} (chebyshev 48), Richardson fd2 256/512 {richardson:.15e}", flush=True)
-        for label, disc, node_list, kwargs in solver_grid(args.quick):
-            for nodes in node_list:
-                kw = {"discretisation": disc} | kwargs
-                reps = 1 if "precondition" in kwargs else repeats
-                sol, _, warm = timed_solves(scene, nodes, reps, **kw)
-                compile_time, peak_bytes = compile_cost(scene, nodes, **kw)
-                row = dict(scene=name, solver=label, discretisation=disc, nodes=nodes, energy=float(sol.energy),
-                           grad_norm=float(sol.grad_norm), iterations=int(sol.iterations),
-                           converged=bool(sol.converged), warm_time=warm, compile_time=compile_time,
-                           peak_bytes=peak_bytes)
-                rows.append(row | _errors(row["energy"], exact))
-                print(_line(rows[-1]), flush=True)
-        for nodes in ([16, 32] if args.quick else [16, 32, 64]):
-            for label, fn in (("scipy L-BFGS-B", scipy_row), ("jaxopt LBFGS", jaxopt_row)):
-                out = fn(scene, nodes, 1e-7, 200000 if label.startswith("scipy") else 20000)
-                if out is None:
-                    continue
-                row = dict(scene=name, solver=label, discretisation="fd2", nodes=nodes) | out
-                rows.append(row | _errors(row["energy"], exact))
-                print(_line(rows[-1]), flush=True)
-    write_csv(rows)
-    write_table(rows)
-    plot(rows)
-    write_targets(rows, references)
+    if args.scene is None:
+        rows, references = [], {}
+        for index in range(len(scenes())):
+            # One process per scene: a fresh compiler each time (see jax.clear_caches below).
+            part = os.path.join(RESULTS, f".error_vs_time_part{index}.json")
+            command = [sys.executable, os.path.abspath(__file__), "--scene", str(index), "--part", part,
+                       "--repeats", str(args.repeats)] + (["--quick"] if args.quick else [])
+            subprocess.run(command, check=True)
+            with open(part) as handle:
+                data = json.load(handle)
+            os.remove(part)
+            rows += data["rows"]
+            references.update({k: tuple(v) for k, v in data["references"].items()})
+        write_csv(rows)
+        write_table(rows)
+        plot(rows)
+        write_targets(rows, references)
+        return 0
+    rows, references = solve_scene(args.scene, args.quick, repeats)
+    with open(args.part, "w") as handle:
+        json.dump({"rows": rows, "references": references}, handle)
+    return 0
 
 
 def _errors(energy, exact):
