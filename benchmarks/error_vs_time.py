@@ -48,6 +48,7 @@ from elasticurve._solve import _solve_compiled, make_options  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
 GAMMA, NU = 0.1, 0.5
+SLOW_ROW_SECONDS = 10.0  # stop repeating a row's warm calls after this much time
 C = GAMMA**2 / 3
 
 
@@ -90,6 +91,8 @@ def timed_solve(scene, nodes, repeats, **kwargs):
         start = time.perf_counter()
         raw = jax.block_until_ready(compiled(scene, None))
         warm.append(time.perf_counter() - start)
+        if len(warm) >= 2 and sum(warm) > SLOW_ROW_SECONDS:
+            break  # a slow row's median of fewer calls is precise enough
     return raw, statistics.median(warm[1:]), compile_time, peak
 
 

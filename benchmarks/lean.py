@@ -33,6 +33,8 @@ ROD = dict(gamma=0.1, nu=0.5)
 
 
 def timed(scene, repeats, **kwargs):
+    # Another case may have compiled the same program already: compile afresh.
+    jax.clear_caches()
     start = time.perf_counter()
     sol = ec.solve(scene, warn=False, **kwargs)
     first = time.perf_counter() - start
@@ -97,6 +99,7 @@ def timed_general_twist(scene, kwargs, repeats):
 
     options = _solve.make_options(kwargs["nodes"], "newton", "fd2")  # no scene: phi kept
     run = _solve._solve_compiled
+    jax.clear_caches()
     start = time.perf_counter()
     raw = jax.block_until_ready(run(scene, None, options))
     first = time.perf_counter() - start

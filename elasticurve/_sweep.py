@@ -410,8 +410,9 @@ def _solve_sharded(scenes, init, cold, carry, options, mesh):
     loop over all devices (an all-reduce of the stopping test every iteration).
     check_vma is off because the solver linearises with tangents that do not vary over
     devices, which shard_map's type check rejects although all the work is per device.
-    On CPU host devices XLA (jax 0.10.2) runs the shards one after another, so the split
-    saves no time there; it does on several accelerators."""
+    On CPU host devices the shards share the machine's cores, so the split saves little
+    there (benchmarks/sweep.py: 5.8 s on two host devices against 6.1 s on one); it pays
+    on several accelerators."""
     spec = jax.sharding.PartitionSpec("sweep")
     per_device = jax.shard_map(lambda a, b, c, d: _solve_chunk(a, b, c, d, options), mesh=mesh,
                                in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
