@@ -24,6 +24,7 @@ STATUS_LABELS = {
     _status.CONSTRAINT: "constraint",
     _status.TOLERANCE: "tolerance",
     _status.UNRESOLVED_START: "unresolved start",
+    _status.TORN: "torn element",
 }
 COLOR_LABELS = {
     "energy": "energy $E/\\Sigma$",
