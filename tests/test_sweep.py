@@ -103,9 +103,12 @@ def assert_matches(result, index, sol):
     # converged solve forgets and an unfinished one carries along its path.
     rel, atol = (1e-9, 1e-7) if bool(sol.converged) else (1e-6, 1e-4)
     assert result.energy[index] == pytest.approx(float(sol.energy), rel=rel, abs=1e-300)
+    # The parts are not stationary at the minimum, only their sum is: a node difference
+    # dx moves them at first order, so they agree to sqrt(tolerance) ~ 1e-6, not 1e-9.
+    parts_rel = 1e-5 if bool(sol.converged) else 1e-4
     for part, value in sol.energy_parts.items():
         floor = 1e-14 * float(sol.energy)
-        assert result.energy_parts[part][index] == pytest.approx(float(value), rel=100 * rel, abs=floor)
+        assert result.energy_parts[part][index] == pytest.approx(float(value), rel=parts_rel, abs=floor)
     np.testing.assert_allclose(result.nodes_at(index), np.asarray(sol.nodes), atol=atol)
 
 
