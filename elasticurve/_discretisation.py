@@ -226,8 +226,8 @@ def resample(solution, nodes: int, discretisation: str = DEFAULT_DISCRETISATION)
     """A solution's nodes carried to another node count or discretisation: (u, v, phi)
     interpolated linearly in reference arc length onto `node_positions(nodes, L,
     discretisation)`, shape (nodes, 3). Used as `init=`, it starts a fine solve from a
-    coarse one (coarse-to-fine), which reaches minima a fine solve from the geodesic start
-    can miss: the coarse energy landscape has fewer narrow valleys to fall into."""
+    coarse one (coarse-to-fine), which can reach minima the fine solve misses from its own
+    start (benchmarks/stability.py: the saddle rod with taubar = 10 at 128 nodes)."""
     s_old = np.asarray(solution.s)
     if s_old.ndim != 1:
         raise ValueError(f"solution must be one solve (s of shape (N,)), got s of shape {s_old.shape}.")

@@ -19,8 +19,7 @@ import numpy as np
 
 from . import _checks, _status
 from . import _discretisation as disc_mod
-from ._energy import CONVEX_STRETCH_SQ, make_problem, total_energy, twist_rate
-from ._energy import constraint_values as _energy_constraint_stretch
+from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_energy, twist_rate
 from ._fields import node_fields
 from ._initial_guess import STARTS, best_start, geodesic_guess
 from ._newton import PD_SHIFT, NewtonCarry, newton
@@ -259,7 +258,7 @@ def starting_nodes(scene: Scene, problem, options: SolveOptions):
 def start_is_unresolved(problem, nodes, tether):
     """A unit-speed start has discrete stretch close to 1; far from it (|Lam^2 - 1| >= 0.5)
     the chart is too singular for the node spacing, which then explains a failure."""
-    c0, _ = _energy_constraint_stretch(problem, nodes.reshape(problem.nodes, 3).at[0, :2].set(tether))
+    c0, _ = constraint_values(problem, nodes.reshape(problem.nodes, 3).at[0, :2].set(tether))
     return ~(jnp.max(jnp.abs(c0)) < 0.5)
 
 
@@ -313,7 +312,7 @@ def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carr
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
     if problem.extensible:
-        stretch_sq_minus_one, _ = _energy_constraint_stretch(problem, nodes_out)
+        stretch_sq_minus_one, _ = constraint_values(problem, nodes_out)
         torn = jnp.max(stretch_sq_minus_one) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
         status = jnp.where(torn & (status != _status.NONFINITE) & (status != _status.DEGENERATE), _status.TORN, status)
     if init is None:
