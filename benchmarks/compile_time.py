@@ -1,14 +1,25 @@
-"""Compile-time targets: the first call in a fresh process, with and without the persistent
-compilation cache, with and without `ec.use_fast_compilation()`, and a retracing check.
+"""Time to the first answer: program sizes per stage, and first calls in fresh processes.
 
-Each measurement runs in its own Python process (a first call is only first once). Writes
-benchmarks/results/compile_time.md and compile_time.csv.
+1. Program sizes: jaxpr equations (nested jaxprs included) of each stage of a solve, and of
+   the pieces inside one Newton iteration, for a built-in and a user-defined surface.
+2. First calls: each scene in its own Python process with no persistent cache (a first call
+   is only first once): import, the first `ec.solve` (wall time, and the solution's own
+   split into compiling and solving), `init=` from that solution, the warm solve, and for
+   some scenes the first `equilibrium_energy`, its `jax.grad`, the first `sweep` and the first
+   `optimize_tether` (each with a second call beside it, which is its run time alone).
+3. The persistent cache: the default scene solved by a second process that finds the first
+   one's compiled programs in `ec.enable_cache(dir)`.
 
-Run:  python benchmarks/compile_time.py
+`--source DIR` runs part 2 and 3 against another checkout of elasticurve (the "before"
+column of benchmarks/README.md); the child processes use only the public API.
+
+Writes benchmarks/results/compile_time.md and compile_time.csv (or compile_time_SUFFIX.*).
+Run:  python benchmarks/compile_time.py [--source DIR --suffix before]
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import os
@@ -18,71 +29,227 @@ import tempfile
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
+SCENES = {
+    "cylinder (built-in)": "ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), "
+                           "ec.Rod(gamma=0.1), tether=(0.0, 0.0), heading=math.atan2(0.7, 0.4))",
+    "sphere (built-in)": "ec.Scene(ec.surfaces.sphere(), ec.ReferenceCurve(kappa=1.5), ec.Rod(gamma=0.1), "
+                         "tether=(1.0, 0.0), heading=0.0)",
+    "user saddle": "ec.Scene(ec.Surface(lambda u, v: jnp.array([u, v, 0.5 * (u**2 - v**2)])), "
+                   "ec.ReferenceCurve(kappa=-1.2, tau=-0.3), ec.Rod(gamma=0.1), tether=(0.0, 0.0), heading=0.3)",
+    "user ellipsoid": "ec.Scene(ec.Surface(lambda u, v: jnp.array([1.5 * jnp.sin(u) * jnp.cos(v), "
+                      "jnp.sin(u) * jnp.sin(v), 0.7 * jnp.cos(u)])), ec.ReferenceCurve(kappa=1.0, length=2.0), "
+                      "ec.Rod(gamma=0.1), tether=(math.pi / 2, 0.3), heading=math.pi / 2)",
+    "inextensible (cylinder)": "ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), "
+                               "ec.Rod(gamma=0.1, extensible=False), tether=(0.0, 0.0), heading=1.0)",
+}
+# (scene, solve keywords, extras measured after the solve)
+CASES = [
+    ("cylinder (built-in)", {}, ("sweep", "tether")),
+    ("sphere (built-in)", {}, ("estar",)),
+    ("user saddle", {}, ()),
+    ("user ellipsoid", {}, ("estar",)),
+    ("user saddle", {"discretisation": "chebyshev", "nodes": 16}, ()),
+    ("inextensible (cylinder)", {}, ()),
+]
+
 CHILD = r"""
 import json, math, sys, time
 t0 = time.perf_counter()
 import elasticurve as ec
-fast, cache = sys.argv[1] == "1", sys.argv[2]
-if fast:
-    ec.use_fast_compilation()
 import jax
+import jax.numpy as jnp
+ec.use_fast_compilation()
 jax.config.update("jax_enable_x64", True)
+cache = sys.argv[3]
 if cache:
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-t_import = time.perf_counter() - t0
-scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1, nu=0.5),
-                 tether=(0.0, 0.0), heading=math.atan2(0.7, 0.4))
-t1 = time.perf_counter()
-first = ec.solve(scene, nodes=64)
-t_first = time.perf_counter() - t1
-warm = min(ec.solve(scene, nodes=64).time for _ in range(5))
-from elasticurve._solve import _solve_compiled
-before = _solve_compiled._cache_size()
-for kappa, tau, gamma, nu, tether, heading, radius in [(0.5, 0.1, 0.05, 0.3, (0.2, 0.1), 0.3, 1.3),
-                                                       (1.2, -0.4, 0.2, 0.0, (-1.0, 2.0), 2.0, 0.7)]:
-    other = ec.Scene(ec.surfaces.cylinder(radius), ec.ReferenceCurve(kappa=kappa, tau=tau),
-                     ec.Rod(gamma=gamma, nu=nu), tether=tether, heading=heading)
-    ec.solve(other, nodes=64, warn=False)
-print(json.dumps(dict(import_s=t_import, first_call_s=t_first, warm_ms=1e3 * warm,
-                      recompiles_when_values_change=_solve_compiled._cache_size() - before,
-                      converged=bool(first.converged))))
+out = dict(import_s=time.perf_counter() - t0)
+t = time.perf_counter()
+scene = eval(sys.argv[1])
+out["scene_s"] = time.perf_counter() - t
+kw = json.loads(sys.argv[2])
+kw.setdefault("nodes", 64)
+t = time.perf_counter()
+sol = ec.solve(scene, warn=False, **kw)
+out["first_solve_s"] = time.perf_counter() - t
+out["first_solve_compile_s"] = getattr(sol, "compile_time", float("nan"))
+out["first_solve_solving_s"] = sol.time
+out["status"] = int(sol.status)
+out["energy"] = float(sol.energy)
+t = time.perf_counter()
+ec.solve(scene, init=sol.nodes, warn=False, **kw)
+out["init_solve_s"] = time.perf_counter() - t
+warm = []
+for _ in range(15):
+    t = time.perf_counter()
+    ec.solve(scene, warn=False, **kw)
+    warm.append(time.perf_counter() - t)
+out["warm_ms"] = 1e3 * sorted(warm)[len(warm) // 2]
+extras = sys.argv[4].split(",") if sys.argv[4] else []
+def twice(label, fn):
+    t = time.perf_counter(); value = fn(); out[label + "_first_s"] = time.perf_counter() - t
+    t = time.perf_counter(); fn(); out[label + "_second_s"] = time.perf_counter() - t
+    return value
+if "estar" in extras:
+    twice("estar", lambda: float(ec.equilibrium_energy(scene, nodes=kw["nodes"])))
+    twice("grad", lambda: jax.block_until_ready(jax.grad(ec.equilibrium_energy)(scene, nodes=kw["nodes"])))
+if "sweep" in extras:
+    import numpy as np
+    twice("sweep", lambda: ec.sweep(scene, {"kappa": np.linspace(0.5, 0.9, 4)}, nodes=kw["nodes"],
+                                    progress=False, warn=False))
+if "tether" in extras:
+    twice("tether", lambda: ec.optimize_tether(scene, nodes=kw["nodes"], warn=False))
+print(json.dumps(out))
 """
 
 
-def run(fast, cache):
-    out = subprocess.run([sys.executable, "-c", CHILD, "1" if fast else "0", cache], capture_output=True,
-                         text=True, timeout=600)
-    if out.returncode != 0:
-        raise RuntimeError(out.stderr)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def child(source, scene, keywords, extras, cache=""):
+    env = dict(os.environ)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    if source:
+        env["PYTHONPATH"] = os.path.abspath(source)
+    proc = subprocess.run([sys.executable, "-c", CHILD, SCENES[scene], json.dumps(keywords), cache,
+                           ",".join(extras)], capture_output=True, text=True, timeout=1200, env=env,
+                          cwd=tempfile.gettempdir())
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-3000:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def count_equations(jaxpr) -> int:
+    """Equations of a jaxpr, the jaxprs nested in its loops and branches included."""
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += 1
+        for param in eqn.params.values():
+            for item in param if isinstance(param, (tuple, list)) else (param,):
+                inner = getattr(item, "jaxpr", None)
+                inner = getattr(inner, "jaxpr", inner)
+                if inner is not None and hasattr(inner, "eqns"):
+                    n += count_equations(inner)
+    return n
+
+
+def program_sizes():
+    """Jaxpr equations of each stage and of the pieces of one Newton iteration."""
+    import functools
+    import math
+
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    import elasticurve as ec
+    from elasticurve import _newton, _solve
+    from elasticurve._fields import node_fields
+
+    rows = []
+    for name in ("cylinder (built-in)", "user saddle"):
+        scene = eval(SCENES[name], {"ec": ec, "jnp": jnp, "math": math})
+        rows += _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools)
+    return rows
+
+
+def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools):
+    if True:
+        options = _solve.make_options(64, "newton", "fd2", scene=scene)
+        start_o, minimise_o, report_o = _solve._stage_options(options)
+        x0 = jnp.asarray(_solve.start_nodes(scene, start_o))
+        problem, objective = _solve._objective_of(scene, x0, minimise_o)
+        x, lam = objective.tether_values, jnp.zeros(objective.n_constraints)
+        state = _newton.newton_init(objective, x, lam)
+        settings = _newton.NewtonSettings(200, 1e-12, 1e-10)
+        result = _solve.minimise(scene, x0, minimise_o)
+        hessian = objective.value_grad_hessian(x, lam)[1]
+        s_nodes = problem.discretisation.nodes(scene.reference.length, 64)
+
+        def size(fn, *args):
+            return count_equations(jax.make_jaxpr(fn)(*args).jaxpr)
+
+        pieces = {
+            "stage 1: start (three shots and their energies)":
+                size(functools.partial(_solve.start_nodes, options=start_o), scene),
+            "stage 2: minimise (the Newton loop)":
+                size(functools.partial(_solve.minimise, options=minimise_o), scene, x0),
+            "stage 3: report (certificate, status, fields)": size(functools.partial(_solve.report, options=report_o),
+                                                                  scene, x0, jnp.asarray(True), result),
+            "  one Newton iteration": size(lambda st: _newton.newton_step(objective, st, settings), state),
+            "    energy, gradient and banded Hessian": size(lambda y: objective.value_grad_hessian(y, lam), x),
+            "    line-search trial (merit of two trials)": size(lambda y: jax.vmap(lambda z: objective.merit(z, lam))(
+                jnp.stack([y, y])), x),
+            "    retraction of a trial": size(lambda y: objective.retract(y, y), x),
+            "    escape direction (8 inverse iterations)": size(lambda h: _newton.leftmost_direction(
+                h.cholesky()[0], h, _newton.scaling(h), objective.mask, 8), hessian),
+            "  certificate after the loop": size(lambda st: _newton.newton_result(objective, st), state),
+            "  fields": size(lambda y: node_fields(problem, objective.nodes(y), jnp.zeros(63),
+                                                   scene.reference.kappa_at(s_nodes),
+                                                   scene.reference.tau_at(s_nodes)), x),
+            "one energy evaluation": size(lambda y: objective.energy(y), x),
+        }
+        return [dict(scene=name, piece=piece, equations=n) for piece, n in pieces.items()]
+
+
+def first_calls(source):
+    rows = []
+    for scene, keywords, extras in CASES:
+        label = scene + ("".join(f", {k}={v}" for k, v in keywords.items()))
+        print(f"  {label} ...", flush=True)
+        rows.append(dict(case=label, **child(source, scene, keywords, extras)))
+    with tempfile.TemporaryDirectory() as cache:
+        filled = child(source, "cylinder (built-in)", {}, (), cache)
+        again = child(source, "cylinder (built-in)", {}, (), cache)
+    rows.append(dict(case="cylinder (built-in), persistent cache: first process", **filled))
+    rows.append(dict(case="cylinder (built-in), persistent cache: second process", **again))
+    return rows
+
+
+def fmt(value, scale=1.0, digits=2):
+    if value is None or value != value:
+        return ""
+    return f"{value * scale:.{digits}f}"
+
+
+def write(rows, sizes, suffix):
+    os.makedirs(RESULTS, exist_ok=True)
+    stem = "compile_time" + (f"_{suffix}" if suffix else "")
+    keys = sorted({k for r in rows for k in r})
+    with open(os.path.join(RESULTS, stem + ".csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["case"] + [k for k in keys if k != "case"])
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = ["# First calls, each case in a fresh process (2-core CPU, no GPU, 64 nodes unless said)", "",
+             "| case | import (s) | first solve (s) | of which compiling (s) | init= after it (s) | warm (ms) "
+             "| E* first / second (s) | grad E* first / second (s) | sweep first / second (s) "
+             "| tether first / second (s) | status |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    def pair(r, k):
+        return f"{fmt(r.get(k + '_first_s'))} / {fmt(r.get(k + '_second_s'))}" if k + "_first_s" in r else ""
+
+    for r in rows:
+        lines.append(f"| {r['case']} | {fmt(r['import_s'])} | {fmt(r['first_solve_s'])} | "
+                     f"{fmt(r.get('first_solve_compile_s'))} | {fmt(r['init_solve_s'], digits=3)} | "
+                     f"{fmt(r['warm_ms'], digits=2)} | {pair(r, 'estar')} | {pair(r, 'grad')} | {pair(r, 'sweep')} | "
+                     f"{pair(r, 'tether')} | {r['status']} |")
+    if sizes:
+        lines += ["", "# Program sizes (jaxpr equations, nested jaxprs included; 64 nodes, Newton, fd2)", "",
+                  "| piece | " + " | ".join(sorted({s['scene'] for s in sizes})) + " |", "|---|---|---|"]
+        for piece in dict.fromkeys(s["piece"] for s in sizes):
+            values = {s["scene"]: s["equations"] for s in sizes if s["piece"] == piece}
+            lines.append(f"| {piece} | " + " | ".join(str(values[k]) for k in sorted(values)) + " |")
+    with open(os.path.join(RESULTS, stem + ".md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
 
 
 def main():
-    os.makedirs(RESULTS, exist_ok=True)
-    rows = []
-    for fast in (False, True):
-        with tempfile.TemporaryDirectory() as cache:
-            for attempt in ("empty cache", "cache from the previous process"):
-                r = run(fast, cache) | {"fast_compilation": fast, "cache": attempt}
-                rows.append(r)
-                print(r, flush=True)
-        r = run(fast, "") | {"fast_compilation": fast, "cache": "no cache"}
-        rows.append(r)
-        print(r, flush=True)
-    with open(os.path.join(RESULTS, "compile_time.csv"), "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    lines = ["| use_fast_compilation | persistent cache | import (s) | first ec.solve (s) | warm (ms) "
-             "| recompiles when values change |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['fast_compilation']} | {r['cache']} | {r['import_s']:.2f} | {r['first_call_s']:.2f} "
-                     f"| {r['warm_ms']:.2f} | {r['recompiles_when_values_change']} |")
-    with open(os.path.join(RESULTS, "compile_time.md"), "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--source", default="", help="another checkout to measure (its directory)")
+    parser.add_argument("--suffix", default="", help="suffix of the result files")
+    args = parser.parse_args()
+    sizes = [] if args.source else program_sizes()
+    write(first_calls(args.source), sizes, args.suffix)
 
 
 if __name__ == "__main__":

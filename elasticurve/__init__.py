@@ -1,6 +1,8 @@
 """elasticurve: equilibrium shapes of elastic rods confined to rigid curved surfaces."""
 
 from . import surfaces as surfaces
+from ._compilation import default_cache_dir as default_cache_dir
+from ._compilation import enable_cache as enable_cache
 from ._compilation import use_fast_compilation as use_fast_compilation
 from ._discretisation import node_positions as node_positions
 from ._discretisation import resample as resample

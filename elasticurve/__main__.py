@@ -33,9 +33,7 @@ def main(argv=None) -> int:
     elasticurve.use_fast_compilation()
     jax.config.update("jax_enable_x64", True)
     if args.cache_dir:
-        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        elasticurve.enable_cache(args.cache_dir)
 
     import matplotlib
 

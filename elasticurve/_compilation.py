@@ -34,3 +34,31 @@ def use_fast_compilation() -> bool:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
     return True
+
+
+def default_cache_dir() -> str:
+    """Where `enable_cache` keeps compiled programs by default: $XDG_CACHE_HOME/elasticurve/jax
+    (~/.cache/elasticurve/jax), or $ELASTICURVE_CACHE_DIR when set."""
+    explicit = os.environ.get("ELASTICURVE_CACHE_DIR")
+    if explicit:
+        return explicit
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "elasticurve", "jax")
+
+
+def enable_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache in `path` (default `default_cache_dir()`)
+    and return the directory. A later process then loads each compiled program instead of
+    compiling it. Every program is kept, however quick to compile (JAX's defaults skip
+    those under a second, which are most of ours). This changes JAX's configuration for
+    the process; the library never calls it by itself."""
+    import jax
+
+    path = default_cache_dir() if path is None else os.fspath(path)
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"path must be a non-empty directory name or None, got {path!r}.")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path

@@ -47,6 +47,8 @@ class FiniteDifference:
     name: str = "fd2"
     min_nodes: int = 4
     bandwidth: int | None = 2  # Hessian half-bandwidth, in nodes
+    # Lam = 1 is imposed at the edge midpoints, the first samples of the energy.
+    constraints_at_first_samples: bool = True
 
     def nodes(self, length, n):
         return length * jnp.linspace(0.0, 1.0, n)
@@ -142,6 +144,7 @@ class Chebyshev:
     name: str = "chebyshev"
     min_nodes: int = 5
     bandwidth: int | None = None  # dense Hessian
+    constraints_at_first_samples: bool = False  # constrained at the nodes
     oversampling: int = 2
 
     def nodes(self, length, n):

@@ -35,7 +35,7 @@ ENERGY_PARTS = ("stretch", "bend_g", "bend_n", "twist")
 # Energies below ENERGY_FLOOR * energy_scale are resolved absolutely, not relatively.
 ENERGY_FLOOR = 1e-4
 # The stretching energy (1 - Lam^-2)^2 has its inflection at Lam^2 = 5/3 (Lam ~ 1.29):
-# beyond it the energy is concave, and bounded as Lam grows (see Objective.admissible).
+# beyond it the energy is concave, and bounded as Lam grows (see Objective.merit).
 CONVEX_STRETCH_SQ = 5.0 / 3.0
 # A stretch below this is a collapsed element: the curve has no tangent there.
 COLLAPSED_STRETCH = 1e-150
@@ -160,6 +160,31 @@ def energy_parts_of(problem: Problem, nodes):
     return {k: jnp.sum(weights[k] * parts[k]) / problem.length for k in ENERGY_PARTS}
 
 
+def _energy_of(problem: Problem, evaluated):
+    parts, weights = densities(problem, evaluated)
+    value = sum(jnp.sum(weights[k] * parts[k]) for k in ENERGY_PARTS) / problem.length
+    return jnp.where(is_degenerate(evaluated), jnp.nan, value)
+
+
+def stretch_squared(g, dw):
+    """Lam^2 = a(w', w') from the first fundamental form and coordinate derivatives."""
+    du, dv = dw[..., 0], dw[..., 1]
+    return g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
+
+
+def energy_and_constraint(problem: Problem, nodes):
+    """(E/Sigma, Lam^2 - 1 at the constraint points, their weights / L) from one evaluation
+    of the curve where the discretisation constrains the stretch at its first samples, so
+    that a value, a merit or an augmented Lagrangian traces the geometry once."""
+    evaluated = evaluate(problem, nodes)
+    value = _energy_of(problem, evaluated)
+    if problem.discretisation.constraints_at_first_samples:
+        (first, g_first, _), _ = evaluated
+        return value, stretch_squared(g_first, first.dw) - 1.0, first.weight / problem.length
+    c, weights = constraint_values(problem, nodes)
+    return value, c, weights
+
+
 def total_energy(problem: Problem, nodes):
     """E/Sigma of the node array (N, 3); NaN where the discrete curve is degenerate.
 
@@ -167,10 +192,7 @@ def total_energy(problem: Problem, nodes):
     of the parametrisation, or two nodes coincide); solvers step back from them and report
     a status instead.
     """
-    evaluated = evaluate(problem, nodes)
-    parts, weights = densities(problem, evaluated)
-    value = sum(jnp.sum(weights[k] * parts[k]) for k in ENERGY_PARTS) / problem.length
-    return jnp.where(is_degenerate(evaluated), jnp.nan, value)
+    return _energy_of(problem, evaluate(problem, nodes))
 
 
 def twist_rate(problem: Problem, nodes):
@@ -187,9 +209,7 @@ def constraint_values(problem: Problem, nodes):
     w, phi = nodes[:, :2], nodes[:, 2]
     points = problem.discretisation.constraint_samples(w, phi, problem.length)
     g = problem.discretisation.constraint_geometry(problem.surface, w, points)
-    du, dv = points.dw[:, 0], points.dw[:, 1]
-    stretch_sq = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
-    return stretch_sq - 1.0, points.weight / problem.length
+    return stretch_squared(g, points.dw) - 1.0, points.weight / problem.length
 
 
 def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCRETISATION):

@@ -83,5 +83,5 @@ def solve_cached(scene, nodes=64, method="newton", cache_dir=None, **options):
         _LOADED[path] = exported
         raw = exported.call(*leaves)
     raw = jax.block_until_ready(raw)
-    return Solution(**raw, time=time.perf_counter() - start, method=method,
+    return Solution(**raw, time=time.perf_counter() - start, compile_time=0.0, method=method,
                     discretisation=opts.discretisation)

@@ -53,6 +53,7 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
     h_first, k_first = residuals(g_first, d_first)
     parts, weights = _energy.densities(problem, evaluated)
     energy_parts = {k: jnp.sum(weights[k] * parts[k]) / problem.length for k in _energy.ENERGY_PARTS}
+    energy = sum(energy_parts.values())
     return dict(
         s=disc.nodes(problem.length, problem.nodes),
         u=w[:, 0],
@@ -72,7 +73,9 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
         h_residual=jnp.maximum(h_nodes, h_first),
         k_residual=jnp.maximum(k_nodes, k_first),
         energy_parts=energy_parts,
-        energy=sum(energy_parts.values()),
+        energy=energy,
+        # eq.23a is undefined here (a singular point, a collapsed element, or overflow).
+        degenerate=_energy.is_degenerate(evaluated) | ~jnp.isfinite(energy),
     )
 
 

@@ -112,7 +112,9 @@ def _lbfgs(objective, x0, lam0, energy_floor, *, max_iterations, gtol, rtol, cto
     x = to_x(state.z)
     (f, g), hessian = objective.value_grad_hessian(x, state.lam)
     pd, decrement_sq, min_eigenvalue = certificate(hessian, g, mask)
+    factor, _, _ = damped_factor(hessian, scaling(hessian))
     return MinimiseResult(
         x=x, lam=state.lam, iterations=state.iteration, status=state.status, objective=f,
         grad=g, decrement_sq=decrement_sq, min_eigenvalue=min_eigenvalue, positive_definite=pd,
+        newton_step=factor.solve(g),
     )

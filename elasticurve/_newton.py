@@ -61,6 +61,7 @@ class MinimiseResult(NamedTuple):
     min_eigenvalue: jax.Array  # of D^-1/2 H D^-1/2 at x
     positive_definite: jax.Array
     carry: object = None  # NewtonCarry to continue from x (Newton only)
+    newton_step: object = None  # H^-1 g at x, from the last factorisation (the envelope's correction)
 
 
 class NewtonCarry(NamedTuple):
@@ -136,7 +137,12 @@ def certificate(hessian, g, mask):
     return pd, jnp.where(pd, decrement_sq, jnp.inf), min_eigenvalue
 
 
-class _State(NamedTuple):
+class NewtonState(NamedTuple):
+    """Everything one Newton iteration hands the next: a solve is `newton_init`, then
+    `newton_step` until `done`, then `newton_result`. Whoever holds a state can pause,
+    resume or batch the solve; a continuation from a state takes exactly the steps the
+    uninterrupted solve would have taken."""
+
     x: jax.Array
     lam: jax.Array
     iteration: jax.Array
@@ -154,151 +160,185 @@ class _State(NamedTuple):
     factor: object
 
 
-def newton(objective, x0, lam0, energy_scale, energy_floor, *, max_iterations, rtol, ctol, carry=None):
+class NewtonSettings(NamedTuple):
+    """Static options of a Newton solve (hashable: part of the compiled program's key)."""
+
+    max_iterations: int
+    rtol: float
+    ctol: float
+
+
+def newton_step(objective, state: NewtonState, settings: NewtonSettings) -> NewtonState:
+    """One Newton iteration from `state`: evaluate, test, step (or stop at x)."""
     mask = objective.mask
+    max_iterations, rtol, ctol = settings
+    energy_floor = objective.problem.energy_floor
+    x, lam = state.x, state.lam
+    (f, g), hessian = objective.value_grad_hessian(x, lam)
+    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
+    scale = scaling(hessian)
+    factor, pd, shift = damped_factor(hessian, scale)
+    step = -factor.solve(g)
+    decrement_sq = -g @ step
+    tolerance = rtol * (jnp.abs(f) + energy_floor)
+    inner_converged = pd & (0.5 * decrement_sq <= tolerance)
 
-    def body(state: _State) -> _State:
-        x, lam = state.x, state.lam
-        (f, g), hessian = objective.value_grad_hessian(x, lam)
-        finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
-        scale = scaling(hessian)
-        factor, pd, shift = damped_factor(hessian, scale)
-        step = -factor.solve(g)
-        decrement_sq = -g @ step
-        tolerance = rtol * (jnp.abs(f) + energy_floor)
-        inner_converged = pd & (0.5 * decrement_sq <= tolerance)
+    if objective.constrained:
+        c, _ = objective.constraint(x)
+        constraint_ok = jnp.max(jnp.abs(c)) <= ctol
+        lam_next = lam + objective.rho * c  # Objective.multiplier_update, from this c
+    else:
+        constraint_ok = jnp.asarray(True)
+        lam_next = lam
+    converged = inner_converged & constraint_ok
+    out_of_budget = state.iteration >= max_iterations
+    stop = converged | ~finite | out_of_budget | (state.failures >= MAX_FAILURES)
 
-        if objective.constrained:
-            c, _ = objective.constraint(x)
-            constraint_ok = jnp.max(jnp.abs(c)) <= ctol
-        else:
-            constraint_ok = jnp.asarray(True)
-        converged = inner_converged & constraint_ok
-        out_of_budget = state.iteration >= max_iterations
-        stop = converged | ~finite | out_of_budget | (state.failures >= MAX_FAILURES)
+    # The escape direction when H is indefinite (the certificate is computed once,
+    # after the loop, from the factor carried out of it).
+    direction, curvature = jax.lax.cond(
+        pd,
+        lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
+        lambda: leftmost_direction(factor, hessian, scale, mask, ESCAPE_ITERATIONS),
+    )
+    # Negative curvature: add the leftmost direction, pointing downhill. Its length is
+    # a trust radius in the D-norm: first the length whose quadratic model would release
+    # the energy at stake, then twice the length the last line search accepted, so a
+    # slow slide along a nearly flat unstable direction speeds up instead of crawling.
+    use_direction = ~pd & (curvature < -PD_SHIFT)
+    direction = jnp.where(g @ direction > 0, -direction, direction)
+    model_size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_floor) / jnp.maximum(-curvature, 1e-300))
+    size = jnp.where(state.escape_size > 0, state.escape_size, model_size)
+    step = step + jnp.where(use_direction, size, 0.0) * direction
 
-        # The escape direction when H is indefinite (the certificate is computed once,
-        # after the loop, from the factor carried out of it).
-        direction, curvature = jax.lax.cond(
-            pd,
-            lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
-            lambda: leftmost_direction(factor, hessian, scale, mask, ESCAPE_ITERATIONS),
-        )
-        # Negative curvature: add the leftmost direction, pointing downhill. Its length is
-        # a trust radius in the D-norm: first the length whose quadratic model would release
-        # the energy at stake, then twice the length the last line search accepted, so a
-        # slow slide along a nearly flat unstable direction speeds up instead of crawling.
-        use_direction = ~pd & (curvature < -PD_SHIFT)
-        direction = jnp.where(g @ direction > 0, -direction, direction)
-        model_size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_floor) / jnp.maximum(-curvature, 1e-300))
-        size = jnp.where(state.escape_size > 0, state.escape_size, model_size)
-        step = step + jnp.where(use_direction, size, 0.0) * direction
+    # Multipliers move when the inner problem has converged but the constraint has not;
+    # the iteration after an update always takes a Newton step at the new multipliers,
+    # because a decrement below tolerance says the energy is settled, not the constraint.
+    update_multipliers = (objective.constrained & inner_converged & ~constraint_ok
+                          & ~state.just_updated)
+    converged = converged & ~state.just_updated
+    stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
 
-        # Multipliers move when the inner problem has converged but the constraint has not;
-        # the iteration after an update always takes a Newton step at the new multipliers,
-        # because a decrement below tolerance says the energy is settled, not the constraint.
-        update_multipliers = (objective.constrained & inner_converged & ~constraint_ok
-                              & ~state.just_updated)
-        converged = converged & ~state.just_updated
-        stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
-        lam_next = objective.multiplier_update(x, lam) if objective.constrained else lam
+    slope = g @ step
+    curvature_along = step @ hessian.matvec(step)
+    near_minimum = pd & ((0.5 * decrement_sq <= 1e-6 * (jnp.abs(f) + energy_floor))
+                         | state.just_updated)
+    rounding = 1e-13 * (jnp.abs(f) + energy_floor)
 
-        slope = g @ step
-        curvature_along = step @ hessian.matvec(step)
-        near_minimum = pd & ((0.5 * decrement_sq <= 1e-6 * (jnp.abs(f) + energy_floor))
-                             | state.just_updated)
-        rounding = 1e-13 * (jnp.abs(f) + energy_floor)
+    def merit(y):
+        # Steps that tear an element (Objective.merit) count as infinitely bad.
+        return objective.merit(y, lam)
 
-        def merit(y):
-            # Steps that tear an element (Objective.admissible) count as infinitely bad.
-            return jnp.where(objective.admissible(y), objective.value(y, lam), jnp.inf)
+    def acceptable(t, f_new):
+        model = t * slope + 0.5 * t**2 * jnp.minimum(curvature_along, 0.0)
+        armijo = f_new - f <= ARMIJO * model
+        # Near the minimum the decrease is below rounding: accept a full Newton step
+        # that does not raise the objective by more than rounding.
+        full_step_ok = (t == 1.0) & near_minimum & (f_new <= f + rounding)
+        return jnp.isfinite(f_new) & (armijo | full_step_ok)
 
-        def acceptable(t, f_new):
-            model = t * slope + 0.5 * t**2 * jnp.minimum(curvature_along, 0.0)
-            armijo = f_new - f <= ARMIJO * model
-            # Near the minimum the decrease is below rounding: accept a full Newton step
-            # that does not raise the objective by more than rounding.
-            full_step_ok = (t == 1.0) & near_minimum & (f_new <= f + rounding)
-            return jnp.isfinite(f_new) & (armijo | full_step_ok)
+    def ls_cond(carry):
+        t, f_new, k = carry
+        return (k == 0) | (~acceptable(t, f_new) & (k < MAX_HALVINGS))
 
-        def ls_cond(carry):
-            t, f_new, k = carry
-            return (k == 0) | (~acceptable(t, f_new) & (k < MAX_HALVINGS))
+    def ls_body(carry):
+        # Each trial step is tried straight and retracted (see Objective.retract); the
+        # lower energy wins, so the retraction can only help.
+        t, _, _, k = carry
+        t = jnp.where(k == 0, 1.0, 0.5 * t)
+        straight = x + t * step
+        if not RETRACT:
+            return t, merit(straight), straight, k + 1
+        retracted = objective.retract(x, t * step)
+        # One energy evaluation for both trials (vmap traces it once).
+        f_straight, f_retracted = jax.vmap(merit)(jnp.stack([straight, retracted]))
+        better = jnp.isfinite(f_retracted) & ~(f_retracted >= f_straight)
+        return (t, jnp.where(better, f_retracted, f_straight), jnp.where(better, retracted, straight),
+                k + 1)
 
-        def ls_body(carry):
-            # Each trial step is tried straight and retracted (see Objective.retract); the
-            # lower energy wins, so the retraction can only help.
-            t, _, _, k = carry
-            t = jnp.where(k == 0, 1.0, 0.5 * t)
-            straight = x + t * step
-            f_straight = merit(straight)
-            if not RETRACT:
-                return t, f_straight, straight, k + 1
-            retracted = objective.retract(x, t * step)
-            f_retracted = merit(retracted)
-            better = jnp.isfinite(f_retracted) & ~(f_retracted >= f_straight)
-            return (t, jnp.where(better, f_retracted, f_straight), jnp.where(better, retracted, straight),
-                    k + 1)
+    def line_search():
+        t, f_new, trial, _ = jax.lax.while_loop(
+            lambda carry: ls_cond((carry[0], carry[1], carry[3])), ls_body,
+            (jnp.asarray(1.0), f, x, jnp.asarray(0)))
+        return t, acceptable(t, f_new), trial
 
-        def line_search():
-            t, f_new, trial, _ = jax.lax.while_loop(
-                lambda carry: ls_cond((carry[0], carry[1], carry[3])), ls_body,
-                (jnp.asarray(1.0), f, x, jnp.asarray(0)))
-            return t, acceptable(t, f_new), trial
+    skip_search = stop | update_multipliers
+    t, accepted, trial = jax.lax.cond(
+        skip_search, lambda: (jnp.asarray(0.0), jnp.asarray(False), x), line_search)
+    x_next = jnp.where(accepted, trial, x)
+    failures = jnp.where(accepted | update_multipliers, 0, state.failures + 1)
 
-        skip_search = stop | update_multipliers
-        t, accepted, trial = jax.lax.cond(
-            skip_search, lambda: (jnp.asarray(0.0), jnp.asarray(False), x), line_search)
-        x_next = jnp.where(accepted, trial, x)
-        failures = jnp.where(accepted | update_multipliers, 0, state.failures + 1)
+    if DEBUG:
+        jax.debug.print("it {i} f {f:.6e} dec2 {d:.3e} pd {p} t {t:.3e} acc {a} upd {u} c {c:.3e} "
+                        "q {q:.3e} sh {sh:.1e}", q=curvature, sh=shift,
+                        i=state.iteration, f=f, d=decrement_sq, p=pd, t=t, a=accepted,
+                        u=update_multipliers, c=jnp.max(jnp.abs(c)) if objective.constrained else 0.0)
+    status = jnp.select(
+        [converged, ~finite, out_of_budget, state.failures >= MAX_FAILURES],
+        [_status.CONVERGED, _status.NONFINITE, _status.MAX_ITERATIONS, _status.STALLED],
+        _status.RUNNING,
+    )
+    return NewtonState(
+        x=jnp.where(stop, x, x_next),
+        lam=jnp.where(update_multipliers & ~stop, lam_next, lam),
+        iteration=state.iteration + jnp.where(stop, 0, 1),
+        # On stopping, keep what this iteration was entered with: a continuation
+        # re-enters it from the same x.
+        failures=jnp.where(stop, state.failures, failures),
+        just_updated=update_multipliers & ~stop,
+        escape_size=jnp.where(stop, state.escape_size,
+                              jnp.where(use_direction & accepted, 2.0 * t * size,
+                                        jnp.where(use_direction, 0.25 * size, 0.0))),
+        done=stop,
+        status=status,
+        f=f,
+        g=g,
+        decrement_sq=jnp.where(pd, decrement_sq, jnp.inf),
+        pd=pd,
+        hessian=hessian,
+        factor=factor,
+    )
 
-        if DEBUG:
-            jax.debug.print("it {i} f {f:.6e} dec2 {d:.3e} pd {p} t {t:.3e} acc {a} upd {u} c {c:.3e} "
-                            "q {q:.3e} sh {sh:.1e}", q=curvature, sh=shift,
-                            i=state.iteration, f=f, d=decrement_sq, p=pd, t=t, a=accepted,
-                            u=update_multipliers, c=jnp.max(jnp.abs(c)) if objective.constrained else 0.0)
-        status = jnp.select(
-            [converged, ~finite, out_of_budget, state.failures >= MAX_FAILURES],
-            [_status.CONVERGED, _status.NONFINITE, _status.MAX_ITERATIONS, _status.STALLED],
-            _status.RUNNING,
-        )
-        return _State(
-            x=jnp.where(stop, x, x_next),
-            lam=jnp.where(update_multipliers & ~stop, lam_next, lam),
-            iteration=state.iteration + jnp.where(stop, 0, 1),
-            # On stopping, keep what this iteration was entered with: a continuation
-            # re-enters it from the same x.
-            failures=jnp.where(stop, state.failures, failures),
-            just_updated=update_multipliers & ~stop,
-            escape_size=jnp.where(stop, state.escape_size,
-                                  jnp.where(use_direction & accepted, 2.0 * t * size,
-                                            jnp.where(use_direction, 0.25 * size, 0.0))),
-            done=stop,
-            status=status,
-            f=f,
-            g=g,
-            decrement_sq=jnp.where(pd, decrement_sq, jnp.inf),
-            pd=pd,
-            hessian=hessian,
-            factor=factor,
-        )
 
-    # Shapes of the Hessian and its factor, for the loop carry (placeholders until used).
-    hessian_shape = jax.eval_shape(lambda: objective.value_grad_hessian(x0, lam0)[1])
-    carry = NewtonCarry.fresh() if carry is None else carry
-    state = _State(
-        x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(carry.failures),
-        just_updated=jnp.asarray(False), escape_size=jnp.asarray(carry.escape_size, float),
+def newton_init(objective, x0, lam0, escape_size=0.0, failures=0) -> NewtonState:
+    """The state before the first iteration. `escape_size` and `failures` carry a solve
+    stopped by its budget over to its continuation (the sweep's passes)."""
+    hessian = objective.hessian_placeholder()
+    return NewtonState(
+        x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(failures),
+        just_updated=jnp.asarray(False), escape_size=jnp.asarray(escape_size, float),
         done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
         g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), pd=jnp.asarray(False),
-        hessian=_zeros_like_shapes(hessian_shape),
-        factor=_identity_factor(hessian_shape),
+        hessian=hessian,
+        factor=_identity_factor(hessian),
     )
-    state = jax.lax.while_loop(lambda s: ~s.done, body, state)
-    _, min_eigenvalue = leftmost_direction(state.factor, state.hessian, scaling(state.hessian), mask)
+
+
+def newton_done(state: NewtonState):
+    return state.done
+
+
+def newton_run(objective, state: NewtonState, settings: NewtonSettings) -> NewtonState:
+    """`newton_step` until done, in one `lax.while_loop`."""
+    return jax.lax.while_loop(lambda st: ~newton_done(st), lambda st: newton_step(objective, st, settings), state)
+
+
+def newton_result(objective, state: NewtonState) -> MinimiseResult:
+    """The finished solve: the smallest scaled eigenvalue at the final iterate (the
+    certificate, from the factor the last iteration computed)."""
+    _, min_eigenvalue = leftmost_direction(state.factor, state.hessian, scaling(state.hessian), objective.mask)
     return MinimiseResult(
         x=state.x, lam=state.lam, iterations=state.iteration, status=state.status,
         objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
         min_eigenvalue=min_eigenvalue, positive_definite=state.pd,
         carry=NewtonCarry(escape_size=state.escape_size, failures=state.failures),
+        newton_step=state.factor.solve(state.g),
     )
+
+
+def newton(objective, x0, lam0, *, max_iterations, rtol, ctol, carry=None) -> MinimiseResult:
+    """A whole Newton solve in one traced program (for callers under jit or vmap)."""
+    carry = NewtonCarry.fresh() if carry is None else carry
+    state = newton_init(objective, x0, lam0, carry.escape_size, carry.failures)
+    state = newton_run(objective, state, NewtonSettings(max_iterations, rtol, ctol))
+    return newton_result(objective, state)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from . import _energy
 from ._hessian import banded_hessian, dense_hessian
-from ._linalg import Dense
+from ._linalg import BlockTridiagonal, Dense
 
 
 class Objective(eqx.Module):
@@ -61,25 +61,21 @@ class Objective(eqx.Module):
         return _energy.constraint_values(self.problem, self.nodes(x))
 
     def value(self, x, lam):
-        value = self.energy(x)
-        if self.constrained:
-            c, weight = self.constraint(x)
-            value = value + jnp.sum(weight * (lam * c + 0.5 * self.rho * c**2))
-        return value
+        if not self.constrained:
+            return self.energy(x)
+        value, c, weight = _energy.energy_and_constraint(self.problem, self.nodes(x))
+        return value + jnp.sum(weight * (lam * c + 0.5 * self.rho * c**2))
 
-    def admissible(self, x):
-        """False where some element is stretched past the convex range of eq.23a's
-        stretching energy. (1 - Lam^-2)^2 is concave beyond Lam^2 = 5/3 and bounded as Lam
-        grows, so past that point one element can take an unbounded stretch at a bounded
-        cost: the discrete rod tears. Newton's line search refuses such trial steps."""
+    def merit(self, x, lam):
+        """The value, or +inf where some element is stretched past the convex range of
+        eq.23a's stretching energy. (1 - Lam^-2)^2 is concave beyond Lam^2 = 5/3 and bounded
+        as Lam grows, so past that point one element can take an unbounded stretch at a
+        bounded cost: the discrete rod tears. Newton's line search refuses such trial steps.
+        Value and stretch come from one evaluation of the curve."""
         if self.constrained:
-            return jnp.asarray(True)
-        c, _ = self.constraint(x)
-        return jnp.max(c) <= _energy.CONVEX_STRETCH_SQ - 1.0
-
-    def value_and_grad(self, x, lam):
-        value, grad = jax.value_and_grad(self.value)(x, lam)
-        return value, grad * self.mask
+            return self.value(x, lam)
+        value, c, _ = _energy.energy_and_constraint(self.problem, self.nodes(x))
+        return jnp.where(jnp.max(c) <= _energy.CONVEX_STRETCH_SQ - 1.0, value, jnp.inf)
 
     def value_grad_hessian(self, x, lam):
         """((value, masked gradient), masked Hessian) from one linearisation of the
@@ -95,16 +91,28 @@ class Objective(eqx.Module):
             return primal, Dense(banded.to_dense())
         return primal, banded
 
+    def hessian_placeholder(self):
+        """A zero matrix of the type and shapes `value_grad_hessian` returns, made without
+        tracing the energy (a loop carry's initial value)."""
+        size = self.problem.nodes * self.components
+        bandwidth = self.problem.discretisation.bandwidth
+        if bandwidth is None or self.linear_solver == "dense":
+            return Dense(jnp.zeros((size, size)))
+        block = max(self.block_nodes, bandwidth) * self.components
+        blocks = -(-self.problem.nodes // max(self.block_nodes, bandwidth))
+        return BlockTridiagonal(jnp.zeros((blocks, block, block)), jnp.zeros((blocks - 1, block, block)), size)
+
     def edge_stretch(self, x):
         """Stretch of every edge (fd2): the quantity the stiff stretch term, or the
         inextensibility constraint, acts on."""
-        nodes = self.nodes(x)
-        w = nodes[:, :2]
-        disc = self.problem.discretisation
-        points = disc.constraint_samples(w, nodes[:, 2], self.problem.length)
-        g = disc.constraint_geometry(self.problem.surface, w, points)
-        du, dv = points.dw[:, 0], points.dw[:, 1]
-        return jnp.sqrt(g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2)
+        w = self.nodes(x)[:, :2]
+        a_uu, a_uv, a_vv = self.problem.surface.first_form(w[:, 0], w[:, 1])
+        # The metric at the midpoints is the average of its end nodes', as in the energy.
+        a_uu, a_uv, a_vv = (0.5 * (a[1:] + a[:-1]) for a in (a_uu, a_uv, a_vv))
+        du, dv = (w[1:, 0] - w[:-1, 0]), (w[1:, 1] - w[:-1, 1])
+        ds = self.problem.length / (self.problem.nodes - 1)
+        du, dv = du / ds, dv / ds
+        return jnp.sqrt(a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2)
 
     def retract(self, x, step):
         """x + step, with every edge's stretch set to its linearised prediction.
@@ -129,8 +137,8 @@ class Objective(eqx.Module):
         surface = self.problem.surface
 
         def metric_at(w):
-            g = surface.geometry(w[0], w[1])
-            return jnp.array([[g.a_uu, g.a_uv], [g.a_uv, g.a_vv]])
+            a_uu, a_uv, a_vv = surface.first_form(w[0], w[1])  # the metric alone: no X_ab
+            return jnp.array([[a_uu, a_uv], [a_uv, a_vv]])
 
         def march(carry, inputs):
             w_i, a_i = carry

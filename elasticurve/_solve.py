@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _status
+from . import _checks, _programs, _status
 from . import _discretisation as disc_mod
 from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_energy, twist_rate
 from ._fields import node_fields
@@ -94,7 +94,8 @@ class Solution(eqx.Module):
     min_eigenvalue: jax.Array
     constraint_violation: jax.Array
     multipliers: jax.Array
-    time: float
+    time: float  # seconds solving (the compiled programs running)
+    compile_time: float  # seconds tracing and compiling before that (0 when reused)
     method: str = eqx.field(static=True)
     discretisation: str = eqx.field(static=True)
 
@@ -124,7 +125,8 @@ class Solution(eqx.Module):
             f"energy E/Sigma = {float(self.energy):.12e} ({parts})\n"
             f"{stretch}\n"
             f"{self.method} on {self.u.shape[-1]} nodes ({self.discretisation}): "
-            f"{int(self.iterations)} iterations, {self.time * 1e3:.1f} ms, "
+            f"{int(self.iterations)} iterations, {self.time * 1e3:.1f} ms solving"
+            f"{f' (+ {self.compile_time:.2f} s compiling)' if self.compile_time else ''}, "
             f"|grad|_inf {float(self.grad_norm):.2e}, predicted energy error "
             f"{float(self.energy_error_estimate):.1e}, min scaled Hessian eigenvalue "
             f"{float(self.min_eigenvalue):.2e}\n"
@@ -237,11 +239,13 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
     del disc
     if not specialise:
         scene = scene.replace(surface=scene.surface.general())
-    start = time.perf_counter()
-    raw = _solve_compiled(scene, init, options)
-    raw = jax.block_until_ready(raw)
-    elapsed = time.perf_counter() - start
-    solution = Solution(**raw, time=elapsed, method=method, discretisation=discretisation)
+    if all(_checks.is_concrete(leaf) for leaf in jax.tree_util.tree_leaves((scene, init))):
+        raw, _, timing = run_stages(scene, init, options)
+    else:  # under jit or vmap: one traced program
+        start = time.perf_counter()
+        raw = _solve_compiled(scene, init, options)
+        timing = dict(time=time.perf_counter() - start, compile_time=0.0)
+    solution = Solution(**raw, **timing, method=method, discretisation=discretisation)
     if warn and not bool(np.all(np.asarray(solution.converged))):
         warnings.warn(f"elasticurve.solve did not converge: {solution.message}", RuntimeWarning, stacklevel=2)
     return solution
@@ -262,67 +266,115 @@ def start_is_unresolved(problem, nodes, tether):
     return ~(jnp.max(jnp.abs(c0)) < 0.5)
 
 
-def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carry=False):
-    """The traced body of `solve`: a dict of arrays (vmappable, differentiable).
+def _stage_options(options: SolveOptions):
+    """The options each stage depends on; the rest are set to fixed values so that a stage
+    compiled for one solve serves every solve that differs only elsewhere (for example
+    `fields=` changes only the report, `start=` only the start)."""
+    neutral = SolveOptions(options.nodes, "newton", options.discretisation, 1, 1e-12, 1e-10, 1e-9,
+                           "dense", 2, 10, True, options.twist_eliminated, None, "auto")
+    start = neutral._replace(start=options.start)
+    minimise = options._replace(fields=None, start="auto")
+    report = neutral._replace(rtol=options.rtol, ctol=options.ctol, fields=options.fields)
+    return start, minimise, report
 
-    `carry` (a NewtonCarry) continues a Newton solve stopped by its budget from its nodes
-    `init`; with `return_carry`, the result is (dict, NewtonCarry) for the next call.
-    """
-    disc = disc_mod.get(options.discretisation)
-    problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
-    s_nodes = disc.nodes(scene.reference.length, options.nodes)
-    x0 = starting_nodes(scene, problem, options) if init is None else init
-    x0 = x0.reshape(-1)
-    objective = make_objective(problem, x0, rho=al_weight(problem), linear_solver=options.linear_solver,
-                               block_nodes=options.block_nodes)
+
+def run_stages(scene: Scene, init, options: SolveOptions):
+    """`solve_raw` for concrete inputs, as three compiled stages shared with every other
+    solve of the same structure (see `_programs`). Returns (raw dict, MinimiseResult,
+    {"time": seconds solving, "compile_time": seconds tracing and compiling})."""
+    start_options, minimise_options, report_options = _stage_options(options)
+    from_start = jnp.asarray(init is None)
+    stages = []
+    if init is None:
+        stages.append(("start", start_nodes, {"options": start_options}, lambda: (scene,)))
+
+    def minimise_args(*outputs):
+        return (scene, outputs[0] if init is None else init)
+
+    def report_args(*outputs):
+        x0 = outputs[0] if init is None else init
+        return (scene, x0, from_start, outputs[-1])
+
+    stages.append(("minimise", minimise, {"options": minimise_options}, minimise_args))
+    stages.append(("report", report, {"options": report_options}, report_args))
+    programs, trace_s, compile_s = _programs.compile_chain(stages)
+    began = time.perf_counter()
+    x0 = programs[0](scene) if init is None else init
+    result = programs[-2](scene, x0)
+    raw = jax.block_until_ready(programs[-1](scene, x0, from_start, result))
+    return raw, result, dict(time=time.perf_counter() - began, compile_time=trace_s + compile_s)
+
+
+def start_nodes(scene: Scene, options: SolveOptions):
+    """Stage 1 of a solve, when no init is given: the starting nodes (N, 3)."""
+    problem = make_problem(scene, options.nodes, disc_mod.get(options.discretisation),
+                           twist_eliminated=options.twist_eliminated)
+    return starting_nodes(scene, problem, options)
+
+
+def _objective_of(scene: Scene, x0, options: SolveOptions):
+    problem = make_problem(scene, options.nodes, disc_mod.get(options.discretisation),
+                           twist_eliminated=options.twist_eliminated)
+    objective = make_objective(problem, x0.reshape(-1), rho=al_weight(problem),
+                               linear_solver=options.linear_solver, block_nodes=options.block_nodes)
+    return problem, objective
+
+
+def minimise(scene: Scene, x0, options: SolveOptions, carry=None):
+    """Stage 2: the minimisation from nodes x0 (N, 3), tether pinned; a MinimiseResult.
+    `carry` (a NewtonCarry) continues a Newton solve stopped by its budget."""
+    problem, objective = _objective_of(scene, x0, options)
     lam0 = jnp.zeros(objective.n_constraints)
-    scale = problem.energy_scale
     if options.method == "newton":
-        result = newton(objective, objective.tether_values, lam0, scale, problem.energy_floor,
-                        max_iterations=options.max_iterations, rtol=options.rtol, ctol=options.ctol,
-                        carry=carry)
-    else:
-        from ._lbfgs import lbfgs
+        return newton(objective, objective.tether_values, lam0, max_iterations=options.max_iterations,
+                      rtol=options.rtol, ctol=options.ctol, carry=carry)
+    from ._lbfgs import lbfgs
 
-        result = lbfgs(objective, objective.tether_values, lam0, problem.energy_floor,
-                       max_iterations=options.max_iterations,
-                       gtol=options.gtol, rtol=options.rtol, ctol=options.ctol, memory=options.memory,
-                       precondition=options.precondition)
+    return lbfgs(objective, objective.tether_values, lam0, problem.energy_floor,
+                 max_iterations=options.max_iterations, gtol=options.gtol, rtol=options.rtol,
+                 ctol=options.ctol, memory=options.memory, precondition=options.precondition)
+
+
+def report(scene: Scene, x0, from_start, result, options: SolveOptions):
+    """Stage 3: certificate, one status classification and the fields, as a dict of arrays.
+    `from_start` (a bool, traced) says x0 was the solver's own start, whose resolution
+    then explains a failure."""
+    problem, objective = _objective_of(scene, x0, options)
+    disc = problem.discretisation
+    s_nodes = disc.nodes(scene.reference.length, options.nodes)
     nodes_out = objective.nodes(result.x)
     if options.twist_eliminated:
         rate = twist_rate(problem, nodes_out)
         phi = disc.integrate_rate(rate, scene.reference.length, options.nodes)
         nodes_out = nodes_out.at[:, 2].set(phi)
+    c, _ = constraint_values(problem, nodes_out)  # Lam^2 - 1, once for every test below
     if objective.constrained:
-        c, _ = objective.constraint(result.x)
         violation = jnp.max(jnp.abs(c))
-        multipliers = objective.multiplier_update(result.x, result.lam)
+        multipliers = result.lam + objective.rho * c  # Objective.multiplier_update
     else:
         violation = jnp.asarray(0.0)
         multipliers = jnp.zeros(problem.kappa_first.shape)
     fields = node_fields(problem, nodes_out, multipliers, scene.reference.kappa_at(s_nodes),
                          scene.reference.tau_at(s_nodes))
+    degenerate = fields.pop("degenerate")
     energy_error = 0.5 * result.decrement_sq
     tolerance = options.rtol * (jnp.abs(fields["energy"]) + problem.energy_floor)
     minimum = result.positive_definite & (result.min_eigenvalue >= -PD_SHIFT)
     certified = minimum & (energy_error <= tolerance) & (violation <= options.ctol)
-    degenerate = ~jnp.isfinite(objective.energy(result.x))
     status = jnp.where(degenerate, _status.DEGENERATE, result.status)
     status = jnp.where((status == _status.CONVERGED) & ~minimum, _status.SADDLE, status)
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
     if problem.extensible:
-        stretch_sq_minus_one, _ = constraint_values(problem, nodes_out)
-        torn = jnp.max(stretch_sq_minus_one) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
+        torn = jnp.max(c) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
         status = jnp.where(torn & (status != _status.NONFINITE) & (status != _status.DEGENERATE), _status.TORN, status)
-    if init is None:
-        unresolved = start_is_unresolved(problem, x0, scene.tether)
-        status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
+    unresolved = from_start & start_is_unresolved(problem, x0, scene.tether)
+    status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
     converged = (status == _status.CONVERGED) & certified
     if options.fields is not None:
         # Unrequested fields are not returned, so XLA does not compute them.
         fields = {k: (v if k not in NODE_FIELDS or k in options.fields else None) for k, v in fields.items()}
-    raw = dict(
+    return dict(
         fields,
         converged=converged,
         status=status,
@@ -333,6 +385,18 @@ def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carr
         constraint_violation=violation,
         multipliers=multipliers,
     )
+
+
+def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carry=False):
+    """The three stages of `solve` in one traced program: a dict of arrays (vmappable,
+    differentiable), for callers under jit or vmap.
+
+    `carry` (a NewtonCarry) continues a Newton solve stopped by its budget from its nodes
+    `init`; with `return_carry`, the result is (dict, NewtonCarry) for the next call.
+    """
+    x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
+    result = minimise(scene, x0, options, carry)
+    raw = report(scene, x0, jnp.asarray(init is None), result, options)
     if return_carry:
         return raw, (NewtonCarry.fresh() if result.carry is None else result.carry)
     return raw

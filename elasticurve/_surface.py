@@ -212,6 +212,21 @@ class Surface(eqx.Module):
             return self.closed_form(u, v, **self.params)
         return self.autodiff_geometry(u, v)
 
+    def first_form(self, u, v):
+        """(a_uu, a_uv, a_vv) at arrays u, v: the metric alone, from first derivatives of X
+        (or the closed form), for callers that need no curvature."""
+        if self.closed_form is not None:
+            g = self.geometry(u, v)
+            return g.a_uu, g.a_uv, g.a_vv
+        u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
+
+        def tangents(uu, vv):
+            return jax.jacfwd(lambda w: self.position_fn(w[0], w[1], **self.params))(jnp.stack([uu, vv]))
+
+        jacobian = jax.vmap(tangents)(u.reshape(-1), v.reshape(-1))
+        x_u, x_v = jacobian[..., 0], jacobian[..., 1]
+        return tuple(a.reshape(u.shape) for a in (_dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)))
+
     def autodiff_geometry(self, u, v) -> SurfaceGeometry:
         """Geometry at arrays u, v by forward-mode autodiff of X (the general path)."""
         u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))

@@ -25,6 +25,7 @@ Shapes: tether p (2,); nodes (N, 3) with columns u, v, phi; path arrays (steps, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 import warnings
@@ -42,7 +43,18 @@ from ._energy import make_problem
 from ._linalg import BlockTridiagonal, Dense
 from ._newton import PD_SHIFT, scaling
 from ._objective import al_weight, make_objective
-from ._solve import Solution, check_initial_nodes, check_solve_arguments, make_options, solve_raw, starting_nodes
+from ._solve import (
+    Solution,
+    check_initial_nodes,
+    check_solve_arguments,
+    make_options,
+    minimise,
+    report,
+    run_stages,
+    solve_raw,
+    start_nodes,
+    starting_nodes,
+)
 
 # Outer status codes (integers, so that they batch under vmap).
 CONVERGED = 0
@@ -90,10 +102,6 @@ def _inner_multipliers(objective, x, multipliers):
         return jnp.zeros(0)
     c, _ = objective.constraint(x)
     return multipliers - objective.rho * c
-
-
-def _masked_grad(objective, x, lam):
-    return jax.grad(lambda y: objective.value(y, lam))(x) * objective.mask
 
 
 def _factor(hessian):
@@ -148,29 +156,60 @@ def _surrogate(scene, x, lam, delta, options):
     order in the inner error: L(x) - g(x) . Delta, plus Delta-dependent constant so that
     the value is L - g . Delta / 2. x, lam and Delta are constants."""
     objective, _ = _objective(scene, x, options)
-    value = objective.value(x, lam)
-    correction = _masked_grad(objective, x, lam) @ delta
+    # grad_x L . Delta as a directional derivative (forward mode): its gradient in theta
+    # is then reverse-over-forward, a smaller program than reverse-over-reverse.
+    value, correction = jax.jvp(lambda y: objective.value(y, lam), (x,), (delta * objective.mask,))
     return value - correction + 0.5 * jax.lax.stop_gradient(correction)
 
 
-def _equilibrium_energy(scene, init, options, correction):
-    frozen = jax.lax.stop_gradient(scene)
-    raw = solve_raw(frozen, init, options)
-    x = jax.lax.stop_gradient(raw_nodes(raw).reshape(-1))
-    objective, _ = _objective(frozen, x, options)
-    lam = jax.lax.stop_gradient(_inner_multipliers(objective, x, raw["multipliers"]))
-    if correction:
-        delta = jax.lax.stop_gradient(_linearisation(frozen, x, lam, options)["delta"])
+def _forward(options, correction, scene, init):
+    """E* (corrected when `correction`), the aux dict, and what the derivative needs:
+    the minimiser x, the multipliers Newton minimised with and the correction Delta.
+
+    Concrete inputs run `solve`'s compiled stages (shared with it); traced ones (under
+    jit or vmap) trace the same stages."""
+    leaves = jax.tree_util.tree_leaves((scene, init))
+    if all(_checks.is_concrete(leaf) for leaf in leaves):
+        raw, result, _ = run_stages(scene, init, options)
     else:
-        delta = jnp.zeros_like(x)
-    energy = _surrogate(scene, x, lam, delta, options)
+        x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
+        result = minimise(scene, x0, options)
+        raw = report(scene, x0, jnp.asarray(init is None), result, options)
+    # Delta = H^-1 grad_x L from the factor of the solver's last iteration at x.
+    delta = result.newton_step if correction else jnp.zeros_like(result.x)
+    energy = result.objective - 0.5 * result.grad @ delta
     aux = dict(status=raw["status"], converged=raw["converged"], nodes=raw_nodes(raw),
                multipliers=raw["multipliers"], iterations=raw["iterations"],
                energy_error_estimate=raw["energy_error_estimate"])
-    return energy, aux
+    return (energy, aux), (result.x, result.lam, delta)
 
 
-_equilibrium_energy_jit = jax.jit(_equilibrium_energy, static_argnames=("options", "correction"))
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _equilibrium_energy(options, correction, scene, init):
+    return _forward(options, correction, scene, init)[0]
+
+
+def _equilibrium_energy_fwd(options, correction, scene, init):
+    out, (x, lam, delta) = _forward(options, correction, scene, init)
+    return out, (scene, init, x, lam, delta)
+
+
+def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
+    # The envelope theorem: dE*/dtheta = d/dtheta [L(x) - grad_x L(x) . Delta] at fixed x,
+    # lam and Delta (see the module docstring); one compiled program per scene structure.
+    scene, init, x, lam, delta = residuals
+    energy_cotangent, _ = cotangents
+    gradient = _surrogate_gradient(scene, x, lam, delta, options)
+    gradient = jax.tree_util.tree_map(lambda g: g * energy_cotangent, gradient)
+    return gradient, (None if init is None else jnp.zeros_like(init))
+
+
+_equilibrium_energy.defvjp(_equilibrium_energy_fwd, _equilibrium_energy_bwd)
+
+
+@functools.partial(jax.jit, static_argnames=("options",))
+def _surrogate_gradient(scene, x, lam, delta, options):
+    return jax.grad(lambda sc: _surrogate(sc, x, lam, delta, options))(scene)
 
 
 def raw_nodes(raw):
@@ -206,7 +245,7 @@ def equilibrium_energy(scene, nodes: int = 64, method: str = "newton", *,
     init = check_initial_nodes(init, nodes)
     if not isinstance(correction, bool):
         raise ValueError(f"correction must be True or False, got {correction!r}.")
-    energy, aux = _equilibrium_energy_jit(scene, init, options, bool(correction))
+    energy, aux = _equilibrium_energy(options, bool(correction), scene, init)
     return (energy, aux) if has_aux else energy
 
 
@@ -659,7 +698,7 @@ def _result(states, headings, box, elapsed, method, discretisation, multi):
         st = jax.tree_util.tree_map(take, st)
         count = int(st.step)
         raw = st.raw
-        solution = Solution(**raw, time=elapsed, method=method, discretisation=discretisation)
+        solution = Solution(**raw, time=elapsed, compile_time=0.0, method=method, discretisation=discretisation)
         path = TetherPath(st.path_tether[:count], st.path_energy[:count], st.path_accepted[:count])
         return TetherResult(energy=st.energy, tether=st.tether, solution=solution, path=path,
                             inner_solves=count, status=st.status, gradient=st.gradient,
@@ -673,7 +712,7 @@ def _result(states, headings, box, elapsed, method, discretisation, multi):
     if not multi:
         return result
     total = int(np.sum(np.asarray(states.step)))
-    solutions = Solution(**states.raw, time=elapsed, method=method, discretisation=discretisation)
+    solutions = Solution(**states.raw, time=elapsed, compile_time=0.0, method=method, discretisation=discretisation)
     starts = TetherResult(energy=states.energy, tether=states.tether, solution=solutions,
                           path=TetherPath(states.path_tether, states.path_energy, states.path_accepted),
                           inner_solves=np.asarray(states.step), status=states.status,

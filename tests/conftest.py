@@ -10,6 +10,8 @@ import pytest
 import elasticurve
 
 elasticurve.use_fast_compilation()  # before the first JAX computation: 2-3x faster compiles
+# Both test workers (and later runs) share compiled programs through the persistent cache.
+elasticurve.enable_cache()
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 matplotlib.use("Agg")

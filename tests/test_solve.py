@@ -12,7 +12,7 @@ import pytest
 
 import elasticurve as ec
 from elasticurve import surfaces
-from elasticurve._solve import _solve_compiled
+from elasticurve._programs import compiled_count
 
 
 def default_scene(**rod):
@@ -164,13 +164,29 @@ def test_unconverged_solve_says_so_and_warns():
 
 
 def test_changing_values_does_not_recompile():
-    ec.solve(default_scene(), nodes=32)
-    before = _solve_compiled._cache_size()
+    first = ec.solve(default_scene(), nodes=32)
+    before = compiled_count()
     for kappa, gamma, tether in [(0.5, 0.05, (0.1, 0.2)), (0.9, 0.2, (-0.3, 1.0))]:
         scene = ec.Scene(surfaces.cylinder(1.3), ec.ReferenceCurve(kappa=kappa, tau=0.1), ec.Rod(gamma=gamma),
                          tether=tether, heading=0.3)
-        ec.solve(scene, nodes=32)
-    assert _solve_compiled._cache_size() == before
+        again = ec.solve(scene, nodes=32)
+        assert again.compile_time == 0.0
+    assert compiled_count() == before
+    # init=, and E* with its gradient, run the same compiled start, minimisation and report.
+    ec.solve(default_scene(), nodes=32, init=first.nodes)
+    ec.equilibrium_energy(default_scene(), nodes=32)
+    assert compiled_count() == before
+
+
+def test_first_solve_reports_compiling_apart_from_solving():
+    scene = ec.Scene(surfaces.cylinder(0.9), ec.ReferenceCurve(kappa=0.6, tau=0.2), ec.Rod(gamma=0.1),
+                     tether=(0.0, 0.0), heading=1.0)
+    first = ec.solve(scene, nodes=20)  # a node count no other test compiles
+    again = ec.solve(scene, nodes=20)
+    assert first.compile_time > 0.0 and again.compile_time == 0.0
+    assert 0.0 < again.time < first.compile_time
+    assert "compiling" in first.summary() and "compiling" not in again.summary()
+    assert float(first.energy) == float(again.energy)
 
 
 @pytest.mark.parametrize("kwargs, needle", [

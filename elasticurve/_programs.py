@@ -1,0 +1,77 @@
+"""Compiled programs behind the entry points, kept per scene structure and shared.
+
+A solve runs in three compiled stages (`_solve`): the start, the minimisation and the
+report. Each stage is compiled once per *structure* of its arguments (the pytree layout,
+including static parts such as the surface function, and the shapes and dtypes of the
+leaves) and per the options it depends on, then reused by every entry point that needs
+it: `solve` with or without `init=`, `equilibrium_energy`, its gradient. New values of the
+same structure run the compiled programs without tracing.
+
+The stages of one call are traced one after another (tracing holds the Python lock) and
+then compiled by XLA on parallel threads, one per core, which is where most of a first
+call's time goes. `jax.config`'s persistent compilation cache, when enabled
+(`enable_cache`), serves these compilations in later processes.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+
+_COMPILED = {}  # key -> jax.stages.Compiled
+_LOCK = threading.Lock()
+
+
+def _aval(leaf):
+    return (tuple(leaf.shape), str(leaf.dtype), bool(getattr(leaf, "weak_type", False)))
+
+
+def _structure(args):
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    return treedef, tuple(_aval(leaf) for leaf in leaves)
+
+
+def compile_chain(stages):
+    """Compiled programs for a chain of stages, from the store where they were compiled
+    before; returns (programs, seconds tracing and lowering, seconds compiling).
+
+    `stages` is a list of (name, function, static keywords, make_args): make_args receives
+    the output shapes of the stages before it (placeholders from their lowering), so a
+    chain is lowered without running any of it, and its new programs compile together."""
+    programs, outputs, pending = [], [], {}
+    start = time.perf_counter()
+    for index, (name, function, static, make_args) in enumerate(stages):
+        args = make_args(*outputs)
+        key = (name, tuple(sorted(static.items())), _structure(args))
+        program = _COMPILED.get(key)
+        if program is None:
+            lowered = jax.jit(functools.partial(function, **static)).lower(*args)
+            pending[index] = (key, lowered)
+            outputs.append(lowered.out_info)
+        else:
+            outputs.append(program.out_info)
+        programs.append(program)
+    if not pending:
+        return programs, 0.0, 0.0  # nothing traced or compiled: the store had every stage
+    traced = time.perf_counter()
+    if pending:
+        workers = min(len(pending), int(os.environ.get("EC_WORKERS", os.cpu_count() or 1)))
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as pool:
+                compiled = dict(zip(pending, pool.map(lambda i: pending[i][1].compile(), pending), strict=True))
+        else:
+            compiled = {i: pending[i][1].compile() for i in pending}
+        with _LOCK:
+            for i, (key, _) in pending.items():
+                _COMPILED[key] = programs[i] = compiled[i]
+    return programs, traced - start, time.perf_counter() - traced
+
+
+def compiled_count() -> int:
+    """How many stage programs this process holds (for tests of recompilation)."""
+    return len(_COMPILED)
