@@ -3,9 +3,9 @@
 The default scene is the paper's incompatible helix (kbar = 0.7, taubar = 0.4) on the unit
 cylinder, gamma = 0.1, nu = 0.5, extensible, tethered at (0, 0) and started along the
 heading of the helix's own pitch. The CLI is an application, so unlike the library it
-switches JAX to float64 itself, turns on the persistent compilation cache and keeps an
-exported copy of its solve program (elasticurve._export_cache), so that a second run
-neither traces nor compiles.
+switches JAX to float64 itself and turns on the persistent compilation cache
+(`ec.enable_cache`), whose stored programs let a second run solve without tracing or
+compiling.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ def main(argv=None) -> int:
     parser.add_argument("--nodes", type=int, default=64, help="number of nodes (default 64)")
     parser.add_argument("--method", default="newton", choices=["newton", "lbfgs"])
     parser.add_argument("--output", default="elasticurve_default_scene.png", help="PNG to write")
-    parser.add_argument("--cache-dir", default=os.path.join(os.path.expanduser("~"), ".cache", "elasticurve"),
-                        help="persistent JAX compilation cache ('' disables it)")
+    parser.add_argument("--cache-dir", default=None,
+                        help="persistent compilation cache (default: ec.default_cache_dir(); '' disables it)")
     args = parser.parse_args(argv)
 
     import jax
@@ -32,7 +32,7 @@ def main(argv=None) -> int:
 
     elasticurve.use_fast_compilation()
     jax.config.update("jax_enable_x64", True)
-    if args.cache_dir:
+    if args.cache_dir != "":
         elasticurve.enable_cache(args.cache_dir)
 
     import matplotlib
@@ -49,17 +49,16 @@ def main(argv=None) -> int:
         tether=(0.0, 0.0),
         heading=math.atan2(kappa, tau),
     )
-    from elasticurve._export_cache import solve_cached
-
     start = time.perf_counter()
-    first = solve_cached(scene, nodes=args.nodes, method=args.method, cache_dir=args.cache_dir or None)
+    first = ec.solve(scene, nodes=args.nodes, method=args.method)
     first_time = time.perf_counter() - start
-    warm = solve_cached(scene, nodes=args.nodes, method=args.method, cache_dir=args.cache_dir or None)
+    warm = ec.solve(scene, nodes=args.nodes, method=args.method)
 
     print("elasticurve default scene: helix kbar = 0.7, taubar = 0.4 on the unit cylinder, "
           "gamma = 0.1, nu = 0.5, extensible")
     print(warm.summary())
-    print(f"first call (compile + solve) {first_time:.2f} s; warm solve {warm.time * 1e3:.1f} ms")
+    print(f"first call {first_time:.2f} s ({first.compile_time:.2f} s tracing and compiling, "
+          f"{first.time * 1e3:.1f} ms solving); warm solve {warm.time * 1e3:.1f} ms")
     print(f"largest H / K constraint residual: {float(warm.h_residual):.1e} / {float(warm.k_residual):.1e}")
     axes = plot.three_views(warm, scene.surface, color="axial_stress",
                             title="helix kbar=0.7, taubar=0.4 on the unit cylinder (colour: axial stress / Y)")

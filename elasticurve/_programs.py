@@ -9,8 +9,9 @@ same structure run the compiled programs without tracing.
 
 The stages of one call are traced one after another (tracing holds the Python lock) and
 then compiled by XLA on parallel threads, one per core, which is where most of a first
-call's time goes. `jax.config`'s persistent compilation cache, when enabled
-(`enable_cache`), serves these compilations in later processes.
+call's time goes. With the persistent compilation cache enabled (`enable_cache`), later
+processes load the compiled programs, and for scenes built from elasticurve's own parts
+also the exported programs (`_program_store`), so they neither trace nor compile.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
+
+from . import _program_store
 
 _COMPILED = {}  # key -> jax.stages.Compiled
 _LOCK = threading.Lock()
@@ -50,7 +53,11 @@ def compile_chain(stages):
         key = (name, tuple(sorted(static.items())), _structure(args))
         program = _COMPILED.get(key)
         if program is None:
-            lowered = jax.jit(functools.partial(function, **static)).lower(*args)
+            call = functools.partial(function, **static)
+            path = _program_store.path_for(name, static, args)
+            if path is not None:  # a program a later process can load instead of tracing it
+                call = _program_store.load(path) or _program_store.store(path, call, args)
+            lowered = jax.jit(call).lower(*args)
             pending[index] = (key, lowered)
             outputs.append(lowered.out_info)
         else:

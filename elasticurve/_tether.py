@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks
+from . import _checks, _programs
 from . import _discretisation as disc_mod
 from . import _status as inner_status
 from ._energy import make_problem
@@ -45,15 +45,14 @@ from ._newton import PD_SHIFT, scaling
 from ._objective import al_weight, make_objective
 from ._solve import (
     Solution,
+    _stage_options,
     check_initial_nodes,
     check_solve_arguments,
     make_options,
     minimise,
     report,
     run_stages,
-    solve_raw,
     start_nodes,
-    starting_nodes,
 )
 
 # Outer status codes (integers, so that they batch under vmap).
@@ -409,42 +408,24 @@ class _Loop(NamedTuple):
     noise: jax.Array  # rounding level of the outer Hessian at the accepted point
 
 
-def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings):
-    options = settings.inner
-    disc = disc_mod.get(options.discretisation)
+def _inner(scene, p, start, options):
+    """One inner solve at tether p from nodes `start` (N, 3), through `solve`'s compiled
+    stages, and the outer model there (corrected E*, dE*/dp, d2E*/dp2, dx*/dp, floor,
+    noise) from one more compiled program."""
+    sc = eqx.tree_at(lambda s: s.tether, scene, p)
+    raw, result, _ = run_stages(sc, start, options)
+    x = raw_nodes(raw).reshape(-1)
+    # The multipliers Newton minimised the augmented Lagrangian with, from its state.
+    (model,), _, _ = _programs.compile_chain(
+        [("tether_model", _tether_model, {"options": options}, lambda: (sc, x, result.lam))])
+    return (raw,) + tuple(model(sc, x, result.lam))
+
+
+def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) -> _Loop:
+    """The outer loop's step after the inner solve at `st.trial`: acceptance, trust radius,
+    convergence test and the next trial with its warm start (one compiled program)."""
     length = scene.reference.length
-    # The same start as `solve` (options.start), so the first inner solve is solve's.
-    x0 = starting_nodes(scene, make_problem(scene, options.nodes, disc), options) if init is None else init
-    n = options.nodes
-    p0 = scene.tether
-
-    def inner(p, start):
-        sc = eqx.tree_at(lambda s: s.tether, scene, p)
-        raw = solve_raw(sc, start, options)
-        x = raw_nodes(raw).reshape(-1)
-        objective, _ = _objective(sc, x, options)
-        lam = _inner_multipliers(objective, x, raw["multipliers"])
-        energy, gradient, hessian, tangent, floor, noise = _tether_model(sc, x, lam, options)
-        finite = jnp.isfinite(energy) & jnp.all(jnp.isfinite(gradient))
-        ok = (raw["status"] == inner_status.CONVERGED) & finite
-        return raw, energy, gradient, jnp.where(ok, hessian, jnp.nan), tangent, floor, noise, ok
-
-    # A template of the inner solution for the loop carry (shapes only).
-    raw_shape = jax.eval_shape(lambda: solve_raw(scene, x0, options))
-    raw0 = jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype)
-                                  if jnp.issubdtype(a.dtype, jnp.floating) else jnp.zeros(a.shape, a.dtype),
-                                  raw_shape)
-    nan2 = jnp.full((2,), jnp.nan)
-    state = _Loop(
-        step=jnp.asarray(0), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
-        radius=jnp.asarray(settings.radius) * length, trial=p0, trial_init=x0,
-        tether=p0, energy=jnp.asarray(jnp.nan), gradient=nan2, hessian=jnp.full((2, 2), jnp.nan),
-        tangent=jnp.zeros((3 * n, 2)), raw=raw0,
-        path_tether=jnp.full((settings.max_steps, 2), jnp.nan),
-        path_energy=jnp.full((settings.max_steps,), jnp.nan),
-        path_accepted=jnp.zeros((settings.max_steps,), bool),
-        decrement=jnp.asarray(jnp.inf), active=jnp.zeros((2,), bool), noise=jnp.asarray(0.0),
-    )
+    n = settings.inner.nodes
 
     def metric_at(p):
         g = scene.surface.geometry(p[0], p[1])
@@ -459,71 +440,103 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings):
         predicted = -(g @ s + 0.5 * s @ h @ s)
         return s, predicted, active, gf, hf
 
-    def body(st: _Loop) -> _Loop:
-        first = st.step == 0
-        raw, energy, gradient, hessian, tangent, floor, noise, ok = inner(st.trial, st.trial_init)
-        # Acceptance: the first solve if it converged; later ones by the trust-region ratio.
-        s_taken = st.trial - st.tether
-        safe_periods = jnp.where(periods > 0, periods, 1.0)
-        s_taken = jnp.where(periods > 0, s_taken - periods * jnp.round(s_taken / safe_periods), s_taken)
-        predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
-        actual = st.energy - energy
-        rounding = ROUNDING * (jnp.abs(st.energy) + floor)
-        ratio = actual / jnp.where(jnp.abs(predicted) > 0, predicted, 1.0)
-        tiny = (jnp.abs(predicted) <= rounding) & (actual >= -rounding)
-        accept = ok & (first | (ratio > ACCEPT_RATIO) | tiny)
-        step_norm = jnp.sqrt(s_taken @ metric_at(st.tether) @ s_taken)
-        radius = jnp.where(first, st.radius,
-                           jnp.where(~ok | (ratio < SHRINK_RATIO) & ~tiny, SHRINK_RATIO * step_norm,
-                                     jnp.where((ratio > GROW_RATIO) & (step_norm >= 0.99 * st.radius),
-                                               jnp.minimum(2.0 * st.radius, settings.max_radius * length),
-                                               st.radius)))
+    first = st.step == 0
+    raw, energy, gradient, hessian, tangent, floor, noise = inner
+    finite = jnp.isfinite(energy) & jnp.all(jnp.isfinite(gradient))
+    ok = (raw["status"] == inner_status.CONVERGED) & finite
+    hessian = jnp.where(ok, hessian, jnp.nan)
+    # Acceptance: the first solve if it converged; later ones by the trust-region ratio.
+    s_taken = st.trial - st.tether
+    safe_periods = jnp.where(periods > 0, periods, 1.0)
+    s_taken = jnp.where(periods > 0, s_taken - periods * jnp.round(s_taken / safe_periods), s_taken)
+    predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
+    actual = st.energy - energy
+    rounding = ROUNDING * (jnp.abs(st.energy) + floor)
+    ratio = actual / jnp.where(jnp.abs(predicted) > 0, predicted, 1.0)
+    tiny = (jnp.abs(predicted) <= rounding) & (actual >= -rounding)
+    accept = ok & (first | (ratio > ACCEPT_RATIO) | tiny)
+    step_norm = jnp.sqrt(s_taken @ metric_at(st.tether) @ s_taken)
+    radius = jnp.where(first, st.radius,
+                       jnp.where(~ok | (ratio < SHRINK_RATIO) & ~tiny, SHRINK_RATIO * step_norm,
+                                 jnp.where((ratio > GROW_RATIO) & (step_norm >= 0.99 * st.radius),
+                                           jnp.minimum(2.0 * st.radius, settings.max_radius * length),
+                                           st.radius)))
 
-        def pick(new, old):
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
+    def pick(new, old):
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
 
-        tether, e_acc, g_acc, h_acc, t_acc, raw_acc, noise_acc = pick(
-            (st.trial, energy, gradient, hessian, tangent, raw, noise),
-            (st.tether, st.energy, st.gradient, st.hessian, st.tangent, st.raw, st.noise))
+    tether, e_acc, g_acc, h_acc, t_acc, raw_acc, noise_acc = pick(
+        (st.trial, energy, gradient, hessian, tangent, raw, noise),
+        (st.tether, st.energy, st.gradient, st.hessian, st.tangent, st.raw, st.noise))
 
-        # Convergence at the accepted point: Newton decrement on the free coordinates.
-        s, _, active, gf, hf = model_step(tether, g_acc, h_acc, radius, noise_acc)
-        decrement = newton_decrement(gf, hf, noise_acc)
-        converged = decrement <= settings.outer_rtol * (jnp.abs(e_acc) + floor)
-        status = jnp.select(
-            [first & ~ok, converged & jnp.any(active), converged,
-             radius <= 1e-12 * length, st.step + 1 >= settings.max_steps],
-            [START_FAILED, BOUNDARY, CONVERGED, STALLED, MAX_STEPS], MAX_STEPS)
-        done = (first & ~ok) | converged | (radius <= 1e-12 * length) | (st.step + 1 >= settings.max_steps)
+    # Convergence at the accepted point: Newton decrement on the free coordinates.
+    s, _, active, gf, hf = model_step(tether, g_acc, h_acc, radius, noise_acc)
+    decrement = newton_decrement(gf, hf, noise_acc)
+    converged = decrement <= settings.outer_rtol * (jnp.abs(e_acc) + floor)
+    status = jnp.select(
+        [first & ~ok, converged & jnp.any(active), converged,
+         radius <= 1e-12 * length, st.step + 1 >= settings.max_steps],
+        [START_FAILED, BOUNDARY, CONVERGED, STALLED, MAX_STEPS], MAX_STEPS)
+    done = (first & ~ok) | converged | (radius <= 1e-12 * length) | (st.step + 1 >= settings.max_steps)
 
-        # Next trial: the model's step, wrapped; warm start predicted by dx*/dp.
-        trial = jnp.clip(tether + s, lo, hi)
-        wrapped = wrap(trial, periods)
-        start = raw_nodes(raw_acc) + (t_acc @ s).reshape(n, 3)
-        start = start.at[:, :2].add(wrapped - trial)
-        return _Loop(
-            step=st.step + 1, done=done, status=status, radius=radius, trial=wrapped,
-            trial_init=start, tether=tether, energy=e_acc, gradient=g_acc, hessian=h_acc,
-            tangent=t_acc, raw=raw_acc,
-            path_tether=st.path_tether.at[st.step].set(st.trial),
-            path_energy=st.path_energy.at[st.step].set(energy),
-            path_accepted=st.path_accepted.at[st.step].set(accept),
-            decrement=decrement, active=active, noise=noise_acc,
-        )
+    # Next trial: the model's step, wrapped; warm start predicted by dx*/dp.
+    trial = jnp.clip(tether + s, lo, hi)
+    wrapped = wrap(trial, periods)
+    start = raw_nodes(raw_acc) + (t_acc @ s).reshape(n, 3)
+    start = start.at[:, :2].add(wrapped - trial)
+    return _Loop(
+        step=st.step + 1, done=done, status=status, radius=radius, trial=wrapped,
+        trial_init=start, tether=tether, energy=e_acc, gradient=g_acc, hessian=h_acc,
+        tangent=t_acc, raw=raw_acc,
+        path_tether=st.path_tether.at[st.step].set(st.trial),
+        path_energy=st.path_energy.at[st.step].set(energy),
+        path_accepted=st.path_accepted.at[st.step].set(accept),
+        decrement=decrement, active=active, noise=noise_acc,
+    )
 
-    state = jax.lax.while_loop(lambda st: ~st.done, body, state)
-    return state
+
+def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loop:
+    """One outer loop, driven from Python: inner solves through the shared stages, the
+    outer step through one small compiled program."""
+    options = settings.inner
+    if init is None:  # the same start as `solve` (options.start), so the first inner solve is solve's
+        start_options = _stage_options(options)[0]
+        (start_program,), _, _ = _programs.compile_chain(
+            [("start", start_nodes, {"options": start_options}, lambda: (scene,))])
+        x0 = start_program(scene)
+    else:
+        x0 = init
+    p0 = scene.tether
+    nan2 = jnp.full((2,), jnp.nan)
+    inner = _inner(scene, p0, x0, options)
+    raw0 = jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype)
+                                  if jnp.issubdtype(a.dtype, jnp.floating) else jnp.zeros(a.shape, a.dtype),
+                                  inner[0])
+    state = _Loop(
+        step=jnp.asarray(0), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
+        radius=jnp.asarray(settings.radius) * scene.reference.length, trial=p0, trial_init=x0,
+        tether=p0, energy=jnp.asarray(jnp.nan), gradient=nan2, hessian=jnp.full((2, 2), jnp.nan),
+        tangent=jnp.zeros((3 * options.nodes, 2)), raw=raw0,
+        path_tether=jnp.full((settings.max_steps, 2), jnp.nan),
+        path_energy=jnp.full((settings.max_steps,), jnp.nan),
+        path_accepted=jnp.zeros((settings.max_steps,), bool),
+        decrement=jnp.asarray(jnp.inf), active=jnp.zeros((2,), bool), noise=jnp.asarray(0.0),
+    )
+    while True:
+        args = (scene, lo, hi, periods, state, inner)
+        (advance,), _, _ = _programs.compile_chain(
+            [("tether_advance", _advance, {"settings": settings}, lambda: args)])  # noqa: B023 (called at once)
+        state = advance(*args)
+        if bool(state.done):
+            return state
+        inner = _inner(scene, state.trial, state.trial_init, options)
 
 
 def _optimize_many(scene, headings, init, lo, hi, periods, settings):
-    def one(heading):
-        sc = eqx.tree_at(lambda s: s.heading, scene, heading)
-        return _optimize_one(sc, init, lo, hi, periods, settings)
-
-    return jax.vmap(one)(headings)
-
-
-_optimize_compiled = jax.jit(_optimize_many, static_argnames=("settings",))
+    """The outer loop from each heading in turn, results stacked along a leading axis."""
+    states = [_optimize_one(eqx.tree_at(lambda s: s.heading, scene, heading), init, lo, hi, periods, settings)
+              for heading in headings]
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
 
 
 # ---------------------------------------------------------------------------------------
@@ -684,7 +697,7 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
             raise ValueError("headings must hold at least one heading.")
     settings = OuterSettings(options, int(max_steps), float(outer_rtol), float(radius), float(max_radius))
     start = time.perf_counter()
-    states = jax.block_until_ready(_optimize_compiled(scene, batch, init, lo, hi, periods, settings))
+    states = jax.block_until_ready(_optimize_many(scene, batch, init, lo, hi, periods, settings))
     elapsed = time.perf_counter() - start
     result = _result(states, batch, box_used, elapsed, method, discretisation, multi=headings is not None)
     if warn and int(result.status) != CONVERGED:
