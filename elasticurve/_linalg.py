@@ -39,6 +39,10 @@ class Dense(eqx.Module):
     def to_dense(self):
         return self.matrix
 
+    def pinned(self, mask):
+        """The matrix with the rows and columns where mask = 0 replaced by the identity."""
+        return Dense(mask[:, None] * self.matrix * mask[None, :] + jnp.diag(1.0 - mask))
+
 
 class DenseFactor(eqx.Module):
     lower: jax.Array
@@ -84,6 +88,14 @@ class BlockTridiagonal(eqx.Module):
         y = y.at[1:].add(jnp.einsum("kij,kj->ki", self.lower, xb[:-1]))
         y = y.at[:-1].add(jnp.einsum("kji,kj->ki", self.lower, xb[1:]))
         return self._unpad(y)
+
+    def pinned(self, mask):
+        """The matrix with the rows and columns where mask = 0 replaced by the identity."""
+        k, b, _ = self.diag.shape
+        m = jnp.concatenate([mask, jnp.ones(k * b - mask.shape[0])]).reshape(k, b)
+        diag = m[:, :, None] * self.diag * m[:, None, :] + jax.vmap(jnp.diag)(1.0 - m)
+        lower = m[1:, :, None] * self.lower * m[:-1, None, :]
+        return BlockTridiagonal(diag, lower, self.size)
 
     def cholesky(self):
         def step(prev_l, blocks):

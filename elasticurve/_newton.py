@@ -62,6 +62,8 @@ class MinimiseResult(NamedTuple):
     positive_definite: jax.Array
     carry: object = None  # NewtonCarry to continue from x (Newton only)
     newton_step: object = None  # H^-1 g at x, from the last factorisation (the envelope's correction)
+    grad_full: object = None  # gradient at x with the tether's u_0, v_0 free (the outer loop's)
+    hessian_full: object = None  # Hessian at x with the tether free
 
 
 class NewtonCarry(NamedTuple):
@@ -128,6 +130,16 @@ def _identity_factor(hessian):
     return _zeros_like_shapes(jax.eval_shape(lambda h: h.cholesky()[0], hessian))
 
 
+def envelope_step(hessian, damped, pd, g):
+    """H^-1 g with the unshifted Hessian where it factors, else with the factor of
+    H + PD_SHIFT D when that one succeeded (pd), else 0: the equilibrium energy's one-solve
+    correction. Unshifted, because the inextensible rod's augmented-Lagrangian Hessian is
+    ill-conditioned enough (~1e8 at 32 nodes) that even the 1e-13 relative shift moves
+    H^-1 g by 1e-5."""
+    factor, ok = hessian.cholesky()
+    return jnp.where(ok, factor.solve(g), jnp.where(pd, damped.solve(g), 0.0))
+
+
 def certificate(hessian, g, mask):
     """(positive definite?, decrement^2, smallest eigenvalue of the scaled Hessian)."""
     scale = scaling(hessian)
@@ -158,6 +170,8 @@ class NewtonState(NamedTuple):
     pd: jax.Array
     hessian: object
     factor: object
+    g_full: jax.Array  # gradient and Hessian at x with the tether free (for the outer loop)
+    hessian_full: object
 
 
 class NewtonSettings(NamedTuple):
@@ -174,7 +188,8 @@ def newton_step(objective, state: NewtonState, settings: NewtonSettings) -> Newt
     max_iterations, rtol, ctol = settings
     energy_floor = objective.problem.energy_floor
     x, lam = state.x, state.lam
-    (f, g), hessian = objective.value_grad_hessian(x, lam)
+    (f, g_full), hessian_full = objective.derivatives(x, lam)
+    g, hessian = g_full * mask, hessian_full.pinned(mask)  # Objective.value_grad_hessian
     finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
     scale = scaling(hessian)
     factor, pd, shift = damped_factor(hessian, scale)
@@ -297,6 +312,8 @@ def newton_step(objective, state: NewtonState, settings: NewtonSettings) -> Newt
         pd=pd,
         hessian=hessian,
         factor=factor,
+        g_full=g_full,
+        hessian_full=hessian_full,
     )
 
 
@@ -311,6 +328,8 @@ def newton_init(objective, x0, lam0, escape_size=0.0, failures=0) -> NewtonState
         g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), pd=jnp.asarray(False),
         hessian=hessian,
         factor=_identity_factor(hessian),
+        g_full=jnp.zeros_like(x0),
+        hessian_full=hessian,
     )
 
 
@@ -332,7 +351,9 @@ def newton_result(objective, state: NewtonState) -> MinimiseResult:
         objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
         min_eigenvalue=min_eigenvalue, positive_definite=state.pd,
         carry=NewtonCarry(escape_size=state.escape_size, failures=state.failures),
-        newton_step=state.factor.solve(state.g),
+        newton_step=envelope_step(state.hessian, state.factor, state.pd, state.g),
+        grad_full=state.g_full,
+        hessian_full=state.hessian_full,
     )
 
 

@@ -48,7 +48,10 @@ class Objective(eqx.Module):
 
     def nodes(self, x):
         # Pinned entries always come from tether_values, so no solver can move the tether.
-        x = jnp.where(self.mask > 0, x, self.tether_values).reshape(-1, self.components)
+        return self._node_array(jnp.where(self.mask > 0, x, self.tether_values))
+
+    def _node_array(self, x):
+        x = x.reshape(-1, self.components)
         if self.problem.twist_eliminated:
             # phi does not enter the reduced energy; a zero column keeps one energy code path.
             x = jnp.concatenate([x, jnp.zeros((x.shape[0], 1))], axis=1)
@@ -61,9 +64,12 @@ class Objective(eqx.Module):
         return _energy.constraint_values(self.problem, self.nodes(x))
 
     def value(self, x, lam):
+        return self._value_of_nodes(self.nodes(x), lam)
+
+    def _value_of_nodes(self, nodes, lam):
         if not self.constrained:
-            return self.energy(x)
-        value, c, weight = _energy.energy_and_constraint(self.problem, self.nodes(x))
+            return _energy.total_energy(self.problem, nodes)
+        value, c, weight = _energy.energy_and_constraint(self.problem, nodes)
         return value + jnp.sum(weight * (lam * c + 0.5 * self.rho * c**2))
 
     def merit(self, x, lam):
@@ -77,19 +83,28 @@ class Objective(eqx.Module):
         value, c, _ = _energy.energy_and_constraint(self.problem, self.nodes(x))
         return jnp.where(jnp.max(c) <= _energy.CONVEX_STRETCH_SQ - 1.0, value, jnp.inf)
 
-    def value_grad_hessian(self, x, lam):
-        """((value, masked gradient), masked Hessian) from one linearisation of the
-        gradient: coloured Hessian-vector products when the discretisation is banded (kept
-        banded, or densified for a dense solve), else 3N products."""
-        value_and_grad = jax.value_and_grad(lambda y: self.value(y, lam))
+    def derivatives(self, x, lam):
+        """((value, gradient), Hessian) at x with every unknown free, the tether's u_0, v_0
+        included (the outer loop over the tether needs those rows), from one linearisation
+        of the gradient: coloured Hessian-vector products when the discretisation is banded
+        (kept banded, or densified for a dense solve), else 3N products. x's pinned entries
+        must hold the tether (every solver keeps them so)."""
+        value_and_grad = jax.value_and_grad(lambda y: self._value_of_nodes(self._node_array(y), lam))
+        free = jnp.ones_like(self.mask)
         bandwidth = self.problem.discretisation.bandwidth
         if bandwidth is None:
-            return dense_hessian(value_and_grad, x, self.mask)
-        primal, banded = banded_hessian(value_and_grad, x, self.mask, bandwidth,
+            return dense_hessian(value_and_grad, x, free)
+        primal, banded = banded_hessian(value_and_grad, x, free, bandwidth,
                                         max(self.block_nodes, bandwidth), self.components)
         if self.linear_solver == "dense":
             return primal, Dense(banded.to_dense())
         return primal, banded
+
+    def value_grad_hessian(self, x, lam):
+        """((value, masked gradient), masked Hessian): `derivatives` with the tether pinned
+        (its rows and columns replaced by the identity), what the inner solvers factor."""
+        (value, grad), hessian = self.derivatives(x, lam)
+        return (value, grad * self.mask), hessian.pinned(self.mask)
 
     def hessian_placeholder(self):
         """A zero matrix of the type and shapes `value_grad_hessian` returns, made without

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import os
 import pickle
 import warnings
@@ -30,6 +31,34 @@ from jax import export
 
 _PACKAGE = os.path.dirname(os.path.abspath(__file__))
 _PACKAGE_NAME = __name__.rsplit(".", 1)[0]
+
+
+try:  # equinox's placeholder in a Module's tree structure: a singleton, unpickled as itself
+    from equinox._module._flatten import MISSING as _EQX_MISSING
+except ImportError:  # pragma: no cover - another equinox layout: such structures are not stored
+    _EQX_MISSING = None
+
+
+class _Pickler(pickle.Pickler):
+    def persistent_id(self, obj):
+        return "equinox-missing" if obj is _EQX_MISSING and obj is not None else None
+
+
+class _Unpickler(pickle.Unpickler):
+    def persistent_load(self, pid):
+        if pid == "equinox-missing" and _EQX_MISSING is not None:
+            return _EQX_MISSING
+        raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
+
+
+def _dumps(obj) -> bytes:
+    buffer = io.BytesIO()
+    _Pickler(buffer).dump(obj)
+    return buffer.getvalue()
+
+
+def _loads(data: bytes):
+    return _Unpickler(io.BytesIO(data)).load()
 
 
 class _Unstable(Exception):
@@ -102,7 +131,7 @@ def load(path):
         return None
     try:
         with open(path, "rb") as handle:
-            serialized, out_treedef = pickle.load(handle)
+            serialized, out_treedef = _loads(handle.read())
         exported = export.deserialize(bytearray(serialized))
     except Exception as error:  # a stale or foreign file: rebuild it
         warnings.warn(f"ignoring unreadable stored program {path}: {error}", RuntimeWarning, stacklevel=3)
@@ -123,9 +152,16 @@ def store(path, function, args):
 
     shapes = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype) for leaf in leaves]
     exported = export.export(jax.jit(flat))(*shapes)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    temporary = f"{path}.{os.getpid()}.tmp"
-    with open(temporary, "wb") as handle:
-        pickle.dump((exported.serialize(), out_structure[-1]), handle)
-    os.replace(temporary, path)  # atomic: a concurrent reader sees all of it or nothing
-    return functools.partial(_call, exported, out_structure[-1])
+    out_treedef = out_structure[-1]
+    try:
+        data = _dumps((exported.serialize(), out_treedef))
+        storable = _loads(data)[1] == out_treedef
+    except Exception:  # a result structure that does not survive pickling: keep it in memory
+        storable = False
+    if storable:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        temporary = f"{path}.{os.getpid()}.tmp"
+        with open(temporary, "wb") as handle:
+            handle.write(data)
+        os.replace(temporary, path)  # atomic: a concurrent reader sees all of it or nothing
+    return functools.partial(_call, exported, out_treedef)

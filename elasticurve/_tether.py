@@ -40,7 +40,6 @@ from . import _checks, _programs
 from . import _discretisation as disc_mod
 from . import _status as inner_status
 from ._energy import make_problem
-from ._linalg import BlockTridiagonal, Dense
 from ._newton import PD_SHIFT, scaling
 from ._objective import al_weight, make_objective
 from ._solve import (
@@ -113,19 +112,17 @@ def _factor(hessian):
     return factor, ok | shifted_ok
 
 
-def _pin(hessian, mask):
-    """The Hessian with the rows and columns of pinned unknowns replaced by the identity."""
-    if isinstance(hessian, Dense):
-        return Dense(mask[:, None] * hessian.matrix * mask[None, :] + jnp.diag(1.0 - mask))
-    k, b, _ = hessian.diag.shape
-    m = jnp.concatenate([mask, jnp.ones(k * b - mask.shape[0])]).reshape(k, b)
-    diag = m[:, :, None] * hessian.diag * m[:, None, :] + jax.vmap(jnp.diag)(1.0 - m)
-    lower = m[1:, :, None] * hessian.lower * m[:-1, None, :]
-    return BlockTridiagonal(diag, lower, hessian.size)
-
-
 def _linearisation(scene, x, lam, options):
-    """One linearisation of the inner objective with the tether *unpinned*.
+    """`_linearisation_from` with the derivatives at x computed here."""
+    objective, _ = _objective(scene, x, options)
+    (value, grad_full), h_full = objective.derivatives(objective.tether_values, lam)
+    return _linearisation_from(scene, x, lam, value, grad_full, h_full, options)
+
+
+def _linearisation_from(scene, x, lam, value, grad_full, h_full, options):
+    """The outer problem's linearisation at x from the inner objective's value, gradient
+    and Hessian with the tether *unpinned* (`Objective.derivatives`, as the inner solver's
+    last iteration computed them).
 
     The tether enters only as node 0's (u, v), so every derivative in it is a block of the
     full Hessian: with P the pinned indices and F the free ones, dL/dp = g[P],
@@ -138,10 +135,9 @@ def _linearisation(scene, x, lam, options):
     mask = objective.mask
     x_full = objective.tether_values  # x with the tether in node 0's (u, v)
     free = eqx.tree_at(lambda o: o.mask, objective, jnp.ones_like(mask))
-    (value, grad_full), h_full = free.value_grad_hessian(x_full, lam)
     pinned = jnp.flatnonzero(mask == 0, size=2)
     columns = jax.vmap(h_full.matvec, out_axes=1)(jnp.eye(mask.shape[0])[pinned])  # (3N, 2)
-    hessian = _pin(h_full, mask)
+    hessian = h_full.pinned(mask)
     factor, ok = _factor(hessian)
     grad = grad_full * mask
     delta = jnp.where(ok, factor.solve(grad), 0.0)
@@ -248,10 +244,12 @@ def equilibrium_energy(scene, nodes: int = 64, method: str = "newton", *,
     return (energy, aux) if has_aux else energy
 
 
-def _tether_model(scene, x, lam, options):
-    """Everything the outer loop needs at one inner solution: corrected E* and dE*/dp, the
-    outer Hessian d2E*/dp2 (2, 2), the tangent dx*/dp (3N, 2) and the energy floor."""
-    lin = _linearisation(scene, x, lam, options)
+def _tether_model(scene, x, lam, value, grad_full, h_full, options):
+    """Everything the outer loop needs at one inner solution, from the inner solver's last
+    derivatives (so this program holds no second derivative of its own): corrected E* and
+    dE*/dp, the outer Hessian d2E*/dp2 (2, 2), the tangent dx*/dp (3N, 2) and the energy
+    floor."""
+    lin = _linearisation_from(scene, x, lam, value, grad_full, h_full, options)
     factor, r, delta = lin["factor"], lin["r"], lin["delta"]
     energy = lin["value"] - 0.5 * lin["grad"] @ delta
     gradient = lin["grad_p"] - r.T @ delta  # d/dp [L - grad_x L . Delta]
@@ -416,9 +414,9 @@ def _inner(scene, p, start, options):
     raw, result, _ = run_stages(sc, start, options)
     x = raw_nodes(raw).reshape(-1)
     # The multipliers Newton minimised the augmented Lagrangian with, from its state.
-    (model,), _, _ = _programs.compile_chain(
-        [("tether_model", _tether_model, {"options": options}, lambda: (sc, x, result.lam))])
-    return (raw,) + tuple(model(sc, x, result.lam))
+    args = (sc, x, result.lam, result.objective, result.grad_full, result.hessian_full)
+    (model,), _, _ = _programs.compile_chain([("tether_model", _tether_model, {"options": options}, lambda: args)])
+    return (raw,) + tuple(model(*args))
 
 
 def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) -> _Loop:
@@ -484,7 +482,7 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
     wrapped = wrap(trial, periods)
     start = raw_nodes(raw_acc) + (t_acc @ s).reshape(n, 3)
     start = start.at[:, :2].add(wrapped - trial)
-    return _Loop(
+    state = _Loop(
         step=st.step + 1, done=done, status=status, radius=radius, trial=wrapped,
         trial_init=start, tether=tether, energy=e_acc, gradient=g_acc, hessian=h_acc,
         tangent=t_acc, raw=raw_acc,
@@ -493,6 +491,9 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
         path_accepted=st.path_accepted.at[st.step].set(accept),
         decrement=decrement, active=active, noise=noise_acc,
     )
+    # Strong dtypes throughout (a select over Python ints is weakly typed), so the state it
+    # returns has the structure it was given and the next call reuses this program.
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
 
 
 def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loop:
@@ -522,6 +523,8 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         path_accepted=jnp.zeros((settings.max_steps,), bool),
         decrement=jnp.asarray(jnp.inf), active=jnp.zeros((2,), bool), noise=jnp.asarray(0.0),
     )
+    # Strong dtypes, as the compiled step returns them, so its second call reuses its program.
+    state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
     while True:
         args = (scene, lo, hi, periods, state, inner)
         (advance,), _, _ = _programs.compile_chain(

@@ -1,0 +1,171 @@
+"""Banded and dense Hessians from coloured Hessian-vector products (`_hessian`).
+
+Newton's quadratic convergence and its positive-definiteness certificate depend on these being the
+exact (masked) Hessian, so both are compared with `jax.hessian`: first of a synthetic objective whose
+terms couple nodes up to two apart, over several block sizes (padded or not), then of the rod energy
+itself as `Objective.value_grad_hessian` builds it, for extensible and inextensible rods, a
+user-defined surface and a straight reference curve (twist eliminated, two unknowns per node).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import elasticurve as ec
+from elasticurve import _solve
+from elasticurve._hessian import banded_hessian, dense_hessian
+from elasticurve._linalg import BlockTridiagonal, Dense
+
+N = 11  # nodes of the synthetic objective
+
+
+def local_objective(x, components):
+    """A smooth nonlinear function of node values whose terms couple nodes at most two apart; the
+    node weights make every node's terms different, so a mixed-up colour or block shows."""
+    y = x.reshape(-1, components)
+    last = components - 1
+    w = 1.0 + 0.1 * jnp.arange(y.shape[0], dtype=float)
+    near = jnp.sin(y[:-1, 0] * y[1:, 1]) + jnp.cos(y[:-1, last] - 2.0 * y[1:, last]) + y[:-1, 1] * y[1:, 0] ** 2
+    far = jnp.cos(y[:-2, last] + 0.5 * y[2:, 0]) + y[:-2, 1] * y[2:, last] ** 2 + jnp.sin(y[:-2, 0] * y[2:, 1])
+    own = jnp.exp(0.3 * y[:, 0] * y[:, 1]) + 0.1 * jnp.sum(y**4, axis=1) + jnp.sin(y[:, last]) * y[:, 0]
+    return jnp.sum(w[:-1] * near) + jnp.sum(w[:-2] * far) + jnp.sum(w * own)
+
+
+def start(components, seed=0):
+    return jnp.asarray(np.random.default_rng(seed).normal(size=N * components))
+
+
+def tether_mask(size):
+    """Zero on unknowns 0 and 1 (the tether's u_0, v_0), one elsewhere."""
+    return jnp.ones(size).at[0].set(0.0).at[1].set(0.0)
+
+
+def masked(hessian, mask):
+    """Rows and columns of masked unknowns replaced by the identity, as the solver sees them."""
+    return mask[:, None] * hessian * mask[None, :] + jnp.diag(1.0 - mask)
+
+
+def max_relative_error(a, b):
+    return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+
+
+@pytest.mark.parametrize("components", [2, 3])
+def test_synthetic_objective_couples_nodes_two_apart(components):
+    # Guards the fixture: a banded Hessian that ignored distance-2 coupling would fail below.
+    x = start(components)
+    h = np.asarray(jax.hessian(local_objective)(x, components)).reshape(N, components, N, components)
+    distance = np.abs(np.arange(N)[:, None] - np.arange(N)[None, :])
+    block_norm = np.abs(h).max(axis=(1, 3))
+    assert np.all(block_norm[distance == 2] > 1e-3)
+    assert np.all(block_norm[distance > 2] == 0.0)
+
+
+@pytest.mark.parametrize("components", [2, 3])
+@pytest.mark.parametrize("bandwidth, block_nodes", [(2, 2), (2, 3), (2, 5), (2, N), (3, 4)])
+def test_banded_hessian_matches_jax_hessian(components, bandwidth, block_nodes):
+    # block_nodes 2, 3 and 5 pad the last block (11 nodes); block_nodes = N is a single block;
+    # bandwidth 3 over-covers the objective's bandwidth of 2, which must still be exact.
+    x = start(components)
+    mask = tether_mask(x.shape[0])
+    fn = jax.value_and_grad(lambda y: local_objective(y, components))
+    (value, grad), hessian = jax.jit(banded_hessian, static_argnums=(0, 3, 4, 5))(
+        fn, x, mask, bandwidth, block_nodes, components)
+    assert isinstance(hessian, BlockTridiagonal)
+    assert hessian.diag.shape == (-(-N // block_nodes), block_nodes * components, block_nodes * components)
+    expected = masked(jax.hessian(local_objective)(x, components), mask)
+    assert max_relative_error(hessian.to_dense(), expected) < 1e-13
+    assert float(value) == pytest.approx(float(local_objective(x, components)), rel=1e-14)
+    full_grad = jax.grad(local_objective)(x, components)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(full_grad * mask), rtol=1e-13, atol=1e-13)
+    assert float(grad[0]) == 0.0 and float(grad[1]) == 0.0 and float(jnp.abs(full_grad[0])) > 0.0
+    # The padding rows (past N nodes) are identity: the block matrix itself is non-singular.
+    factor, ok = hessian.add_diagonal(jnp.full(x.shape[0], 100.0)).cholesky()
+    assert bool(ok)
+
+
+def test_banded_hessian_rejects_blocks_narrower_than_the_band():
+    x = start(3)
+    with pytest.raises(ValueError, match="block_nodes"):
+        banded_hessian(jax.value_and_grad(lambda y: local_objective(y, 3)), x, tether_mask(x.shape[0]), 2, 1, 3)
+
+
+@pytest.mark.parametrize("components", [2, 3])
+def test_dense_hessian_matches_jax_hessian(components):
+    x = start(components, seed=1)
+    mask = tether_mask(x.shape[0])
+    fn = jax.value_and_grad(lambda y: local_objective(y, components))
+    (value, grad), hessian = jax.jit(dense_hessian, static_argnums=0)(fn, x, mask)
+    assert isinstance(hessian, Dense)
+    expected = masked(jax.hessian(local_objective)(x, components), mask)
+    assert max_relative_error(hessian.to_dense(), expected) < 1e-13
+    assert float(value) == pytest.approx(float(local_objective(x, components)), rel=1e-14)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(jax.grad(local_objective)(x, components) * mask),
+                               rtol=1e-13, atol=1e-13)
+
+
+# The rod energy, as the solver assembles it.
+
+def saddle_surface():
+    return ec.Surface(lambda u, v: jnp.array([u, v, 0.5 * (u**2 - v**2)]), name="saddle")
+
+
+SCENES = {
+    "extensible": (ec.surfaces.cylinder, ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1), 12),
+    "extensible, padded blocks": (ec.surfaces.cylinder, ec.ReferenceCurve(kappa=0.7, tau=0.4),
+                                  ec.Rod(gamma=0.1), 11),
+    "inextensible": (ec.surfaces.cylinder, ec.ReferenceCurve(kappa=0.7, tau=0.4),
+                     ec.Rod(gamma=0.1, extensible=False), 12),
+    "user surface": (saddle_surface, ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1), 12),
+    "straight, twist eliminated": (ec.surfaces.cylinder, ec.ReferenceCurve(kappa=0.0, tau=0.4),
+                                   ec.Rod(gamma=0.1, extensible=False), 11),
+}
+
+
+def scene_and_options(name, linear_solver="banded", discretisation="fd2"):
+    surface, reference, rod, nodes = SCENES[name]
+    scene = ec.Scene(surface(), reference, rod, tether=(0.0, 0.0), heading=1.0)
+    return scene, _solve.make_options(nodes, "newton", discretisation, scene=scene, linear_solver=linear_solver)
+
+
+@eqx.filter_jit
+def evaluate(scene, options):
+    """The objective as `solve` builds it, at a point near its start, and what the tests compare:
+    (objective, x, lam, value, masked gradient, the solver's Hessian, jax.hessian masked,
+    unmasked gradient, value recomputed). One compiled program per scene structure."""
+    x0 = _solve.start_nodes(scene, options)
+    _, objective = _solve._objective_of(scene, x0, options)
+    # Away from the start (a geodesic), so that every energy term is curved.
+    wiggle = 0.05 * jnp.sin(jnp.arange(objective.mask.shape[0], dtype=float) * 0.9) * objective.mask
+    x = objective.tether_values + wiggle
+    lam = 0.01 * jnp.ones(objective.n_constraints)
+    (f, g), h = objective.value_grad_hessian(x, lam)
+    expected = masked(jax.hessian(lambda y: objective.value(y, lam))(x), objective.mask)
+    value, full_grad = jax.value_and_grad(objective.value)(x, lam)
+    return objective, x, lam, f, g, h, expected, full_grad, value
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_energy_hessian_matches_jax_hessian(name):
+    objective, x, lam, f, g, h, expected, full_grad, value = evaluate(*scene_and_options(name))
+    if name.startswith("straight"):
+        assert objective.components == 2
+    if name in ("inextensible", "straight, twist eliminated"):
+        assert objective.n_constraints == SCENES[name][3] - 1 and lam.shape == (objective.n_constraints,)
+    else:
+        assert objective.n_constraints == 0
+    assert isinstance(h, BlockTridiagonal)
+    assert max_relative_error(h.to_dense(), expected) < 1e-9
+    assert float(f) == pytest.approx(float(value), rel=1e-13)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(full_grad * objective.mask), rtol=1e-10,
+                               atol=1e-10 * float(jnp.max(jnp.abs(full_grad))))
+    assert float(g[0]) == 0.0 and float(g[1]) == 0.0
+
+
+def test_energy_hessian_dense_solver_and_chebyshev():
+    # linear_solver="dense" densifies the banded Hessian; chebyshev (no band) takes dense_hessian.
+    for linear_solver, discretisation in (("dense", "fd2"), ("dense", "chebyshev")):
+        *_, h, expected, _, _ = evaluate(*scene_and_options("inextensible", linear_solver, discretisation))
+        assert isinstance(h, Dense), (linear_solver, discretisation)
+        assert max_relative_error(h.to_dense(), expected) < 1e-9, (linear_solver, discretisation)
