@@ -39,13 +39,25 @@ def _structure(args):
     return treedef, tuple(_aval(leaf) for leaf in leaves)
 
 
+_POOL = None  # compile threads, one per core, made on first use
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max(1, os.cpu_count() or 1), thread_name_prefix="elasticurve-compile")
+    return _POOL
+
+
 def compile_chain(stages):
     """Compiled programs for a chain of stages, from the store where they were compiled
-    before; returns (programs, seconds tracing and lowering, seconds compiling).
+    before; returns (programs, seconds until the last stage was traced and lowered,
+    seconds more until every program was compiled).
 
     `stages` is a list of (name, function, static keywords, make_args): make_args receives
     the output shapes of the stages before it (placeholders from their lowering), so a
-    chain is lowered without running any of it, and its new programs compile together."""
+    chain is lowered without running any of it; its new programs then compile on parallel
+    threads (XLA releases the Python lock while it compiles)."""
     programs, outputs, pending = [], [], {}
     start = time.perf_counter()
     for index, (name, function, static, make_args) in enumerate(stages):
@@ -66,16 +78,13 @@ def compile_chain(stages):
     if not pending:
         return programs, 0.0, 0.0  # nothing traced or compiled: the store had every stage
     traced = time.perf_counter()
-    if pending:
-        workers = min(len(pending), int(os.environ.get("EC_WORKERS", os.cpu_count() or 1)))
-        if workers > 1:
-            with ThreadPoolExecutor(workers) as pool:
-                compiled = dict(zip(pending, pool.map(lambda i: pending[i][1].compile(), pending), strict=True))
-        else:
-            compiled = {i: pending[i][1].compile() for i in pending}
+    # Compile only once everything is traced: a compilation running beside tracing slows
+    # both (measured: 5.8 s against 3.5 s for the default scene's first solve).
+    futures = {index: _pool().submit(lowered.compile) for index, (_, lowered) in pending.items()}
+    for index, (key, _) in pending.items():
+        programs[index] = futures[index].result()
         with _LOCK:
-            for i, (key, _) in pending.items():
-                _COMPILED[key] = programs[i] = compiled[i]
+            _COMPILED[key] = programs[index]
     return programs, traced - start, time.perf_counter() - traced
 
 

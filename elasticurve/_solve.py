@@ -284,24 +284,19 @@ def run_stages(scene: Scene, init, options: SolveOptions):
     {"time": seconds solving, "compile_time": seconds tracing and compiling})."""
     start_options, minimise_options, report_options = _stage_options(options)
     from_start = jnp.asarray(init is None)
-    stages = []
+    # The start's output shape is known without tracing it, so the minimisation (the
+    # longest compilation) is lowered first and compiles while the others are traced.
+    x0_shape = jax.ShapeDtypeStruct((options.nodes, 3), jnp.float64) if init is None else init
+    stages = [("minimise", minimise, {"options": minimise_options}, lambda: (scene, x0_shape)),
+              ("report", report, {"options": report_options},
+               lambda result: (scene, x0_shape, from_start, result))]
     if init is None:
-        stages.append(("start", start_nodes, {"options": start_options}, lambda: (scene,)))
-
-    def minimise_args(*outputs):
-        return (scene, outputs[0] if init is None else init)
-
-    def report_args(*outputs):
-        x0 = outputs[0] if init is None else init
-        return (scene, x0, from_start, outputs[-1])
-
-    stages.append(("minimise", minimise, {"options": minimise_options}, minimise_args))
-    stages.append(("report", report, {"options": report_options}, report_args))
+        stages.append(("start", start_nodes, {"options": start_options}, lambda *_: (scene,)))
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     began = time.perf_counter()
-    x0 = programs[0](scene) if init is None else init
-    result = programs[-2](scene, x0)
-    raw = jax.block_until_ready(programs[-1](scene, x0, from_start, result))
+    x0 = programs[2](scene) if init is None else init
+    result = programs[0](scene, x0)
+    raw = jax.block_until_ready(programs[1](scene, x0, from_start, result))
     return raw, result, dict(time=time.perf_counter() - began, compile_time=trace_s + compile_s)
 
 

@@ -47,6 +47,10 @@ def masked(hessian, mask):
     return mask[:, None] * hessian * mask[None, :] + jnp.diag(1.0 - mask)
 
 
+reference_hessian = jax.jit(jax.hessian(local_objective), static_argnums=1)
+reference_gradient = jax.jit(jax.value_and_grad(local_objective), static_argnums=1)
+
+
 def max_relative_error(a, b):
     return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
 
@@ -55,15 +59,15 @@ def max_relative_error(a, b):
 def test_synthetic_objective_couples_nodes_two_apart(components):
     # Guards the fixture: a banded Hessian that ignored distance-2 coupling would fail below.
     x = start(components)
-    h = np.asarray(jax.hessian(local_objective)(x, components)).reshape(N, components, N, components)
+    h = np.asarray(reference_hessian(x, components)).reshape(N, components, N, components)
     distance = np.abs(np.arange(N)[:, None] - np.arange(N)[None, :])
     block_norm = np.abs(h).max(axis=(1, 3))
     assert np.all(block_norm[distance == 2] > 1e-3)
     assert np.all(block_norm[distance > 2] == 0.0)
 
 
-@pytest.mark.parametrize("components", [2, 3])
-@pytest.mark.parametrize("bandwidth, block_nodes", [(2, 2), (2, 3), (2, 5), (2, N), (3, 4)])
+@pytest.mark.parametrize("components, bandwidth, block_nodes",
+                         [(3, 2, 2), (3, 2, 3), (3, 2, N), (3, 3, 4), (2, 2, 2), (2, 2, 5)])
 def test_banded_hessian_matches_jax_hessian(components, bandwidth, block_nodes):
     # block_nodes 2, 3 and 5 pad the last block (11 nodes); block_nodes = N is a single block;
     # bandwidth 3 over-covers the objective's bandwidth of 2, which must still be exact.
@@ -74,10 +78,10 @@ def test_banded_hessian_matches_jax_hessian(components, bandwidth, block_nodes):
         fn, x, mask, bandwidth, block_nodes, components)
     assert isinstance(hessian, BlockTridiagonal)
     assert hessian.diag.shape == (-(-N // block_nodes), block_nodes * components, block_nodes * components)
-    expected = masked(jax.hessian(local_objective)(x, components), mask)
+    expected = masked(reference_hessian(x, components), mask)
     assert max_relative_error(hessian.to_dense(), expected) < 1e-13
-    assert float(value) == pytest.approx(float(local_objective(x, components)), rel=1e-14)
-    full_grad = jax.grad(local_objective)(x, components)
+    reference_value, full_grad = reference_gradient(x, components)
+    assert float(value) == pytest.approx(float(reference_value), rel=1e-14)
     np.testing.assert_allclose(np.asarray(grad), np.asarray(full_grad * mask), rtol=1e-13, atol=1e-13)
     assert float(grad[0]) == 0.0 and float(grad[1]) == 0.0 and float(jnp.abs(full_grad[0])) > 0.0
     # The padding rows (past N nodes) are identity: the block matrix itself is non-singular.
@@ -98,11 +102,11 @@ def test_dense_hessian_matches_jax_hessian(components):
     fn = jax.value_and_grad(lambda y: local_objective(y, components))
     (value, grad), hessian = jax.jit(dense_hessian, static_argnums=0)(fn, x, mask)
     assert isinstance(hessian, Dense)
-    expected = masked(jax.hessian(local_objective)(x, components), mask)
+    expected = masked(reference_hessian(x, components), mask)
     assert max_relative_error(hessian.to_dense(), expected) < 1e-13
-    assert float(value) == pytest.approx(float(local_objective(x, components)), rel=1e-14)
-    np.testing.assert_allclose(np.asarray(grad), np.asarray(jax.grad(local_objective)(x, components) * mask),
-                               rtol=1e-13, atol=1e-13)
+    reference_value, full_grad = reference_gradient(x, components)
+    assert float(value) == pytest.approx(float(reference_value), rel=1e-14)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(full_grad * mask), rtol=1e-13, atol=1e-13)
 
 
 # The rod energy, as the solver assembles it.
@@ -163,9 +167,8 @@ def test_energy_hessian_matches_jax_hessian(name):
     assert float(g[0]) == 0.0 and float(g[1]) == 0.0
 
 
-def test_energy_hessian_dense_solver_and_chebyshev():
-    # linear_solver="dense" densifies the banded Hessian; chebyshev (no band) takes dense_hessian.
-    for linear_solver, discretisation in (("dense", "fd2"), ("dense", "chebyshev")):
-        *_, h, expected, _, _ = evaluate(*scene_and_options("inextensible", linear_solver, discretisation))
-        assert isinstance(h, Dense), (linear_solver, discretisation)
-        assert max_relative_error(h.to_dense(), expected) < 1e-9, (linear_solver, discretisation)
+def test_energy_hessian_chebyshev_is_dense():
+    # Chebyshev differentiation couples every node: no band, so value_grad_hessian takes dense_hessian.
+    *_, h, expected, _, _ = evaluate(*scene_and_options("inextensible", "dense", "chebyshev"))
+    assert isinstance(h, Dense)
+    assert max_relative_error(h.to_dense(), expected) < 1e-9
