@@ -27,11 +27,12 @@ import jax
 from . import _program_store
 
 _COMPILED = {}  # key -> jax.stages.Compiled
+_OUTPUTS = {}  # key -> the program's output shapes (placeholders for the next stage)
 _LOCK = threading.Lock()
 
 
 def _aval(leaf):
-    return (tuple(leaf.shape), str(leaf.dtype), bool(getattr(leaf, "weak_type", False)))
+    return (leaf.shape, leaf.dtype, getattr(leaf, "weak_type", False))
 
 
 def _structure(args):
@@ -64,27 +65,29 @@ def compile_chain(stages):
         args = make_args(*outputs)
         key = (name, tuple(sorted(static.items())), _structure(args))
         program = _COMPILED.get(key)
-        if program is None:
-            call = functools.partial(function, **static)
-            path = _program_store.path_for(name, static, args)
-            if path is not None:  # a program a later process can load instead of tracing it
-                call = _program_store.load(path) or _program_store.store(path, call, args)
-            lowered = jax.jit(call).lower(*args)
-            pending[index] = (key, lowered)
-            outputs.append(lowered.out_info)
-        else:
-            outputs.append(program.out_info)
-        programs.append(program)
+        if program is not None:
+            programs.append(program)
+            outputs.append(_OUTPUTS[key])  # kept: Compiled.out_info rebuilds it per access
+            continue
+        call = functools.partial(function, **static)
+        path = _program_store.path_for(name, static, args)
+        if path is not None:  # a program a later process can load instead of tracing it
+            call = _program_store.load(path) or _program_store.store(path, call, args)
+        lowered = jax.jit(call).lower(*args)
+        pending[index] = (key, lowered)
+        outputs.append(lowered.out_info)
+        programs.append(None)
     if not pending:
         return programs, 0.0, 0.0  # nothing traced or compiled: the store had every stage
     traced = time.perf_counter()
     # Compile only once everything is traced: a compilation running beside tracing slows
     # both (measured: 5.8 s against 3.5 s for the default scene's first solve).
     futures = {index: _pool().submit(lowered.compile) for index, (_, lowered) in pending.items()}
-    for index, (key, _) in pending.items():
+    for index, (key, lowered) in pending.items():
         programs[index] = futures[index].result()
         with _LOCK:
             _COMPILED[key] = programs[index]
+            _OUTPUTS[key] = lowered.out_info
     return programs, traced - start, time.perf_counter() - traced
 
 

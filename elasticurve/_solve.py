@@ -283,7 +283,7 @@ def run_stages(scene: Scene, init, options: SolveOptions):
     solve of the same structure (see `_programs`). Returns (raw dict, MinimiseResult,
     {"time": seconds solving, "compile_time": seconds tracing and compiling})."""
     start_options, minimise_options, report_options = _stage_options(options)
-    from_start = jnp.asarray(init is None)
+    from_start = np.asarray(init is None)  # numpy: no device computation per call
     # The start's output shape is known without tracing it, so the minimisation (the
     # longest compilation) is lowered first and compiles while the others are traced.
     x0_shape = jax.ShapeDtypeStruct((options.nodes, 3), jnp.float64) if init is None else init
