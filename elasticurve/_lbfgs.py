@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import optax
 
 from . import _status
-from ._newton import MinimiseResult, certificate, damped_factor, envelope_step, scaling
+from ._newton import MinimiseResult, certificate, damped_factor, scaling
 
 DEBUG = False
 
@@ -113,10 +113,8 @@ def _lbfgs(objective, x0, lam0, energy_floor, *, max_iterations, gtol, rtol, cto
     (f, g_full), hessian_full = objective.derivatives(x, state.lam)
     g, hessian = g_full * mask, hessian_full.pinned(mask)
     pd, decrement_sq, min_eigenvalue = certificate(hessian, g, mask)
-    factor, _, _ = damped_factor(hessian, scaling(hessian))
-    step = envelope_step(hessian, factor, pd, g)
     return MinimiseResult(
         x=x, lam=state.lam, iterations=state.iteration, status=state.status, objective=f,
         grad=g, decrement_sq=decrement_sq, min_eigenvalue=min_eigenvalue, positive_definite=pd,
-        newton_step=step, grad_full=g_full, hessian_full=hessian_full,
+        grad_full=g_full, hessian_full=hessian_full,
     )

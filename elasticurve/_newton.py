@@ -61,7 +61,6 @@ class MinimiseResult(NamedTuple):
     min_eigenvalue: jax.Array  # of D^-1/2 H D^-1/2 at x
     positive_definite: jax.Array
     carry: object = None  # NewtonCarry to continue from x (Newton only)
-    newton_step: object = None  # H^-1 g at x, from the last factorisation (the envelope's correction)
     grad_full: object = None  # gradient at x with the tether's u_0, v_0 free (the outer loop's)
     hessian_full: object = None  # Hessian at x with the tether free
 
@@ -128,16 +127,6 @@ def _zeros_like_shapes(tree):
 def _identity_factor(hessian):
     """A factor-shaped placeholder for the shift search."""
     return _zeros_like_shapes(jax.eval_shape(lambda h: h.cholesky()[0], hessian))
-
-
-def envelope_step(hessian, damped, pd, g):
-    """H^-1 g with the unshifted Hessian where it factors, else with the factor of
-    H + PD_SHIFT D when that one succeeded (pd), else 0: the equilibrium energy's one-solve
-    correction. Unshifted, because the inextensible rod's augmented-Lagrangian Hessian is
-    ill-conditioned enough (~1e8 at 32 nodes) that even the 1e-13 relative shift moves
-    H^-1 g by 1e-5."""
-    factor, ok = hessian.cholesky()
-    return jnp.where(ok, factor.solve(g), jnp.where(pd, damped.solve(g), 0.0))
 
 
 def certificate(hessian, g, mask):
@@ -351,7 +340,6 @@ def newton_result(objective, state: NewtonState) -> MinimiseResult:
         objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
         min_eigenvalue=min_eigenvalue, positive_definite=state.pd,
         carry=NewtonCarry(escape_size=state.escape_size, failures=state.failures),
-        newton_step=envelope_step(state.hessian, state.factor, state.pd, state.g),
         grad_full=state.g_full,
         hessian_full=state.hessian_full,
     )

@@ -44,6 +44,7 @@ from ._newton import PD_SHIFT, scaling
 from ._objective import al_weight, make_objective
 from ._solve import (
     Solution,
+    _objective_of,
     _stage_options,
     check_initial_nodes,
     check_solve_arguments,
@@ -166,17 +167,29 @@ def _forward(options, correction, scene, init):
     leaves = jax.tree_util.tree_leaves((scene, init))
     if all(_checks.is_concrete(leaf) for leaf in leaves):
         raw, result, _ = run_stages(scene, init, options)
+        args = (scene, result.x, result.grad, result.hessian_full)
+        (correction_program,), _, _ = _programs.compile_chain(
+            [("envelope_correction", _envelope_correction, {"options": options}, lambda: args)])
+        delta = correction_program(*args) if correction else jnp.zeros_like(result.x)
     else:
         x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
         result = minimise(scene, x0, options)
         raw = report(scene, x0, jnp.asarray(init is None), result, options)
-    # Delta = H^-1 grad_x L from the factor of the solver's last iteration at x.
-    delta = result.newton_step if correction else jnp.zeros_like(result.x)
+        delta = (_envelope_correction(scene, result.x, result.grad, result.hessian_full, options)
+                 if correction else jnp.zeros_like(result.x))
     energy = result.objective - 0.5 * result.grad @ delta
     aux = dict(status=raw["status"], converged=raw["converged"], nodes=raw_nodes(raw),
                multipliers=raw["multipliers"], iterations=raw["iterations"],
                energy_error_estimate=raw["energy_error_estimate"])
     return (energy, aux), (result.x, result.lam, delta)
+
+
+def _envelope_correction(scene, x, grad, hessian_full, options):
+    """Delta = H^-1 grad_x L at the inner solver's last iterate, from its Hessian there
+    (a small program: linear algebra only)."""
+    _, objective = _objective_of(scene, x, options)
+    factor, ok = _factor(hessian_full.pinned(objective.mask))
+    return jnp.where(ok, factor.solve(grad), 0.0)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))

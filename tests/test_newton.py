@@ -216,8 +216,11 @@ def test_newton_result_certifies_the_final_state(stepped):
     assert lowest * (1 - 1e-9) <= float(result.min_eigenvalue) <= lowest * (1 + 1e-6)
     g = np.asarray(result.grad)
     newton_step_dense = np.linalg.solve(h, g)
-    np.testing.assert_allclose(np.asarray(result.newton_step), newton_step_dense, rtol=1e-8,
-                               atol=1e-8 * np.max(np.abs(newton_step_dense)))
+    # The tether-free derivatives it hands on (E*'s correction, the outer loop over the
+    # tether) pin back to the Hessian and gradient the solver factored.
+    np.testing.assert_array_equal(np.asarray(result.hessian_full.pinned(objective.mask).to_dense()), h)
+    np.testing.assert_array_equal(np.asarray(result.grad_full) * np.asarray(objective.mask), g)
+    assert np.any(np.asarray(result.grad_full)[~free] != 0.0)  # the tether's own rows are kept
     assert float(result.decrement_sq) == pytest.approx(float(g @ newton_step_dense), rel=1e-6, abs=1e-30)
     assert 0.5 * float(result.decrement_sq) <= SETTINGS.rtol * (abs(float(result.objective))
                                                                  + float(objective.problem.energy_floor))
