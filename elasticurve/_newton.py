@@ -66,15 +66,18 @@ class MinimiseResult(NamedTuple):
 
 
 class NewtonCarry(NamedTuple):
-    """What an iteration hands the next one besides the iterate and multipliers: a solve
-    stopped by its iteration budget and continued from its nodes with this carry takes the
-    steps the uninterrupted solve would have taken (the sweep's per-call caps rely on it)."""
+    """What a Newton solve stopped by its iteration budget hands its continuation besides
+    the nodes: continued from its nodes with this carry, it takes the steps the
+    uninterrupted solve would have taken (the sweep's per-call caps rely on it)."""
     escape_size: jax.Array
     failures: jax.Array
+    lam: jax.Array  # the augmented-Lagrangian multipliers (length 0 for extensible rods)
+    just_updated: jax.Array  # the multipliers changed in the iteration before the stop
 
     @staticmethod
-    def fresh():
-        return NewtonCarry(escape_size=jnp.asarray(0.0), failures=jnp.asarray(0))
+    def fresh(n_constraints: int = 0):
+        return NewtonCarry(escape_size=jnp.asarray(0.0), failures=jnp.asarray(0),
+                           lam=jnp.zeros(n_constraints), just_updated=jnp.asarray(False))
 
 
 def scaling(hessian):
@@ -289,7 +292,8 @@ def newton_step(objective, state: NewtonState, settings: NewtonSettings) -> Newt
         # On stopping, keep what this iteration was entered with: a continuation
         # re-enters it from the same x.
         failures=jnp.where(stop, state.failures, failures),
-        just_updated=update_multipliers & ~stop,
+        # On stopping, keep what this iteration was entered with (as for failures).
+        just_updated=jnp.where(stop, state.just_updated, update_multipliers),
         escape_size=jnp.where(stop, state.escape_size,
                               jnp.where(use_direction & accepted, 2.0 * t * size,
                                         jnp.where(use_direction, 0.25 * size, 0.0))),
@@ -306,13 +310,14 @@ def newton_step(objective, state: NewtonState, settings: NewtonSettings) -> Newt
     )
 
 
-def newton_init(objective, x0, lam0, escape_size=0.0, failures=0) -> NewtonState:
-    """The state before the first iteration. `escape_size` and `failures` carry a solve
-    stopped by its budget over to its continuation (the sweep's passes)."""
+def newton_init(objective, x0, lam0, escape_size=0.0, failures=0, just_updated=False) -> NewtonState:
+    """The state before the first iteration. `escape_size`, `failures` and `just_updated`
+    (with the multipliers lam0) carry a solve stopped by its budget over to its
+    continuation (the sweep's passes)."""
     hessian = objective.hessian_placeholder()
     return NewtonState(
         x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(failures),
-        just_updated=jnp.asarray(False), escape_size=jnp.asarray(escape_size, float),
+        just_updated=jnp.asarray(just_updated), escape_size=jnp.asarray(escape_size, float),
         done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
         g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), pd=jnp.asarray(False),
         hessian=hessian,
@@ -339,7 +344,8 @@ def newton_result(objective, state: NewtonState) -> MinimiseResult:
         x=state.x, lam=state.lam, iterations=state.iteration, status=state.status,
         objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
         min_eigenvalue=min_eigenvalue, positive_definite=state.pd,
-        carry=NewtonCarry(escape_size=state.escape_size, failures=state.failures),
+        carry=NewtonCarry(escape_size=state.escape_size, failures=state.failures, lam=state.lam,
+                          just_updated=state.just_updated),
         grad_full=state.g_full,
         hessian_full=state.hessian_full,
     )
@@ -347,7 +353,9 @@ def newton_result(objective, state: NewtonState) -> MinimiseResult:
 
 def newton(objective, x0, lam0, *, max_iterations, rtol, ctol, carry=None) -> MinimiseResult:
     """A whole Newton solve in one traced program (for callers under jit or vmap)."""
-    carry = NewtonCarry.fresh() if carry is None else carry
-    state = newton_init(objective, x0, lam0, carry.escape_size, carry.failures)
+    if carry is None:
+        state = newton_init(objective, x0, lam0)
+    else:  # a continuation: the multipliers come with the carry
+        state = newton_init(objective, x0, carry.lam, carry.escape_size, carry.failures, carry.just_updated)
     state = newton_run(objective, state, NewtonSettings(max_iterations, rtol, ctol))
     return newton_result(objective, state)

@@ -387,13 +387,16 @@ def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carr
     differentiable), for callers under jit or vmap.
 
     `carry` (a NewtonCarry) continues a Newton solve stopped by its budget from its nodes
-    `init`; with `return_carry`, the result is (dict, NewtonCarry) for the next call.
+    `init`; with `return_carry`, the result is (dict, NewtonCarry for the next call, the
+    minimiser's own status: MAX_ITERATIONS where it stopped on its budget, whatever the
+    report then says of the nodes it stopped at).
     """
     x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
     result = minimise(scene, x0, options, carry)
     raw = report(scene, x0, jnp.asarray(init is None), result, options)
     if return_carry:
-        return raw, (NewtonCarry.fresh() if result.carry is None else result.carry)
+        carry_out = NewtonCarry.fresh(result.lam.shape[0]) if result.carry is None else result.carry
+        return raw, carry_out, result.status
     return raw
 
 

@@ -391,11 +391,14 @@ def _solve_chunk(scenes, init, cold, carry, options):
         # start is made here, with solve_raw's own functions, and selected per element.
         problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
         start = starting_nodes(scene, problem, options)
-        carry = jax.tree_util.tree_map(lambda fresh, c: jnp.where(use_start, fresh, c), NewtonCarry.fresh(), carry)
-        out, carry = solve_raw(scene, jnp.where(use_start, start, x0), options, carry=carry, return_carry=True)
+        fresh = NewtonCarry.fresh(carry.lam.shape[0])
+        carry = jax.tree_util.tree_map(lambda a, c: jnp.where(use_start, a, c), fresh, carry)
+        out, carry, minimiser_status = solve_raw(scene, jnp.where(use_start, start, x0), options, carry=carry,
+                                                 return_carry=True)
         unresolved = start_is_unresolved(problem, start, scene.tether)
         return dict(out, unresolved_start=use_start & unresolved, carry_escape_size=carry.escape_size,
-                    carry_failures=carry.failures)
+                    carry_failures=carry.failures, carry_lam=carry.lam, carry_just_updated=carry.just_updated,
+                    stopped_by_budget=minimiser_status == _status.MAX_ITERATIONS)
 
     return jax.vmap(one)(scenes, init, cold, carry)
 
@@ -641,7 +644,9 @@ def _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh, pr
     element = np.full(chunk, -1)
     x0 = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
-    carry = NewtonCarry(escape_size=np.zeros(chunk), failures=np.zeros(chunk, np.int64))
+    constraints = 0 if batched.rod.extensible else disc_mod.get(options.discretisation).constraint_count(nodes)
+    carry = NewtonCarry(escape_size=np.zeros(chunk), failures=np.zeros(chunk, np.int64),
+                        lam=np.zeros((chunk, constraints)), just_updated=np.zeros(chunk, bool))
     spent = np.zeros(chunk, np.int64)
     unresolved = np.zeros(chunk, bool)  # the element's cold start was not resolved
     last = {}  # lane -> (nodes, converged) of its latest finished element
@@ -684,15 +689,18 @@ def _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh, pr
             total = spent + its
             unresolved[:] = np.where(cold[source], raw["unresolved_start"], unresolved)
             # As solve_raw does for its own start: a failure from an unresolved start says so.
-            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved
-                                     & ~((raw["status"] == _status.MAX_ITERATIONS) & (total < budget)),
+            # The minimiser's own budget stop decides the continuation: the report may call
+            # the nodes it stopped at torn, say, where the uninterrupted solve goes on.
+            more = raw["stopped_by_budget"] & (total < budget)
+            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved & ~more,
                                      _status.UNRESOLVED_START, raw["status"])
-            more = (raw["status"] == _status.MAX_ITERATIONS) & (total < budget)
             solved = np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
             going, done = live[more[live]], live[~more[live]]
             x0[going], cold[going], spent[going] = solved[going], False, total[going]
             carry.escape_size[going] = raw["carry_escape_size"][going]
             carry.failures[going] = raw["carry_failures"][going]
+            carry.lam[going] = raw["carry_lam"][going]
+            carry.just_updated[going] = raw["carry_just_updated"][going]
             _store(out, raw, done, element[done], fields)
             out["iterations"][element[done]] = total[done]
             for slot in done:

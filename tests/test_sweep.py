@@ -272,3 +272,27 @@ def test_sharded_sweep_over_two_cpu_devices(grid, sharded_process):
     index = [(0, 1), (1, 1), (2, 0)]
     np.testing.assert_allclose(report["energy"], [result.energy[i] for i in index], rtol=1e-9)
     assert report["iterations"] == [int(result.iterations[i]) for i in index]
+
+
+@pytest.mark.parametrize("extensible", [True, False])
+def test_one_iteration_passes_retrace_solve_from_torn_starts(extensible):
+    """A sweep capped at one Newton iteration per call continues each element exactly where
+    the uninterrupted solve goes: multipliers, escape radius and failure count travel with
+    the nodes, and a pass that stops on its cap at nodes the report calls torn goes on.
+    Starts: the converged rod with a jump in v of 0.029-0.038 at mid-length."""
+    scene = template(extensible=extensible)
+    base = np.asarray(loop_solve(scene).nodes)
+    starts = []
+    for jump in (0.029, 0.032, 0.035, 0.038):
+        start = base.copy()
+        start[NODES // 2:, 1] += jump
+        starts.append(start)
+    result = ec.sweep(scene, {"kappa": [0.7] * 4}, mode="zip", init=np.stack(starts), nodes=NODES,
+                      max_iterations=BUDGET, pass_iterations=1, chunk_size=CHUNK, progress=False, warn=False)
+    statuses = set()
+    for k, start in enumerate(starts):
+        sol = loop_solve(scene, init=start)
+        assert_matches(result, (k,), sol)
+        statuses.add(int(sol.status))
+    assert int(result.iterations.max()) > 1  # every element ran over several one-iteration calls
+    assert statuses >= ({0, 1, 9} if extensible else {0})  # the mix the test is for
