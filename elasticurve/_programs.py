@@ -94,3 +94,8 @@ def compile_chain(stages):
 def compiled_count() -> int:
     """How many stage programs this process holds (for tests of recompilation)."""
     return len(_COMPILED)
+
+
+def compiled_names() -> list:
+    """The stage name of every program this process holds, in the order compiled."""
+    return [key[0] for key in _COMPILED]

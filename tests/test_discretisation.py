@@ -22,7 +22,8 @@ def observed_order(nodes, energies, reference):
     return np.polyfit(np.log(nodes), np.log(errors), 1)[0], errors
 
 
-@pytest.mark.parametrize("extensible", [True, False])
+# The inextensible variant (five more compilations) runs with --runslow.
+@pytest.mark.parametrize("extensible", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_second_order_finite_differences_converge_at_order_two(extensible):
     scene = incompatible_helix(extensible)
     reference = float(ec.solve(scene, nodes=24, discretisation="chebyshev").energy)

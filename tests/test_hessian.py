@@ -150,7 +150,10 @@ def evaluate(scene, options):
     return objective, x, lam, f, g, h, expected, full_grad, value
 
 
-@pytest.mark.parametrize("name", list(SCENES))
+# The user surface (autodiff geometry, the slowest to compile) runs with --runslow; the
+# solves on user surfaces in tests/test_lean.py and test_solve.py check that path meanwhile.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "user surface" else n
+                                  for n in SCENES])
 def test_energy_hessian_matches_jax_hessian(name):
     objective, x, lam, f, g, h, expected, full_grad, value = evaluate(*scene_and_options(name))
     if name.startswith("straight"):

@@ -15,7 +15,7 @@ def straight_rod(extensible=True, surface=None):
                     ec.Rod(gamma=0.1, nu=0.5, extensible=extensible), tether=(0.5, 0.0), heading=math.pi / 2)
 
 
-@pytest.mark.parametrize("extensible", [True, False])
+@pytest.mark.parametrize("extensible", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_eliminating_phi_for_straight_rods_matches_the_general_path(extensible):
     scene = straight_rod(extensible)
     lean = ec.solve(scene, nodes=48)

@@ -12,7 +12,7 @@ import pytest
 
 import elasticurve as ec
 from elasticurve import surfaces
-from elasticurve._programs import compiled_count
+from elasticurve._programs import compiled_count, compiled_names
 
 
 def default_scene(**rod):
@@ -172,10 +172,12 @@ def test_changing_values_does_not_recompile():
         again = ec.solve(scene, nodes=32)
         assert again.compile_time == 0.0
     assert compiled_count() == before
-    # init=, and E* with its gradient, run the same compiled start, minimisation and report.
+    # init= runs the same compiled minimisation and report; E* those and the start, plus
+    # one small program of its own (the one-solve correction).
     ec.solve(default_scene(), nodes=32, init=first.nodes)
-    ec.equilibrium_energy(default_scene(), nodes=32)
     assert compiled_count() == before
+    ec.equilibrium_energy(default_scene(), nodes=32)
+    assert compiled_names()[before:] in ([], ["envelope_correction"])
 
 
 def test_first_solve_reports_compiling_apart_from_solving():
