@@ -154,12 +154,6 @@ def is_degenerate(evaluated):
     return bad | jnp.any(d1.stretch <= COLLAPSED_STRETCH) | jnp.any(d2.stretch <= COLLAPSED_STRETCH)
 
 
-def energy_parts_of(problem: Problem, nodes):
-    """The four parts of E/Sigma as a dict of scalars."""
-    parts, weights = densities(problem, evaluate(problem, nodes))
-    return {k: jnp.sum(weights[k] * parts[k]) / problem.length for k in ENERGY_PARTS}
-
-
 def _energy_of(problem: Problem, evaluated):
     parts, weights = densities(problem, evaluated)
     value = sum(jnp.sum(weights[k] * parts[k]) for k in ENERGY_PARTS) / problem.length

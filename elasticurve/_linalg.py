@@ -55,10 +55,6 @@ class DenseFactor(eqx.Module):
         """L^-T z (the back substitution alone)."""
         return solve_triangular(self.lower.T, z, lower=False)
 
-    def lower_matvec(self, z):
-        """L z."""
-        return self.lower @ z
-
 
 class BlockTridiagonal(eqx.Module):
     """Symmetric block-tridiagonal matrix: diagonal blocks and the blocks below them."""
@@ -78,7 +74,6 @@ class BlockTridiagonal(eqx.Module):
         return self._unpad(jnp.diagonal(self.diag, axis1=1, axis2=2))
 
     def add_diagonal(self, d):
-        k, b, _ = self.diag.shape
         d_blocks = self._pad(d)
         return BlockTridiagonal(self.diag + jax.vmap(jnp.diag)(d_blocks), self.lower, self.size)
 
@@ -134,13 +129,6 @@ class BlockTridiagonalFactor(eqx.Module):
     def _pad(self, r):
         k, b, _ = self.ls.shape
         return jnp.concatenate([r, jnp.zeros(k * b - self.size, r.dtype)]).reshape(k, b)
-
-    def lower_matvec(self, z):
-        """L z, with L the block lower-bidiagonal Cholesky factor."""
-        zb = self._pad(z)
-        y = jnp.einsum("kij,kj->ki", self.ls, zb)
-        y = y.at[1:].add(jnp.einsum("kij,kj->ki", self.cs, zb[:-1]))
-        return y.reshape(-1)[: self.size]
 
     def solve_upper(self, z):
         """L^-T z (the back substitution alone)."""

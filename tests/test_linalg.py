@@ -120,16 +120,17 @@ def test_cholesky_solve_matches_dense_solve(make, size):
 
 
 @pytest.mark.parametrize("make, size", MATRICES)
-def test_factor_halves_multiply_back_to_the_matrix(make, size):
-    # L L^T = A: A (L^-T z) = L z, which checks lower_matvec and solve_upper separately from solve.
+def test_back_substitution_alone_is_the_cholesky_factors(make, size):
+    # The Cholesky factor L of A = L L^T is unique, so solve_upper(z) = L^-T z is numpy's.
     matrix, m = make(size)
     factor, ok = matrix.cholesky()
     assert bool(ok)
     z = np.random.default_rng(3).normal(size=size)
+    lower = np.linalg.cholesky(m)
     upper_solved = np.asarray(factor.solve_upper(jnp.asarray(z)))
-    assert relative_error(m @ upper_solved, factor.lower_matvec(jnp.asarray(z))) < 1e-10
-    # and L z is not A z (the test distinguishes the factor from the matrix)
-    assert relative_error(m @ z, factor.lower_matvec(jnp.asarray(z))) > 1e-3
+    assert relative_error(upper_solved, np.linalg.solve(lower.T, z)) < 1e-10
+    # and L^-T z is not A^-1 z (the test distinguishes the half from the whole solve)
+    assert relative_error(upper_solved, np.linalg.solve(m, z)) > 1e-3
 
 
 def test_block_and_dense_factors_agree():
@@ -138,7 +139,7 @@ def test_block_and_dense_factors_agree():
     block_factor, _ = matrix.cholesky()
     dense_factor, _ = Dense(matrix.to_dense()).cholesky()
     assert relative_error(block_factor.solve(r), dense_factor.solve(r)) < 1e-12
-    assert relative_error(block_factor.lower_matvec(r), dense_factor.lower_matvec(r)) < 1e-12
+    assert relative_error(block_factor.solve_upper(r), dense_factor.solve_upper(r)) < 1e-12
 
 
 @pytest.mark.parametrize("size", SIZES)
