@@ -101,10 +101,7 @@ class Solution(eqx.Module):
 
     @property
     def message(self) -> str:
-        codes = np.atleast_1d(np.asarray(self.status))
-        if codes.size == 1:
-            return _status.message(codes[0])
-        return "; ".join(f"{_status.message(c)} ({int(np.sum(codes == c))})" for c in np.unique(codes))
+        return _status.describe(self.status)
 
     @property
     def nodes(self):

@@ -113,8 +113,7 @@ class SweepResult(eqx.Module):
 
     @property
     def message(self) -> str:
-        codes, counts = np.unique(self.status, return_counts=True)
-        return "; ".join(f"{_status.message(c)} ({n})" for c, n in zip(codes, counts, strict=True))
+        return _status.describe(self.status)
 
     def value(self, name: str) -> np.ndarray:
         """A swept value at every element, shape `shape` (tether: shape + (2,))."""

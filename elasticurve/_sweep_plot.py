@@ -14,18 +14,7 @@ import numpy as np
 
 from . import _status
 
-STATUS_LABELS = {
-    _status.CONVERGED: "converged",
-    _status.MAX_ITERATIONS: "iteration limit",
-    _status.STALLED: "stalled",
-    _status.NONFINITE: "non-finite",
-    _status.SADDLE: "saddle",
-    _status.DEGENERATE: "singular point",
-    _status.CONSTRAINT: "constraint",
-    _status.TOLERANCE: "tolerance",
-    _status.UNRESOLVED_START: "unresolved start",
-    _status.TORN: "torn element",
-}
+STATUS_LABELS = _status.LABELS  # the short labels of the one status table
 COLOR_LABELS = {
     "energy": "energy $E/\\Sigma$",
     "max_stretch": "max stretch $\\Lambda$",

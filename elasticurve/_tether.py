@@ -55,20 +55,12 @@ from ._solve import (
     start_nodes,
 )
 
-# Outer status codes (integers, so that they batch under vmap).
-CONVERGED = 0
-BOUNDARY = 1
-MAX_STEPS = 2
-STALLED = 3
-START_FAILED = 4
-MESSAGES = {
-    CONVERGED: "interior minimum of E*(u0, v0): the outer Newton decrement is below tolerance",
-    BOUNDARY: ("no interior minimum in the box: E* keeps falling out of it, so the loop stopped on the "
-               "box boundary (the lowest point found in the box, not a minimum of E*)"),
-    MAX_STEPS: "outer step limit reached before the outer tolerance was met",
-    STALLED: "trust region collapsed: no trial tether lowered the energy (inner solves failed or stalled)",
-    START_FAILED: "the inner solve at the starting tether did not converge to a minimum",
-}
+# Outer status codes (the table with their messages is _status.OUTER).
+CONVERGED = inner_status.OUTER_CONVERGED
+BOUNDARY = inner_status.OUTER_BOUNDARY
+MAX_STEPS = inner_status.OUTER_MAX_STEPS
+STALLED = inner_status.OUTER_STALLED
+START_FAILED = inner_status.OUTER_START_FAILED
 # Trust-region constants (Nocedal & Wright, alg. 4.1).
 ACCEPT_RATIO = 0.1
 SHRINK_RATIO = 0.25
@@ -81,7 +73,7 @@ ROUNDING = 1e-13
 
 
 def message(code) -> str:
-    return MESSAGES.get(int(code), f"unknown status {int(code)}")
+    return inner_status.message(code, inner_status.OUTER)
 
 
 # ---------------------------------------------------------------------------------------
@@ -602,10 +594,7 @@ class TetherResult(eqx.Module):
 
     @property
     def message(self) -> str:
-        codes = np.atleast_1d(np.asarray(self.status))
-        if codes.size == 1:
-            return message(codes[0])
-        return "; ".join(f"{message(c)} ({int(np.sum(codes == c))})" for c in np.unique(codes))
+        return inner_status.describe(self.status, inner_status.OUTER)
 
     def summary(self) -> str:
         lines = [f"E*/Sigma = {float(self.energy):.12e} at tether (u0, v0) = "
