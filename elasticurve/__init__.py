@@ -7,6 +7,7 @@ from ._compilation import use_fast_compilation as use_fast_compilation
 from ._discretisation import node_positions as node_positions
 from ._discretisation import resample as resample
 from ._energy import energy as energy
+from ._envelope import equilibrium_energy as equilibrium_energy
 from ._fields import curve_fields as curve_fields
 from ._reference import ReferenceCurve as ReferenceCurve
 from ._rod import Rod as Rod
@@ -19,5 +20,4 @@ from ._sweep import SweepResult as SweepResult
 from ._sweep import sweep as sweep
 from ._tether import TetherPath as TetherPath
 from ._tether import TetherResult as TetherResult
-from ._tether import equilibrium_energy as equilibrium_energy
 from ._tether import optimize_tether as optimize_tether

@@ -1,23 +1,12 @@
-"""The outer problem over the tether: E*(theta) = min_x E(x; theta) and its minimisation in (u0, v0).
+"""The tether loop: E*(u0, v0) minimised over the tether point by a trust-region Newton method.
 
-theta is every traced value of a scene (tether (2,), curvatures, sizes, nu, surface
-parameters); x is the flat node vector (3N,) of `_objective`, with the tether's u_0, v_0
-pinned to theta. Two public functions:
-
-* `equilibrium_energy(scene, ...)`: E* as a JAX function of the scene. Its derivatives come
-  from the envelope theorem: at a minimiser x*, dE*/dtheta = dL/dtheta (x* held fixed, so
-  the solve sits behind `stop_gradient`), with L the energy, or for inextensible rods the
-  augmented Lagrangian at the solver's multipliers (the multiplier term is what carries
-  the constraint's reaction). When the inner solve stopped at x~ short of x*, one more
-  solve with the Hessian, Delta = H^-1 grad_x L(x~), removes the first-order error:
-  dE*/dtheta = d/dtheta [L(x~) - grad_x L(x~) . Delta] + O(|Delta|^2), and the value
-  L(x~) - grad_x L . Delta / 2 is E* to the same order (PHYSICS.md, tether gradient).
-* `optimize_tether(scene, ...)`: a trust-region Newton loop on E*(u0, v0), all of it one
-  jitted `lax.while_loop` so that `jax.vmap` runs K headings at once. The outer Hessian
-  is exact: differentiating the inner optimality conditions gives
-  d2E*/dp2 = L_pp + L_px dx/dp + c_p^T dmu/dp, with (dx/dp, dmu/dp) from the KKT system
-  of the inner problem (no constraint block for extensible rods). dx/dp also predicts the
-  next inner starting point, so warm starts are first-order accurate in the step.
+`optimize_tether(scene, ...)` runs the loop from Python over compiled programs: each inner
+solve is `solve`'s (its shared stages), the outer model at it comes from the inner
+solver's last Hessian (`_envelope._tether_model`: exact outer gradient and Hessian, and
+dx*/dp, which also predicts the next inner starting point, so warm starts are first-order
+accurate in the step), and the acceptance and next trial are one small compiled program
+(`_advance`, with the two-dimensional subproblem of `_trust_region`). K headings run one
+after another.
 
 Shapes: tether p (2,); nodes (N, 3) with columns u, v, phi; path arrays (steps, ...).
 """
@@ -25,7 +14,6 @@ Shapes: tether p (2,); nodes (N, 3) with columns u, v, phi; path arrays (steps, 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 import warnings
@@ -39,21 +27,17 @@ import numpy as np
 from . import _checks, _programs
 from . import _discretisation as disc_mod
 from . import _status as inner_status
-from ._energy import make_problem
-from ._newton import PD_SHIFT, scaling
-from ._objective import al_weight, make_objective
+from ._envelope import _tether_model, raw_nodes
 from ._solve import (
     Solution,
-    _objective_of,
     _stage_options,
     check_initial_nodes,
     check_solve_arguments,
     make_options,
-    minimise,
-    report,
     run_stages,
     start_nodes,
 )
+from ._trust_region import _active, _restrict, _truncate, newton_decrement, trust_region_step, wrap
 
 # Outer status codes (the table with their messages is _status.OUTER).
 CONVERGED = inner_status.OUTER_CONVERGED
@@ -65,9 +49,6 @@ START_FAILED = inner_status.OUTER_START_FAILED
 ACCEPT_RATIO = 0.1
 SHRINK_RATIO = 0.25
 GROW_RATIO = 0.75
-BISECTIONS = 80
-NOISE_CURVATURE = 1e-5
-HESSIAN_ROUNDING = 1e-12
 # Relative level below which energy differences are rounding.
 ROUNDING = 1e-13
 
@@ -77,307 +58,7 @@ def message(code) -> str:
 
 
 # ---------------------------------------------------------------------------------------
-# The envelope: value, corrected gradient, outer Hessian
-# ---------------------------------------------------------------------------------------
-
-def _objective(scene, x, options):
-    """The inner objective of `scene` at flat nodes x; its pinned entries are scene.tether."""
-    problem = make_problem(scene, options.nodes, disc_mod.get(options.discretisation))
-    return make_objective(problem, x, rho=al_weight(problem), linear_solver=options.linear_solver,
-                          block_nodes=options.block_nodes), problem
-
-
-def _inner_multipliers(objective, x, multipliers):
-    """solve_raw reports lam + rho c; Newton minimised L(.; lam), so undo the update."""
-    if not objective.constrained:
-        return jnp.zeros(0)
-    c, _ = objective.constraint(x)
-    return multipliers - objective.rho * c
-
-
-def _factor(hessian):
-    """Cholesky factor of H, and ok. Unshifted: the AL Hessian is ill-conditioned enough
-    (~1e8 at 32 nodes) that Newton's 1e-13 relative shift would cost 1e-5 in H^-1 r. Only
-    if H is not definite (the inner solve stopped short of a minimum), H + PD_SHIFT D."""
-    factor, ok = hessian.cholesky()
-    shifted, shifted_ok = hessian.add_diagonal(PD_SHIFT * scaling(hessian)).cholesky()
-    factor = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), factor, shifted)
-    return factor, ok | shifted_ok
-
-
-def _linearisation(scene, x, lam, options):
-    """`_linearisation_from` with the derivatives at x computed here."""
-    objective, _ = _objective(scene, x, options)
-    (value, grad_full), h_full = objective.derivatives(objective.tether_values, lam)
-    return _linearisation_from(scene, x, lam, value, grad_full, h_full, options)
-
-
-def _linearisation_from(scene, x, lam, value, grad_full, h_full, options):
-    """The outer problem's linearisation at x from the inner objective's value, gradient
-    and Hessian with the tether *unpinned* (`Objective.derivatives`, as the inner solver's
-    last iteration computed them).
-
-    The tether enters only as node 0's (u, v), so every derivative in it is a block of the
-    full Hessian: with P the pinned indices and F the free ones, dL/dp = g[P],
-    d(grad_F L)/dp = H[F, P], d2L/dp2 = H[P, P]; H[F, F] is the inner solver's Hessian.
-    Returns a dict with the objective, value, masked gradient g, dL/dp, the (3N, 2)
-    columns r = H[:, P] restricted to F, H[P, P], a factor of the pinned Hessian and the
-    correction Delta = H[F, F]^-1 g (zero when the factorisation fails).
-    """
-    objective, problem = _objective(scene, x, options)
-    mask = objective.mask
-    x_full = objective.tether_values  # x with the tether in node 0's (u, v)
-    free = eqx.tree_at(lambda o: o.mask, objective, jnp.ones_like(mask))
-    pinned = jnp.flatnonzero(mask == 0, size=2)
-    columns = jax.vmap(h_full.matvec, out_axes=1)(jnp.eye(mask.shape[0])[pinned])  # (3N, 2)
-    hessian = h_full.pinned(mask)
-    factor, ok = _factor(hessian)
-    grad = grad_full * mask
-    delta = jnp.where(ok, factor.solve(grad), 0.0)
-    return dict(objective=objective, problem=problem, free=free, x_full=x_full, pinned=pinned,
-                value=value, grad=grad, grad_p=grad_full[pinned], r=columns * mask[:, None],
-                l_pp=columns[pinned], factor=factor, ok=ok, delta=delta)
-
-
-def _surrogate(scene, x, lam, delta, options):
-    """A function of the scene whose value and first derivatives are those of E* to second
-    order in the inner error: L(x) - g(x) . Delta, plus Delta-dependent constant so that
-    the value is L - g . Delta / 2. x, lam and Delta are constants."""
-    objective, _ = _objective(scene, x, options)
-    # grad_x L . Delta as a directional derivative (forward mode): its gradient in theta
-    # is then reverse-over-forward, a smaller program than reverse-over-reverse.
-    value, correction = jax.jvp(lambda y: objective.value(y, lam), (x,), (delta * objective.mask,))
-    return value - correction + 0.5 * jax.lax.stop_gradient(correction)
-
-
-def _forward(options, correction, scene, init):
-    """E* (corrected when `correction`), the aux dict, and what the derivative needs:
-    the minimiser x, the multipliers Newton minimised with and the correction Delta.
-
-    Concrete inputs run `solve`'s compiled stages (shared with it); traced ones (under
-    jit or vmap) trace the same stages."""
-    leaves = jax.tree_util.tree_leaves((scene, init))
-    if all(_checks.is_concrete(leaf) for leaf in leaves):
-        raw, result, _ = run_stages(scene, init, options)
-        args = (scene, result.x, result.grad, result.hessian_full)
-        (correction_program,), _, _ = _programs.compile_chain(
-            [("envelope_correction", _envelope_correction, {"options": options}, lambda: args)])
-        delta = correction_program(*args) if correction else jnp.zeros_like(result.x)
-    else:
-        x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
-        result = minimise(scene, x0, options)
-        raw = report(scene, x0, jnp.asarray(init is None), result, options)
-        delta = (_envelope_correction(scene, result.x, result.grad, result.hessian_full, options)
-                 if correction else jnp.zeros_like(result.x))
-    energy = result.objective - 0.5 * result.grad @ delta
-    aux = dict(status=raw["status"], converged=raw["converged"], nodes=raw_nodes(raw),
-               multipliers=raw["multipliers"], iterations=raw["iterations"],
-               energy_error_estimate=raw["energy_error_estimate"])
-    return (energy, aux), (result.x, result.lam, delta)
-
-
-def _envelope_correction(scene, x, grad, hessian_full, options):
-    """Delta = H^-1 grad_x L at the inner solver's last iterate, from its Hessian there
-    (a small program: linear algebra only)."""
-    _, objective = _objective_of(scene, x, options)
-    factor, ok = _factor(hessian_full.pinned(objective.mask))
-    return jnp.where(ok, factor.solve(grad), 0.0)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _equilibrium_energy(options, correction, scene, init):
-    return _forward(options, correction, scene, init)[0]
-
-
-def _equilibrium_energy_fwd(options, correction, scene, init):
-    out, (x, lam, delta) = _forward(options, correction, scene, init)
-    return out, (scene, init, x, lam, delta)
-
-
-def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
-    # The envelope theorem: dE*/dtheta = d/dtheta [L(x) - grad_x L(x) . Delta] at fixed x,
-    # lam and Delta (see the module docstring); one compiled program per scene structure.
-    scene, init, x, lam, delta = residuals
-    energy_cotangent, _ = cotangents
-    gradient = _surrogate_gradient(scene, x, lam, delta, options)
-    gradient = jax.tree_util.tree_map(lambda g: g * energy_cotangent, gradient)
-    return gradient, (None if init is None else jnp.zeros_like(init))
-
-
-_equilibrium_energy.defvjp(_equilibrium_energy_fwd, _equilibrium_energy_bwd)
-
-
-@functools.partial(jax.jit, static_argnames=("options",))
-def _surrogate_gradient(scene, x, lam, delta, options):
-    return jax.grad(lambda sc: _surrogate(sc, x, lam, delta, options))(scene)
-
-
-def raw_nodes(raw):
-    return jnp.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
-
-
-def equilibrium_energy(scene, nodes: int = 64, method: str = "newton", *,
-                       discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None,
-                       max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
-                       linear_solver: str = "auto", correction: bool = True, has_aux: bool = False):
-    """The equilibrium energy E*/Sigma of `scene` as a differentiable JAX function.
-
-    `jax.grad(equilibrium_energy)(scene, ...)` gives dE*/d(every traced scene value):
-    tether, kappa, tau, length, sizes, nu and surface parameters (the heading only picks
-    the branch: its derivative is zero). The inner solve is `ec.solve`'s, behind
-    `stop_gradient`; derivatives come from the envelope theorem at the minimiser, with one
-    extra Hessian solve that corrects a loosely converged inner solve to second order
-    (`correction=True`). For inextensible rods the envelope is that of the Lagrangian, so
-    the constraint's reaction enters through the multipliers.
-
-    Args are those of `ec.solve`; additionally
-        correction: apply the one-solve correction (value and gradient).
-        has_aux: return (energy, aux) with aux a dict of the inner solve's status,
-            converged, nodes, multipliers, iterations and energy_error_estimate, e.g. for
-            `jax.value_and_grad(..., has_aux=True)`.
-
-    Works under `jit`, `vmap` and `grad`. The energy belongs to the branch the inner solve
-    reaches from `init` (default: the geodesic along `scene.heading`); check aux["status"].
-    """
-    check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
-    options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,
-                           ctol=ctol, linear_solver=linear_solver)
-    init = check_initial_nodes(init, nodes)
-    if not isinstance(correction, bool):
-        raise ValueError(f"correction must be True or False, got {correction!r}.")
-    energy, aux = _equilibrium_energy(options, bool(correction), scene, init)
-    return (energy, aux) if has_aux else energy
-
-
-def _tether_model(scene, x, lam, value, grad_full, h_full, options):
-    """Everything the outer loop needs at one inner solution, from the inner solver's last
-    derivatives (so this program holds no second derivative of its own): corrected E* and
-    dE*/dp, the outer Hessian d2E*/dp2 (2, 2), the tangent dx*/dp (3N, 2) and the energy
-    floor."""
-    lin = _linearisation_from(scene, x, lam, value, grad_full, h_full, options)
-    factor, r, delta = lin["factor"], lin["r"], lin["delta"]
-    energy = lin["value"] - 0.5 * lin["grad"] @ delta
-    gradient = lin["grad_p"] - r.T @ delta  # d/dp [L - grad_x L . Delta]
-    z = jax.vmap(factor.solve, in_axes=1, out_axes=1)(r)
-    if lin["objective"].constrained:
-        # KKT system [[H, J^T], [J, 0]] [dx; dmu] = -[r; c_p] through the Schur complement
-        # S = J H^-1 J^T; H is the augmented Lagrangian's, definite at a minimum, and its
-        # rho J^T W J part leaves the solution unchanged because J dx = -c_p.
-        mask = lin["objective"].mask
-        jac_full = jax.jacfwd(lambda y: lin["free"].constraint(y)[0])(lin["x_full"])  # (m, 3N)
-        c_p = jac_full[:, lin["pinned"]]
-        jac = jac_full * mask[None, :]
-        y = jax.vmap(factor.solve, in_axes=0, out_axes=1)(jac)  # (3N, m)
-        dmu = jnp.linalg.solve(jac @ y, c_p - jac @ z)
-        dx = -(z + y @ dmu)
-        hessian = lin["l_pp"] + r.T @ dx + c_p.T @ dmu
-    else:
-        dx = -z
-        hessian = lin["l_pp"] + r.T @ dx
-    hessian = 0.5 * (hessian + hessian.T)
-    # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
-    noise = HESSIAN_ROUNDING * jnp.max(jnp.abs(lin["l_pp"]))
-    return energy, gradient, hessian, dx, lin["problem"].energy_floor, noise
-
-
-# ---------------------------------------------------------------------------------------
-# The trust-region subproblem in two dimensions
-# ---------------------------------------------------------------------------------------
-
-def trust_region_step(g, h, metric, radius, noise=0.0):
-    """argmin g.s + s.H s / 2 subject to s.M s <= radius^2, for 2-vectors (exact).
-
-    In y = R^T s (M = R R^T) the problem is a Euclidean trust region: the Newton step if H
-    is definite and it fits, else the boundary solution y(lam) = -(H~ + lam I)^-1 g~ with
-    lam found by bisection, plus a leftmost-eigenvector component in the hard case.
-    """
-    chol = jnp.linalg.cholesky(metric)
-    inv = jnp.linalg.inv(chol)
-    gt = inv @ g
-    ht = inv @ h @ inv.T
-    ht = 0.5 * (ht + ht.T)
-    e, q = jnp.linalg.eigh(ht)
-    # Curvatures below the outer Hessian's noise (symmetry directions, where E* is flat)
-    # count as a small positive one: no noise-driven Newton or negative-curvature steps.
-    noise = jnp.maximum(NOISE_CURVATURE * jnp.max(jnp.abs(e)), noise) + 1e-300
-    e = jnp.where(jnp.abs(e) <= noise, noise, e)
-    gq = q.T @ gt
-
-    def y_of(lam):
-        den = e + lam
-        return -q @ jnp.where(den > 0, gq / jnp.where(den > 0, den, 1.0), 0.0)
-
-    def norm(y):
-        return jnp.sqrt(y @ y)
-
-    newton = y_of(0.0)
-    newton_fits = (e[0] > 0) & (norm(newton) <= radius)
-    lam_lo = jnp.maximum(0.0, -e[0])
-    lam_lo = lam_lo + 1e-15 * (jnp.abs(e[1]) + jnp.abs(e[0]) + 1e-300)
-    lam_hi = lam_lo + norm(gt) / radius + jnp.abs(e[0]) + jnp.abs(e[1])
-
-    def bisect(_, bounds):
-        lo, hi = bounds
-        mid = 0.5 * (lo + hi)
-        long = norm(y_of(mid)) > radius
-        return jnp.where(long, mid, lo), jnp.where(long, hi, mid)
-
-    lo, hi = jax.lax.fori_loop(0, BISECTIONS, bisect, (lam_lo, lam_hi))
-    boundary = y_of(hi)
-    # Hard case: even at lam -> -e_min the step is short; add the leftmost eigenvector.
-    short = norm(boundary) < 0.999 * radius
-    extra = jnp.sqrt(jnp.maximum(radius**2 - boundary @ boundary, 0.0))
-    leftmost = q[:, 0] * jnp.where(gt @ q[:, 0] > 0, -1.0, 1.0)
-    boundary = jnp.where(short, boundary + extra * leftmost, boundary)
-    y = jnp.where(newton_fits, newton, boundary)
-    return inv.T @ y
-
-
-def _restrict(g, h, metric, free):
-    """Gradient, Hessian and metric on the free coordinates (a diagonal placeholder on
-    fixed ones, of the Hessian's own size so that it does not set the noise level)."""
-    both = free[:, None] & free[None, :]
-    fixed = jnp.diag(jnp.where(free, 0.0, 1.0))
-    h_size = jnp.max(jnp.abs(jnp.where(both, h, 0.0))) + 1e-300
-    h_free = jnp.where(both, h, 0.0) + h_size * fixed
-    return jnp.where(free, g, 0.0), h_free, jnp.where(both, metric, 0.0) + fixed
-
-
-def newton_decrement(g, h, noise):
-    """g.H^-1 g / 2 with curvatures within the noise level counted as that level, as
-    `trust_region_step` does (a flat symmetry direction with a rounding-level gradient adds
-    nothing); inf where H has curvature below -noise (not a minimum)."""
-    e, q = jnp.linalg.eigh(0.5 * (h + h.T))
-    noise = jnp.maximum(NOISE_CURVATURE * jnp.max(jnp.abs(e)), noise) + 1e-300
-    definite = jnp.all(e > -noise)
-    e = jnp.where(jnp.abs(e) <= noise, noise, e)
-    return jnp.where(definite, 0.5 * jnp.sum((q.T @ g) ** 2 / e), jnp.inf)
-
-
-def _active(p, g, lo, hi):
-    """Box faces the tether sits on with the gradient pushing outwards."""
-    width = jnp.where(jnp.isfinite(hi - lo), hi - lo, 1.0)
-    at_lo = p <= lo + 1e-12 * width
-    at_hi = p >= hi - 1e-12 * width
-    return (at_lo & (g > 0)) | (at_hi & (g < 0))
-
-
-def _truncate(p, s, lo, hi):
-    """Largest t <= 1 with lo <= p + t s <= hi."""
-    up = jnp.where(s > 0, (hi - p) / jnp.where(s > 0, s, 1.0), jnp.inf)
-    down = jnp.where(s < 0, (lo - p) / jnp.where(s < 0, s, 1.0), jnp.inf)
-    return jnp.clip(jnp.minimum(jnp.min(up), jnp.min(down)), 0.0, 1.0)
-
-
-def wrap(p, periods):
-    """Periodic coordinates into [0, period); `periods` holds 0 for non-periodic ones."""
-    periodic = periods > 0
-    safe = jnp.where(periodic, periods, 1.0)
-    return jnp.where(periodic, p - safe * jnp.floor(p / safe), p)
-
-
-# ---------------------------------------------------------------------------------------
-# The outer loop (traced)
+# The outer loop
 # ---------------------------------------------------------------------------------------
 
 class OuterSettings(NamedTuple):

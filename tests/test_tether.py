@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _tether, surfaces
+from elasticurve import _envelope, _tether, _trust_region, surfaces
 from elasticurve._solve import make_options, solve_raw
 from elasticurve._surface import geometry_from_derivatives
 
@@ -167,9 +167,9 @@ def correction_program():
     options = make_options(N, "newton", "fd2")
 
     def gradients(scene, x, lam, switch):
-        objective, _ = _tether._objective(scene, x, options)
-        delta = switch * _tether._linearisation(scene, x, lam, options)["delta"]
-        return jax.grad(lambda s: _tether._surrogate(s, x, lam, delta, options))(scene)
+        objective, _ = _envelope._objective(scene, x, options)
+        delta = switch * _envelope._linearisation(scene, x, lam, options)["delta"]
+        return jax.grad(lambda s: _envelope._surrogate(s, x, lam, delta, options))(scene)
 
     solve = jax.jit(lambda scene: solve_raw(scene, None, options))
     return jax.jit(gradients), solve
@@ -183,11 +183,11 @@ def test_loose_inner_solve_is_corrected_to_second_order(correction_program):
     scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=1.2, tau=0.3), EXTENSIBLE,
                      tether=(0.0, 0.0), heading=0.5)
     lam = jnp.zeros(0)
-    exact = gradients(scene, _tether.raw_nodes(solve(scene)).reshape(-1), lam, 0.0)
+    exact = gradients(scene, _envelope.raw_nodes(solve(scene)).reshape(-1), lam, 0.0)
 
     def errors(d):
         neighbour = eqx.tree_at(lambda s: s.reference.kappa, scene, scene.reference.kappa + d)
-        x = _tether.raw_nodes(solve(neighbour)).reshape(-1)
+        x = _envelope.raw_nodes(solve(neighbour)).reshape(-1)
         out = []
         for switch in (0.0, 1.0):
             g = gradients(scene, x, lam, switch)
@@ -210,7 +210,7 @@ def test_cylinder_translation_and_rotation_are_symmetry_orbits(correction_progra
                      tether=(0.3, 1.0), heading=math.atan2(0.7, 0.4))
     raw = solve(scene)
     assert int(raw["status"]) == 0 and float(raw["energy"]) > 0
-    grad = gradients(scene, _tether.raw_nodes(raw).reshape(-1), jnp.zeros(0), 1.0)
+    grad = gradients(scene, _envelope.raw_nodes(raw).reshape(-1), jnp.zeros(0), 1.0)
     assert np.max(np.abs(np.asarray(grad.tether))) < 1e-9 * abs(float(grad.reference.kappa))
 
 
@@ -268,9 +268,9 @@ def test_trust_region_step_solves_the_subproblem():
     h = jnp.array([[2.0, 0.3], [0.3, 1.0]])
     metric = jnp.array([[1.0, 0.2], [0.2, 2.0]])
     newton = -jnp.linalg.solve(h, g)
-    np.testing.assert_allclose(_tether.trust_region_step(g, h, metric, 100.0), newton, rtol=1e-12)
+    np.testing.assert_allclose(_trust_region.trust_region_step(g, h, metric, 100.0), newton, rtol=1e-12)
     for hess in (h, jnp.array([[-1.0, 0.2], [0.2, 0.5]])):
-        s = _tether.trust_region_step(g, hess, metric, 0.5)
+        s = _trust_region.trust_region_step(g, hess, metric, 0.5)
         assert float(s @ metric @ s) == pytest.approx(0.25, rel=1e-9)
         gn, hn = np.asarray(g), np.asarray(hess)
         angles = np.linspace(0, 2 * np.pi, 721)
@@ -282,7 +282,7 @@ def test_trust_region_step_solves_the_subproblem():
 
 
 def test_periodic_wrap_and_box_checks():
-    np.testing.assert_allclose(_tether.wrap(jnp.array([7.0, -0.5]), jnp.array([2 * math.pi, 0.0])),
+    np.testing.assert_allclose(_trust_region.wrap(jnp.array([7.0, -0.5]), jnp.array([2 * math.pi, 0.0])),
                                [7.0 - 2 * math.pi, -0.5])
     scene = ec.Scene(hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.1), EXTENSIBLE, tether=(0.1, 0.1))
     with pytest.raises(ValueError, match="outside the box"):
