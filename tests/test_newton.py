@@ -205,7 +205,9 @@ def test_newton_result_certifies_the_final_state(stepped):
     np.testing.assert_array_equal(np.asarray(result.x), np.asarray(looped.x))
     assert int(result.iterations) == int(looped.iteration) and int(result.status) == _status.CONVERGED
     assert bool(result.positive_definite)
-    assert tuple(result.carry) == (looped.escape_size, looped.failures)
+    assert tuple(result.carry[:2]) == (looped.escape_size, looped.failures)
+    np.testing.assert_array_equal(np.asarray(result.carry.lam), np.asarray(looped.lam))
+    assert bool(result.carry.just_updated) == bool(looped.just_updated)
     # The certificate: the smallest eigenvalue of D^-1/2 H D^-1/2 on the free unknowns (a Rayleigh
     # quotient, so never below it), and the decrement and Newton step from the final Hessian.
     h = np.asarray(looped.hessian.to_dense())
