@@ -40,13 +40,16 @@ def _structure(args):
     return treedef, tuple(_aval(leaf) for leaf in leaves)
 
 
-_POOL = None  # compile threads, one per core, made on first use
+_POOL = None  # compile threads, made on first use
 
 
 def _pool():
+    """One compile thread per core, or $ELASTICURVE_COMPILE_THREADS (the tests set 1: their
+    two worker processes already keep both cores busy)."""
     global _POOL
     if _POOL is None:
-        _POOL = ThreadPoolExecutor(max(1, os.cpu_count() or 1), thread_name_prefix="elasticurve-compile")
+        threads = int(os.environ.get("ELASTICURVE_COMPILE_THREADS", 0)) or max(1, os.cpu_count() or 1)
+        _POOL = ThreadPoolExecutor(threads, thread_name_prefix="elasticurve-compile")
     return _POOL
 
 

@@ -3,6 +3,8 @@
 Long checks carry the `slow` marker and run with `--runslow`.
 """
 
+import os
+
 import jax
 import matplotlib
 import pytest
@@ -12,6 +14,8 @@ import elasticurve
 elasticurve.use_fast_compilation()  # before the first JAX computation: 2-3x faster compiles
 # Both test workers (and later runs) share compiled programs through the persistent cache.
 elasticurve.enable_cache()
+# Two worker processes keep both cores busy: one compile thread each (more only contend).
+os.environ.setdefault("ELASTICURVE_COMPILE_THREADS", "1")
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 matplotlib.use("Agg")
