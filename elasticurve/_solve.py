@@ -281,8 +281,8 @@ def run_stages(scene: Scene, init, options: SolveOptions):
     {"time": seconds solving, "compile_time": seconds tracing and compiling})."""
     start_options, minimise_options, report_options = _stage_options(options)
     from_start = np.asarray(init is None)  # numpy: no device computation per call
-    # The start's output shape is known without tracing it, so the minimisation (the
-    # longest compilation) is lowered first and compiles while the others are traced.
+    # The start's output shape is known without tracing it: the minimisation and the
+    # report are lowered from that placeholder, so with init= they are the same programs.
     x0_shape = jax.ShapeDtypeStruct((options.nodes, 3), jnp.float64) if init is None else init
     stages = [("minimise", minimise, {"options": minimise_options}, lambda: (scene, x0_shape)),
               ("report", report, {"options": report_options},
