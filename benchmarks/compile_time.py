@@ -161,7 +161,7 @@ def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools):
         x, lam = objective.tether_values, jnp.zeros(objective.n_constraints)
         state = _newton.newton_init(objective, x, lam)
         settings = _newton.NewtonSettings(200, 1e-12, 1e-10)
-        result = _solve.minimise(scene, x0, minimise_o)
+        result = _solve.minimise(problem, x0, minimise_o)
         hessian = objective.value_grad_hessian(x, lam)[1]
         s_nodes = problem.discretisation.nodes(scene.reference.length, 64)
 
@@ -172,9 +172,9 @@ def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools):
             "stage 1: start (three shots and their energies)":
                 size(functools.partial(_solve.start_nodes, options=start_o), scene),
             "stage 2: minimise (the Newton loop)":
-                size(functools.partial(_solve.minimise, options=minimise_o), scene, x0),
+                size(functools.partial(_solve.minimise, options=minimise_o), problem, x0),
             "stage 3: report (certificate, status, fields)": size(functools.partial(_solve.report, options=report_o),
-                                                                  scene, x0, jnp.asarray(True), result),
+                                                                  problem, x0, jnp.asarray(True), result),
             "  one Newton iteration": size(lambda st: _newton.newton_step(objective, st, settings), state),
             "    energy, gradient and banded Hessian": size(lambda y: objective.value_grad_hessian(y, lam), x),
             "    line-search trial (merit of two trials)": size(lambda y: jax.vmap(lambda z: objective.merit(z, lam))(

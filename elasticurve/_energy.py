@@ -42,7 +42,9 @@ COLLAPSED_STRETCH = 1e-150
 
 
 class Problem(eqx.Module):
-    """A scene at a fixed node count and discretisation, ready for the solvers."""
+    """A scene at a fixed node count and discretisation, ready for the solvers: the
+    reference curvatures are sampled here once (kbar(s) of a parametric curve costs a
+    Newton solve per sample), and every stage of a solve takes it as it is."""
 
     surface: Surface
     length: jax.Array
@@ -52,6 +54,8 @@ class Problem(eqx.Module):
     kappa_first: jax.Array  # kbar at the first-order samples
     tau_first: jax.Array
     kappa_second: jax.Array  # kbar at the k_g samples
+    kappa_nodes: jax.Array  # kbar and taubar at the nodes, for the fields
+    tau_nodes: jax.Array
     tether: jax.Array  # (2,)
     heading: jax.Array
     nu: jax.Array
@@ -85,6 +89,7 @@ def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: boo
     length = scene.reference.length
     h, w = scene.rod.cross_section(length)
     s_first, s_second = discretisation.sample_positions(length, nodes)
+    s_nodes = discretisation.nodes(length, nodes)
     return Problem(
         surface=scene.surface,
         length=length,
@@ -94,6 +99,8 @@ def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: boo
         kappa_first=scene.reference.kappa_at(s_first),
         tau_first=scene.reference.tau_at(s_first),
         kappa_second=scene.reference.kappa_at(s_second),
+        kappa_nodes=scene.reference.kappa_at(s_nodes),
+        tau_nodes=scene.reference.tau_at(s_nodes),
         tether=scene.tether,
         heading=scene.heading,
         nu=scene.rod.nu,

@@ -31,13 +31,13 @@ from . import _checks, _programs
 from . import _discretisation as disc_mod
 from ._energy import make_problem
 from ._newton import PD_SHIFT, scaling
-from ._objective import al_weight, make_objective
+from ._objective import al_weight, make_objective, tether_mask
 from ._solve import (
-    _objective_of,
     check_initial_nodes,
     check_solve_arguments,
     make_options,
     minimise,
+    problem_of,
     report,
     run_stages,
     start_nodes,
@@ -123,9 +123,10 @@ def _forward(options, correction, scene, init):
             [("envelope_correction", _envelope_correction, {"options": options}, lambda: args)])
         delta = correction_program(*args) if correction else jnp.zeros_like(result.x)
     else:
+        problem = problem_of(scene, options)
         x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
-        result = minimise(scene, x0, options)
-        raw = report(scene, x0, jnp.asarray(init is None), result, options)
+        result = minimise(problem, x0, options)
+        raw = report(problem, x0, jnp.asarray(init is None), result, options)
         delta = (_envelope_correction(scene, result.x, result.grad, result.hessian_full, options)
                  if correction else jnp.zeros_like(result.x))
     energy = result.objective - 0.5 * result.grad @ delta
@@ -138,8 +139,8 @@ def _forward(options, correction, scene, init):
 def _envelope_correction(scene, x, grad, hessian_full, options):
     """Delta = H^-1 grad_x L at the inner solver's last iterate, from its Hessian there
     (a small program: linear algebra only)."""
-    _, objective = _objective_of(scene, x, options)
-    factor, ok = _factor(hessian_full.pinned(objective.mask))
+    mask = tether_mask(options.nodes, 3)  # E* keeps phi (no twist elimination)
+    factor, ok = _factor(hessian_full.pinned(mask))
     return jnp.where(ok, factor.solve(grad), 0.0)
 
 

@@ -133,26 +133,27 @@ def twist_angle(surface, w, dw, ddw, s, kappa, tau):
     return jnp.where(bent, curvature_angle, twist + jnp.where(bent[0], curvature_angle[0], 0.0))
 
 
-def shot_nodes(scene, s, turn):
-    """Nodes (N, 3) of one shot (turn 0, +1 or -1) with its twist angle."""
-    kappa = scene.reference.kappa_at(s)
-    tau = scene.reference.tau_at(s)
+def shot_nodes(scene, s, turn, kappa=None, tau=None):
+    """Nodes (N, 3) of one shot (turn 0, +1 or -1) with its twist angle; kappa and tau
+    are kbar and taubar at s when the caller has them already."""
+    kappa = scene.reference.kappa_at(s) if kappa is None else kappa
+    tau = scene.reference.tau_at(s) if tau is None else tau
     w, dw, ddw = shoot(scene.surface, scene.tether, scene.heading, s, kappa, turn)
     phi = twist_angle(scene.surface, w, dw, ddw, s, kappa, tau)
     return jnp.concatenate([w, phi[:, None]], axis=1)
 
 
-def geodesic_guess(scene, s):
+def geodesic_guess(scene, s, kappa=None, tau=None):
     """The geodesic start: nodes (N, 3) at node positions s."""
-    return shot_nodes(scene, s, jnp.asarray(0.0))
+    return shot_nodes(scene, s, jnp.asarray(0.0), kappa, tau)
 
 
-def best_start(scene, s, energy_of):
+def best_start(scene, s, energy_of, kappa=None, tau=None):
     """The lowest-energy shot of TURNS (vmapped: one compiled shot), by `energy_of(nodes)`.
 
     A shot whose energy is not finite (it ran into a singular point) never wins unless
     all do; the geodesic wins ties."""
-    candidates = jax.vmap(lambda turn: shot_nodes(scene, s, turn))(jnp.asarray(TURNS))
+    candidates = jax.vmap(lambda turn: shot_nodes(scene, s, turn, kappa, tau))(jnp.asarray(TURNS))
     energies = jax.vmap(energy_of)(candidates)
     energies = jnp.where(jnp.isfinite(energies), energies, jnp.inf)
     return candidates[jnp.argmin(energies)]

@@ -194,11 +194,16 @@ def al_weight(problem):
     return AL_RELATIVE_WEIGHT * problem.energy_scale
 
 
+def tether_mask(nodes: int, components: int):
+    """(nodes * components,) ones, zero on the tether's u_0 and v_0 (pinned)."""
+    return jnp.ones((nodes, components)).at[0, 0].set(0.0).at[0, 1].set(0.0).reshape(-1)
+
+
 def make_objective(problem, x0, *, rho, linear_solver, block_nodes):
     """The objective of `problem`, pinned at the tether; x0 holds (N, 3) or flat node values."""
     n = problem.nodes
     components = 2 if problem.twist_eliminated else 3
     x0 = x0.reshape(n, -1)[:, :components]
-    mask = jnp.ones((n, components)).at[0, 0].set(0.0).at[0, 1].set(0.0).reshape(-1)
+    mask = tether_mask(n, components)
     pinned = x0.at[0, :2].set(problem.tether).reshape(-1)
     return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), linear_solver, block_nodes)

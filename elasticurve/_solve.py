@@ -251,9 +251,10 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
 def starting_nodes(scene: Scene, problem, options: SolveOptions):
     """The start `solve_raw` takes when it is given no init: nodes (N, 3)."""
     s_nodes = problem.discretisation.nodes(scene.reference.length, options.nodes)
+    kappa, tau = problem.kappa_nodes, problem.tau_nodes  # sampled once, in the problem
     if options.start == "geodesic":
-        return geodesic_guess(scene, s_nodes)
-    return best_start(scene, s_nodes, lambda nodes: total_energy(problem, nodes))
+        return geodesic_guess(scene, s_nodes, kappa, tau)
+    return best_start(scene, s_nodes, lambda nodes: total_energy(problem, nodes), kappa, tau)
 
 
 def start_is_unresolved(problem, nodes, tether):
@@ -276,46 +277,75 @@ def _stage_options(options: SolveOptions):
 
 
 def run_stages(scene: Scene, init, options: SolveOptions):
-    """`solve_raw` for concrete inputs, as three compiled stages shared with every other
-    solve of the same structure (see `_programs`). Returns (raw dict, MinimiseResult,
+    """`solve_raw` for concrete inputs, as compiled stages (the problem, the start, the
+    minimisation, the report) shared with every other solve of the same structure (see
+    `_programs`). Returns (raw dict, MinimiseResult,
     {"time": seconds solving, "compile_time": seconds tracing and compiling})."""
     start_options, minimise_options, report_options = _stage_options(options)
+    problem_options = start_options._replace(start="auto")  # the problem depends on nodes and the twist flag
     from_start = np.asarray(init is None)  # numpy: no device computation per call
     # The start's output shape is known without tracing it: the minimisation and the
     # report are lowered from that placeholder, so with init= they are the same programs.
     x0_shape = jax.ShapeDtypeStruct((options.nodes, 3), jnp.float64) if init is None else init
-    stages = [("minimise", minimise, {"options": minimise_options}, lambda: (scene, x0_shape)),
-              ("report", report, {"options": report_options},
-               lambda result: (scene, x0_shape, from_start, result))]
+    # Stage 1 is the problem with the start, or the problem alone when init is given;
+    # the minimisation and the report are the same programs either way.
     if init is None:
-        stages.append(("start", start_nodes, {"options": start_options}, lambda *_: (scene,)))
+        first = ("start", problem_and_start, {"options": start_options}, lambda: (scene,))
+    else:
+        first = ("problem", problem_of, {"options": problem_options}, lambda: (scene,))
+
+    def problem_shape(first_output):
+        return first_output[0] if init is None else first_output
+
+    stages = [first,
+              ("minimise", minimise, {"options": minimise_options},
+               lambda out: (problem_shape(out), x0_shape)),
+              ("report", report, {"options": report_options},
+               lambda out, result: (problem_shape(out), x0_shape, from_start, result))]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     began = time.perf_counter()
-    x0 = programs[2](scene) if init is None else init
-    result = programs[0](scene, x0)
-    raw = jax.block_until_ready(programs[1](scene, x0, from_start, result))
+    if init is None:
+        problem, x0 = programs[0](scene)
+    else:
+        problem, x0 = programs[0](scene), init
+    result = programs[1](problem, x0)
+    raw = jax.block_until_ready(programs[2](problem, x0, from_start, result))
     return raw, result, dict(time=time.perf_counter() - began, compile_time=trace_s + compile_s)
 
 
+def problem_of(scene: Scene, options: SolveOptions):
+    """The scene at the solve's node count and discretisation (`_energy.Problem`): made
+    once per solve and handed to the minimisation and the report."""
+    return make_problem(scene, options.nodes, disc_mod.get(options.discretisation),
+                        twist_eliminated=options.twist_eliminated)
+
+
 def start_nodes(scene: Scene, options: SolveOptions):
-    """Stage 1 of a solve, when no init is given: the starting nodes (N, 3)."""
-    problem = make_problem(scene, options.nodes, disc_mod.get(options.discretisation),
-                           twist_eliminated=options.twist_eliminated)
-    return starting_nodes(scene, problem, options)
+    """The starting nodes (N, 3) when no init is given."""
+    return starting_nodes(scene, problem_of(scene, options), options)
+
+
+def problem_and_start(scene: Scene, options: SolveOptions):
+    """Stage 1 of a solve without init: the problem and the starting nodes (N, 3), so the
+    reference curvatures are sampled once for both."""
+    problem = problem_of(scene, options)
+    return problem, starting_nodes(scene, problem, options)
+
+
+def _objective_from(problem, x0, options: SolveOptions):
+    return make_objective(problem, x0.reshape(-1), rho=al_weight(problem),
+                          linear_solver=options.linear_solver, block_nodes=options.block_nodes)
 
 
 def _objective_of(scene: Scene, x0, options: SolveOptions):
-    problem = make_problem(scene, options.nodes, disc_mod.get(options.discretisation),
-                           twist_eliminated=options.twist_eliminated)
-    objective = make_objective(problem, x0.reshape(-1), rho=al_weight(problem),
-                               linear_solver=options.linear_solver, block_nodes=options.block_nodes)
-    return problem, objective
+    problem = problem_of(scene, options)
+    return problem, _objective_from(problem, x0, options)
 
 
-def minimise(scene: Scene, x0, options: SolveOptions, carry=None):
+def minimise(problem, x0, options: SolveOptions, carry=None):
     """Stage 2: the minimisation from nodes x0 (N, 3), tether pinned; a MinimiseResult.
     `carry` (a NewtonCarry) continues a Newton solve stopped by its budget."""
-    problem, objective = _objective_of(scene, x0, options)
+    objective = _objective_from(problem, x0, options)
     lam0 = jnp.zeros(objective.n_constraints)
     if options.method == "newton":
         return newton(objective, objective.tether_values, lam0, max_iterations=options.max_iterations,
@@ -327,17 +357,16 @@ def minimise(scene: Scene, x0, options: SolveOptions, carry=None):
                  ctol=options.ctol, memory=options.memory, precondition=options.precondition)
 
 
-def report(scene: Scene, x0, from_start, result, options: SolveOptions):
+def report(problem, x0, from_start, result, options: SolveOptions):
     """Stage 3: certificate, one status classification and the fields, as a dict of arrays.
     `from_start` (a bool, traced) says x0 was the solver's own start, whose resolution
     then explains a failure."""
-    problem, objective = _objective_of(scene, x0, options)
+    objective = _objective_from(problem, x0, options)
     disc = problem.discretisation
-    s_nodes = disc.nodes(scene.reference.length, options.nodes)
     nodes_out = objective.nodes(result.x)
     if options.twist_eliminated:
         rate = twist_rate(problem, nodes_out)
-        phi = disc.integrate_rate(rate, scene.reference.length, options.nodes)
+        phi = disc.integrate_rate(rate, problem.length, options.nodes)
         nodes_out = nodes_out.at[:, 2].set(phi)
     c, _ = constraint_values(problem, nodes_out)  # Lam^2 - 1, once for every test below
     if objective.constrained:
@@ -346,8 +375,7 @@ def report(scene: Scene, x0, from_start, result, options: SolveOptions):
     else:
         violation = jnp.asarray(0.0)
         multipliers = jnp.zeros(problem.kappa_first.shape)
-    fields = node_fields(problem, nodes_out, multipliers, scene.reference.kappa_at(s_nodes),
-                         scene.reference.tau_at(s_nodes))
+    fields = node_fields(problem, nodes_out, multipliers, problem.kappa_nodes, problem.tau_nodes)
     degenerate = fields.pop("degenerate")
     energy_error = 0.5 * result.decrement_sq
     tolerance = options.rtol * (jnp.abs(fields["energy"]) + problem.energy_floor)
@@ -360,7 +388,7 @@ def report(scene: Scene, x0, from_start, result, options: SolveOptions):
     if problem.extensible:
         torn = jnp.max(c) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
         status = jnp.where(torn & (status != _status.NONFINITE) & (status != _status.DEGENERATE), _status.TORN, status)
-    unresolved = from_start & start_is_unresolved(problem, x0, scene.tether)
+    unresolved = from_start & start_is_unresolved(problem, x0, problem.tether)
     status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
     converged = (status == _status.CONVERGED) & certified
     if options.fields is not None:
@@ -388,9 +416,10 @@ def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carr
     minimiser's own status: MAX_ITERATIONS where it stopped on its budget, whatever the
     report then says of the nodes it stopped at).
     """
-    x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
-    result = minimise(scene, x0, options, carry)
-    raw = report(scene, x0, jnp.asarray(init is None), result, options)
+    problem = problem_of(scene, options)
+    x0 = starting_nodes(scene, problem, options) if init is None else init.reshape(options.nodes, -1)
+    result = minimise(problem, x0, options, carry)
+    raw = report(problem, x0, jnp.asarray(init is None), result, options)
     if return_carry:
         carry_out = NewtonCarry.fresh(result.lam.shape[0]) if result.carry is None else result.carry
         return raw, carry_out, result.status

@@ -172,10 +172,12 @@ def test_changing_values_does_not_recompile():
         again = ec.solve(scene, nodes=32)
         assert again.compile_time == 0.0
     assert compiled_count() == before
-    # init= runs the same compiled minimisation and report; E* those and the start, plus
-    # one small program of its own (the one-solve correction).
+    # init= runs the same compiled minimisation and report (after a small program that
+    # samples the scene, where the solve without init did so in its start); E* runs the
+    # solve's stages plus one small program of its own (the one-solve correction).
     ec.solve(default_scene(), nodes=32, init=first.nodes)
-    assert compiled_count() == before
+    assert compiled_names()[before:] in ([], ["problem"])
+    before = compiled_count()
     ec.equilibrium_energy(default_scene(), nodes=32)
     assert compiled_names()[before:] in ([], ["envelope_correction"])
 
