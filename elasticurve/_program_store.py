@@ -105,14 +105,15 @@ def _directory():
     return None if not cache else os.path.join(cache, "elasticurve-programs")
 
 
-def path_for(name, static, args):
-    """The file of this stage's program, or None when it cannot be stored."""
+def path_for(name, static, args, function=None):
+    """The file of `function`'s program for `args`, or None when it cannot be stored."""
     directory = _directory()
     if directory is None:
         return None
     leaves, treedef = jax.tree_util.tree_flatten(args)
     try:
-        description = _describe(treedef) + _describe_static(sorted(static.items()))
+        description = (_describe(treedef) + _describe_static(sorted(static.items()))
+                       + ("" if function is None else _describe_static(function)))
     except _Unstable:
         return None
     avals = ",".join(f"{leaf.dtype}{tuple(leaf.shape)}{bool(getattr(leaf, 'weak_type', False))}"

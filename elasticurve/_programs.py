@@ -66,14 +66,15 @@ def compile_chain(stages):
     start = time.perf_counter()
     for index, (name, function, static, make_args) in enumerate(stages):
         args = make_args(*outputs)
-        key = (name, tuple(sorted(static.items())), _structure(args))
+        # The function is part of the key: two stages of one name never share a program.
+        key = (name, function, tuple(sorted(static.items())), _structure(args))
         program = _COMPILED.get(key)
         if program is not None:
             programs.append(program)
             outputs.append(_OUTPUTS[key])  # kept: Compiled.out_info rebuilds it per access
             continue
         call = functools.partial(function, **static)
-        path = _program_store.path_for(name, static, args)
+        path = _program_store.path_for(name, static, args, function)
         if path is not None:  # a program a later process can load instead of tracing it
             call = _program_store.load(path) or _program_store.store(path, call, args)
         lowered = jax.jit(call).lower(*args)

@@ -34,8 +34,8 @@ from ._solve import (
     check_initial_nodes,
     check_solve_arguments,
     make_options,
+    problem_and_start,
     run_stages,
-    start_nodes,
 )
 from ._trust_region import _active, _restrict, _truncate, newton_decrement, trust_region_step, wrap
 
@@ -189,8 +189,8 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
     if init is None:  # the same start as `solve` (options.start), so the first inner solve is solve's
         start_options = _stage_options(options)[0]
         (start_program,), _, _ = _programs.compile_chain(
-            [("start", start_nodes, {"options": start_options}, lambda: (scene,))])
-        x0 = start_program(scene)
+            [("start", problem_and_start, {"options": start_options}, lambda: (scene,))])
+        _, x0 = start_program(scene)  # solve's own first stage, shared with it
     else:
         x0 = init
     p0 = scene.tether

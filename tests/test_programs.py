@@ -48,3 +48,14 @@ def test_user_functions_are_never_stored():
     assert _program_store.path_for("start", {}, (builtin,)) is not None
     assert _program_store.path_for("start", {}, (custom,)) is None
     assert _program_store.path_for("start", {}, (curve,)) is None
+    assert _program_store.path_for("start", {}, (builtin,), lambda scene: scene) is None  # a lambda stage
+
+
+def test_two_stages_of_one_name_never_share_a_program():
+    from elasticurve import _programs
+
+    x = jnp.arange(3.0)
+    (double,), _, _ = _programs.compile_chain([("same-name", lambda a: 2.0 * a, {}, lambda: (x,))])
+    (square,), _, _ = _programs.compile_chain([("same-name", lambda a: a * a, {}, lambda: (x,))])
+    assert float(double(x)[2]) == 4.0 and float(square(x)[2]) == 4.0
+    assert float(double(x + 1.0)[2]) == 6.0 and float(square(x + 1.0)[2]) == 9.0
