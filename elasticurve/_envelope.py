@@ -36,11 +36,8 @@ from ._solve import (
     check_initial_nodes,
     check_solve_arguments,
     make_options,
-    minimise,
-    problem_of,
-    report,
     run_stages,
-    start_nodes,
+    traced_stages,
 )
 
 # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
@@ -123,10 +120,7 @@ def _forward(options, correction, scene, init):
             [("envelope_correction", _envelope_correction, {"options": options}, lambda: args)])
         delta = correction_program(*args) if correction else jnp.zeros_like(result.x)
     else:
-        problem = problem_of(scene, options)
-        x0 = start_nodes(scene, options) if init is None else init.reshape(options.nodes, -1)
-        result = minimise(problem, x0, options)
-        raw = report(problem, x0, jnp.asarray(init is None), result, options)
+        raw, result = traced_stages(scene, init, options)
         delta = (_envelope_correction(scene, result.x, result.grad, result.hessian_full, options)
                  if correction else jnp.zeros_like(result.x))
     energy = result.objective - 0.5 * result.grad @ delta

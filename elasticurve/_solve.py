@@ -407,6 +407,16 @@ def report(problem, x0, from_start, result, options: SolveOptions):
     )
 
 
+def traced_stages(scene: Scene, init, options: SolveOptions, carry=None):
+    """The stages of `run_stages` composed in one traced program: (raw dict, MinimiseResult)."""
+    if init is None:
+        problem, x0 = problem_and_start(scene, options)
+    else:
+        problem, x0 = problem_of(scene, options), init.reshape(options.nodes, -1)
+    result = minimise(problem, x0, options, carry)
+    return report(problem, x0, jnp.asarray(init is None), result, options), result
+
+
 def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carry=False):
     """The three stages of `solve` in one traced program: a dict of arrays (vmappable,
     differentiable), for callers under jit or vmap.
@@ -416,10 +426,7 @@ def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carr
     minimiser's own status: MAX_ITERATIONS where it stopped on its budget, whatever the
     report then says of the nodes it stopped at).
     """
-    problem = problem_of(scene, options)
-    x0 = starting_nodes(scene, problem, options) if init is None else init.reshape(options.nodes, -1)
-    result = minimise(problem, x0, options, carry)
-    raw = report(problem, x0, jnp.asarray(init is None), result, options)
+    raw, result = traced_stages(scene, init, options, carry)
     if return_carry:
         carry_out = NewtonCarry.fresh(result.lam.shape[0]) if result.carry is None else result.carry
         return raw, carry_out, result.status
