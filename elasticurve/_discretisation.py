@@ -24,9 +24,12 @@ import dataclasses
 import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _bspline
+from ._linalg import BlockTridiagonal
 from ._surface import midpoint_geometry, slice_geometry
 
 
@@ -80,6 +83,13 @@ class FiniteDifference:
             weight=jnp.full((n - 2,), ds),
         )
         return first, second
+
+    def values_at_nodes(self, unknowns, length):
+        """The unknowns are the node values."""
+        return unknowns
+
+    def unknowns_from_values(self, values, length):
+        return values
 
     def node_derivatives(self, w, length):
         """Second-order w' and w'' at every node (one-sided at the ends), for reporting."""
@@ -166,6 +176,13 @@ class Chebyshev:
         )
         return both, both
 
+    def values_at_nodes(self, unknowns, length):
+        """The unknowns are the node values."""
+        return unknowns
+
+    def unknowns_from_values(self, values, length):
+        return values
+
     def node_derivatives(self, w, length):
         diff = jnp.asarray(_chebyshev_unit_matrix(w.shape[0])) / length
         dw = diff @ w
@@ -207,7 +224,167 @@ class Chebyshev:
         return values
 
 
-DISCRETISATIONS = {"fd2": FiniteDifference(), "chebyshev": Chebyshev()}
+def _apply_rows(rows, first, c):
+    """sum_k rows[m, k] c[first[m] + k]: a banded basis applied to unknowns c (N,) or (N, C)."""
+    index = jnp.asarray(first[:, None] + np.arange(rows.shape[1])[None, :])
+    local = c[index]  # (M, p + 1) or (M, p + 1, C)
+    weights = jnp.asarray(rows)
+    return jnp.einsum("mk,mk...->m...", weights, local)
+
+
+def _apply_rows_transposed(rows, first, values, n):
+    """The transpose of `_apply_rows`: values (M,) or (M, C) scattered back onto N unknowns."""
+    index = jnp.asarray(first[:, None] + np.arange(rows.shape[1])[None, :])
+    contributions = jnp.einsum("mk,m...->mk...", jnp.asarray(rows), values)
+    return jnp.zeros((n,) + values.shape[1:]).at[index].add(contributions)
+
+
+@functools.lru_cache(maxsize=None)
+def _lagrange_rows(n, degree):
+    """Cubic Lagrange weights from the N-1 midpoints of the spline's nodes to the N nodes:
+    (rows (N, 4), first (N,)), the four nearest midpoints (one-sided at the ends)."""
+    nodes = _bspline.greville(n, degree)
+    mids = 0.5 * (nodes[1:] + nodes[:-1])
+    first = np.clip(np.arange(n) - 2, 0, n - 5)
+    rows = np.zeros((n, 4))
+    for i in range(n):
+        x = mids[first[i]: first[i] + 4]
+        for k in range(4):
+            others = np.delete(x, k)
+            rows[i, k] = np.prod((nodes[i] - others) / (x[k] - others))
+    return rows, first
+
+
+@dataclasses.dataclass(frozen=True)
+class Spline:
+    """Cubic B-splines, a Ritz method: the unknowns are control points, and the energy is
+    integrated by Gauss-Legendre points on every knot interval.
+
+    u, v and phi are clamped uniform B-splines of degree 3 on [0, L] with N control points
+    (N - 3 knot intervals), so the curve is C^2 and w'' exists everywhere; the first control
+    point is the curve's start, which pins the tether as for the node-value schemes. Each
+    Gauss point sees 4 consecutive control points: the Hessian is banded with a
+    half-bandwidth of 3 control points, factorised in O(N) like fd2's.
+
+    The discrete curves are a subspace of the smooth ones, so the energy error is the Ritz
+    error, O(h^(2(p+1-2))) = O(h^4) from the w'' term (benchmarks/error_vs_time.py measures
+    4.1-4.6), with quadrature error O(h^6) on three points per interval, and no one-sided
+    stencils or end-corrected weights for a minimiser to play against each other (a
+    fourth-order finite-difference scheme tried first converged at order 3 on the saddle
+    helix for that reason). Node values are the spline at the Greville abscissae (the
+    control points' averaged knots: equally spaced inside, closer at the two ends), where
+    interpolation is well conditioned; init= values there become control points by a
+    banded solve.
+    """
+
+    name: str = "spline"
+    min_nodes: int = 6
+    degree: int = 3
+    quadrature_points: int = 3  # per knot interval
+    bandwidth: int | None = 3  # = degree
+    constraints_at_first_samples: bool = False  # Lam = 1 at the N-1 midpoints of the nodes
+
+    def nodes(self, length, n):
+        """The Greville abscissae of the control points, where node values are reported."""
+        return length * jnp.asarray(self._unit_nodes(n))
+
+    def _unit_nodes(self, n):
+        return _bspline.greville(n, self.degree)
+
+    def _gauss(self, n):
+        return _bspline.gauss_points(n, self.degree, self.quadrature_points)
+
+    def _rows(self, n, points, derivatives):
+        return _bspline.rows_at(n, self.degree, tuple(np.asarray(points)), derivatives)
+
+    def sample_positions(self, length, n):
+        t, _ = self._gauss(n)
+        s = length * jnp.asarray(t)
+        return s, s
+
+    def samples(self, w, phi, length):
+        n = w.shape[0]
+        t, weights = self._gauss(n)
+        rows, first = self._rows(n, t, 2)
+        both = Samples(
+            s=length * jnp.asarray(t),
+            w=_apply_rows(rows[0], first, w),
+            dw=_apply_rows(rows[1], first, w) / length,
+            ddw=_apply_rows(rows[2], first, w) / length**2,
+            phi=_apply_rows(rows[0], first, phi),
+            dphi=_apply_rows(rows[1], first, phi) / length,
+            weight=length * jnp.asarray(weights),
+        )
+        return both, both
+
+    def values_at_nodes(self, unknowns, length):
+        """The spline at the N equally spaced nodes: (N, C) from control points (N, C)."""
+        n = unknowns.shape[0]
+        rows, first = self._rows(n, self._unit_nodes(n), 0)
+        return _apply_rows(rows[0], first, unknowns)
+
+    def unknowns_from_values(self, values, length):
+        """Control points (N, C) of the spline through `values` (N, C) at the nodes: the
+        normal equations B^T B c = B^T values, block tridiagonal (exact interpolation)."""
+        del length
+        n = values.shape[0]
+        rows, first = self._rows(n, self._unit_nodes(n), 0)
+        diag, lower = _bspline.normal_blocks(n, self.degree, tuple(self._unit_nodes(n)),
+                                             (1.0,) * n, 0, self.degree)
+        factor, _ = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), n).cholesky()
+        rhs = _apply_rows_transposed(rows[0], first, values, n)
+        return jax.vmap(factor.solve, in_axes=1, out_axes=1)(rhs)
+
+    def node_derivatives(self, w, length):
+        n = w.shape[0]
+        rows, first = self._rows(n, self._unit_nodes(n), 2)
+        return _apply_rows(rows[1], first, w) / length, _apply_rows(rows[2], first, w) / length**2
+
+    def sample_geometry(self, surface, w, first, second):
+        del w, second
+        g = surface.geometry(first.w[:, 0], first.w[:, 1])
+        return g, g
+
+    def constraint_samples(self, w, phi, length):
+        """Where inextensibility is imposed: the N-1 midpoints between nodes (N - 1
+        conditions on the 2N - 2 free coordinates of the curve)."""
+        n = w.shape[0]
+        nodes = self._unit_nodes(n)
+        t = 0.5 * (nodes[1:] + nodes[:-1])
+        rows, first = self._rows(n, t, 1)
+        return Samples(s=length * jnp.asarray(t), w=_apply_rows(rows[0], first, w),
+                       dw=_apply_rows(rows[1], first, w) / length, ddw=None,
+                       phi=_apply_rows(rows[0], first, phi), dphi=_apply_rows(rows[1], first, phi) / length,
+                       weight=length * jnp.asarray(np.diff(nodes)))
+
+    def constraint_geometry(self, surface, w, points):
+        del w
+        return surface.geometry(points.w[:, 0], points.w[:, 1])
+
+    def constraint_count(self, n):
+        return n - 1
+
+    def integrate_rate(self, rate, length, n):
+        """Control points of phi (phi(0) = 0) whose derivative fits `rate` at the
+        quadrature points in the quadrature's least-squares sense (banded normal equations)."""
+        t, weights = self._gauss(n)
+        rows, first = self._rows(n, t, 1)
+        diag, lower = _bspline.normal_blocks(n, self.degree, tuple(t), tuple(weights), 1, self.degree)
+        pin = jnp.ones(n).at[0].set(0.0)
+        matrix = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), n).pinned(pin)
+        factor, _ = matrix.cholesky()
+        rhs = _apply_rows_transposed(rows[1], first, jnp.asarray(weights) * rate * length, n) * pin
+        return factor.solve(rhs)
+
+    def constraint_to_nodes(self, values):
+        """Midpoint values to the nodes by cubic Lagrange interpolation through the four
+        nearest midpoints (for the reported stretch and axial stress)."""
+        n = values.shape[0] + 1
+        rows, first = _lagrange_rows(n, self.degree)
+        return _apply_rows(rows, first, values)
+
+
+DISCRETISATIONS = {"fd2": FiniteDifference(), "spline": Spline(), "chebyshev": Chebyshev()}
 DEFAULT_DISCRETISATION = "fd2"
 
 

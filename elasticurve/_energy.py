@@ -232,4 +232,5 @@ def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCR
         raise ValueError(f"u, v and phi must have the same shape, got {u.shape}, {v.shape}, {phi.shape}.")
     _checks.node_count("number of nodes", u.shape[0], disc.min_nodes)
     problem = make_problem(scene, u.shape[0], disc)
-    return total_energy(problem, jnp.stack([u, v, phi], axis=1))
+    values = jnp.stack([u, v, phi], axis=1)
+    return total_energy(problem, disc.unknowns_from_values(values, problem.length))

@@ -24,18 +24,20 @@ from ._curve_geometry import darboux
 
 def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_nodes):
     disc = problem.discretisation
-    w, phi = nodes[:, :2], nodes[:, 2]
+    # `nodes` holds the discretisation's unknowns (node values, or spline control points).
+    values = disc.values_at_nodes(nodes, problem.length)
+    w, phi = values[:, :2], values[:, 2]
     surface = problem.surface
     geometry = surface.geometry(w[:, 0], w[:, 1])
-    dw, ddw = disc.node_derivatives(w, problem.length)
+    dw, ddw = disc.node_derivatives(nodes[:, :2], problem.length)
     frame = darboux(geometry, dw, ddw)
     xyz = geometry.position
 
     evaluated = _energy.evaluate(problem, nodes)
     (first, g_first, d_first), (_, g_second, d_second) = evaluated
     # The stretch where the discretisation measures it (and constrains it), at the nodes.
-    points = disc.constraint_samples(w, phi, problem.length)
-    stretch_points = darboux(disc.constraint_geometry(surface, w, points), points.dw).stretch
+    points = disc.constraint_samples(nodes[:, :2], nodes[:, 2], problem.length)
+    stretch_points = darboux(disc.constraint_geometry(surface, nodes[:, :2], points), points.dw).stretch
     stretch = disc.constraint_to_nodes(stretch_points)
 
     youngs, nu = problem.youngs_modulus, problem.nu
@@ -106,7 +108,8 @@ def _curve_fields(scene, nodes, discretisation):
     problem = make_problem(scene, n, disc)
     s_nodes = disc.nodes(scene.reference.length, n)
     multipliers = jnp.zeros(disc.constraint_count(n))
-    return node_fields(problem, nodes, multipliers, scene.reference.kappa_at(s_nodes),
+    unknowns = disc.unknowns_from_values(nodes, scene.reference.length)
+    return node_fields(problem, unknowns, multipliers, scene.reference.kappa_at(s_nodes),
                        scene.reference.tau_at(s_nodes))
 
 

@@ -254,13 +254,16 @@ def starting_nodes(scene: Scene, problem, options: SolveOptions):
     kappa, tau = problem.kappa_nodes, problem.tau_nodes  # sampled once, in the problem
     if options.start == "geodesic":
         return geodesic_guess(scene, s_nodes, kappa, tau)
-    return best_start(scene, s_nodes, lambda nodes: total_energy(problem, nodes), kappa, tau)
+    disc = problem.discretisation
+    return best_start(scene, s_nodes, lambda nodes: total_energy(problem, disc.unknowns_from_values(nodes, problem.length)),
+                      kappa, tau)
 
 
 def start_is_unresolved(problem, nodes, tether):
     """A unit-speed start has discrete stretch close to 1; far from it (|Lam^2 - 1| >= 0.5)
     the chart is too singular for the node spacing, which then explains a failure."""
-    c0, _ = constraint_values(problem, nodes.reshape(problem.nodes, 3).at[0, :2].set(tether))
+    unknowns = problem.discretisation.unknowns_from_values(nodes.reshape(problem.nodes, 3), problem.length)
+    c0, _ = constraint_values(problem, unknowns.at[0, :2].set(tether))
     return ~(jnp.max(jnp.abs(c0)) < 0.5)
 
 
@@ -333,6 +336,8 @@ def problem_and_start(scene: Scene, options: SolveOptions):
 
 
 def _objective_from(problem, x0, options: SolveOptions):
+    """The objective from node values x0 (a start or an init), in the discretisation's unknowns."""
+    x0 = problem.discretisation.unknowns_from_values(x0.reshape(problem.nodes, 3), problem.length)
     return make_objective(problem, x0.reshape(-1), rho=al_weight(problem),
                           linear_solver=options.linear_solver, block_nodes=options.block_nodes)
 
