@@ -114,6 +114,9 @@ def _forward(options, correction, scene, init):
     jit or vmap) trace the same stages."""
     leaves = jax.tree_util.tree_leaves((scene, init))
     if all(_checks.is_concrete(leaf) for leaf in leaves):
+        # Under jax.grad the concrete primals may arrive as plain typed scalars; the
+        # compiled stages are keyed and called on arrays.
+        scene, init = jax.tree_util.tree_map(jnp.asarray, (scene, init))
         raw, result, _ = run_stages(scene, init, options)
         args = (scene, result.x, result.grad, result.hessian_full)
         (correction_program,), _, _ = _programs.compile_chain(
