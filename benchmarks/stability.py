@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from elasticurve import surfaces  # noqa: E402
+from elasticurve import _discretisation, surfaces  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 COARSE_NODES = 32  # a failed row is retried from a solve at this many nodes
@@ -88,9 +88,10 @@ def grid(quick=False):
     return rows
 
 
-def measure(scene, nodes, init=None):
-    ec.solve(scene, nodes=nodes, init=init, warn=False)  # compile
-    sol = ec.solve(scene, nodes=nodes, init=init, warn=False)
+def measure(scene, nodes, init=None, discretisation=None):
+    options = {} if discretisation is None else {"discretisation": discretisation}
+    ec.solve(scene, nodes=nodes, init=init, warn=False, **options)  # compile
+    sol = ec.solve(scene, nodes=nodes, init=init, warn=False, **options)
     arrays = [np.asarray(getattr(sol, k)) for k in ("u", "v", "phi", "stretch", "k_g", "k_n", "tau_g", "xyz")]
     lam = np.asarray(sol.stretch)
     return dict(
@@ -107,11 +108,14 @@ def measure(scene, nodes, init=None):
 def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--discretisation", default=None, help="default: the library's default")
+    parser.add_argument("--name", default="stability", help="output file name stem in results/")
     args = parser.parse_args(argv)
     os.makedirs(RESULTS, exist_ok=True)
     rows = []
+    disc = args.discretisation
     for group, label, scene, nodes in grid(args.quick):
-        row = dict(group=group, scene=label, nodes=nodes) | measure(scene, nodes)
+        row = dict(group=group, scene=label, nodes=nodes) | measure(scene, nodes, discretisation=disc)
         rows.append(row)
         print(f"{label:52s} N={nodes:5d} conv={row['converged']!s:5s} it={row['iterations']:4d} "
               f"{row['time_ms']:8.1f} ms E={row['energy']:.3e} |g|={row['grad_norm']:.1e} "
@@ -119,20 +123,21 @@ def main(argv=None):
               f"nan={row['any_nan']} {'' if row['converged'] else row['message']}", flush=True)
         if not row["converged"] and nodes > COARSE_NODES:
             # The documented remedy: solve coarse, resample, solve fine (README).
-            coarse = ec.solve(scene, nodes=COARSE_NODES, warn=False)
-            retry = measure(scene, nodes, init=ec.resample(coarse, nodes))
+            options = {} if disc is None else {"discretisation": disc}
+            coarse = ec.solve(scene, nodes=COARSE_NODES, warn=False, **options)
+            retry = measure(scene, nodes, init=ec.resample(coarse, nodes, **options), discretisation=disc)
             rows.append(dict(group=group, scene=f"{label}, coarse-to-fine from {COARSE_NODES} nodes",
                              nodes=nodes) | retry)
             print(f"  coarse-to-fine from {COARSE_NODES}: conv={retry['converged']} it={retry['iterations']} "
                   f"E={retry['energy']:.3e} {'' if retry['converged'] else retry['message']}", flush=True)
-    with open(os.path.join(RESULTS, "stability.csv"), "w", newline="") as handle:
+    with open(os.path.join(RESULTS, f"{args.name}.csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows)
+    write_markdown(rows, args.name, disc)
 
 
-def write_markdown(rows):
+def write_markdown(rows, name="stability", discretisation=None):
     lines = ["| scene | N | converged | iterations | time (ms) | energy | grad norm | H/K residual | stretch range |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -157,8 +162,9 @@ def write_markdown(rows):
     inext = [r for r in rows if r["inextensible"]]
     worst = max(max(abs(r["stretch_min"] - 1), abs(r["stretch_max"] - 1)) for r in inext)
     targets.append(f"- inextensible rows: largest |stretch - 1| = {worst:.1e} (target <= 1e-8)")
-    with open(os.path.join(RESULTS, "stability.md"), "w") as handle:
-        handle.write("\n".join(lines + targets) + "\n")
+    header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}", ""]
+    with open(os.path.join(RESULTS, f"{name}.md"), "w") as handle:
+        handle.write("\n".join(header + lines + targets) + "\n")
     print("\n".join(targets))
 
 
