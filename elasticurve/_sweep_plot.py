@@ -6,6 +6,10 @@ values; a zipped sweep gives a scatter at the swept pairs. Colours: "energy" (lo
 "max_stretch", "status" (one colour per status code), or any name of a per-element array
 of the result ("iterations", "min_stretch", an energy part such as "bend_n").
 Elements that did not converge are marked with a cross unless the colour is the status.
+
+Axes of geometrically spaced values (`np.geomspace`: constant ratio, at least three
+values) are drawn on a log scale, with cells even on it (edges at the geometric means of
+neighbours); linear axes carry plain tick labels, never an offset ("1e-10+9.99e-1").
 """
 
 from __future__ import annotations
@@ -67,13 +71,47 @@ def _pick_axes(result, x, y, count):
     return chosen
 
 
-def _edges(centres):
-    """Cell edges around sorted or unsorted centres (pcolormesh needs monotone edges)."""
+def is_geometric(values) -> bool:
+    """True for positive values with a constant ratio, at least three of them, that are
+    not also evenly spaced (np.geomspace, in either order or shuffled for a zip)."""
+    c = np.unique(np.asarray(values, dtype=float))
+    if c.size < 3 or not np.all(np.isfinite(c)) or c[0] <= 0:
+        return False
+    steps, ratios = np.diff(c), np.diff(np.log(c))
+    even = np.allclose(steps, steps[0], rtol=1e-6, atol=0.0)
+    return bool(not even and np.allclose(ratios, ratios[0], rtol=1e-6, atol=0.0))
+
+
+def _scale(values, scale):
+    """"log" or "linear": `scale` when given, otherwise log for geometric values."""
+    if scale is None:
+        return "log" if is_geometric(values) else "linear"
+    if scale not in ("log", "linear"):
+        raise ValueError(f"scale must be 'log', 'linear' or None (automatic), got {scale!r}.")
+    return scale
+
+
+def _edges(centres, scale="linear"):
+    """Cell edges around sorted or unsorted centres (pcolormesh needs monotone edges):
+    midpoints on a linear axis, geometric means on a log axis, so cells are even on it."""
     c = np.asarray(centres, dtype=float)
+    if scale == "log":
+        return np.exp(_edges(np.log(c)))
     if c.size == 1:
         return np.array([c[0] - 0.5, c[0] + 0.5])
     mid = 0.5 * (c[1:] + c[:-1])
     return np.concatenate([[c[0] - (mid[0] - c[0])], mid, [c[-1] + (c[-1] - mid[-1])]])
+
+
+def plain_ticks(ax, axes="xy"):
+    """Tick labels without an offset on the linear axes of `ax` (values near 1 read as
+    1.0000000001, not as an offset 1 plus 1e-10; tiny magnitudes keep their 1e-n factor)."""
+    from matplotlib.ticker import ScalarFormatter
+
+    for name in axes:
+        axis = getattr(ax, f"{name}axis")
+        if axis.get_scale() == "linear":
+            axis.set_major_formatter(ScalarFormatter(useOffset=False))
 
 
 def _colouring(plt, values, color, norm, cmap):
@@ -108,7 +146,7 @@ def _status_legend(ax, codes):
 
 
 def phase_diagram(result, x=None, y=None, color="energy", ax=None, *, cmap=None, norm=None,
-                  colorbar=True, mark_failures=True):
+                  colorbar=True, mark_failures=True, xscale=None, yscale=None):
     """Two swept values against each other, each element coloured by `color`.
 
     Args:
@@ -118,15 +156,17 @@ def phase_diagram(result, x=None, y=None, color="energy", ax=None, *, cmap=None,
             array ("iterations", "min_stretch", an energy part).
         cmap, norm: matplotlib colour map and normalisation (ignored for "status").
         mark_failures: cross out elements that did not converge.
+        xscale, yscale: "log" or "linear"; by default log for geometric values.
     """
     plt = _pyplot()
     x, y = _pick_axes(result, x, y, 2)
+    xscale, yscale = _scale(result.params[x], xscale), _scale(result.params[y], yscale)
     values, cmap, norm = _colouring(plt, _values(result, color), color, norm, cmap)
     if ax is None:
         _, ax = plt.subplots(figsize=(5.5, 4.5))
     if result.mode == "grid":
         grid = values if result.names.index(x) == 1 else values.T  # rows follow y
-        mappable = ax.pcolormesh(_edges(result.params[x]), _edges(result.params[y]), grid,
+        mappable = ax.pcolormesh(_edges(result.params[x], xscale), _edges(result.params[y], yscale), grid,
                                  cmap=cmap, norm=norm, shading="flat")
     else:
         mappable = ax.scatter(result.params[x], result.params[y], c=values, cmap=cmap, norm=norm, s=40)
@@ -140,12 +180,16 @@ def phase_diagram(result, x=None, y=None, color="energy", ax=None, *, cmap=None,
         _status_legend(ax, result.status)
     elif colorbar:
         ax.figure.colorbar(mappable, ax=ax, label=COLOR_LABELS.get(color, color))
+    ax.set_xscale(xscale)
+    ax.set_yscale(yscale)
+    plain_ticks(ax)
     ax.set_xlabel(AXIS_LABELS.get(x, x))
     ax.set_ylabel(AXIS_LABELS.get(y, y))
     return ax
 
 
-def sweep_line(result, x=None, y="energy", ax=None, *, logy=None, mark_failures=True, **plot_kwargs):
+def sweep_line(result, x=None, y="energy", ax=None, *, logy=None, logx=None, mark_failures=True,
+               **plot_kwargs):
     """One per-element quantity `y` against one swept value `x`.
 
     Args:
@@ -153,6 +197,7 @@ def sweep_line(result, x=None, y="energy", ax=None, *, logy=None, mark_failures=
         x: the swept name on the horizontal axis (default: the first).
         y: "energy" (log scale by default), "max_stretch", "iterations", an energy part...
         logy: log scale for y; default True for energies, False otherwise.
+        logx: log scale for x; default True for geometric values (np.geomspace).
         mark_failures: draw elements that did not converge as open red circles.
     """
     plt = _pyplot()
@@ -174,6 +219,9 @@ def sweep_line(result, x=None, y="energy", ax=None, *, logy=None, mark_failures=
         logy = y == "energy" or y in result.energy_parts
     if logy and np.any(ys[np.isfinite(ys)] > 0):
         ax.set_yscale("log")
+    if logx if logx is not None else is_geometric(xs):
+        ax.set_xscale("log")
+    plain_ticks(ax)
     ax.set_xlabel(AXIS_LABELS.get(x, x))
     ax.set_ylabel(COLOR_LABELS.get(y, y))
     return ax

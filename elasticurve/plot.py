@@ -102,38 +102,100 @@ def _default_cmap(color):
     return "coolwarm" if color in SIGNED_FIELDS or not isinstance(color, str) else "viridis"
 
 
+def patch_range(surface, solutions, margin=0.5):
+    """The (u, v) box of the surface patch drawn around the curves: their (u, v) range,
+    padded on every side by `margin` times their 3D extent (converted to each coordinate
+    with the mean |X_u|, |X_v|), at most one period of a periodic coordinate (declared, or
+    an undeclared angle: X(u, v + 2 pi) = X(u, v) at the nodes), inside the
+    declared domain, and, where no domain is declared, stopped short of the first singular
+    point (|X_u x X_v| = 0, e.g. a pole) so that the patch never folds back over itself.
+
+    Returns ((u_min, u_max), (v_min, v_max)).
+    """
+    solutions = _as_list(solutions)
+    u = np.concatenate([np.asarray(s.u, dtype=float) for s in solutions])
+    v = np.concatenate([np.asarray(s.v, dtype=float) for s in solutions])
+    xyz = np.concatenate([np.asarray(s.xyz, dtype=float) for s in solutions])
+    # A failed solve can leave non-finite nodes: size the patch by the finite ones.
+    finite = np.isfinite(u) & np.isfinite(v) & np.all(np.isfinite(xyz), axis=1)
+    if not np.any(finite):
+        raise ValueError("no finite node to draw: every solution has non-finite coordinates.")
+    u, v, xyz = u[finite], v[finite], xyz[finite]
+    extent = max(float(np.max(np.ptp(xyz, axis=0))), 1e-3)
+    speed_u, speed_v = _coordinate_speeds(surface, u, v)
+    pad_u, pad_v = margin * extent / speed_u, margin * extent / speed_v
+    u_range = [u.min() - pad_u, u.max() + pad_u]
+    v_range = [v.min() - pad_v, v.max() + pad_v]
+    for rng, period in ((u_range, _period(surface, 0, u, v)), (v_range, _period(surface, 1, u, v))):
+        if period is not None and rng[1] - rng[0] > period:
+            centre = 0.5 * (rng[0] + rng[1])
+            rng[0], rng[1] = centre - 0.5 * period, centre + 0.5 * period
+    (u_lo, u_hi), (v_lo, v_hi) = surface.domain
+    # Stay inside the open domain: its boundary can be a singular point (a pole).
+    u_range = [max(u_range[0], u_lo + 1e-3), min(u_range[1], u_hi - 1e-3)]
+    v_range = [max(v_range[0], v_lo + 1e-3), min(v_range[1], v_hi - 1e-3)]
+    # Undeclared bounds: clip each padding strip at a singular point of X.
+    if not np.isfinite(u_lo):
+        u_range[0] = _clip_at_singular(surface, "u", u.min(), u_range[0], v_range)
+    if not np.isfinite(u_hi):
+        u_range[1] = _clip_at_singular(surface, "u", u.max(), u_range[1], v_range)
+    if not np.isfinite(v_lo):
+        v_range[0] = _clip_at_singular(surface, "v", v.min(), v_range[0], u_range)
+    if not np.isfinite(v_hi):
+        v_range[1] = _clip_at_singular(surface, "v", v.max(), v_range[1], u_range)
+    return (float(u_range[0]), float(u_range[1])), (float(v_range[0]), float(v_range[1]))
+
+
+def _period(surface, axis, u, v):
+    """The declared period of coordinate `axis`, else 2 pi if X repeats after 2 pi at
+    the nodes (an angle the user's Surface did not declare), else None."""
+    if surface.period[axis] is not None:
+        return surface.period[axis]
+    pick = np.linspace(0, u.size - 1, min(u.size, 5)).astype(int)
+    up, vp = u[pick], v[pick]
+    shifted = (up + TWO_PI, vp) if axis == 0 else (up, vp + TWO_PI)
+    here, there = np.asarray(surface.positions(up, vp)), np.asarray(surface.positions(*shifted))
+    scale = max(1.0, float(np.max(np.abs(here))))
+    return TWO_PI if np.all(np.isfinite(there)) and float(np.max(np.abs(there - here))) <= 1e-9 * scale else None
+
+
+TWO_PI = 2.0 * np.pi
+# Padding strips are sampled at this many coordinate values (and 9 across) for singular points.
+SINGULAR_SAMPLES = 65
+
+
+def _clip_at_singular(surface, coordinate, inner, outer, other_range):
+    """The end of the padding strip from `inner` (the curves' extreme value of
+    `coordinate`) to `outer`: `outer` itself, or the last sample before the area element
+    |X_u x X_v| reaches a local minimum below a tenth of its largest value in the strip
+    (a singular point, past which the parametrisation retraces the surface)."""
+    if outer == inner:
+        return outer
+    t = np.linspace(inner, outer, SINGULAR_SAMPLES)
+    across = np.linspace(other_range[0], other_range[1], 9)
+    tt, aa = np.meshgrid(t, across, indexing="ij")
+    uu, vv = (tt, aa) if coordinate == "u" else (aa, tt)
+    h = 1e-6 * max(1.0, float(np.max(np.abs(t))))
+    x_u = (np.asarray(surface.positions(uu + h, vv)) - np.asarray(surface.positions(uu - h, vv))) / (2 * h)
+    x_v = (np.asarray(surface.positions(uu, vv + h)) - np.asarray(surface.positions(uu, vv - h))) / (2 * h)
+    area = np.mean(np.linalg.norm(np.cross(x_u, x_v), axis=-1), axis=1)  # along the strip
+    area = np.where(np.isfinite(area), area, 0.0)
+    top = float(np.max(area))
+    for k in range(1, t.size):
+        low = area[k] <= 0.1 * top
+        turning = k == t.size - 1 or area[k + 1] > area[k]
+        if low and (turning or area[k] <= 1e-9 * top):
+            return float(t[k - 1])
+    return float(outer)
+
+
 def surface_patch(surface, solutions, margin=0.5, resolution=40, patch=None):
-    """Grid coordinates (X, Y, Z), each (resolution, resolution), of the surface around the
-    curves' (u, v) range, padded on every side by `margin` times the curves' 3D extent.
+    """Grid coordinates (X, Y, Z), each (resolution, resolution), of the surface over
+    `patch_range` (rows follow v, columns u).
 
     `patch = ((u_min, u_max), (v_min, v_max))` gives the range explicitly instead.
     """
-    solutions = _as_list(solutions)
-    if patch is None:
-        u = np.concatenate([np.asarray(s.u, dtype=float) for s in solutions])
-        v = np.concatenate([np.asarray(s.v, dtype=float) for s in solutions])
-        xyz = np.concatenate([np.asarray(s.xyz, dtype=float) for s in solutions])
-        # A failed solve can leave non-finite nodes: size the patch by the finite ones.
-        finite = np.isfinite(u) & np.isfinite(v) & np.all(np.isfinite(xyz), axis=1)
-        if not np.any(finite):
-            raise ValueError("no finite node to draw: every solution has non-finite coordinates.")
-        u, v, xyz = u[finite], v[finite], xyz[finite]
-        extent = max(float(np.max(np.ptp(xyz, axis=0))), 1e-3)
-        # Convert the padding (a length) into each coordinate with the mean |X_u|, |X_v|.
-        speed_u, speed_v = _coordinate_speeds(surface, u, v)
-        pad_u, pad_v = margin * extent / speed_u, margin * extent / speed_v
-        u_range = [u.min() - pad_u, u.max() + pad_u]
-        v_range = [v.min() - pad_v, v.max() + pad_v]
-        for rng, period in ((u_range, surface.period[0]), (v_range, surface.period[1])):
-            if period is not None and rng[1] - rng[0] > period:
-                centre = 0.5 * (rng[0] + rng[1])
-                rng[0], rng[1] = centre - 0.5 * period, centre + 0.5 * period
-        (u_lo, u_hi), (v_lo, v_hi) = surface.domain
-        # Stay inside the open domain: its boundary can be a singular point (a pole).
-        u_range = [max(u_range[0], u_lo + 1e-3), min(u_range[1], u_hi - 1e-3)]
-        v_range = [max(v_range[0], v_lo + 1e-3), min(v_range[1], v_hi - 1e-3)]
-    else:
-        (u_range, v_range) = patch
+    u_range, v_range = patch_range(surface, solutions, margin) if patch is None else patch
     grid_u, grid_v = np.meshgrid(np.linspace(*u_range, resolution), np.linspace(*v_range, resolution))
     points = np.asarray(surface.positions(grid_u, grid_v))
     return points[..., 0], points[..., 1], points[..., 2]
@@ -151,17 +213,97 @@ def _coordinate_speeds(surface, u, v):
     return max(speed_u, 1e-3), max(speed_v, 1e-3)
 
 
-def draw_surface(ax, xs, ys, zs, *, alpha=0.35, colour=SURFACE_COLOUR, grid=True):
-    """A translucent, shaded surface patch, with faint coordinate lines when `grid`."""
-    from matplotlib.colors import LightSource
+def view_direction(elevation, azimuth):
+    """Unit vector from the scene towards the viewer of a matplotlib 3D view (degrees)."""
+    e, a = np.radians(elevation), np.radians(azimuth)
+    return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
 
-    patch = ax.plot_surface(xs, ys, zs, color=colour, alpha=alpha, shade=True,
-                            lightsource=LightSource(azdeg=315, altdeg=50), linewidth=0.0,
-                            antialiased=True, rstride=1, cstride=1, zorder=1)
+
+def visible_layer(xs, ys, zs, direction, cells):
+    """Which faces of a grid patch (shape (rows - 1, cols - 1)) form the layer the curve is
+    drawn on, seen from `direction`.
+
+    Seen along `direction`, a patch that bends round (a tube seen from the top, a cylinder
+    seen past its rim) shows two sheets on top of each other: the faces turned towards
+    the viewer and those turned away, in regions separated by the silhouette. A face is
+    kept when its region (faces of one facing sign, connected through edges) holds a
+    curve node (`cells`: (row, col) of the faces the nodes lie on); every region is kept
+    when no node lies on the patch. The curve's own regions stay, whatever their side.
+    """
+    points = np.stack([xs, ys, zs], axis=-1)
+    normal = np.cross(points[1:, 1:] - points[:-1, :-1], points[:-1, 1:] - points[1:, :-1])
+    facing = normal @ direction >= 0.0
+    label = -np.ones(facing.shape, dtype=int)
+    regions = 0
+    for start in zip(*np.nonzero(label < 0), strict=True):
+        if label[start] >= 0:
+            continue
+        label[start], stack = regions, [start]
+        while stack:  # flood fill through edges, among faces of one facing sign
+            i, j = stack.pop()
+            for a, b in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+                if 0 <= a < facing.shape[0] and 0 <= b < facing.shape[1] and label[a, b] < 0 \
+                        and facing[a, b] == facing[i, j]:
+                    label[a, b] = regions
+                    stack.append((a, b))
+        regions += 1
+    cells = [c for c in cells if 0 <= c[0] < facing.shape[0] and 0 <= c[1] < facing.shape[1]]
+    if not cells:
+        return np.ones(facing.shape, dtype=bool)
+    return np.isin(label, np.unique([label[c] for c in cells]))
+
+
+def _node_cells(surface, solutions, u_range, v_range, resolution):
+    """(row, col) of the patch faces the nodes lie on (periodic coordinates wrapped)."""
+    cells = []
+    for sol in solutions:
+        u, v = np.asarray(sol.u, dtype=float), np.asarray(sol.v, dtype=float)
+        ok = np.isfinite(u) & np.isfinite(v)
+        u, v = u[ok], v[ok]
+        for values, rng, period in ((u, u_range, surface.period[0]), (v, v_range, surface.period[1])):
+            if period is not None:
+                values -= np.floor((values - rng[0]) / period) * period
+        col = np.floor((u - u_range[0]) / (u_range[1] - u_range[0]) * (resolution - 1)).astype(int)
+        row = np.floor((v - v_range[0]) / (v_range[1] - v_range[0]) * (resolution - 1)).astype(int)
+        cells.extend(zip(np.clip(row, 0, resolution - 2), np.clip(col, 0, resolution - 2), strict=True))
+    return cells
+
+
+def draw_surface(ax, xs, ys, zs, *, alpha=0.35, colour=SURFACE_COLOUR, grid=True, keep=None):
+    """A translucent, shaded surface patch, with faint coordinate lines when `grid`.
+
+    `keep`: boolean (rows - 1, cols - 1), the faces to draw (default all), e.g. the
+    `visible_layer` of a view.
+    """
+    from matplotlib.colors import LightSource
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+    points = np.stack([xs, ys, zs], axis=-1)
+    if keep is None:
+        keep = np.ones((xs.shape[0] - 1, xs.shape[1] - 1), dtype=bool)
+    rows, cols = np.nonzero(keep)
+    quads = np.stack([points[rows, cols], points[rows, cols + 1], points[rows + 1, cols + 1],
+                      points[rows + 1, cols]], axis=1)
+    patch = Poly3DCollection(quads, facecolors=colour, alpha=alpha, shade=True,
+                             lightsource=LightSource(azdeg=315, altdeg=50), linewidths=0.0,
+                             antialiased=True, zorder=1)
+    ax.add_collection3d(patch)
+    ax.auto_scale_xyz(xs[:-1, :-1][keep], ys[:-1, :-1][keep], zs[:-1, :-1][keep], ax.has_data())
     if grid:
         stride = max(1, xs.shape[0] // 12)
-        ax.plot_wireframe(xs, ys, zs, rstride=stride, cstride=stride, color=(0.25, 0.3, 0.4, 0.25),
-                          linewidth=0.4, zorder=2)
+        segments = []
+        # Coordinate lines every `stride` rows and columns, along the edges of kept faces.
+        padded = np.zeros((keep.shape[0] + 2, keep.shape[1] + 2), dtype=bool)
+        padded[1:-1, 1:-1] = keep
+        for i in range(0, xs.shape[0], stride):  # along u (a row), edge (i, j)-(i, j + 1)
+            edge = padded[i, 1:-1] | padded[i + 1, 1:-1]
+            segments.extend(np.stack([points[i, :-1][edge], points[i, 1:][edge]], axis=1))
+        for j in range(0, xs.shape[1], stride):  # along v (a column), edge (i, j)-(i + 1, j)
+            edge = padded[1:-1, j] | padded[1:-1, j + 1]
+            segments.extend(np.stack([points[:-1, j][edge], points[1:, j][edge]], axis=1))
+        if segments:
+            ax.add_collection3d(Line3DCollection(segments, colors=[(0.25, 0.3, 0.4, 0.25)], linewidths=0.4,
+                                                 zorder=2))
     return patch
 
 
@@ -186,7 +328,7 @@ def _draw_curve(ax, solution, values, norm, cmap, linewidth, plain_colour):
 def curve_3d(solution, surface, ax=None, *, color="axial_stress", view="elevated", margin=0.5,
              resolution=40, colorbar=True, cmap=None, linewidth=3.0, vmin=None, vmax=None,
              patch=None, surface_alpha=0.35, grid=True, labels=None, ticks=True, tether=True,
-             legend=True):
+             legend=True, one_layer=True):
     """The solved curve on a translucent patch of its surface, coloured by a field.
 
     Args:
@@ -204,6 +346,9 @@ def curve_3d(solution, surface, ax=None, *, color="axial_stress", view="elevated
             for coloured ones (`legend=False` leaves the legend to the caller).
         ticks: False hides the axis ticks and panes for a clean picture.
         tether: mark node 0, the tether, with a black dot (as in the paper's figures).
+        one_layer: draw only the sheets of the patch the curve lies on as seen in this view
+            (`visible_layer`): a patch bending round (a tube from the top) otherwise shows
+            two translucent sheets on top of each other.
 
     Returns the 3D axes; `ax.colorbar_` is the colour bar (or None) and `ax.mappable_`
     the coloured line collection (or None).
@@ -215,8 +360,15 @@ def curve_3d(solution, surface, ax=None, *, color="axial_stress", view="elevated
         ax = fig.add_subplot(projection="3d", computed_zorder=False)
     else:
         ax.computed_zorder = False  # draw order: patch, then curves, then tethers
-    xs, ys, zs = surface_patch(surface, solutions, margin, resolution, patch)
-    draw_surface(ax, xs, ys, zs, alpha=surface_alpha, grid=grid)
+    u_range, v_range = patch_range(surface, solutions, margin) if patch is None else patch
+    xs, ys, zs = surface_patch(surface, solutions, resolution=resolution, patch=(u_range, v_range))
+    elevation, azimuth = VIEWS[view] if isinstance(view, str) else view
+    keep = None
+    if one_layer:
+        cells = _node_cells(surface, solutions, u_range, v_range, resolution)
+        keep = visible_layer(xs, ys, zs, view_direction(elevation, azimuth), cells)
+    draw_surface(ax, xs, ys, zs, alpha=surface_alpha, grid=grid, keep=keep)
+    ax.patch_faces_ = keep  # which faces were drawn (None: all)
 
     values = None if color is None else [_values(s, color) for s in solutions]
     name = color if isinstance(color, str) else None
@@ -239,10 +391,15 @@ def curve_3d(solution, surface, ax=None, *, color="axial_stress", view="elevated
     if labels is not None and values is None and legend:
         ax.legend(loc="upper left", fontsize=8, frameon=False)
 
+    drawn = np.ones(xs.shape, dtype=bool)
+    if keep is not None:  # the box fits the drawn faces' corners
+        drawn[:] = False
+        for di in (0, 1):
+            for dj in (0, 1):
+                drawn[di:di + keep.shape[0], dj:dj + keep.shape[1]] |= keep
     points = np.concatenate([np.asarray(s.xyz, dtype=float) for s in solutions]
-                            + [np.stack([xs.ravel(), ys.ravel(), zs.ravel()], axis=1)])
+                            + [np.stack([xs[drawn], ys[drawn], zs[drawn]], axis=1)])
     _equal_aspect(ax, points)
-    elevation, azimuth = VIEWS[view] if isinstance(view, str) else view
     ax.view_init(elev=elevation, azim=azimuth)
     _style_axes(ax, elevation, ticks)
     ax.colorbar_ = None
@@ -466,6 +623,7 @@ def profiles(solution, ax=None, *, fields=("k_g", "k_n", "tau_g", "stretch", "ph
                       label=("reference " if label is None else f"{label}: ") + REFERENCE_LABELS[name])
         axis.set_ylabel("$\\Lambda - 1$" if name == "stretch" else FIELD_LABELS.get(name, name), fontsize=9)
         axis.tick_params(labelsize=8)
+        plain_ticks(axis)  # a nearly constant field reads 1.0517, not 1e-9 + 1.0516999
         axis.legend(loc="best", fontsize=7, frameon=False)
         axis.grid(alpha=0.3)
     axes.ravel()[-1].set_xlabel("reference arc length $s$")
@@ -488,4 +646,4 @@ def _equal_aspect(ax, points, zoom=1.0):
         setter(c - 0.5 * w, c + 0.5 * w)
     ax.set_box_aspect(span, zoom=zoom)
     ax.thin_axes_ = thin
-from ._sweep_plot import phase_diagram, sweep_line  # noqa: E402, F401 (re-exported)
+from ._sweep_plot import phase_diagram, plain_ticks, sweep_line  # noqa: E402, F401 (re-exported)
