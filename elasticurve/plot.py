@@ -646,4 +646,4 @@ def _equal_aspect(ax, points, zoom=1.0):
         setter(c - 0.5 * w, c + 0.5 * w)
     ax.set_box_aspect(span, zoom=zoom)
     ax.thin_axes_ = thin
-from ._sweep_plot import phase_diagram, plain_ticks, sweep_line  # noqa: E402, F401 (re-exported)
+from ._sweep_plot import is_geometric, phase_diagram, plain_ticks, sweep_line  # noqa: E402, F401 (re-exported)

@@ -1,7 +1,32 @@
-"""`python -m elasticurve` solves the default scene, prints a summary and saves a PNG."""
+"""`python -m elasticurve`: the default scene, any built-in scene from options or a TOML file,
+JSON output equal to ec.solve of the same scene, a sweep drawn to a PNG, and checks and
+--help that never import JAX.
 
+In-process runs (`main(argv)`) reuse this process's compiled programs: the solves are the
+default 64-node scene with other values (traced, no new compilation), the sweeps use
+tests/test_sweep.py's configuration (32 nodes, budget 12, passes of 6, chunks of 4).
+"""
+
+import inspect
+import json
+import math
 import subprocess
 import sys
+
+import numpy as np
+import pytest
+
+import elasticurve as ec
+from elasticurve import _cli, _discretisation, surfaces
+
+
+def _imported(stderr):
+    """Module names in `python -X importtime` output."""
+    names = []
+    for line in stderr.splitlines():
+        if line.startswith("import time:") and "|" in line:
+            names.append(line.rsplit("|", 1)[1].strip())
+    return names
 
 
 def test_cli_runs_default_scene(tmp_path):
@@ -9,6 +34,151 @@ def test_cli_runs_default_scene(tmp_path):
     result = subprocess.run([sys.executable, "-m", "elasticurve", "--output", str(out), "--cache-dir", ""],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
+    assert "elasticurve default scene" in result.stdout
     assert "converged to a local minimum" in result.stdout
     assert "energy E/Sigma" in result.stdout and "stretch in" in result.stdout
     assert out.exists() and out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["sweep", "--help"], ["--nu", "0.7"],
+                                  ["sweep", "--log-param", "gamma", "0", "0.3", "5"]],
+                         ids=["help", "sweep-help", "bad-nu", "bad-log-param"])
+def test_help_and_argument_errors_import_no_jax(argv):
+    result = subprocess.run([sys.executable, "-X", "importtime", "-m", "elasticurve", *argv],
+                            capture_output=True, text=True, timeout=60)
+    imported = _imported(result.stderr)
+    assert "elasticurve._cli" in imported, result.stderr[-2000:]
+    assert not [m for m in imported if m == "jax" or m.startswith(("jax.", "jaxlib"))], "JAX was imported"
+    if "--help" in argv:
+        assert result.returncode == 0 and "usage: python -m elasticurve" in result.stdout
+    else:
+        assert result.returncode == 2
+        assert ("--nu" if "--nu" in argv else "--log-param gamma") in result.stderr
+
+
+def test_every_option_has_help_text():
+    for parser in _cli.build_parsers():
+        for action in parser._actions:
+            assert action.help and action.help.strip(), f"{parser.prog}: {action.option_strings} has no help"
+
+
+def test_the_clis_tables_match_the_library():
+    # The CLI keeps surface parameters and node minimums in tables so that parsing needs no JAX.
+    for name, params in _cli.SURFACES.items():
+        signature = inspect.signature(getattr(surfaces, name)).parameters
+        own = {k: p.default for k, p in signature.items() if k != "closed_form"}
+        assert own == params, name
+    for name, least in _cli.MIN_NODES.items():
+        assert _discretisation.get(name).min_nodes == least
+    assert set(_cli.DISCRETISATIONS) == set(_discretisation.DISCRETISATIONS)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--gamma", "-1"], "--gamma must be positive"),
+    (["--nu", "0.6"], "--nu: the Poisson ratio"),
+    (["--length", "nan"], "expected a finite number"),
+    (["--surface", "sphere", "--tether", "0", "0"], "--tether: on the sphere u0"),
+    (["--surface", "sphere", "--surface-param", "c=2"], "the sphere has no parameter 'c'"),
+    (["--surface", "torus", "--surface-param", "r=3"], "the torus needs R > r"),
+    (["--surface-param", "radius"], "expected KEY=VALUE"),
+    (["--nodes", "3"], "--nodes: the fd2 discretisation needs at least 4 nodes"),
+    (["--surface", "klein_bottle"], "invalid choice: 'klein_bottle'"),
+    (["--method", "bfgs"], "invalid choice: 'bfgs'"),
+    (["sweep"], "give one or two swept parameters"),
+    (["sweep", "--param", "kappa", "0", "1", "3", "--param", "tau", "0", "1", "3", "--param", "nu", "0", "0.5", "2"],
+     "give one or two swept parameters, got 3"),
+    (["sweep", "--param", "rho", "0", "1", "3"], "cannot sweep 'rho'"),
+    (["sweep", "--param", "nu", "0", "0.6", "3"], "--param nu: the Poisson ratio"),
+    (["sweep", "--param", "kappa", "0", "1", "three"], "--param kappa: COUNT: expected a whole number"),
+])
+def test_bad_input_is_refused_naming_the_option(argv, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        _cli.main(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def _json_run(argv, capsys):
+    code = _cli.main([*argv, "--json", "--cache-dir", ""])
+    return code, json.loads(capsys.readouterr().out)
+
+
+def test_options_build_the_scene_and_json_equals_ec_solve(capsys):
+    argv = ["--surface", "cylinder", "--surface-param", "radius=1.5", "--kappa", "0.9", "--tau", "0.2",
+            "--length", "1.2", "--gamma", "0.08", "--nu", "0.3", "--tether", "0.1", "0.2", "--heading", "1.2"]
+    code, out = _json_run(argv, capsys)
+    scene = ec.Scene(surfaces.cylinder(radius=1.5), ec.ReferenceCurve(kappa=0.9, tau=0.2, length=1.2),
+                     ec.Rod(gamma=0.08, nu=0.3), tether=(0.1, 0.2), heading=1.2)
+    sol = ec.solve(scene, nodes=64)
+    assert code == 0 and out["converged"] and out["status"] == int(sol.status) == 0
+    assert out["message"] == sol.message
+    assert out["energy"] == pytest.approx(float(sol.energy), rel=1e-12)
+    assert out["iterations"] == int(sol.iterations)
+    for name, value in sol.energy_parts.items():
+        assert out["energy_parts"][name] == pytest.approx(float(value), rel=1e-9, abs=1e-30)
+    for name in ("u", "v", "phi", "stretch", "axial_stress"):
+        np.testing.assert_allclose(out["nodes"][name], np.asarray(getattr(sol, name)), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["xyz"], np.asarray(sol.xyz), atol=1e-12)
+    assert out["scene"]["surface_params"] == {"radius": 1.5} and out["scene"]["tether"] == [0.1, 0.2]
+    assert out["time"] > 0 and len(out["nodes"]["u"]) == 64
+
+
+def test_scene_file_with_command_line_overrides(tmp_path, capsys):
+    path = tmp_path / "rod.toml"
+    path.write_text('surface = "cylinder"\nkappa = 0.5\ntau = 0.4\ngamma = 0.12\ntether = [0.0, 0.3]\n'
+                    'nodes = 64\nmethod = "newton"\n\n[surface_params]\nradius = 1.2\n')
+    code, out = _json_run(["--scene", str(path), "--kappa", "0.8"], capsys)
+    # The file's values, the option's kappa, and the default heading atan2(kappa, tau).
+    scene = ec.Scene(surfaces.cylinder(radius=1.2), ec.ReferenceCurve(kappa=0.8, tau=0.4),
+                     ec.Rod(gamma=0.12, nu=0.5), tether=(0.0, 0.3), heading=math.atan2(0.8, 0.4))
+    sol = ec.solve(scene, nodes=64)
+    assert code == 0
+    assert out["scene"]["kappa"] == 0.8 and out["scene"]["gamma"] == 0.12
+    assert out["scene"]["heading"] == pytest.approx(math.atan2(0.8, 0.4), abs=1e-15)
+    assert out["energy"] == pytest.approx(float(sol.energy), rel=1e-12)
+    np.testing.assert_allclose(out["nodes"]["u"], np.asarray(sol.u), atol=1e-12)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("kapa = 0.7\n", "key 'kapa' is not a scene key"),
+    ('kappa = "big"\n', "key 'kappa' must be a number"),
+    ("tether = [0.1]\n", "key 'tether' must be two numbers"),
+    ("nu = 0.9\n", "key 'nu': the Poisson ratio"),
+    ('surface = "torus"\n[surface_params]\nR = 1.0\n', "the torus needs R > r"),
+    ("kappa = \n", "is not valid TOML"),
+])
+def test_scene_file_errors_name_the_file_and_key(tmp_path, text, message, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(SystemExit):
+        _cli.main(["--scene", str(path)])
+    err = capsys.readouterr().err
+    assert message in err and "bad.toml" in err
+
+
+SWEEP_OPTIONS = ["--nodes", "32", "--max-iterations", "12", "--pass-iterations", "6", "--chunk-size", "4",
+                 "--heading", "1.0517"]  # tests/test_sweep.py's compiled program
+
+
+def test_sweep_over_two_parameters_writes_a_phase_diagram(tmp_path, capsys):
+    png = tmp_path / "phase.png"
+    code, out = _json_run(["sweep", "--param", "kappa", "0.1", "2.0", "3", "--param", "tau", "-1", "0.4", "2",
+                           *SWEEP_OPTIONS, "--output", str(png)], capsys)
+    scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1, nu=0.5),
+                     tether=(0.0, 0.0), heading=1.0517)
+    ref = ec.sweep(scene, {"kappa": np.linspace(0.1, 2.0, 3), "tau": np.linspace(-1.0, 0.4, 2)}, nodes=32,
+                   max_iterations=12, pass_iterations=6, chunk_size=4, progress=False, warn=False)
+    assert out["shape"] == [3, 2] and out["params"]["kappa"] == [0.1, 1.05, 2.0]
+    np.testing.assert_allclose(out["energy"], ref.energy, rtol=1e-12)
+    assert out["status"] == np.asarray(ref.status).tolist()
+    assert code == (0 if bool(np.all(ref.converged)) else 1)
+    assert png.exists() and png.stat().st_size > 10_000
+
+
+def test_sweep_over_one_geometric_parameter_writes_a_line(tmp_path, capsys):
+    png = tmp_path / "line.png"
+    code = _cli.main(["sweep", "--log-param", "gamma", "0.02", "0.2", "3", "--color", "max_stretch",
+                      *SWEEP_OPTIONS, "--output", str(png), "--cache-dir", ""])
+    text = capsys.readouterr().out
+    assert "sweep over gamma" in text and "3 of 3 converged" in text and code == 0
+    assert png.exists() and png.stat().st_size > 10_000

@@ -209,3 +209,115 @@ def test_reference_3d_returns_axes_for_one_or_several_curves():
     own = fig.add_subplot(projection="3d")
     assert plot.reference_3d([ec.ReferenceCurve(kappa=1.0), ec.ReferenceCurve(kappa=0.5)], ax=own) is own
     assert len(own.get_lines()) == 2
+
+
+def _fake_curve(surface, u, v):
+    """Nodes (u, v) and their positions: all the patch functions read of a solution."""
+    u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
+    return types.SimpleNamespace(u=u, v=v, xyz=np.asarray(surface.positions(u, v)))
+
+
+def _ellipsoid():
+    """The issue's ellipsoid, a user surface with neither domain nor period."""
+    import jax.numpy as jnp
+
+    return ec.Surface(lambda u, v: jnp.array([1.5 * jnp.sin(u) * jnp.cos(v), jnp.sin(u) * jnp.sin(v),
+                                              0.7 * jnp.cos(u)]))
+
+
+def test_patch_without_a_domain_stops_at_the_pole():
+    ellipsoid = _ellipsoid()
+    curve = _fake_curve(ellipsoid, np.linspace(0.15, 0.6, 12), np.linspace(0.0, 0.4, 12))
+    (u_lo, u_hi), (v_lo, v_hi) = plot.patch_range(ellipsoid, curve)
+    # The padding (0.5 x extent / |X_u|, about 0.3) would reach u = -0.15, past the pole u = 0,
+    # where the patch retraces the other side of the ellipsoid as a wedge.
+    assert 0.0 <= u_lo < 0.15 and u_hi > 0.6
+    assert u_lo <= 0.15 * plot.SINGULAR_SAMPLES / (plot.SINGULAR_SAMPLES - 1)  # the strip was kept up to the pole
+    xs, _, _ = plot.surface_patch(ellipsoid, curve)
+    assert xs.min() >= -1e-9  # no face on the far side (x < 0 for these azimuths)
+    # Round a pole v spans everything: at most one turn of the undeclared angle v is drawn.
+    around = _fake_curve(ellipsoid, np.full(12, 0.2), np.linspace(-3.0, 3.0, 12))
+    (_, _), (v_lo, v_hi) = plot.patch_range(ellipsoid, around)
+    assert v_hi - v_lo == pytest.approx(2 * math.pi)
+
+
+def test_one_layer_per_view_on_the_torus():
+    torus = surfaces.torus()
+    # A curve on the upper half of the tube (z = r sin v > 0); the padded patch reaches past the
+    # outer equator (v < 0) onto the lower half, which a top view sees under the upper one.
+    curve = _fake_curve(torus, np.linspace(0.15, 0.6, 16), np.linspace(0.3, 1.2, 16))
+    (_, _), (v_lo, _) = plot.patch_range(torus, curve)
+    assert v_lo < -0.1
+    ax = plot.curve_3d(curve, torus, color=None, view="top")
+    keep = ax.patch_faces_
+    xs, ys, zs = plot.surface_patch(torus, curve)
+    centre_z = 0.25 * (zs[1:, 1:] + zs[:-1, :-1] + zs[1:, :-1] + zs[:-1, 1:])
+    assert np.all(centre_z[keep] > -1e-9) and np.any(centre_z < -0.05)  # the lower sheet is not drawn
+    patch = next(c for c in ax.collections if type(c).__name__ == "Poly3DCollection")
+    ax.figure.canvas.draw()
+    assert len(patch.get_paths()) == int(keep.sum()) < keep.size
+    # Seen from the front (along +y) the tube folds at the outer rim u = 0: faces at -u and +u
+    # lie on one another. The curve is at u >= 0, so the near sheet u < 0 is not drawn.
+    (u_lo, u_hi), _ = plot.patch_range(torus, curve)
+    width = (u_hi - u_lo) / 39
+    right = u_lo + (np.arange(39) + 1) * width  # faces' larger u
+    front = plot.curve_3d(_copy_fake(curve), torus, color=None, view="front").patch_faces_
+    assert u_lo < 0 and (right < 0).any() and not front[:, right < 0].any()
+    assert front[:, right - width > 0.01].any(axis=0).all()  # every column at u > 0 is drawn somewhere
+    assert plot.curve_3d(_copy_fake(curve), torus, color=None, view="top", one_layer=False).patch_faces_ is None
+
+
+def _copy_fake(curve):
+    return types.SimpleNamespace(u=curve.u, v=curve.v, xyz=curve.xyz)
+
+
+def _fake_sweep(params, energy, max_stretch, mode="grid"):
+    """A stand-in for an ec.SweepResult with the fields the sweep plots read."""
+    names = tuple(params)
+    shape = np.shape(energy)
+    grids = np.meshgrid(*params.values(), indexing="ij") if mode == "grid" else list(params.values())
+    values = dict(zip(names, grids, strict=True))
+    return types.SimpleNamespace(params=params, names=names, mode=mode, shape=shape, energy=np.asarray(energy),
+                                 max_stretch=np.asarray(max_stretch), energy_parts={},
+                                 converged=np.ones(shape, bool), status=np.zeros(shape, int),
+                                 value=lambda name: values[name])
+
+
+def test_phase_diagram_draws_geometric_values_on_log_axes_with_even_cells():
+    gamma, kappa = np.geomspace(0.01, 0.3, 6), np.linspace(0.2, 1.2, 5)
+    result = _fake_sweep({"gamma": gamma, "kappa": kappa}, np.full((6, 5), 1e-6), np.ones((6, 5)))
+    ax = plot.phase_diagram(result, x="gamma", y="kappa")
+    assert ax.get_xscale() == "log" and ax.get_yscale() == "linear"
+    mesh = ax.collections[0]
+    edges = np.unique(mesh.get_coordinates()[..., 0])
+    np.testing.assert_allclose(np.diff(np.log(edges)), np.log(gamma[1] / gamma[0]), rtol=1e-12)  # even on log
+    np.testing.assert_allclose(np.sqrt(edges[1:] * edges[:-1]), gamma, rtol=1e-12)  # centred on the values
+    assert plot.phase_diagram(result, x="gamma", y="kappa", xscale="linear").get_xscale() == "linear"
+    # Two values, or evenly spaced ones, are not called geometric.
+    assert not plot.is_geometric([0.1, 0.2]) and not plot.is_geometric(np.linspace(1, 2, 5))
+    assert plot.is_geometric(np.geomspace(2.0, 0.1, 4)[[2, 0, 3, 1]])  # any order (a zipped sweep)
+
+
+def test_sweep_line_labels_have_no_offset_and_geometric_x_is_logarithmic():
+    gamma = np.geomspace(0.01, 0.3, 8)
+    stretch = 1.0 + 1e-10 * np.arange(8)  # the issue's case: an axis labelled "1e-10+9.99999999e-1"
+    result = _fake_sweep({"gamma": gamma}, np.full(8, 1e-8), stretch)
+    ax = plot.sweep_line(result, y="max_stretch")
+    ax.figure.canvas.draw()
+    assert ax.get_xscale() == "log" and ax.get_yscale() == "linear"
+    assert ax.yaxis.get_offset_text().get_text() == ""
+    labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    assert labels and all("e" not in label for label in labels)
+    linear = _fake_sweep({"kappa": np.linspace(0.5, 0.6, 8)}, np.full(8, 1e-8), stretch)
+    ax = plot.sweep_line(linear, y="max_stretch")
+    ax.figure.canvas.draw()
+    assert ax.get_xscale() == "linear" and ax.xaxis.get_offset_text().get_text() == ""
+
+
+def test_profiles_tick_labels_have_no_offset(solved):
+    _, sol = solved
+    # A nearly constant twist: without the fix its axis reads "1e-9 + 1.0517".
+    flat = _copy(sol, phi=1.0517 + 1e-9 * np.asarray(sol.s))
+    (ax,) = np.atleast_1d(plot.profiles(flat, fields=("phi", "stretch")))[:1]
+    ax.figure.canvas.draw()
+    assert ax.yaxis.get_offset_text().get_text() == ""
