@@ -12,6 +12,7 @@ All notebooks together must stay well inside the CI budget (about 2 minutes on a
 
 from __future__ import annotations
 
+import ast
 import importlib.util
 import json
 import os
@@ -27,6 +28,13 @@ PATHS = sorted(NOTEBOOKS.glob("[0-9][0-9]_*.ipynb"))
 CELL_TIMEOUT = 300  # seconds; a cell that hangs fails the test instead of stalling CI
 KERNEL = "elasticurve-notebook-tests"
 X64 = 'jax.config.update("jax_enable_x64", True)'
+# The reprs of matplotlib objects, which a cell shows when its last line returns one.
+MATPLOTLIB_REPRS = ("Text(", "[<matplotlib", "<matplotlib", "(<Figure", "<Figure", "<Axes", "[<Axes",
+                    "(<Axes", "<mpl_toolkits", "[Text(", "<Line2D", "[<mpl_toolkits")
+# Calls whose value is a matplotlib object (ax.set_title(...) returns a Text).
+PLOTTING_CALLS = ("set_title", "set_xlabel", "set_ylabel", "set_zlabel", "suptitle", "legend", "plot",
+                  "scatter", "text", "annotate", "colorbar", "imshow", "pcolormesh", "axhline", "axvline",
+                  "savefig", "subplots", "figure")
 
 
 def _run_all():
@@ -75,6 +83,22 @@ def test_committed_without_outputs(path):
 
 
 @pytest.mark.parametrize("path", PATHS, ids=lambda p: p.stem)
+def test_no_cell_ends_on_a_bare_matplotlib_call(path):
+    """A last line like `ax.set_title(...)` prints `Text(0.5, 1.0, ...)` under the picture;
+    such cells end with `;` (or assign the value)."""
+    notebook = nbformat.read(path, as_version=4)
+    for index, cell in enumerate(notebook.cells):
+        if cell.cell_type != "code" or cell.source.rstrip().endswith(";"):
+            continue
+        body = ast.parse(cell.source).body
+        last = body[-1] if body else None
+        if isinstance(last, ast.Expr) and isinstance(last.value, ast.Call):
+            func = last.value.func
+            name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+            assert name not in PLOTTING_CALLS, f"{path.name} cell {index} ends on {name}(...) without ';'"
+
+
+@pytest.mark.parametrize("path", PATHS, ids=lambda p: p.stem)
 def test_first_code_cell_enables_float64(path):
     notebook = nbformat.read(path, as_version=4)
     first = next(cell for cell in notebook.cells if cell.cell_type == "code")
@@ -95,3 +119,6 @@ def test_notebook_executes(path, kernel_name):
         for output in cell.get("outputs", []):
             text = output.get("text", "") if output.get("output_type") == "stream" else ""
             assert "did not converge" not in text, f"{path.name} cell {index}: {text.strip()}"
+            if output.get("output_type") == "execute_result":
+                shown = "".join(output.get("data", {}).get("text/plain", ""))
+                assert not shown.startswith(MATPLOTLIB_REPRS), f"{path.name} cell {index} shows {shown[:60]!r}"
