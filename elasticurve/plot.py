@@ -176,8 +176,9 @@ def _clip_at_singular(surface, coordinate, inner, outer, other_range):
     tt, aa = np.meshgrid(t, across, indexing="ij")
     uu, vv = (tt, aa) if coordinate == "u" else (aa, tt)
     h = 1e-6 * max(1.0, float(np.max(np.abs(t))))
-    x_u = (np.asarray(surface.positions(uu + h, vv)) - np.asarray(surface.positions(uu - h, vv))) / (2 * h)
-    x_v = (np.asarray(surface.positions(uu, vv + h)) - np.asarray(surface.positions(uu, vv - h))) / (2 * h)
+    # One call of X for the four shifted grids (each call is a separate JAX dispatch).
+    shifted = np.asarray(surface.positions(np.stack([uu + h, uu - h, uu, uu]), np.stack([vv, vv, vv + h, vv - h])))
+    x_u, x_v = (shifted[0] - shifted[1]) / (2 * h), (shifted[2] - shifted[3]) / (2 * h)
     area = np.mean(np.linalg.norm(np.cross(x_u, x_v), axis=-1), axis=1)  # along the strip
     area = np.where(np.isfinite(area), area, 0.0)
     top = float(np.max(area))
@@ -220,15 +221,16 @@ def view_direction(elevation, azimuth):
 
 
 def visible_layer(xs, ys, zs, direction, cells):
-    """Which faces of a grid patch (shape (rows - 1, cols - 1)) form the layer the curve is
-    drawn on, seen from `direction`.
+    """Which faces of a grid patch (shape (rows - 1, cols - 1)) to draw when seen from
+    `direction`, so that the view shows one layer of the surface.
 
-    Seen along `direction`, a patch that bends round (a tube seen from the top, a cylinder
-    seen past its rim) shows two sheets on top of each other: the faces turned towards
-    the viewer and those turned away, in regions separated by the silhouette. A face is
-    kept when its region (faces of one facing sign, connected through edges) holds a
-    curve node (`cells`: (row, col) of the faces the nodes lie on); every region is kept
-    when no node lies on the patch. The curve's own regions stay, whatever their side.
+    A patch that bends round (a tube seen from the top, a cylinder seen past its rim)
+    shows two translucent sheets on top of each other in projection: faces turned towards
+    the viewer and faces turned away, in regions separated by the silhouette. Where faces
+    of two regions (faces of one facing sign, connected through edges) overlap in the
+    view, only the region holding more curve nodes (`cells`: the (row, col) of the faces
+    the nodes lie on) is drawn, the nearer one on a tie; faces that overlap nothing stay.
+    The curve itself is always drawn in full, over the patch.
     """
     points = np.stack([xs, ys, zs], axis=-1)
     normal = np.cross(points[1:, 1:] - points[:-1, :-1], points[:-1, 1:] - points[1:, :-1])
@@ -247,10 +249,29 @@ def visible_layer(xs, ys, zs, direction, cells):
                     label[a, b] = regions
                     stack.append((a, b))
         regions += 1
-    cells = [c for c in cells if 0 <= c[0] < facing.shape[0] and 0 <= c[1] < facing.shape[1]]
-    if not cells:
-        return np.ones(facing.shape, dtype=bool)
-    return np.isin(label, np.unique([label[c] for c in cells]))
+    keep = np.ones(facing.shape, dtype=bool)
+    if regions == 1:
+        return keep
+    nodes = np.zeros(regions)
+    for row, col in cells:
+        if 0 <= row < facing.shape[0] and 0 <= col < facing.shape[1]:
+            nodes[label[row, col]] += 1
+    # Face centres projected on the view plane and their depth towards the viewer.
+    centre = 0.25 * (points[1:, 1:] + points[:-1, :-1] + points[1:, :-1] + points[:-1, 1:])
+    centre, flat_label = centre.reshape(-1, 3), label.ravel()
+    depth = centre @ direction
+    plane = centre - np.outer(depth, direction)
+    # A face's size: its longer diagonal; two faces overlap when their projected centres
+    # are closer than 0.6 of the larger one's size.
+    size = np.maximum(np.linalg.norm(points[1:, 1:] - points[:-1, :-1], axis=-1),
+                      np.linalg.norm(points[1:, :-1] - points[:-1, 1:], axis=-1)).ravel()
+    reach = 0.6 * np.maximum(size[:, None], size[None, :])
+    close = np.sum((plane[:, None, :] - plane[None, :, :]) ** 2, axis=-1) < reach**2
+    close &= flat_label[:, None] != flat_label[None, :]
+    # Face i gives way to an overlapping face j of a region with more nodes (nearer on a tie).
+    rank_i, rank_j = nodes[flat_label][:, None], nodes[flat_label][None, :]
+    loses = close & ((rank_j > rank_i) | ((rank_j == rank_i) & (depth[None, :] > depth[:, None])))
+    return ~np.any(loses, axis=1).reshape(facing.shape)
 
 
 def _node_cells(surface, solutions, u_range, v_range, resolution):
@@ -346,9 +367,9 @@ def curve_3d(solution, surface, ax=None, *, color="axial_stress", view="elevated
             for coloured ones (`legend=False` leaves the legend to the caller).
         ticks: False hides the axis ticks and panes for a clean picture.
         tether: mark node 0, the tether, with a black dot (as in the paper's figures).
-        one_layer: draw only the sheets of the patch the curve lies on as seen in this view
-            (`visible_layer`): a patch bending round (a tube from the top) otherwise shows
-            two translucent sheets on top of each other.
+        one_layer: where the patch folds over itself in this view (a tube seen from the
+            top), draw only the sheet holding more of the curve (`visible_layer`) instead
+            of two translucent sheets on top of each other.
 
     Returns the 3D axes; `ax.colorbar_` is the colour bar (or None) and `ax.mappable_`
     the coloured line collection (or None).
