@@ -402,12 +402,19 @@ def solve_options(config):
     return options
 
 
-def describe(config):
+def describe(config, swept=()):
+    """One line naming the scene; swept values are named, not given."""
     params = {**SURFACES[config["surface"]], **config["surface_params"]}
-    surface = config["surface"] + (f" ({', '.join(f'{k} = {v:g}' for k, v in params.items())})" if params else "")
+
+    def value(key, text):
+        return f"{text} swept" if key in swept else f"{text} = {config[key]:g}"
+
+    shape = ", ".join(f"{k} swept" if k in swept else f"{k} = {v:g}" for k, v in params.items())
+    surface = config["surface"] + (f" ({shape})" if shape else "")
     rod = "inextensible" if config["inextensible"] else "extensible"
-    return (f"kbar = {config['kappa']:g}, taubar = {config['tau']:g}, L = {config['length']:g} on the {surface}, "
-            f"gamma = {config['gamma']:g}, nu = {config['nu']:g}, {rod}, tether {tuple(config['tether'])}")
+    tether = "tether swept" if {"u0", "v0"} & set(swept) else f"tether {tuple(config['tether'])}"
+    return (f"{value('kappa', 'kbar')}, {value('tau', 'taubar')}, {value('length', 'L')} on the {surface}, "
+            f"{value('gamma', 'gamma')}, {value('nu', 'nu')}, {rod}, {tether}")
 
 
 def _array(x):
@@ -511,7 +518,7 @@ def run_sweep(args, config, axes) -> int:
             ax = plot.phase_diagram(result, x=names[1], y=names[0], color=args.color)
         else:
             ax = plot.sweep_line(result, x=names[0], y=args.color)
-        ax.set_title(f"{describe(config)}", fontsize=8)
+        ax.set_title(describe(config, names), fontsize=8)
         ax.figure.savefig(output, dpi=120, bbox_inches="tight")
         import matplotlib.pyplot as plt
 
@@ -530,7 +537,7 @@ def run_sweep(args, config, axes) -> int:
             "compile_time": float(result.compile_time),
         }))
     else:
-        print(f"elasticurve sweep: {describe(config)}")
+        print(f"elasticurve sweep: {describe(config, names)}")
         print(result.summary())
         print(f"picture saved to {os.path.abspath(output)}")
     return 0 if bool(np.all(result.converged)) else 1

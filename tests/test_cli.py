@@ -182,3 +182,15 @@ def test_sweep_over_one_geometric_parameter_writes_a_line(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "sweep over gamma" in text and "3 of 3 converged" in text and code == 0
     assert png.exists() and png.stat().st_size > 10_000
+
+
+def test_the_readmes_scene_file_reads(tmp_path):
+    readme = (__import__("pathlib").Path(__file__).resolve().parent.parent / "README.md").read_text()
+    block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "readme.toml"
+    path.write_text("\n".join(line.strip() for line in block.splitlines()) + "\n")
+    parser, _ = _cli.build_parsers()
+    config, origin = _cli.resolve_scene(parser.parse_args(["--scene", str(path), "--nodes", "48"]))
+    assert config["surface"] == "torus" and config["surface_params"] == {"R": 3.0, "r": 1.0}
+    assert config["tether"] == (0.0, 1.0) and config["nodes"] == 48 and origin["nodes"] == "option"
+    assert origin["kappa"] == "file" and origin["gamma"] == "default"
