@@ -3,8 +3,9 @@ JSON output equal to ec.solve of the same scene, a sweep drawn to a PNG, and che
 --help that never import JAX.
 
 In-process runs (`main(argv)`) reuse this process's compiled programs: the solves are the
-default 64-node scene with other values (traced, no new compilation), the sweeps use
-tests/test_sweep.py's configuration (32 nodes, budget 12, passes of 6, chunks of 4).
+default 64-node scene with other values (traced, no new compilation). The sweeps run in a
+child process with tests/test_sweep.py's configuration (32 nodes, budget 12, passes of 6,
+chunks of 4), whose program the persistent cache then holds.
 """
 
 import inspect
@@ -157,31 +158,46 @@ def test_scene_file_errors_name_the_file_and_key(tmp_path, text, message, capsys
 
 
 SWEEP_OPTIONS = ["--nodes", "32", "--max-iterations", "12", "--pass-iterations", "6", "--chunk-size", "4",
-                 "--heading", "1.0517"]  # tests/test_sweep.py's compiled program
+                 "--heading", "1.0517"]  # tests/test_sweep.py's configuration (one program, in the disk cache)
+# The sweeps run in a child process: compiled in this worker, the batched program would be
+# reused by tests/test_sweep.py if it ran here next, and it counts its own compilation.
+SWEEP_SCRIPT = """
+import json, sys
+from elasticurve._cli import main
+codes = [main(json.loads(sys.argv[1])), main(json.loads(sys.argv[2]))]
+print(json.dumps(codes))
+"""
 
 
-def test_sweep_over_two_parameters_writes_a_phase_diagram(tmp_path, capsys):
-    png = tmp_path / "phase.png"
-    code, out = _json_run(["sweep", "--param", "kappa", "0.1", "2.0", "3", "--param", "tau", "-1", "0.4", "2",
-                           *SWEEP_OPTIONS, "--output", str(png)], capsys)
-    scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1, nu=0.5),
-                     tether=(0.0, 0.0), heading=1.0517)
-    ref = ec.sweep(scene, {"kappa": np.linspace(0.1, 2.0, 3), "tau": np.linspace(-1.0, 0.4, 2)}, nodes=32,
-                   max_iterations=12, pass_iterations=6, chunk_size=4, progress=False, warn=False)
+def test_sweeps_write_a_phase_diagram_and_a_line(tmp_path):
+    phase, line = tmp_path / "phase.png", tmp_path / "line.png"
+    two = ["sweep", "--param", "kappa", "0.1", "2.0", "3", "--param", "tau", "-1", "0.4", "2", *SWEEP_OPTIONS,
+           "--output", str(phase), "--json"]
+    one = ["sweep", "--log-param", "gamma", "0.02", "0.2", "3", "--color", "max_stretch", *SWEEP_OPTIONS,
+           "--output", str(line)]
+    result = subprocess.run([sys.executable, "-c", SWEEP_SCRIPT, json.dumps(two), json.dumps(one)],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    first, *summary, codes = result.stdout.strip().splitlines()
+    out, codes = json.loads(first), json.loads(codes)
     assert out["shape"] == [3, 2] and out["params"]["kappa"] == [0.1, 1.05, 2.0]
-    np.testing.assert_allclose(out["energy"], ref.energy, rtol=1e-12)
-    assert out["status"] == np.asarray(ref.status).tolist()
-    assert code == (0 if bool(np.all(ref.converged)) else 1)
-    assert png.exists() and png.stat().st_size > 10_000
-
-
-def test_sweep_over_one_geometric_parameter_writes_a_line(tmp_path, capsys):
-    png = tmp_path / "line.png"
-    code = _cli.main(["sweep", "--log-param", "gamma", "0.02", "0.2", "3", "--color", "max_stretch",
-                      *SWEEP_OPTIONS, "--output", str(png), "--cache-dir", ""])
-    text = capsys.readouterr().out
-    assert "sweep over gamma" in text and "3 of 3 converged" in text and code == 0
-    assert png.exists() and png.stat().st_size > 10_000
+    assert out["params"]["tau"] == [-1.0, 0.4]
+    # Each element equals ec.solve of its scene (the sweep's contract, README).
+    for i, kappa in enumerate(out["params"]["kappa"]):
+        for j, tau in enumerate(out["params"]["tau"]):
+            scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=kappa, tau=tau), ec.Rod(gamma=0.1, nu=0.5),
+                             tether=(0.0, 0.0), heading=1.0517)
+            sol = ec.solve(scene, nodes=32, max_iterations=12, warn=False)
+            assert out["status"][i][j] == int(sol.status) and out["iterations"][i][j] == int(sol.iterations)
+            # Batched and single solves differ at rounding level, which an unfinished solve
+            # (budget 12) carries along its path (tests/test_sweep.py's tolerances).
+            rel = 1e-9 if bool(sol.converged) else 1e-6
+            assert out["energy"][i][j] == pytest.approx(float(sol.energy), rel=rel, abs=1e-300)
+    assert codes[0] == (0 if all(all(row) for row in out["converged"]) else 1)
+    text = "\n".join(summary)
+    assert "sweep over gamma" in text and "3 of 3 converged" in text and codes[1] == 0
+    for png in (phase, line):
+        assert png.exists() and png.stat().st_size > 10_000
 
 
 def test_the_readmes_scene_file_reads(tmp_path):
