@@ -29,6 +29,7 @@ CONSTRAINT = 6
 TOLERANCE = 7
 UNRESOLVED_START = 8
 TORN = 9
+WORKER_FAILED = 10  # sweeps on a Dask client: the chunk's worker failed (SweepResult.errors)
 
 INNER = {s.code: s for s in (
     Status(RUNNING, "not run", "not run"),
@@ -50,6 +51,9 @@ INNER = {s.code: s for s in (
            "an element is stretched past Lam = sqrt(5/3) ~ 1.29, where eq.23a's stretching energy "
            "(1 - Lam^-2)^2 turns concave and stays bounded: the discrete rod tears there, which is not a "
            "state of the rod (the scene asks for strains beyond the model's range)"),
+    Status(WORKER_FAILED, "worker failed",
+           "not solved: the Dask worker running this element's chunk failed on every attempt (the error "
+           "is in SweepResult.errors)"),
 )}
 
 OUTER_CONVERGED = 0

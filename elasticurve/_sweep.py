@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _status
+from . import _checks, _programs, _status, _sweep_pool
 from . import _discretisation as disc_mod
 from . import surfaces as builtin_surfaces
 from ._energy import ENERGY_PARTS, make_problem
@@ -106,6 +106,10 @@ class SweepResult(eqx.Module):
     pass_iterations: int = eqx.field(static=True)
     warm_start: bool = eqx.field(static=True)
     devices: int = eqx.field(static=True)
+    workers: int = eqx.field(static=True, default=1)
+    cpu_time: float = 0.0  # process CPU time while solving (all threads): / time = cores busy
+    errors: tuple = eqx.field(static=True, default=())  # (flat index, message) of elements not solved
+    chunks: tuple = eqx.field(static=True, default=())  # client= sweeps: what each chunk's worker reported
 
     @property
     def size(self) -> int:
@@ -488,7 +492,8 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
           warm_start: bool = False, init=None, start: str = "auto", progress: bool = True, devices=None,
           discretisation: str = disc_mod.DEFAULT_DISCRETISATION, max_iterations: int | None = None,
           rtol: float = 1e-12, ctol: float = 1e-10, gtol: float | None = None,
-          linear_solver: str = "auto", precondition: bool = True, warn: bool = True) -> SweepResult:
+          linear_solver: str = "auto", precondition: bool = True, workers="auto", client=None,
+          client_chunk: int | None = None, warn: bool = True) -> SweepResult:
     """Solve `scene` for every combination of swept values, batched through `jax.vmap`.
 
     Args:
@@ -505,10 +510,17 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         fields: per-node fields to keep ("u", "v", "phi", "xyz", "stretch", ...; "all").
         chunk_size: elements solved at once, 16 by default (rounded up to a multiple of the
             device count).
-        pass_iterations: iteration cap of one call of the batched program; elements that
-            reach it go on in the next call, so one slow element does not hold a whole
-            chunk. "auto": 20 for Newton, no cap for L-BFGS (a restart would discard its
-            memory). None: each chunk runs to completion.
+        pass_iterations: Newton iterations per call of the batched program; elements that
+            have not finished go on in the next call, so one slow element does not hold a
+            whole chunk. "auto": 4 (the state pool, `_sweep_pool`), 20 with warm starts or
+            several devices (calls that restart from nodes), no cap for L-BFGS (a restart
+            would discard its memory). None: each chunk runs to completion.
+        workers: threads driving their own pools of chunk_size slots (Newton, one device,
+            cold starts or init): "auto" is one per core; 1 keeps to the calling thread's
+            core.
+        client: a `dask.distributed.Client`: the elements run on its workers in zipped
+            chunks of `client_chunk` elements (default: about four chunks per worker
+            thread), each worker sweeping its chunk locally (see `_sweep_dask`).
         warm_start: start each element from its neighbour's solution (continuation along a
             snake through the grid, in chunk_size lanes) instead of the geodesic guess:
             follows one branch of solutions, which may not be the one a cold start finds.
@@ -521,6 +533,15 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
     Every element gets a status; failures (non-convergence, non-finite energies, saddles)
     never stop the sweep.
     """
+    if client is not None:
+        from ._sweep_dask import sweep_on_client
+
+        return sweep_on_client(client, scene, params, nodes, method, mode=mode, fields=fields,
+                               chunk_size=chunk_size, pass_iterations=pass_iterations, init=init,
+                               start=start, progress=progress, discretisation=discretisation,
+                               max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol,
+                               linear_solver=linear_solver, precondition=precondition,
+                               client_chunk=client_chunk, warm_start=warm_start, warn=warn)
     check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
     _checks.one_of("mode", mode, MODES)
     fields = _check_fields(fields)
@@ -528,7 +549,15 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
     if not isinstance(warm_start, bool):
         raise ValueError(f"warm_start must be True or False, got {warm_start!r}.")
     budget = make_options(nodes, method, discretisation, max_iterations=max_iterations).max_iterations
-    cap = _pass_cap(pass_iterations, method, budget)
+    workers = _sweep_pool.default_workers() if isinstance(workers, str) and workers == "auto" else \
+        _checks.node_count("workers", workers, 1)
+    devices = _devices(devices)
+    pooled = method == "newton" and not warm_start and len(devices) == 1
+    if pooled:
+        steps = _pool_steps(pass_iterations, budget)
+        cap = budget  # the pool's states carry the whole budget
+    else:
+        cap = _pass_cap(pass_iterations, method, budget)
     # No scene: the general program, whatever the values (solve specialises kbar = 0 scenes).
     options = make_options(nodes, method, discretisation, max_iterations=cap, rtol=rtol, ctol=ctol,
                            gtol=gtol, linear_solver=linear_solver, precondition=precondition, start=start)
@@ -537,7 +566,6 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
     batched = _batched_scene(scene, flat, n)
     _check_surfaces_and_tethers(scene, batched, flat)
     starts = _check_init(init, shape, nodes)
-    devices = _devices(devices)
     n_devices = len(devices)
     chunk = -(-chunk_size // n_devices) * n_devices
     mesh = None
@@ -552,11 +580,27 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
                              "'fd2' with linear_solver='auto' or 'banded', or devices=jax.devices()[:1].")
         mesh = jax.sharding.Mesh(np.array(devices), ("sweep",))
 
-    with _CompileMonitor() as monitor:
-        start_time = time.perf_counter()
-        out, stats = _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh,
-                          progress, fields)
-        elapsed = time.perf_counter() - start_time
+    if pooled and workers > 1 and options.linear_solver == "dense":
+        if linear_solver == "auto" and discretisation == "fd2":
+            # Dense triangular solves hang when two threads run them at once (XLA CPU
+            # runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
+            # with them to rounding.
+            options = options._replace(linear_solver="banded")
+        else:
+            workers = 1  # the dense solver, asked for or needed (Chebyshev): one thread
+    if pooled:
+        out, stats, elapsed, compile_time, compilations = _run_pooled(
+            batched, n, starts, options, chunk, steps, workers, progress, fields, devices[0])
+        cap = steps
+    else:
+        with _CompileMonitor() as monitor:
+            start_time, cpu = time.perf_counter(), time.process_time()
+            out, stats = _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh,
+                              progress, fields)
+            elapsed = time.perf_counter() - start_time - monitor.seconds
+            stats["cpu"] = time.process_time() - cpu  # compilation included, if any
+        compile_time, compilations = monitor.seconds, monitor.compilations
+        workers = 1
 
     def shaped(a):
         return a.reshape(shape + a.shape[1:])
@@ -578,14 +622,14 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         min_stretch=shaped(out["min_stretch"]),
         fields={k: shaped(out[k]) for k in fields},
         scenes=batched,
-        time=max(elapsed - monitor.seconds, 0.0),
-        compile_time=monitor.seconds,
-        compilations=monitor.compilations,
+        time=max(elapsed, 0.0),
+        compile_time=compile_time,
+        compilations=compilations,
         calls=stats["calls"],
         efficiency=stats["efficiency"],
         names=names, mode=mode, shape=shape, nodes=nodes, method=method,
         discretisation=discretisation, chunk_size=chunk, pass_iterations=cap, warm_start=warm_start,
-        devices=n_devices,
+        devices=n_devices, workers=workers, cpu_time=stats["cpu"],
     )
     if warn and not np.all(result.converged):
         failed = int(np.sum(~result.converged))
@@ -618,6 +662,38 @@ def _pass_cap(pass_iterations, method, budget):
         return budget
     cap = _checks.node_count("pass_iterations", pass_iterations, 1)
     return min(cap, budget)
+
+
+def _pool_steps(pass_iterations, budget):
+    """Newton iterations per call of the pool's advance program."""
+    if isinstance(pass_iterations, str) and pass_iterations == "auto":
+        return min(_sweep_pool.DEFAULT_STEPS, budget)
+    if pass_iterations is None:
+        return budget
+    return min(_checks.node_count("pass_iterations", pass_iterations, 1), budget)
+
+
+def _run_pooled(batched, n, starts, options, chunk, steps, workers, progress, fields, device):
+    """The state pool (`_sweep_pool`): (out, stats, seconds solving, seconds compiling,
+    programs compiled)."""
+    from tqdm import tqdm
+
+    before = _programs.compiled_count()
+    began = time.perf_counter()
+    with jax.default_device(device):
+        programs, _, _ = _sweep_pool.compile_programs(batched, options.nodes, options, steps, chunk)
+    compiled, cpu = time.perf_counter(), time.process_time()
+    out = {}
+    with tqdm(total=n, disable=not progress, unit="scene", desc="sweep", smoothing=0.1) as bar:
+        def on_done(count):
+            bar.update(count)
+            bar.set_postfix_str(f"{int(np.sum(out['converged']))} converged", refresh=False)
+
+        calls, executed, useful = _sweep_pool.run_pool(batched, n, starts, options, chunk, steps, workers,
+                                                       programs, on_done, fields, out)
+    elapsed = time.perf_counter() - compiled
+    stats = dict(calls=calls, efficiency=useful / executed if executed else 1.0, cpu=time.process_time() - cpu)
+    return out, stats, elapsed, compiled - began, _programs.compiled_count() - before
 
 
 def _check_init(init, shape, nodes):

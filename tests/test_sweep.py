@@ -20,7 +20,9 @@ import pytest
 
 import elasticurve as ec
 from elasticurve import plot, surfaces
-from elasticurve._sweep import _snake_order, _solve_chunk_compiled
+from elasticurve import _programs
+from elasticurve._sweep import _snake_order
+from elasticurve._sweep_pool import default_workers
 
 NODES, BUDGET, PASS, CHUNK = 32, 12, 6, 4
 HEADING = 1.0517
@@ -73,12 +75,12 @@ def sharded_process():
 
 @pytest.fixture(scope="module")
 def grid():
-    cache_before = _solve_chunk_compiled._cache_size()
+    cache_before = _programs.compiled_count()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = ec.sweep(template(), {"kappa": KAPPAS, "tau": TAUS}, nodes=NODES, max_iterations=BUDGET,
                           pass_iterations=PASS, chunk_size=CHUNK, progress=False)
-    return result, caught, _solve_chunk_compiled._cache_size() - cache_before
+    return result, caught, _programs.compiled_count() - cache_before
 
 
 @pytest.fixture(scope="module")
@@ -145,12 +147,13 @@ def test_failed_elements_keep_their_status_and_the_sweep_goes_on(grid):
 
 def test_one_compilation_for_the_whole_sweep(grid):
     result, _, new_entries = grid
-    # Six elements on four slots: the last call is padded, not recompiled.
-    assert result.compilations == 1 and new_entries <= 1 and result.calls >= 2
-    assert result.compile_time > 0 and 0 < result.efficiency <= 1
-    before = _solve_chunk_compiled._cache_size()
+    # Six elements on four slots: the last calls are padded, not recompiled. Three programs
+    # (start, advance, finish), compiled here unless an earlier test of this process did.
+    assert result.compilations == new_entries and new_entries in (0, 3) and result.calls >= 2
+    assert result.workers == default_workers() and 0 < result.efficiency <= 1 and result.cpu_time > 0
+    before = _programs.compiled_count()
     again = run({"kappa": [0.5, 0.6, 0.8, 0.9, 1.1], "tau": [0.1] * 5}, mode="zip")
-    assert again.compilations == 0 and _solve_chunk_compiled._cache_size() == before
+    assert again.compilations == 0 and _programs.compiled_count() == before
     assert again.shape == (5,) and np.all(again.converged)
 
 

@@ -1,0 +1,283 @@
+"""The default sweep engine for Newton: explicit Newton states in a pool of slots, a few
+iterations per call, finished slots refilled, on one worker thread per core.
+
+A solve is `newton_init`, then `newton_step` until done, then `newton_result` and the
+report (`_newton`, `_solve.report`). The sweep splits it the same way into three batched
+programs, each `jax.vmap` over B slots:
+
+  start    B elements: problem, starting nodes (the one `ec.solve` takes), initial state;
+  advance  B states: at most K Newton iterations (a vmapped while loop that stops when
+           every slot is done or after K iterations), the states back;
+  finish   B finished states: the certificate (`newton_result`) and `_solve.report`.
+
+A worker keeps B slots. After each call of `advance`, the slots whose element is done
+hand their state to the finish buffer and take an element started earlier; the finish and
+start programs run on full batches of B (only the last batch of each is padded). So a
+slot idles at most K - 1 iterations per element, whatever the slowest element needs: an
+element that runs to its budget of 200 iterations holds one slot, never its batch. The
+state is Newton's whole state (nodes, multipliers, escape radius, failures, the last
+Hessian and factor), so a continued slot takes exactly the steps of the uninterrupted
+solve, for extensible and inextensible rods alike, and every element equals `ec.solve`.
+
+XLA's CPU runtime runs a compiled program outside the Python lock, on the calling thread,
+and one small program keeps one core busy; so `workers` threads (one per core by
+default) each drive their own pool of B slots through the same compiled programs, taking
+elements from one shared queue. All arrays between calls are NumPy arrays on the host.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _programs, _status
+from ._energy import ENERGY_PARTS
+from ._newton import NewtonSettings, newton_init, newton_result, newton_step
+from ._objective import al_weight, make_objective
+from ._solve import problem_of, report, start_is_unresolved, starting_nodes
+
+DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py)
+PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
+
+
+def default_workers() -> int:
+    """One worker thread per core this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _objective(problem, x, options):
+    # As _solve.minimise: pinned entries come from the tether, so any nodes give the same objective.
+    return make_objective(problem, x.reshape(-1), rho=al_weight(problem), linear_solver=options.linear_solver,
+                          block_nodes=options.block_nodes)
+
+
+def _settings(options):
+    return NewtonSettings(options.max_iterations, options.rtol, options.ctol)
+
+
+def sweep_start(scenes, init, cold, options):
+    """Initial Newton states (B,) from `init` (B, N, 3), or from `ec.solve`'s own start
+    where `cold`; and for cold elements whether the nodes resolve that start."""
+    def one(scene, x0, use_start):
+        problem = problem_of(scene, options)
+        start = starting_nodes(scene, problem, options)
+        x = jnp.where(use_start, start, x0)
+        objective = _objective(problem, x, options)
+        state = newton_init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
+        return state, use_start & start_is_unresolved(problem, start, scene.tether)
+
+    return jax.vmap(one)(scenes, init, cold)
+
+
+def sweep_advance(scenes, states, options, steps):
+    """At most `steps` Newton iterations of every slot; (states, iterations evaluated per slot)."""
+    settings = _settings(options)
+
+    def one(scene, state):
+        objective = _objective(problem_of(scene, options), state.x, options)
+
+        def body(carry):
+            st, k = carry
+            return newton_step(objective, st, settings), k + 1
+
+        state, k = jax.lax.while_loop(lambda c: ~c[0].done & (c[1] < steps), body, (state, jnp.asarray(0)))
+        return state, k
+
+    return jax.vmap(one)(scenes, states)
+
+
+def sweep_finish(scenes, states, options):
+    """`_solve.report` of finished states: solve_raw's dict with a leading axis B."""
+    def one(scene, state):
+        problem = problem_of(scene, options)
+        objective = _objective(problem, state.x, options)
+        result = newton_result(objective, state)
+        x = objective.nodes(state.x)
+        # The start's resolution is applied by the driver, which knows each element's start.
+        return report(problem, x, jnp.asarray(False), result, options)
+
+    return jax.vmap(one)(scenes, states)
+
+
+# --------------------------------------------------------------------------- host side
+
+def _take(tree, index):
+    """Copies (never views: slots are overwritten while finished states wait)."""
+    return jax.tree_util.tree_map(lambda a: np.array(a[index]), tree)
+
+
+def _put(tree, index, values):
+    def put(a, v):
+        a[index] = v
+
+    jax.tree_util.tree_map(put, tree, values)
+
+
+def _concrete(placeholders):
+    """Placeholders of a stage's output as arguments of the next (no weak types: the driver
+    passes NumPy arrays)."""
+    return jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), placeholders)
+
+
+def compile_programs(batched, nodes, options, steps, chunk):
+    """The three programs for B = chunk slots: (start, advance, finish), seconds tracing,
+    seconds compiling (both 0 when this process already holds them)."""
+    scenes = _take(batched, np.zeros(chunk, int))
+    init = np.zeros((chunk, nodes, 3))
+    cold = np.ones(chunk, bool)
+    stages = [
+        ("sweep_start", sweep_start, {"options": options}, lambda: (scenes, init, cold)),
+        ("sweep_advance", sweep_advance, {"options": options, "steps": steps},
+         lambda started: (scenes, _concrete(started[0]))),
+        ("sweep_finish", sweep_finish, {"options": options},
+         lambda started, advanced: (scenes, _concrete(started[0]))),
+    ]
+    programs, trace_s, compile_s = _programs.compile_chain(stages)
+    return programs, trace_s, compile_s
+
+
+class _Queue:
+    """Elements not yet started, shared by the workers."""
+
+    def __init__(self, n):
+        self.next, self.n, self.lock = 0, n, threading.Lock()
+
+    def take(self, count):
+        with self.lock:
+            ids = np.arange(self.next, min(self.next + count, self.n))
+            self.next += ids.size
+            return ids
+
+
+def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_done, fields, out):
+    """Solve elements 0..n-1 of `batched` on `workers` threads of `chunk` slots each.
+    `on_done(count)` is called (under a lock) as elements finish; results go into `out`
+    (an empty dict, filled from the first finished batch, see `allocate`). Returns
+    (calls of advance, slot-iterations executed, iterations useful)."""
+    start_program, advance_program, finish_program = programs
+    queue = _Queue(n)
+    lock = threading.Lock()
+    totals = dict(calls=0, executed=0, useful=0)
+    errors = []
+
+    def scenes_of(ids):
+        return _take(batched, ids)
+
+    def start_batch(ids):
+        """Initial states of `ids` (at most chunk of them), padded to a full batch."""
+        padded = np.concatenate([ids, np.full(chunk - ids.size, ids[0])])
+        if starts is None:
+            init, cold = np.zeros((chunk, options.nodes, 3)), np.ones(chunk, bool)
+        else:
+            init, cold = starts[padded], np.zeros(chunk, bool)
+        states, unresolved = jax.device_get(start_program(scenes_of(padded), init, cold))
+        return ids, _take(states, slice(0, ids.size)), np.asarray(unresolved)[:ids.size]
+
+    def finish_batch(ids, states, unresolved):
+        count = ids.size
+        pad = np.concatenate([np.arange(count), np.zeros(chunk - count, int)])
+        padded_states = _take(states, pad)
+        raw = jax.device_get(finish_program(scenes_of(ids[pad]), padded_states))
+        raw = {k: (np.asarray(v)[:count] if not isinstance(v, dict) else
+                   {p: np.asarray(q)[:count] for p, q in v.items()}) for k, v in raw.items() if v is not None}
+        # As solve_raw does for its own start: a failure from an unresolved start says so.
+        raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved,
+                                 _status.UNRESOLVED_START, raw["status"])
+        with lock:
+            if not out:
+                out.update(allocate(n, raw, fields))
+            store(out, raw, ids, fields)
+            on_done(count)
+
+    def worker():
+        slots = None  # the states of the B slots
+        element = np.full(chunk, -1)
+        unresolved = np.zeros(chunk, bool)
+        ready = None  # (ids, states, unresolved) started and waiting for a slot
+        finished = []  # (id, state, unresolved) waiting for the finish program
+        while True:
+            free = np.flatnonzero(element < 0)
+            while free.size:
+                if ready is None or ready[0].size == 0:
+                    ids = queue.take(chunk)
+                    if ids.size == 0:
+                        break
+                    ready = start_batch(ids)
+                ids, states, flags = ready
+                take = min(free.size, ids.size)
+                if slots is None:
+                    slots = _take(states, np.zeros(chunk, int))  # every slot a copy of the first
+                _put(slots, free[:take], _take(states, slice(0, take)))
+                element[free[:take]], unresolved[free[:take]] = ids[:take], flags[:take]
+                ready = (ids[take:], _take(states, slice(take, None)), flags[take:])
+                free = free[take:]
+            live = np.flatnonzero(element >= 0)
+            if live.size == 0:
+                break
+            # Idle slots copy a live slot, so they never run longer than it does.
+            source = np.where(element >= 0, np.arange(chunk), live[0])
+            inputs = slots if live.size == chunk else _take(slots, source)
+            new, evaluated = jax.device_get(advance_program(scenes_of(element[source]), inputs))
+            evaluated = np.asarray(evaluated)
+            _put(slots, live, _take(new, live))
+            with lock:
+                totals["calls"] += 1
+                totals["executed"] += chunk * int(evaluated.max())
+                totals["useful"] += int(evaluated[live].sum())
+            done = live[np.asarray(new.done)[live]]
+            for slot in done:
+                finished.append((element[slot], _take(slots, slot), unresolved[slot]))
+            element[done] = -1
+            if len(finished) >= chunk:
+                flush(finished)
+        flush(finished)
+
+    def flush(finished):
+        while finished:
+            batch, finished[:] = finished[:chunk], finished[chunk:]
+            ids = np.array([b[0] for b in batch])
+            states = jax.tree_util.tree_map(lambda *a: np.stack(a), *[b[1] for b in batch])
+            finish_batch(ids, states, np.array([b[2] for b in batch]))
+
+    def guarded():
+        try:
+            worker()
+        except BaseException as error:  # re-raised in the calling thread
+            errors.append(error)
+
+    threads = [threading.Thread(target=guarded, name=f"elasticurve-sweep-{i}") for i in range(workers)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    if errors:
+        raise errors[0]
+    return totals["calls"], totals["executed"], totals["useful"]
+
+
+SCALAR_KEYS = ("energy", "converged", "status", "iterations", "grad_norm", "energy_error_estimate",
+               "min_eigenvalue", "constraint_violation", "h_residual", "k_residual")
+
+
+def allocate(n, raw, fields):
+    """Result arrays for n elements, shaped like the first finished batch `raw`."""
+    out = {k: np.zeros((n,) + raw[k].shape[1:], raw[k].dtype) for k in SCALAR_KEYS + tuple(fields)}
+    out["energy_parts"] = {k: np.zeros(n) for k in ENERGY_PARTS}
+    out["max_stretch"], out["min_stretch"] = np.zeros(n), np.zeros(n)
+    return out
+
+
+def store(out, raw, elements, fields):
+    for k in SCALAR_KEYS + tuple(fields):
+        out[k][elements] = raw[k]
+    for k in ENERGY_PARTS:
+        out["energy_parts"][k][elements] = raw["energy_parts"][k]
+    out["max_stretch"][elements] = np.max(raw["stretch"], axis=-1)
+    out["min_stretch"][elements] = np.min(raw["stretch"], axis=-1)
