@@ -111,7 +111,10 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
     cache_dir = jax.config.jax_compilation_cache_dir
     began, cpu = time.perf_counter(), time.process_time()
     chunks = [np.arange(i, min(i + client_chunk, n)) for i in range(0, n, client_chunk)]
-    scattered = client.scatter(scene, broadcast=True)
+    # NumPy leaves: unpickling them on a worker does not start JAX's backend before the
+    # task has set its flags (use_fast_compilation changes the code XLA emits).
+    shipped = jax.tree_util.tree_map(np.asarray, scene)
+    scattered = client.scatter(shipped, broadcast=True)
     futures = {}
     for k, ids in enumerate(chunks):
         part = {name: values[ids] for name, values in flat.items()}
