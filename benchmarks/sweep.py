@@ -1,30 +1,38 @@
-"""Ways to solve a (kappa, tau) sweep, side by side in one run, and what each one costs.
+"""Ways to solve a (kappa, tau) sweep, side by side in one run, and what each one costs;
+then the default sweep against a loop of ec.solve on three more grids, and on a Dask cluster.
 
-The sweep: a K x T grid of (kbar, taubar) on the unit cylinder (eq.57), 64 nodes, gamma 0.1,
-nu 0.5, tether (0, 0), heading atan2(kbar, taubar) (the direction of the helix with that
+The main sweep: a K x T grid of (kbar, taubar) on the unit cylinder (eq.57), 64 nodes, gamma
+0.1, nu 0.5, tether (0, 0), heading atan2(kbar, taubar) (the direction of the helix with that
 curvature and torsion). Every strategy solves the same elements, and its energies and
 statuses are compared with the Python loop over ec.solve:
 
   loop           Python loop over ec.solve (scene built with ec.Scene each time)
-  lax.map        one program, elements one after another (jax.lax.map over solve_raw);
-                 "b16": lax.map with batch_size=16 (vmapped batches inside one program)
+  lax.map        one program, elements one after another (jax.lax.map over solve_raw)
   scan warm      one program, jax.lax.scan along a snake through the grid, each element
                  starting from the previous solution
-  vmap B         ec.sweep, chunks of B through jax.vmap, each chunk run to completion
-  sorted B       the same after sorting the elements by difficulty: by the loop's iteration
-                 counts (the best any estimate could do), or by the energy of the start
-                 relative to the bending scale ("E0"), a cheap estimate
-  refill B/c     ec.sweep with a cap of c iterations per call; finished slots take new
-                 elements, unfinished ones go on (the library's default, B = 16, c = 20)
-  warm B/c       refill with each element starting from its grid neighbour's solution
-  2 devices      the default on two CPU devices (XLA_FLAGS=--xla_force_host_platform_device_count=2,
+  pool B/K xW    ec.sweep's state pool: W worker threads, each with B slots advanced K Newton
+                 iterations per call, finished slots refilled (the default: B 16, K 4, one
+                 thread per core); "to completion": K = the budget, one thread
+  warm 16/20     the per-call refill engine with each element starting from its grid
+                 neighbour's solution (warm_start=True)
+  2 devices      the refill engine on two CPU devices (XLA_FLAGS=--xla_force_host_platform_device_count=2,
                  run in a subprocess)
+  dask 2x1       ec.sweep(..., client=) on a LocalCluster of 2 worker processes of 1 thread
+                 (127.0.0.1), after one warm-up sweep that loads the programs on each worker
+
+More grids, default sweep against the loop over the same scenes (result.scene_at):
+  cylinder 10x10 fixed heading   kbar 0.3-1.3, taubar 0-0.6, heading 1.0 (issue 14's first grid)
+  sphere 30x8 length 2           kbar 0.2-3 x gamma 0.01-0.3 on the unit sphere, L = 2,
+                                 tether (1, 0), heading 0.5
+  one slow element               the 10x10 grid zipped with one element needing ~40 iterations
+                                 (kbar 1, taubar 0, L 2, heading 2.5) where the others need 3-16
 
 A vmapped while loop runs until its slowest member stops: "slot-iterations" counts what the
 batched loops executed (chunk size x the slowest element, summed over calls) against the
 iterations the elements needed ("efficiency"). Wall times exclude compilation; CPU time
-(process time) is reported too, because this machine is shared and wall times there are
-inflated by other jobs. Results: benchmarks/results/sweep.csv, sweep.md, sweep_*.png.
+(process time, all threads) is reported too, and cpu/wall says how many cores were busy.
+The machine is shared: other sessions' jobs take cores, and wall times there are inflated.
+Results: benchmarks/results/sweep.csv, sweep.md, sweep_grids.csv, sweep_*.png.
 
 Run:  python benchmarks/sweep.py                      # the 25 x 40 target grid
       python benchmarks/sweep.py --kappas 5 --taus 8  # a quick check
@@ -54,7 +62,7 @@ import numpy as np  # noqa: E402
 
 from elasticurve import _discretisation as disc_mod  # noqa: E402
 from elasticurve import surfaces  # noqa: E402
-from elasticurve._energy import make_problem, total_energy  # noqa: E402
+from elasticurve._energy import make_problem  # noqa: E402
 from elasticurve._solve import make_options, solve_raw, starting_nodes  # noqa: E402
 from elasticurve._sweep import _batched_scene, _resolve, _snake_order  # noqa: E402
 
@@ -164,19 +172,6 @@ def run_scan_warm(kappas, taus, nodes):
                 executed=int(pick["iterations"].sum()))
 
 
-def start_energies(kappas, taus, nodes):
-    """E/scale of every element's start: a candidate estimate of its difficulty."""
-    scenes, _ = batched_scenes(kappas, taus)
-    options = make_options(nodes, "newton", "fd2")
-    disc = disc_mod.get("fd2")
-
-    def one(scene):
-        problem = make_problem(scene, nodes, disc)
-        return total_energy(problem, starting_nodes(scene, problem, options)) / problem.energy_scale
-
-    return np.asarray(jax.jit(jax.vmap(one))(jax.tree_util.tree_map(jnp.asarray, scenes)))
-
-
 def run_sweep(kappas, taus, nodes, order=None, **kwargs):
     """ec.sweep over the grid; with `order` (a permutation of the flat grid), a zipped sweep
     in that order, results put back on the grid."""
@@ -188,16 +183,18 @@ def run_sweep(kappas, taus, nodes, order=None, **kwargs):
         k, t = np.meshgrid(kappas, taus, indexing="ij")
         params = {"kappa": k.ravel()[order], "tau": t.ravel()[order], "heading": heading}
         mode = "zip"
-    with Clock() as clock:
-        result = ec.sweep(template(), params, nodes=nodes, mode=mode, progress=False, warn=False, **kwargs)
+    result = ec.sweep(template(), params, nodes=nodes, mode=mode, progress=False, warn=False, **kwargs)
     out = dict(energy=result.energy, status=result.status, iterations=result.iterations)
     if order is not None:
         inverse = np.argsort(order)
         out = {key: value[inverse].reshape(shape) for key, value in out.items()}
     useful = int(np.sum(result.iterations))
     executed = int(round(useful / result.efficiency)) if result.efficiency > 0 else useful
-    # CPU time includes the compilation when there was one: scale it to the run.
-    cpu = clock.cpu * result.time / max(result.time + result.compile_time, 1e-9)
+    # The sweep's own CPU time while solving (all threads, compilation excluded).
+    pooled = not kwargs.get("warm_start", False) and result.devices == 1
+    # The pool's CPU time excludes compilation; the refill engine's includes it: scale it.
+    cpu = result.cpu_time if pooled or result.compilations == 0 else \
+        result.cpu_time * result.time / max(result.time + result.compile_time, 1e-9)
     return dict(out, wall=result.time, cpu=cpu, compile=result.compile_time, executed=executed,
                 calls=result.calls, result=result)
 
@@ -224,14 +221,87 @@ def child(args):
                           devices=out["result"].devices)))
 
 
+def run_dask(kappas, taus, nodes):
+    """The default sweep on a LocalCluster of two worker processes (one thread each)."""
+    from dask.distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=40) as cluster, Client(cluster) as client:
+        params = {"kappa": kappas, "tau": taus, "heading": heading}
+        # Warm-up: each worker loads (or compiles) the programs once.
+        ec.sweep(template(), {"kappa": kappas[:2], "tau": taus[:2], "heading": heading}, nodes=nodes,
+                 client=client, client_chunk=2, progress=False, warn=False)
+        with Clock() as clock:
+            result = ec.sweep(template(), params, nodes=nodes, client=client, progress=False, warn=False)
+    # The workers' CPU time while solving, plus the client's.
+    useful = int(np.sum(result.iterations))
+    return dict(energy=result.energy, status=result.status, iterations=result.iterations, wall=clock.wall,
+                cpu=result.cpu_time, compile=result.compile_time,
+                executed=int(round(useful / result.efficiency)), calls=result.calls)
+
+
+def loop_over(result):
+    """ec.solve over every element's scene of a sweep result; wall and CPU time after the
+    first solve (which compiles)."""
+    ec.solve(result.scene_at(0), nodes=result.nodes, warn=False)
+    energy, status = np.zeros(result.size), np.zeros(result.size, int)
+    with Clock() as clock:
+        for i in range(result.size):
+            sol = ec.solve(result.scene_at(i), nodes=result.nodes, warn=False)
+            energy[i], status[i] = float(sol.energy), int(sol.status)
+    return energy.reshape(result.shape), status.reshape(result.shape), clock
+
+
+def other_grids(nodes, out):
+    """The default sweep and the loop on the fixed-heading cylinder grid, the sphere grid
+    and a grid with one slow element."""
+    cylinder = template()
+    sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0, tau=0.0, length=2.0), ec.Rod(**ROD),
+                      tether=(1.0, 0.0), heading=0.5)
+    k10, t10 = np.meshgrid(np.linspace(0.3, 1.3, 10), np.linspace(0.0, 0.6, 10), indexing="ij")
+    slow = {"kappa": np.append(k10.ravel(), 1.0), "tau": np.append(t10.ravel(), 0.0),
+            "length": np.append(np.ones(100), 2.0), "heading": np.append(np.ones(100), 2.5)}
+    cases = [("cylinder 10x10 fixed heading", cylinder,
+              {"kappa": np.linspace(0.3, 1.3, 10), "tau": np.linspace(0.0, 0.6, 10)}, "grid"),
+             ("sphere 30x8 length 2", sphere,
+              {"kappa": np.linspace(0.2, 3.0, 30), "gamma": np.geomspace(0.01, 0.3, 8)}, "grid"),
+             ("one slow element", cylinder, slow, "zip")]
+    rows = []
+    for name, scene, params, mode in cases:
+        ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False)  # compiles once
+        result = ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False)
+        energy, status, loop_clock = loop_over(result)
+        differ, status_differ, _ = compare(dict(energy=result.energy, status=result.status),
+                                           dict(energy=energy, status=status))
+        row = dict(grid=name, elements=result.size, loop_wall_s=round(loop_clock.wall, 3),
+                   loop_cpu_s=round(loop_clock.cpu, 3), sweep_wall_s=round(result.time, 3),
+                   sweep_cpu_s=round(result.cpu_time, 3),
+                   cores_busy=round(result.cpu_time / max(result.time, 1e-9), 2),
+                   speedup_wall=round(loop_clock.wall / result.time, 2),
+                   speedup_cpu=round(loop_clock.cpu / result.cpu_time, 2),
+                   iterations=int(result.iterations.sum()), max_iterations=int(result.iterations.max()),
+                   efficiency=round(result.efficiency, 3), energy_differs=differ, status_differs=status_differ,
+                   converged=int(result.converged.sum()))
+        print(f"  {name:30s} loop {loop_clock.wall:6.2f} s, sweep {result.time:6.2f} s "
+              f"({row['speedup_wall']:.2f}x wall, {row['speedup_cpu']:.2f}x cpu, {row['cores_busy']:.2f} cores), "
+              f"max {row['max_iterations']} iterations, {differ} energies differ", flush=True)
+        rows.append(row)
+    path = os.path.join(out, "sweep_grids.csv")
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
 def compare(run, reference):
-    """Elements whose energy differs from the loop's by more than 1e-8 relative, and whose
-    status differs; plus how many of the different ones are lower."""
+    """Elements whose energy differs from the loop's by more than 1e-8 relative (plus 1e-16
+    absolute: zero-energy states, e.g. compatible curves on the sphere, agree to rounding of
+    zero), and whose status differs; plus how many of the different ones are lower."""
     e, r = run["energy"], reference["energy"]
     both = np.isfinite(e) & np.isfinite(r)
-    rel = np.where(both, np.abs(e - r) / np.maximum(np.abs(r), 1e-300),
-                   np.where(np.isfinite(e) == np.isfinite(r), 0.0, 1.0))
-    differ = rel > 1e-8
+    gap = np.where(both, np.abs(e - r) - 1e-16, np.where(np.isfinite(e) == np.isfinite(r), 0.0, np.inf))
+    differ = gap > 1e-8 * np.where(both, np.abs(r), 1.0)
     return int(differ.sum()), int(np.sum(run["status"] != reference["status"])), int(np.sum(differ & (e < r)))
 
 
@@ -260,22 +330,18 @@ def main():
 
     record("loop", run_loop(kappas, taus, args.nodes))
     record("lax.map", run_lax_map(kappas, taus, args.nodes))
-    record("lax.map b16", run_lax_map(kappas, taus, args.nodes, batch_size=16))
     record("scan warm", run_scan_warm(kappas, taus, args.nodes))
-    for chunk in (8, 16, 64, 256):
-        record(f"vmap {chunk}", run_sweep(kappas, taus, args.nodes, chunk_size=chunk, pass_iterations=None))
-    difficulty = np.argsort(runs["loop"]["iterations"].ravel(), kind="stable")
-    record("sorted 16", run_sweep(kappas, taus, args.nodes, order=difficulty, chunk_size=16,
-                                  pass_iterations=None))
-    start_energy = np.argsort(start_energies(kappas, taus, args.nodes), kind="stable")
-    record("sorted E0 16", run_sweep(kappas, taus, args.nodes, order=start_energy, chunk_size=16,
-                                     pass_iterations=None))
-    for chunk, cap in ((16, 5), (16, 10), (16, 20), (64, 10)):
-        record(f"refill {chunk}/{cap}", run_sweep(kappas, taus, args.nodes, chunk_size=chunk,
-                                                 pass_iterations=cap))
+    record("pool 16/4 x2 (default)", run_sweep(kappas, taus, args.nodes))
+    record("pool 16/4 x1", run_sweep(kappas, taus, args.nodes, workers=1))
+    record("pool 16/2 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=2))
+    record("pool 16/8 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=8))
+    record("pool 8/4 x2", run_sweep(kappas, taus, args.nodes, chunk_size=8))
+    record("pool 32/4 x2", run_sweep(kappas, taus, args.nodes, chunk_size=32))
+    record("vmap 16 to completion x1", run_sweep(kappas, taus, args.nodes, pass_iterations=None, workers=1))
     record("warm 16/20", run_sweep(kappas, taus, args.nodes, chunk_size=16, pass_iterations=20,
                                    warm_start=True))
     record("2 devices", run_devices(kappas, taus, args.nodes, 2))
+    record("dask 2x1", run_dask(kappas, taus, args.nodes))
 
     loop = runs["loop"]
     rows = []
@@ -285,7 +351,8 @@ def main():
         rows.append(dict(strategy=name, elements=n, wall_s=round(out["wall"], 3), cpu_s=round(out["cpu"], 3),
                          compile_s=round(out["compile"], 1), ms_per_element=round(1e3 * out["wall"] / n, 2),
                          speedup_vs_loop_wall=round(loop["wall"] / out["wall"], 2),
-                         speedup_vs_loop_cpu=round(loop["cpu"] / out["cpu"], 2), iterations=useful,
+                         speedup_vs_loop_cpu=round(loop["cpu"] / out["cpu"], 2),
+                         cores_busy=round(out["cpu"] / max(out["wall"], 1e-9), 2), iterations=useful,
                          slot_iterations=out["executed"],
                          efficiency=round(useful / max(out["executed"], 1), 3),
                          calls=out.get("calls", ""), energy_differs=differ, lower_energy=lower,
@@ -295,12 +362,13 @@ def main():
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows, args, kappas, taus)
+    grid_rows = other_grids(args.nodes, args.out)
+    write_markdown(rows, args, kappas, taus, grid_rows)
     figures(runs, kappas, taus, args)
     print(f"wrote {path}, sweep.md and figures to {args.out}")
 
 
-def write_markdown(rows, args, kappas, taus):
+def write_markdown(rows, args, kappas, taus, grid_rows):
     lines = [
         f"# Sweep strategies: {len(kappas)} x {len(taus)} (kappa, tau) grid, unit cylinder, "
         f"{args.nodes} nodes",
@@ -313,16 +381,26 @@ def write_markdown(rows, args, kappas, taus):
         + ("" if (args.kappas, args.taus, args.nodes) == (25, 40, 64)
            else f" --kappas {args.kappas} --taus {args.taus} --nodes {args.nodes}") + "`.",
         "",
-        "| strategy | wall s | cpu s | compile s | ms/element | x loop (wall) | x loop (cpu) | iterations | "
-        "slot-iterations | efficiency | energy differs (lower) | status differs | converged |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| strategy | wall s | cpu s | cores busy | compile s | ms/element | x loop (wall) | x loop (cpu) | "
+        "iterations | slot-iterations | efficiency | energy differs (lower) | status differs | converged |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['strategy']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['compile_s']:.1f} | "
+        lines.append(f"| {r['strategy']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['cores_busy']:.2f} | "
+                     f"{r['compile_s']:.1f} | "
                      f"{r['ms_per_element']:.1f} | {r['speedup_vs_loop_wall']:.2f} | "
                      f"{r['speedup_vs_loop_cpu']:.2f} | {r['iterations']} | {r['slot_iterations']} | "
                      f"{r['efficiency']:.2f} | {r['energy_differs']} ({r['lower_energy']}) | "
                      f"{r['status_differs']} | {r['converged']} |")
+    lines += ["", "Default sweep against a loop of ec.solve over the same scenes, other grids:", "",
+              "| grid | elements | loop wall s | loop cpu s | sweep wall s | sweep cpu s | cores busy | "
+              "x loop (wall) | x loop (cpu) | iterations (max) | efficiency | energy differs | status differs | "
+              "converged |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in grid_rows:
+        lines.append(f"| {r['grid']} | {r['elements']} | {r['loop_wall_s']:.2f} | {r['loop_cpu_s']:.2f} | "
+                     f"{r['sweep_wall_s']:.2f} | {r['sweep_cpu_s']:.2f} | {r['cores_busy']:.2f} | "
+                     f"{r['speedup_wall']:.2f} | {r['speedup_cpu']:.2f} | {r['iterations']} ({r['max_iterations']}) | "
+                     f"{r['efficiency']:.2f} | {r['energy_differs']} | {r['status_differs']} | {r['converged']} |")
     lines.append("")
     with open(os.path.join(args.out, "sweep.md"), "w") as handle:
         handle.write("\n".join(lines))
@@ -336,7 +414,7 @@ def figures(runs, kappas, taus, args):
 
     from elasticurve import plot
 
-    result = runs["refill 16/20"]["result"]
+    result = runs["pool 16/4 x2 (default)"]["result"]
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
     for ax, color in zip(axes, ("energy", "max_stretch", "status"), strict=True):
         plot.phase_diagram(result, x="tau", y="kappa", color=color, ax=ax)

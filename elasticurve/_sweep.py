@@ -107,7 +107,8 @@ class SweepResult(eqx.Module):
     warm_start: bool = eqx.field(static=True)
     devices: int = eqx.field(static=True)
     workers: int = eqx.field(static=True, default=1)
-    cpu_time: float = 0.0  # process CPU time while solving (all threads): / time = cores busy
+    cpu_time: float = 0.0  # process CPU time while solving (all threads; the state pool excludes
+    # compilation, the other engines include it when they compiled): / time = cores busy
     errors: tuple = eqx.field(static=True, default=())  # (flat index, message) of elements not solved
     chunks: tuple = eqx.field(static=True, default=())  # client= sweeps: what each chunk's worker reported
 

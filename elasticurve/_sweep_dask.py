@@ -77,8 +77,7 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
     from tqdm import tqdm
 
     from ._solve import check_solve_arguments, make_options
-    from ._sweep import SweepResult, _batched_scene, _check_fields, _check_init, _check_surfaces_and_tethers, \
-        _resolve
+    from ._sweep import SweepResult, _batched_scene, _check_fields, _check_init, _check_surfaces_and_tethers, _resolve
 
     try:
         from dask.distributed import as_completed

@@ -19,8 +19,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import plot, surfaces
-from elasticurve import _programs
+from elasticurve import _programs, plot, surfaces
 from elasticurve._sweep import _snake_order
 from elasticurve._sweep_pool import default_workers
 

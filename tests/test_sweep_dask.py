@@ -58,9 +58,11 @@ def test_dask_sweep_equals_the_local_sweep(client):
     assert remote.errors == () and remote.scene_at((1, 1)).reference.kappa == pytest.approx(0.7)
 
 
-def _dies_once(marker, parent=os.getpid()):
+def _dies_once(marker):
     """The cylinder, but its first trace on a worker kills that worker's process. (A closure:
     cloudpickle sends it by value, so the worker sees the parent's pid.)"""
+    parent = os.getpid()
+
     def position(u, v, radius):
         if os.getpid() != parent and not os.path.exists(marker):
             open(marker, "w").close()
@@ -70,8 +72,10 @@ def _dies_once(marker, parent=os.getpid()):
     return position
 
 
-def _fails(parent=os.getpid()):
+def _fails():
     """The cylinder, but tracing it on a worker raises."""
+    parent = os.getpid()
+
     def position(u, v, radius):
         if os.getpid() != parent:
             raise RuntimeError("this surface fails on the workers")
