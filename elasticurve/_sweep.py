@@ -7,7 +7,14 @@ number of elements in C order, whichever values are swept: the compiled program 
 only on the scene's structure (its functions and flags), the node count N, the solver
 options, the chunk size B and the devices, so any later sweep of the same scene reuses it.
 
-The program solves B elements at once (`jax.vmap` over `solve_raw`), each from the start
+Two engines. The default for Newton on one device is the state pool (`_sweep_pool`):
+three batched programs (start, advance by a few Newton iterations, finish) over explicit
+Newton states, slots refilled as elements finish, one worker thread per core; every
+element takes exactly `ec.solve`'s steps. Warm starts, several devices and L-BFGS use the
+per-call refill engine below, and `client=` sends zipped chunks to a Dask cluster
+(`_sweep_dask`).
+
+The refill engine solves B elements at once (`jax.vmap` over `solve_raw`), each from the start
 `ec.solve` would take (the lowest-energy shot along the heading) or from given nodes
 (B, N, 3). A vmapped `while_loop` runs until its slowest member stops, so by default each
 call runs at most `pass_iterations` Newton iterations: elements that stop free their slot
@@ -72,7 +79,11 @@ class SweepResult(eqx.Module):
     sweep, `compilations` how many times the batched program was compiled (0 when an
     earlier sweep compiled it), `calls` the calls of the batched program, and
     `efficiency` the useful share of the iterations the batched loops executed
-    (sum of iterations over chunk size x sum over calls of the slowest slot).
+    (sum of iterations over chunk size x sum over calls of the slowest slot), `workers`
+    the threads (or, with `client=`, the cluster's worker threads), `cpu_time` the process
+    CPU time while solving (cpu_time / time: cores busy). With `client=`, `errors` lists
+    (flat index, message) of elements whose chunk failed (status WORKER_FAILED) and
+    `chunks` what each chunk's worker reported (times, compilations, worker address).
     """
 
     params: dict
