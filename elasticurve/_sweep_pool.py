@@ -202,7 +202,7 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
         unresolved = np.zeros(chunk, bool)
         ready = None  # (ids, states, unresolved) started and waiting for a slot
         finished = []  # (id, state, unresolved) waiting for the finish program
-        while True:
+        while not stop.is_set():
             free = np.flatnonzero(element < 0)
             while free.size:
                 if ready is None or ready[0].size == 0:
@@ -251,12 +251,19 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             worker()
         except BaseException as error:  # re-raised in the calling thread
             errors.append(error)
+            stop.set()
 
-    threads = [threading.Thread(target=guarded, name=f"elasticurve-sweep-{i}") for i in range(workers)]
+    stop = threading.Event()  # set on an error or an interrupt: the other workers stop too
+    threads = [threading.Thread(target=guarded, name=f"elasticurve-sweep-{i}", daemon=True)
+               for i in range(workers)]
     for thread in threads:
         thread.start()
-    for thread in threads:
-        thread.join()
+    try:
+        for thread in threads:
+            thread.join()
+    except BaseException:  # e.g. KeyboardInterrupt: stop the workers after their current call
+        stop.set()
+        raise
     if errors:
         raise errors[0]
     return totals["calls"], totals["executed"], totals["useful"]
