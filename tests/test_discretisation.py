@@ -72,3 +72,79 @@ def test_node_positions_validate_their_arguments():
         ec.node_positions(5, 1.0, "spline")
     with pytest.raises(ValueError, match="length"):
         ec.node_positions(5, -1.0)
+
+
+def saddle_helix():
+    return ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.2, tau=-0.3, length=1.0),
+                    ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=0.3)
+
+
+def test_cubic_splines_converge_at_order_four():
+    # The saddle helix: its geometry varies along the rod, where a fourth-order finite-
+    # difference scheme with end-corrected weights fell to order 3 (see the Spline docstring).
+    scene = saddle_helix()
+    reference = float(ec.solve(scene, nodes=24, discretisation="chebyshev").energy)
+    nodes = [16, 24, 32, 48]
+    energies = [float(ec.solve(scene, nodes=n, discretisation="spline").energy) for n in nodes]
+    order, errors = observed_order(nodes, energies, reference)
+    assert order < -3.8, (order, errors)
+    assert errors[-1] / reference < 1e-7, errors
+
+
+def test_spline_basis_matches_scipy():
+    from scipy.interpolate import BSpline
+
+    from elasticurve import _bspline
+
+    n, degree = 11, 3
+    t = _bspline.knots(n, degree)
+    x = np.concatenate([[0.0, 1.0], np.linspace(0.013, 0.987, 40)])
+    rows, first = _bspline.basis_rows(n, degree, x, 2)
+    for derivative in range(3):
+        ours = np.zeros((x.size, n))
+        for m in range(x.size):
+            ours[m, first[m]:first[m] + degree + 1] = rows[derivative, m]
+        theirs = np.stack([BSpline(t, np.eye(n)[j], degree).derivative(derivative)(x) if derivative
+                           else BSpline(t, np.eye(n)[j], degree)(x) for j in range(n)], axis=1)
+        np.testing.assert_allclose(ours, theirs, atol=1e-11)
+
+
+@pytest.mark.parametrize("n", [6, 40, 1000])
+def test_spline_node_values_and_control_points_convert_exactly(n):
+    disc = disc_mod.get("spline")
+    s = np.asarray(disc.nodes(2.0, n))
+    values = np.stack([np.sin(3 * s), s**2, np.cos(s)], axis=1)
+    control = disc.unknowns_from_values(values, 2.0)
+    np.testing.assert_allclose(disc.values_at_nodes(control, 2.0), values, atol=1e-13)
+    # The first control point is the curve's start: pinning it pins the tether.
+    np.testing.assert_allclose(control[0], values[0], atol=1e-14)
+
+
+def test_spline_rules_are_exact_on_cubics():
+    disc = disc_mod.get("spline")
+    n, length = 9, 1.5
+    s = np.asarray(disc.nodes(length, n))
+    w = np.stack([s**3 - s, 2 * s**2], axis=1)
+    control = disc.unknowns_from_values(np.concatenate([w, s[:, None]], axis=1), length)
+    both, _ = disc.samples(control[:, :2], control[:, 2], length)
+    t = np.asarray(both.s)
+    np.testing.assert_allclose(both.w[:, 0], t**3 - t, atol=1e-12)
+    np.testing.assert_allclose(both.dw[:, 0], 3 * t**2 - 1, atol=1e-12)
+    np.testing.assert_allclose(both.ddw[:, 0], 6 * t, atol=1e-10)
+    np.testing.assert_allclose(both.dphi, 1.0, atol=1e-12)
+    # Three Gauss points per interval integrate degree 5 exactly.
+    assert float(np.sum(both.weight * t**5)) == pytest.approx(length**6 / 6, rel=1e-13)
+
+
+def test_spline_equilibrium_energy_gradient_matches_finite_differences():
+    def e_star(kappa):
+        scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=kappa, tau=0.4, length=1.0),
+                         ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=math.atan2(0.7, 0.4))
+        return ec.equilibrium_energy(scene, nodes=24, discretisation="spline")
+
+    import jax
+
+    grad = float(jax.grad(e_star)(0.7))
+    h = 1e-5
+    fd = (float(e_star(0.7 + h)) - float(e_star(0.7 - h))) / (2 * h)
+    assert grad == pytest.approx(fd, rel=1e-6)

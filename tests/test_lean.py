@@ -83,3 +83,13 @@ def test_unrequested_fields_are_not_returned():
     assert float(sol.energy) == float(full.energy)
     with pytest.raises(ValueError, match="unknown name"):
         ec.solve(scene, nodes=32, fields=("curvature",))
+
+
+def test_eliminating_phi_with_splines_matches_the_general_path():
+    scene = straight_rod()
+    lean = ec.solve(scene, nodes=24, discretisation="spline")
+    general = ec.solve(scene, nodes=24, discretisation="spline", specialise=False)
+    assert bool(lean.converged) and bool(general.converged)
+    assert float(lean.energy) == pytest.approx(float(general.energy), rel=1e-10)
+    np.testing.assert_allclose(lean.u, general.u, atol=1e-8)
+    np.testing.assert_allclose(np.diff(lean.phi), np.diff(general.phi), atol=1e-7)
