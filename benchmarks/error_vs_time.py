@@ -165,7 +165,10 @@ def jaxopt_row(scene, nodes, gtol, max_iterations):
 def solver_grid(quick):
     fd_nodes = [16, 32, 64] if quick else [16, 32, 64, 128, 256, 512, 1024]
     cheb_nodes = [6, 8, 12] if quick else [6, 8, 12, 16, 24, 32, 48, 64]
+    spline_nodes = [8, 16, 32] if quick else [8, 12, 16, 24, 32, 48, 64, 128, 256, 1024]
     return [
+        ("newton", "spline", spline_nodes, {}),
+        ("lbfgs (preconditioned)", "spline", spline_nodes[:3] if quick else spline_nodes[:8], {"method": "lbfgs"}),
         ("newton", "fd2", fd_nodes, {}),
         ("newton", "chebyshev", cheb_nodes, {}),
         ("lbfgs (preconditioned)", "fd2", fd_nodes, {"method": "lbfgs"}),
@@ -175,8 +178,9 @@ def solver_grid(quick):
     ]
 
 
-def solve_scene(index, quick, repeats):
-    """Every solver and node count on scene `index`: (rows, references)."""
+def solve_scene(index, quick, repeats, only=None):
+    """Every solver and node count on scene `index` (of the discretisations in `only`,
+    default all): (rows, references)."""
     rows = []
     references = {}
     name, (scene, exact) = list(scenes().items())[index]
@@ -188,6 +192,8 @@ def solve_scene(index, quick, repeats):
         references[name] = (exact, richardson)
         print(f"{name}: E* = {exact:.15e} (chebyshev 48), Richardson fd2 256/512 {richardson:.15e}", flush=True)
     for label, disc, node_list, kwargs in solver_grid(quick):
+        if only is not None and disc not in only:
+            continue
         for nodes in node_list:
             kw = {"discretisation": disc} | kwargs
             reps = 1 if "precondition" in kwargs else repeats
@@ -196,18 +202,18 @@ def solve_scene(index, quick, repeats):
                        grad_norm=float(raw["grad_norm"]), iterations=int(raw["iterations"]),
                        converged=bool(raw["converged"]), warm_time=warm, compile_time=compile_time,
                        peak_bytes=peak_bytes)
-            rows.append(row | _errors(row["energy"], exact))
+            rows.append(row | _errors(row["energy"], exact) | {"measured": TODAY})
             print(_line(rows[-1]), flush=True)
             # Compiled programs hold executable memory maps; ~100 in one process
             # exhaust the kernel's map count (LLVM "Cannot allocate memory").
             jax.clear_caches()
-    for nodes in ([16, 32] if quick else [16, 32, 64]):
+    for nodes in ([16, 32] if quick else [16, 32, 64]) if only is None or "fd2" in only else []:
         for label, fn in (("scipy L-BFGS-B", scipy_row), ("jaxopt LBFGS", jaxopt_row)):
             out = fn(scene, nodes, 1e-7, 200000 if label.startswith("scipy") else 20000)
             if out is None:
                 continue
             row = dict(scene=name, solver=label, discretisation="fd2", nodes=nodes) | out
-            rows.append(row | _errors(row["energy"], exact))
+            rows.append(row | _errors(row["energy"], exact) | {"measured": TODAY})
             print(_line(rows[-1]), flush=True)
     return rows, references
 
@@ -218,7 +224,10 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--scene", type=int, help=argparse.SUPPRESS)  # child: one scene
     parser.add_argument("--part", help=argparse.SUPPRESS)  # child: where to write its rows
+    parser.add_argument("--only", help="comma-separated discretisations to rerun; the rows of the others are "
+                                       "kept from the existing results/error_vs_time.csv (their 'measured' column says when)")
     args = parser.parse_args(argv)
+    only = None if args.only is None else args.only.split(",")
     repeats = 2 if args.quick else args.repeats
     os.makedirs(RESULTS, exist_ok=True)
     if args.scene is None:
@@ -227,19 +236,22 @@ def main(argv=None):
             # One process per scene: a fresh compiler each time (see jax.clear_caches below).
             part = os.path.join(RESULTS, f".error_vs_time_part{index}.json")
             command = [sys.executable, os.path.abspath(__file__), "--scene", str(index), "--part", part,
-                       "--repeats", str(args.repeats)] + (["--quick"] if args.quick else [])
+                       "--repeats", str(args.repeats)] + (["--quick"] if args.quick else []) + (
+                       ["--only", args.only] if args.only else [])
             subprocess.run(command, check=True)
             with open(part) as handle:
                 data = json.load(handle)
             os.remove(part)
             rows += data["rows"]
             references.update({k: tuple(v) for k, v in data["references"].items()})
+        if only is not None:
+            rows = kept_rows(only) + rows
         write_csv(rows)
         write_table(rows)
         plot(rows)
         write_targets(rows, references)
         return 0
-    rows, references = solve_scene(args.scene, args.quick, repeats)
+    rows, references = solve_scene(args.scene, args.quick, repeats, only)
     with open(args.part, "w") as handle:
         json.dump({"rows": rows, "references": references}, handle)
     return 0
@@ -257,7 +269,25 @@ def _line(row):
 
 
 FIELDS = ["scene", "solver", "discretisation", "nodes", "energy", "reference", "error", "relative_error",
-          "grad_norm", "iterations", "converged", "warm_time", "compile_time", "peak_bytes"]
+          "grad_norm", "iterations", "converged", "warm_time", "compile_time", "peak_bytes", "measured"]
+TODAY = time.strftime("%Y-%m-%d")
+
+
+def kept_rows(only):
+    """Rows of the discretisations not rerun, from the existing CSV, typed as solve_scene's."""
+    path = os.path.join(RESULTS, "error_vs_time.csv")
+    kept = []
+    with open(path, newline="") as handle:
+        for r in csv.DictReader(handle):
+            if r["discretisation"] in only:
+                continue
+            row = {k: r[k] for k in ("scene", "solver", "discretisation")}
+            row |= {k: float(r[k]) for k in ("energy", "reference", "error", "relative_error", "grad_norm",
+                                               "warm_time", "compile_time", "peak_bytes")}
+            row |= dict(nodes=int(r["nodes"]), iterations=int(r["iterations"]), converged=r["converged"] == "True",
+                        measured=r.get("measured") or "an earlier run")
+            kept.append(row)
+    return kept
 
 
 def write_csv(rows):
@@ -313,6 +343,42 @@ def plot(rows):
     fig.savefig(os.path.join(RESULTS, "error_vs_time.png"), dpi=120)
 
 
+def fitted_order(rs):
+    """Slope of log |error| against log N over the rows above the rounding floor."""
+    rs = [r for r in sorted(rs, key=lambda r: r["nodes"]) if r["relative_error"] > 1e-12]
+    if len(rs) < 3:
+        return float("nan"), rs
+    slope = np.polyfit(np.log([r["nodes"] for r in rs]), np.log([r["error"] for r in rs]), 1)[0]
+    return -slope, rs
+
+
+def spline_targets(rows, find):
+    """Issue 15: the banded fourth-order discretisation against its goals."""
+    lines = ["", "# Issue-15 targets (cubic B-splines, 'spline')", ""]
+    for name in ("cylinder helix 0.7/0.4", "saddle helix -1.2/-0.3"):
+        s64, f64 = find(name, "newton", "spline", 64), find(name, "newton", "fd2", 64)
+        order, used = fitted_order([r for r in rows if (r["scene"], r["solver"], r["discretisation"])
+                                    == (name, "newton", "spline")])
+        if s64:
+            lines.append(f"- {name}: relative error at 64 nodes {s64['relative_error']:.1e} (target <= 1e-7): "
+                         f"{'met' if s64['relative_error'] <= 1e-7 else 'missed'}; fd2 {f64['relative_error']:.1e}"
+                         if f64 else "")
+        if used:
+            lines.append(f"- {name}: observed order {order:.2f} over N = {[r['nodes'] for r in used]} "
+                         f"(target >= 3.8): {'met' if order >= 3.8 else 'missed'}")
+        if s64 and f64:
+            ratio = s64["warm_time"] / f64["warm_time"]
+            lines.append(f"- {name}: warm time at 64 nodes {s64['warm_time'] * 1e3:.2f} ms against fd2's "
+                         f"{f64['warm_time'] * 1e3:.2f} ms = {ratio:.2f}x (target <= 1.5x): "
+                         f"{'met' if ratio <= 1.5 else 'missed'}; iterations {s64['iterations']} vs {f64['iterations']}")
+        s256, s1024 = find(name, "newton", "spline", 256), find(name, "newton", "spline", 1024)
+        if s256 and s1024:
+            per = [r["warm_time"] / max(r["iterations"], 1) / r["nodes"] for r in (s256, s1024)]
+            lines.append(f"- {name}: time per iteration per node, 256 -> 1024 nodes: {per[0] * 1e6:.2f} -> "
+                         f"{per[1] * 1e6:.2f} us ({per[1] / per[0]:.2f}x; O(N) means ~1)")
+    return lines
+
+
 def write_targets(rows, references):
     def find(scene, solver, disc, nodes):
         for r in rows:
@@ -346,6 +412,7 @@ def write_targets(rows, references):
         lines.append(f"- 1e-8 relative energy error on the cylinder helix: fastest {best['solver']} / "
                      f"{best['discretisation']} N={best['nodes']}: {best['warm_time'] * 1e3:.2f} ms, error "
                      f"{best['relative_error']:.1e} (target <= 20 ms): {verdict}")
+    lines += spline_targets(rows, find)
     lines.append("")
     lines.append("Reference energies (Chebyshev 48 nodes vs Richardson extrapolation of fd2 at 256/512):")
     for name, (cheb, rich) in references.items():
