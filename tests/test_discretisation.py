@@ -148,3 +148,15 @@ def test_spline_equilibrium_energy_gradient_matches_finite_differences():
     h = 1e-5
     fd = (float(e_star(0.7 + h)) - float(e_star(0.7 - h))) / (2 * h)
     assert grad == pytest.approx(fd, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_spline_convergence_study_follows_one_branch_on_the_torus():
+    # fd2 lands on two branches here (8.25e-4 at 64/128 nodes, 1.068e-3 at 256/512); the
+    # spline solves stay on one from 16 nodes up (benchmarks/README.md, issue 15).
+    scene = ec.Scene(surfaces.torus(), ec.ReferenceCurve(kappa=1.5, tau=0.2, length=3.0),
+                     ec.Rod(gamma=0.05, nu=0.3), heading=math.pi / 4)
+    energies = [float(ec.solve(scene, nodes=n, discretisation="spline").energy) for n in (16, 32, 64, 128)]
+    assert max(energies) / min(energies) - 1 < 1e-3, energies
+    order, _ = observed_order([16, 32, 64], energies[:3], energies[3])
+    assert order < -3.5, energies
