@@ -57,6 +57,7 @@ OUTER_BOUNDARY = 1
 OUTER_MAX_STEPS = 2
 OUTER_STALLED = 3
 OUTER_START_FAILED = 4
+OUTER_VALLEY = 5
 
 OUTER = {s.code: s for s in (
     Status(OUTER_CONVERGED, "interior minimum",
@@ -69,6 +70,10 @@ OUTER = {s.code: s for s in (
            "trust region collapsed: no trial tether lowered the energy (inner solves failed or stalled)"),
     Status(OUTER_START_FAILED, "start failed",
            "the inner solve at the starting tether did not converge to a minimum"),
+    Status(OUTER_VALLEY, "minimum in a valley",
+           "minimum of E*(u0, v0) in a valley: E* is minimal along a curve of tethers (the outer Hessian "
+           "is nearly singular there); converged across the valley, and along it E* is settled to "
+           "valley_rtol; `valley_direction` is the curve's direction at the tether"),
 )}
 
 MESSAGES = {code: s.message for code, s in INNER.items()}  # inner codes -> messages

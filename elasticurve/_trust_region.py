@@ -11,6 +11,9 @@ import jax.numpy as jnp
 
 BISECTIONS = 80
 NOISE_CURVATURE = 1e-5
+# A curvature of E* below VALLEY_RATIO times the other one (both in the surface metric) is
+# near-null: E* is minimal along a curve of tethers (a valley), not at a point.
+VALLEY_RATIO = 1e-3
 
 
 def trust_region_step(g, h, metric, radius, noise=0.0):
@@ -83,6 +86,30 @@ def newton_decrement(g, h, noise):
     return jnp.where(definite, 0.5 * jnp.sum((q.T @ g) ** 2 / e), jnp.inf)
 
 
+def valley_split(g, h, metric, noise):
+    """The outer model split along the eigenvectors of H in the surface metric (M = R R^T,
+    H~ = R^-1 H R^-T, curvatures e_soft <= e_stiff): whether the soft curvature is
+    near-null (|e_soft| <= VALLEY_RATIO e_stiff, e_stiff above the noise level), the
+    Newton gains g~_i^2 / (2 e_i) across and along the valley (curvatures within the noise
+    counted as the noise level, as in `newton_decrement`; inf along a soft curvature below
+    -noise, where E* falls along the valley both ways), and the valley's direction in
+    (u, v), of unit length in the metric (a unit tangent vector of the surface), signed so
+    that its largest component is positive."""
+    chol = jnp.linalg.cholesky(metric)
+    inv = jnp.linalg.inv(chol)
+    gt = inv @ g
+    ht = inv @ h @ inv.T
+    e, q = jnp.linalg.eigh(0.5 * (ht + ht.T))
+    level = jnp.maximum(NOISE_CURVATURE * jnp.max(jnp.abs(e)), noise) + 1e-300
+    gq = q.T @ gt
+    near_null = (e[1] > level) & (jnp.abs(e[0]) <= VALLEY_RATIO * e[1])
+    across = 0.5 * gq[1] ** 2 / jnp.maximum(e[1], level)
+    along = jnp.where(e[0] > -level, 0.5 * gq[0] ** 2 / jnp.maximum(e[0], level), jnp.inf)
+    direction = inv.T @ q[:, 0]
+    direction = direction * jnp.where(direction[jnp.argmax(jnp.abs(direction))] < 0, -1.0, 1.0)
+    return near_null, across, along, direction
+
+
 def _active(p, g, lo, hi):
     """Box faces the tether sits on with the gradient pushing outwards."""
     width = jnp.where(jnp.isfinite(hi - lo), hi - lo, 1.0)
@@ -91,11 +118,11 @@ def _active(p, g, lo, hi):
     return (at_lo & (g > 0)) | (at_hi & (g < 0))
 
 
-def _truncate(p, s, lo, hi):
-    """Largest t <= 1 with lo <= p + t s <= hi."""
+def _truncate(p, s, lo, hi, limit=1.0):
+    """Largest t <= limit with lo <= p + t s <= hi."""
     up = jnp.where(s > 0, (hi - p) / jnp.where(s > 0, s, 1.0), jnp.inf)
     down = jnp.where(s < 0, (lo - p) / jnp.where(s < 0, s, 1.0), jnp.inf)
-    return jnp.clip(jnp.minimum(jnp.min(up), jnp.min(down)), 0.0, 1.0)
+    return jnp.clip(jnp.minimum(jnp.min(up), jnp.min(down)), 0.0, limit)
 
 
 def wrap(p, periods):

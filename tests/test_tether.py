@@ -335,3 +335,108 @@ def test_real_loose_solve_gradient_is_corrected():
     # Measured: 4.0e-4 without the correction, 6.7e-5 with it (a sixfold gain; the budget
     # stops Newton before its quadratic phase, so the inner error is not yet small).
     assert errors[1] < 0.25 * errors[0]
+
+
+# ---------------------------------------------------------------------------------------
+# Flat and near-zero landscapes (issue 17): the helicoid's compatible helix, a valley of
+# tethers on an ellipsoid, long descents to a box corner and distinct minima of a
+# multi-start. The helicoid is a built-in (closed form); the ellipsoid a user lambda.
+# ---------------------------------------------------------------------------------------
+
+HELIX = ec.ReferenceCurve(kappa=0.5, tau=0.5)
+
+
+def helicoid_scene(u0, rod=EXTENSIBLE):
+    return ec.Scene(surfaces.helicoid(), HELIX, rod, tether=(u0, 0.0), heading=math.pi / 2)
+
+
+def test_helicoid_helix_reaches_the_compatible_tether():
+    """kbar = taubar = 0.5 on the helicoid is the coordinate helix u = 1 (E* = 0 there).
+    From u0 = 0.95 (E* = 1.9e-9, on the branch that reaches it) the loop goes on until the
+    predicted gain is below 1e-10 E* + the inner accuracy rtol (|E*| + floor) ~ 3e-19: the
+    previous absolute tolerance 1e-10 (|E*| + floor) ~ 3e-17 stopped this path at
+    E* = 9.7e-18 (measured). v0 is a symmetry (the helicoid's screw motion), so the minimum
+    is a valley along v."""
+    result = ec.optimize_tether(helicoid_scene(0.95), N, max_steps=30, warn=False)
+    assert bool(result.converged) and int(result.status) == _tether.VALLEY
+    assert float(result.energy) <= 1e-20
+    assert abs(float(result.tether[0]) - 1.0) <= 1e-3
+    assert result.inner_solves <= 10
+    direction = np.asarray(result.valley_direction)
+    # Unit in the metric a_vv = 1 + u^2 = 2, along v.
+    assert abs(direction[0]) <= 1e-6 and direction[1] == pytest.approx(1 / math.sqrt(2), rel=1e-6)
+    tolerance = 1e-10 * float(result.energy) + 1e-12 * (float(result.energy) + 0.1**2 / 3 * 1e-4)
+    assert float(result.decrement) <= tolerance
+
+
+@pytest.fixture(scope="module")
+def helicoid_multi_start():
+    return ec.optimize_tether(helicoid_scene(0.6), N, headings=(math.pi / 2, 0.0, math.pi / 4),
+                              box=((0.2, 2.0), None),
+                              max_steps=30, warn=False)
+
+
+def test_helicoid_from_far_ends_on_its_branch_and_counts_minima(helicoid_multi_start):
+    """From u0 = 0.6 the inner solves follow branches whose E*(u0) has local minima of
+    1e-9 (u0 = 0.737) and 1.2e-10 (u0 = 0.888) (the compatible helix's branch does not
+    reach u0 = 0.6: E* rises to 5e-9 on it by u0 = 0.87, benchmarks/README.md). Heading
+    pi/2 ends at the first, headings 0 and pi/4 both at the second (at v0 differing along
+    the screw symmetry's valley): two distinct minima among three converged starts, each a
+    true minimum of its branch (zero gradient, positive u0 curvature)."""
+    result = helicoid_multi_start
+    starts = result.starts
+    assert np.all(np.isin(np.asarray(starts.status), _tether.MINIMA))
+    assert result.n_distinct_minima == 2
+    assert np.asarray(result.minimum_index).tolist() == [0, 1, 1]
+    energies = np.asarray(starts.energy)
+    assert energies[0] == pytest.approx(1.005e-9, rel=1e-2) and energies[1] == pytest.approx(1.18e-10, rel=2e-2)
+    assert float(result.energy) == np.min(energies)
+    assert abs(float(starts.tether[1, 0]) - float(starts.tether[2, 0])) <= 1e-3
+    assert np.all(np.asarray(starts.hessian)[:, 0, 0] > 0)
+    assert np.all(np.abs(np.asarray(starts.gradient)[:, 0]) <= 1e-4 * np.sqrt(energies))
+    assert "2 distinct minima" in result.summary()
+
+
+def _ellipsoid(u, v):
+    return jnp.stack([1.5 * jnp.sin(u) * jnp.cos(v), jnp.sin(u) * jnp.sin(v), 0.7 * jnp.cos(u)])
+
+
+def test_ellipsoid_valley_is_reported_with_its_direction():
+    """kbar = 1, L = 2 on the ellipsoid (1.5, 1, 0.7), a user lambda with no domain:
+    E* falls from 4.6e-5 to 6e-11 into a valley of nearly stress-free tethers (outer
+    Hessian eigenvalues 1e-5 and 8e-10). The loop stops within valley_rtol = 0.1 of the
+    valley's floor (5.998e-11, where Newton converges after 24 solves) and reports the
+    valley's direction, an eigenvector of the near-null curvature."""
+    scene = ec.Scene(ec.Surface(_ellipsoid), ec.ReferenceCurve(kappa=1.0, length=2.0), ec.Rod(gamma=0.05, nu=0.3),
+                     tether=(math.pi / 2, 0.3), heading=math.pi / 2)
+    result = ec.optimize_tether(scene, N, max_steps=30, warn=False)
+    assert int(result.status) == _tether.VALLEY and bool(result.converged)
+    assert float(result.energy) <= 1.1 * 5.998e-11 and float(result.energy) < 2e-6 * float(result.path.energy[0])
+    assert result.inner_solves <= 16
+    g = scene.surface.geometry(result.tether[0], result.tether[1])
+    metric = np.array([[float(g.a_uu), float(g.a_uv)], [float(g.a_uv), float(g.a_vv)]])
+    d = np.asarray(result.valley_direction)
+    assert d @ metric @ d == pytest.approx(1.0, rel=1e-9)
+    h = np.asarray(result.hessian)
+    curvatures = np.linalg.eigvalsh(np.linalg.solve(np.linalg.cholesky(metric), np.linalg.solve(
+        np.linalg.cholesky(metric), h).T))
+    assert curvatures[0] <= 1e-3 * curvatures[1]
+    # Along the valley direction the curvature is the near-null one.
+    assert d @ h @ d == pytest.approx(curvatures[0], rel=1e-6, abs=1e-9 * curvatures[1])
+    assert "valley direction" in result.summary()
+
+
+def test_long_descent_to_the_box_corner_is_fast():
+    """The paper's planar rod kbar = -1.1 on the hyperbolic paraboloid: E* falls to the box
+    corner (1, 1), 1.3 rod lengths away; the trust region triples after each
+    well-predicted step on its boundary, a step that crosses a face is projected onto it
+    and, when the model still descends there, goes on to the face, so the corner is
+    reached and certified in 5 inner solves (measured; 6 with doubling and ray
+    truncation; Nelder-Mead 32)."""
+    scene = ec.Scene(hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.1), EXTENSIBLE, tether=(0.1, 0.1))
+    result = ec.optimize_tether(scene, N, box=((-1.0, 1.0), (-1.0, 1.0)), warn=False)
+    assert int(result.status) == _tether.BOUNDARY and not bool(result.converged)
+    np.testing.assert_allclose(np.asarray(result.tether), [1.0, 1.0])
+    assert result.inner_solves <= 5
+    accepted = np.asarray(result.path.energy)[np.asarray(result.path.accepted)]
+    assert np.all(np.diff(accepted) < 0)
