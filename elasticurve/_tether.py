@@ -6,7 +6,9 @@ solver's last Hessian (`_envelope._tether_model`: exact outer gradient and Hessi
 dx*/dp, which also predicts the next inner starting point, so warm starts are first-order
 accurate in the step), and the acceptance and next trial are one small compiled program
 (`_advance`, with the two-dimensional subproblem of `_trust_region`). K headings run one
-after another.
+after another. The outer tolerance is relative to E* and floored at the inner solve's
+energy accuracy; a nearly singular outer Hessian at the end is a valley of minima
+(status 5, its direction returned) rather than something to creep along.
 
 Shapes: tether p (2,); nodes (N, 3) with columns u, v, phi; path arrays (steps, ...).
 """
@@ -431,7 +433,8 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
 
     Where E* has no minimum inside the box (the tether is pushed onto a face and the
     gradient points out of the box there), the loop stops on that face with status 1 and
-    says so; `converged` is True only for an interior minimum.
+    says so; `converged` is True only for an interior minimum, at a point (status 0) or
+    in a valley (status 5, with `valley_direction`).
     """
     check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
     options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,

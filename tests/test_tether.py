@@ -350,14 +350,15 @@ def helicoid_scene(u0, rod=EXTENSIBLE):
     return ec.Scene(surfaces.helicoid(), HELIX, rod, tether=(u0, 0.0), heading=math.pi / 2)
 
 
-def test_helicoid_helix_reaches_the_compatible_tether():
+@pytest.mark.parametrize("rod", [EXTENSIBLE, INEXTENSIBLE], ids=["extensible", "inextensible"])
+def test_helicoid_helix_reaches_the_compatible_tether(rod):
     """kbar = taubar = 0.5 on the helicoid is the coordinate helix u = 1 (E* = 0 there).
     From u0 = 0.95 (E* = 1.9e-9, on the branch that reaches it) the loop goes on until the
     predicted gain is below 1e-10 E* + the inner accuracy rtol (|E*| + floor) ~ 3e-19: the
     previous absolute tolerance 1e-10 (|E*| + floor) ~ 3e-17 stopped this path at
-    E* = 9.7e-18 (measured). v0 is a symmetry (the helicoid's screw motion), so the minimum
-    is a valley along v."""
-    result = ec.optimize_tether(helicoid_scene(0.95), N, max_steps=30, warn=False)
+    E* = 9.7e-18 (measured, both rods). v0 is a symmetry (the helicoid's screw motion), so
+    the minimum is a valley along v."""
+    result = ec.optimize_tether(helicoid_scene(0.95, rod), N, max_steps=30, warn=False)
     assert bool(result.converged) and int(result.status) == _tether.VALLEY
     assert float(result.energy) <= 1e-20
     assert abs(float(result.tether[0]) - 1.0) <= 1e-3
