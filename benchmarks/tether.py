@@ -11,7 +11,11 @@ tolerances):
 
 Reported per scene: final energy, inner solves, wall time (compile excluded, stated
 apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy.
-Writes benchmarks/results/tether.csv, tether.md and tether_paths.png.
+For the helicoid scenes started at u0 = 0.6, also an 8-heading multi-start (with the
+number of distinct minima it found), and E*(u0) along the inner solves' branches
+(continuation in u0, and fresh solves from the geodesic start), which shows why no
+descent from u0 = 0.6 reaches the compatible helix at u0 = 1.
+Writes benchmarks/results/tether.csv, tether.md, tether_branches.csv and tether_paths.png.
 
     python benchmarks/tether.py                # full size (64 nodes)
     python benchmarks/tether.py --nodes 32     # reduced size for development
@@ -39,6 +43,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
+from elasticurve import _status as ec_status  # noqa: E402
 from elasticurve import surfaces  # noqa: E402
 from elasticurve._solve import make_options, solve_raw  # noqa: E402
 
@@ -51,8 +56,13 @@ def spiral(t):
     return jnp.stack([t * jnp.cos(t), t * jnp.sin(t), t])
 
 
+def ellipsoid(u, v):
+    """The ellipsoid (1.5, 1, 0.7) as a new user writes it: a lambda, no domain, no period."""
+    return jnp.stack([1.5 * jnp.sin(u) * jnp.cos(v), jnp.sin(u) * jnp.sin(v), 0.7 * jnp.cos(u)])
+
+
 def scenes(nodes):
-    """(name, scene, box, init, headings, note) for each benchmark scene."""
+    """(name, scene, box, init, note) for each benchmark scene."""
     s = np.asarray(ec.node_positions(nodes, 1.0))
     helix_start = 0.6
     # The helix kbar = taubar = 0.5 lies on the helicoid as the coordinate curve u = 1;
@@ -78,6 +88,18 @@ def scenes(nodes):
          ec.Scene(surfaces.helicoid(), ec.ReferenceCurve(kappa=0.5, tau=0.5), INEXTENSIBLE,
                   tether=(helix_start, 0.0), heading=math.pi / 2),
          ((0.2, 2.0), (-math.pi, math.pi)), helix_init, "inextensible, nu = 0; init = helix u = u0"),
+        ("helix kbar=taubar=0.5 on helicoid from u0=0.6, extensible",
+         ec.Scene(surfaces.helicoid(), ec.ReferenceCurve(kappa=0.5, tau=0.5), EXTENSIBLE,
+                  tether=(helix_start, 0.0), heading=math.pi / 2),
+         ((0.2, 2.0), (-math.pi, math.pi)), None, "extensible, gamma 0.1, nu 0.5; geodesic start"),
+        ("helix kbar=taubar=0.5 on helicoid from u0=0.95, extensible",
+         ec.Scene(surfaces.helicoid(), ec.ReferenceCurve(kappa=0.5, tau=0.5), EXTENSIBLE,
+                  tether=(0.95, 0.0), heading=math.pi / 2),
+         ((0.2, 2.0), (-math.pi, math.pi)), None, "extensible, gamma 0.1, nu 0.5; geodesic start"),
+        ("kbar=1, L=2 on ellipsoid (1.5, 1, 0.7)",
+         ec.Scene(ec.Surface(ellipsoid, name="ellipsoid (user lambda)"), ec.ReferenceCurve(kappa=1.0, length=2.0),
+                  ec.Rod(gamma=0.05, nu=0.3), tether=(math.pi / 2, 0.3), heading=math.pi / 2),
+         ((0.1, math.pi - 0.1), (-math.pi, math.pi)), None, "extensible, gamma 0.05, nu 0.3; a valley"),
     ]
 
 
@@ -155,6 +177,13 @@ def main():
         k = int(np.argmin(np.where(np.isfinite(energies), energies, np.inf)))
         print(f"Nelder-Mead: E {energies[k]:.12e} at {evaluations.points[k]}, {len(energies)} solves "
               f"({nm.message}); reached the gradient energy after {nm_to_match} solves", flush=True)
+        multi = None
+        if "from u0=0.6" in name or "optimum u0=1" in name:
+            headings = np.linspace(-math.pi, math.pi, 8, endpoint=False)
+            start = time.perf_counter()
+            multi = ec.optimize_tether(scene, args.nodes, box=box, headings=headings, max_steps=60, warn=False)
+            multi_time = time.perf_counter() - start
+            print("8 headings:", multi.summary(), flush=True)
         rows.append(dict(
             scene=name, note=note, nodes=args.nodes, start_u0=float(scene.tether[0]),
             start_v0=float(scene.tether[1]),
@@ -165,14 +194,67 @@ def main():
             nm_u0=float(evaluations.points[k][0]),
             nm_v0=float(evaluations.points[k][1]), nm_inner_solves=len(energies), nm_time_s=nm_time,
             nm_solves_to_match=nm_to_match, solve_ratio=len(energies) / result.inner_solves,
-            energy_ratio=float(result.energy) / float(energies[k]) if energies[k] != 0 else math.nan))
+            energy_ratio=float(result.energy) / float(energies[k]) if energies[k] != 0 else math.nan,
+            gradient_valley_du=float(result.valley_direction[0]), gradient_valley_dv=float(result.valley_direction[1]),
+            multi_energy=float(multi.energy) if multi else math.nan,
+            multi_u0=float(multi.tether[0]) if multi else math.nan,
+            multi_inner_solves=multi.inner_solves if multi else 0,
+            multi_distinct_minima=multi.n_distinct_minima if multi else 0,
+            multi_time_s=multi_time if multi else math.nan,
+            multi_minima=("; ".join(
+                f"{float(multi.starts.energy[i]):.4e} at u0 = {float(multi.starts.tether[i][0]):.4f}"
+                for i in [int(np.flatnonzero(multi.minimum_index == c)[0]) for c in range(multi.n_distinct_minima)])
+                if multi else "")))
         accepted = np.asarray(result.path.accepted)
         paths.append((name, box, np.asarray(result.path.tether)[accepted], np.asarray(evaluations.points)))
-    write(rows, paths, args.nodes)
+    branches = helicoid_branches(args.nodes) if not args.only or 4 in args.only else None
+    write(rows, paths, args.nodes, branches)
 
 
-def write(rows, paths, nodes):
+def helicoid_branches(nodes):
+    """E*(u0) of the helicoid helix (extensible), v0 = 0: fresh solves from the geodesic
+    start at each u0, and continuation (each solve warm-started from the previous one,
+    its nodes moved by the change of u0) upwards from u0 = 0.6 and downwards from 0.99."""
+    scene = scenes(nodes)[4][1]
+    options = make_options(nodes, "newton", "fd2")
+    solve = jax.jit(lambda sc, x0: solve_raw(sc, x0, options))
+    fresh_solve = jax.jit(lambda sc: solve_raw(sc, None, options))
+
+    def at(u0):
+        return eqx.tree_at(lambda sc: sc.tether, scene, jnp.asarray([u0, 0.0]))
+
+    def continuation(grid):
+        out, init = {}, None
+        for u0 in grid:
+            raw = fresh_solve(at(u0)) if init is None else solve(at(u0), jnp.asarray(init))
+            init = np.stack([np.asarray(raw["u"]), np.asarray(raw["v"]), np.asarray(raw["phi"])], 1)
+            out[round(float(u0), 4)] = (float(raw["energy"]), int(raw["status"]), float(init[:, 0].min()),
+                                       float(init[:, 0].max()))
+            init[:, 0] += 0.01 * (1 if grid[-1] > grid[0] else -1)
+        return out
+
+    grid = np.round(np.arange(0.60, 1.1001, 0.01), 4)
+    up = continuation(grid)
+    down = continuation(grid[grid <= 0.99][::-1])
+    rows = []
+    for u0 in grid:
+        raw = fresh_solve(at(float(u0)))
+        key = round(float(u0), 4)
+        rows.append(dict(u0=key, fresh_energy=float(raw["energy"]), fresh_status=int(raw["status"]),
+                         up_energy=up[key][0], up_status=up[key][1], up_u_min=up[key][2], up_u_max=up[key][3],
+                         down_energy=down.get(key, (math.nan,) * 4)[0],
+                         down_status=down.get(key, (-1,) * 4)[1],
+                         down_u_min=down.get(key, (math.nan,) * 4)[2], down_u_max=down.get(key, (math.nan,) * 4)[3]))
+    return rows
+
+
+def write(rows, paths, nodes, branches):
     suffix = "" if nodes == 64 else f"_n{nodes}"
+    if branches:
+        with open(RESULTS / f"tether_branches{suffix}.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(branches[0]))
+            writer.writeheader()
+            writer.writerows(branches)
     with open(RESULTS / f"tether{suffix}.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -182,12 +264,19 @@ def write(rows, paths, nodes):
              "| scene | method | E*/Sigma | (u0, v0) | inner solves | wall time [s] | status |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
+        status = r['gradient_message'].split(':')[0]
+        if r["gradient_status"] == ec_status.OUTER_VALLEY:
+            status += f", direction (du, dv) = ({r['gradient_valley_du']:.4f}, {r['gradient_valley_dv']:.4f})"
         lines.append(f"| {r['scene']} | gradient | {r['gradient_energy']:.10e} | ({r['gradient_u0']:.5f}, "
                      f"{r['gradient_v0']:.5f}) | {r['gradient_inner_solves']} | {r['gradient_time_s']:.2f} | "
-                     f"{r['gradient_message'].split(':')[0]} |")
+                     f"{status} |")
         lines.append(f"| | Nelder-Mead | {r['nm_energy']:.10e} | ({r['nm_u0']:.5f}, {r['nm_v0']:.5f}) | "
-                     f"{r['nm_inner_solves']} (matched gradient E after {r['nm_solves_to_match']}) | "
-                     f"{r['nm_time_s']:.2f} | |")
+                     f"{r['nm_inner_solves']} (matched gradient E after {r['nm_solves_to_match']}; "
+                     f"{r['solve_ratio']:.2f}x the gradient's) | {r['nm_time_s']:.2f} | |")
+        if r["multi_inner_solves"]:
+            lines.append(f"| | gradient, 8 headings | {r['multi_energy']:.10e} | ({r['multi_u0']:.5f}, .) | "
+                         f"{r['multi_inner_solves']} | {r['multi_time_s']:.2f} | {r['multi_distinct_minima']} "
+                         f"distinct minima: {r['multi_minima']} |")
     (RESULTS / f"tether{suffix}.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 
