@@ -201,6 +201,10 @@ def main():
             multi_inner_solves=multi.inner_solves if multi else 0,
             multi_distinct_minima=multi.n_distinct_minima if multi else 0,
             multi_time_s=multi_time if multi else math.nan,
+            multi_starts=("; ".join(
+                f"heading {float(h):+.3f}: {int(n)} solves, E* {float(e):.3e} at u0 = {float(t[0]):.4f}"
+                for h, n, e, t in zip(multi.headings, multi.starts.inner_solves, multi.starts.energy,
+                                      multi.starts.tether, strict=True)) if multi else ""),
             multi_minima=("; ".join(
                 f"{float(multi.starts.energy[i]):.4e} at u0 = {float(multi.starts.tether[i][0]):.4f}"
                 for i in [int(np.flatnonzero(multi.minimum_index == c)[0]) for c in range(multi.n_distinct_minima)])
@@ -277,6 +281,9 @@ def write(rows, paths, nodes, branches):
             lines.append(f"| | gradient, 8 headings | {r['multi_energy']:.10e} | ({r['multi_u0']:.5f}, .) | "
                          f"{r['multi_inner_solves']} | {r['multi_time_s']:.2f} | {r['multi_distinct_minima']} "
                          f"distinct minima: {r['multi_minima']} |")
+    starts = [f"* {r['scene']}, 8 headings: {r['multi_starts']}." for r in rows if r["multi_inner_solves"]]
+    if starts:
+        lines += ["", "Multi-starts, per start:", ""] + starts
     (RESULTS / f"tether{suffix}.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 
