@@ -68,7 +68,8 @@ def sweep_start(scenes, init, cold, options):
     def one(scene, x0, use_start):
         problem = problem_of(scene, options)
         start = starting_nodes(scene, problem, options)
-        x = jnp.where(use_start, start, x0)
+        x = jnp.where(use_start, start, x0)  # node values: the discretisation's unknowns from them
+        x = problem.discretisation.unknowns_from_values(x.reshape(problem.nodes, 3), problem.length)
         objective = _objective(problem, x, options)
         state = newton_init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
         return state, use_start & start_is_unresolved(problem, start, scene.tether)

@@ -298,3 +298,20 @@ def test_one_iteration_passes_retrace_solve_from_torn_starts(extensible):
         statuses.add(int(sol.status))
     assert int(result.iterations.max()) > 1  # every element ran over several one-iteration calls
     assert statuses >= ({0, 1, 9} if extensible else {0})  # the mix the test is for
+
+
+def test_spline_sweep_equals_a_loop_of_solve():
+    # The pool starts from node values and works on control points: the conversion must be
+    # the one ec.solve makes.
+    import math
+
+    def scene(kappa):
+        return ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=kappa, tau=0.4), ec.Rod(gamma=0.1, nu=0.5),
+                        heading=math.atan2(0.7, 0.4))
+
+    kappas = np.linspace(0.5, 1.0, 4)
+    result = ec.sweep(scene(0.7), {"kappa": kappas}, nodes=24, discretisation="spline", progress=False)
+    loop = [ec.solve(scene(k), nodes=24, discretisation="spline") for k in kappas]
+    np.testing.assert_allclose(np.asarray(result.energy), [float(s.energy) for s in loop], rtol=1e-12, atol=1e-20)
+    assert np.asarray(result.iterations).tolist() == [int(s.iterations) for s in loop]
+    np.testing.assert_allclose(np.asarray(result.u), np.stack([s.u for s in loop]), atol=1e-10)
