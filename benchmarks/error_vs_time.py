@@ -178,7 +178,7 @@ def solver_grid(quick):
     ]
 
 
-def solve_scene(index, quick, repeats, only=None):
+def solve_scene(index, quick, repeats, only=None, solvers=None):
     """Every solver and node count on scene `index` (of the discretisations in `only`,
     default all): (rows, references)."""
     rows = []
@@ -192,7 +192,7 @@ def solve_scene(index, quick, repeats, only=None):
         references[name] = (exact, richardson)
         print(f"{name}: E* = {exact:.15e} (chebyshev 48), Richardson fd2 256/512 {richardson:.15e}", flush=True)
     for label, disc, node_list, kwargs in solver_grid(quick):
-        if only is not None and disc not in only:
+        if (only is not None and disc not in only) or (solvers is not None and label not in solvers):
             continue
         for nodes in node_list:
             kw = {"discretisation": disc} | kwargs
@@ -207,7 +207,8 @@ def solve_scene(index, quick, repeats, only=None):
             # Compiled programs hold executable memory maps; ~100 in one process
             # exhaust the kernel's map count (LLVM "Cannot allocate memory").
             jax.clear_caches()
-    for nodes in ([16, 32] if quick else [16, 32, 64]) if only is None or "fd2" in only else []:
+    baselines = (only is None or "fd2" in only) and solvers is None
+    for nodes in ([16, 32] if quick else [16, 32, 64]) if baselines else []:
         for label, fn in (("scipy L-BFGS-B", scipy_row), ("jaxopt LBFGS", jaxopt_row)):
             out = fn(scene, nodes, 1e-7, 200000 if label.startswith("scipy") else 20000)
             if out is None:
@@ -226,8 +227,10 @@ def main(argv=None):
     parser.add_argument("--part", help=argparse.SUPPRESS)  # child: where to write its rows
     parser.add_argument("--only", help="comma-separated discretisations to rerun; the rows of the others are "
                                        "kept from the existing results/error_vs_time.csv (their 'measured' column says when)")
+    parser.add_argument("--solvers", help="comma-separated solver labels to rerun (e.g. newton), with --only")
     args = parser.parse_args(argv)
     only = None if args.only is None else args.only.split(",")
+    solvers = None if args.solvers is None else args.solvers.split(",")
     repeats = 2 if args.quick else args.repeats
     os.makedirs(RESULTS, exist_ok=True)
     if args.scene is None:
@@ -237,7 +240,7 @@ def main(argv=None):
             part = os.path.join(RESULTS, f".error_vs_time_part{index}.json")
             command = [sys.executable, os.path.abspath(__file__), "--scene", str(index), "--part", part,
                        "--repeats", str(args.repeats)] + (["--quick"] if args.quick else []) + (
-                       ["--only", args.only] if args.only else [])
+                       ["--only", args.only] if args.only else []) + (["--solvers", args.solvers] if args.solvers else [])
             subprocess.run(command, check=True)
             with open(part) as handle:
                 data = json.load(handle)
@@ -245,13 +248,13 @@ def main(argv=None):
             rows += data["rows"]
             references.update({k: tuple(v) for k, v in data["references"].items()})
         if only is not None:
-            rows = kept_rows(only) + rows
+            rows = kept_rows(only, solvers) + rows
         write_csv(rows)
         write_table(rows)
         plot(rows)
         write_targets(rows, references)
         return 0
-    rows, references = solve_scene(args.scene, args.quick, repeats, only)
+    rows, references = solve_scene(args.scene, args.quick, repeats, only, solvers)
     with open(args.part, "w") as handle:
         json.dump({"rows": rows, "references": references}, handle)
     return 0
@@ -273,13 +276,14 @@ FIELDS = ["scene", "solver", "discretisation", "nodes", "energy", "reference", "
 TODAY = time.strftime("%Y-%m-%d")
 
 
-def kept_rows(only):
-    """Rows of the discretisations not rerun, from the existing CSV, typed as solve_scene's."""
+def kept_rows(only, solvers=None):
+    """Rows not rerun (other discretisations, or other solvers), from the existing CSV,
+    typed as solve_scene's."""
     path = os.path.join(RESULTS, "error_vs_time.csv")
     kept = []
     with open(path, newline="") as handle:
         for r in csv.DictReader(handle):
-            if r["discretisation"] in only:
+            if r["discretisation"] in only and (solvers is None or r["solver"] in solvers):
                 continue
             row = {k: r[k] for k in ("scene", "solver", "discretisation")}
             row |= {k: float(r[k]) for k in ("energy", "reference", "error", "relative_error", "grad_norm",
