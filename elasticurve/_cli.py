@@ -36,8 +36,8 @@ SURFACES = {
     "torus": {"R": 2.0, "r": 1.0},
 }
 METHODS = ("newton", "lbfgs")
-DISCRETISATIONS = ("fd2", "chebyshev")
-MIN_NODES = {"fd2": 4, "chebyshev": 5}  # as elasticurve._discretisation (a test checks)
+DISCRETISATIONS = ("fd2", "spline", "chebyshev")
+MIN_NODES = {"fd2": 4, "spline": 6, "chebyshev": 5}  # as elasticurve._discretisation (a test checks)
 SWEEP_COLOURS = ("energy", "max_stretch", "min_stretch", "status", "iterations")
 
 # The default scene: the paper's incompatible helix on the unit cylinder (README).
@@ -121,7 +121,8 @@ def _scene_options(parser):
     solver.add_argument("--method", choices=METHODS, help="newton (exact Hessian, default) or lbfgs "
                                                           "(optax L-BFGS, preconditioned)")
     solver.add_argument("--discretisation", choices=DISCRETISATIONS,
-                        help="fd2 (second-order finite differences, default) or chebyshev (spectral)")
+                        help="fd2 (second-order finite differences, default), spline (cubic B-splines, fourth order) "
+                             "or chebyshev (spectral)")
     solver.add_argument("--max-iterations", type=_int,
                         help="iteration budget (default: Newton 200, L-BFGS 20000)")
     run = parser.add_argument_group("output")

@@ -314,4 +314,4 @@ def test_spline_sweep_equals_a_loop_of_solve():
     loop = [ec.solve(scene(k), nodes=24, discretisation="spline") for k in kappas]
     np.testing.assert_allclose(np.asarray(result.energy), [float(s.energy) for s in loop], rtol=1e-12, atol=1e-20)
     assert np.asarray(result.iterations).tolist() == [int(s.iterations) for s in loop]
-    np.testing.assert_allclose(np.asarray(result.u), np.stack([s.u for s in loop]), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(result.fields["u"]), np.stack([s.u for s in loop]), atol=1e-10)
