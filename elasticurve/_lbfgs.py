@@ -1,18 +1,37 @@
-"""L-BFGS through optax (the design's method), certified like Newton at the end.
+"""L-BFGS through optax (the design's method), re-preconditioned with the exact Hessian
+when it stalls, and certified like Newton at the end.
 
-optax.lbfgs with its zoom line search runs in a `lax.while_loop`. The energy's Hessian is
-a fourth-order difference operator, condition number ~N^4: plain L-BFGS needs tens of
-thousands of iterations on 64 nodes. By default it is therefore preconditioned with one
-Cholesky factor of the (damped) Hessian at the start, H0 + mu D = L L^T: L-BFGS works on
-z = L^T (x - x0), where the problem is well conditioned, and stops when
-|g_z|^2 / 2 = g^T (L L^T)^-1 g / 2, the energy error predicted with H0, is below
-rtol (|E| + energy_floor). Without preconditioning (`precondition=False`) it stops when
-|grad E|_inf <= gtol.
+The energy's Hessian is a fourth-order difference operator, condition number ~N^4: plain
+L-BFGS needs tens of thousands of iterations on 64 nodes. By default L-BFGS therefore runs
+in preconditioned variables z = L^T (x - a), with H(a) + mu D = L L^T the damped Cholesky
+factor of the exact Hessian at an anchor a (`_newton.damped_factor`). In z the problem is
+well conditioned near a, and the first L-BFGS step is the Newton step. Far from a the
+factor goes stale: a solve that starts far from its minimum, or on a strongly curved
+surface, then crawled (thousands of iterations on the saddle helix and on the user
+ellipsoid of issue 18), and at a saddle start, where the gradient is small, the factor's
+test was met at the saddle. So a solve is a sequence of cycles, each one
 
-For inextensible rods the augmented-Lagrangian multipliers are updated whenever the inner
-problem meets its test, and the L-BFGS memory restarts (the objective changed). The
-returned point is then certified with one exact Hessian, so "converged" means the same
-for both methods.
+* a *refresh* at the current point x: value, gradient and exact Hessian, its damped
+  factor, the Newton decrement delta^2 = g^T (L L^T)^-1 g. With the factor made at x,
+  delta^2 / 2 <= rtol (|E| + energy_floor) with H positive definite is Newton's own test,
+  so convergence is only declared here, by the test the certificate repeats. Where the
+  decrement is small but H is indefinite (a saddle), a step along the direction of most
+  negative curvature leaves it, as Newton's escape does. For inextensible rods the
+  augmented-Lagrangian multipliers are updated here when the inner problem has met its
+  (tighter) test but the constraint has not.
+* L-BFGS iterations with a fresh memory in the variables of that factor (the anchor is
+  x), until |g_z|^2 / 2 is below the inner tolerance (a fraction of rtol: the refresh then
+  confirms), or the window test finds it stalled: |g_z|^2 / 2 has not fallen by
+  STALL_FACTOR over the last WINDOW iterations, so the factor is stale.
+
+Every solve ends on a refresh at its final point, so the certificate (the decrement, the
+smallest eigenvalue of the scaled Hessian, the gradient and Hessian with the tether free
+for the outer loop) comes from that one Hessian. A cycle that lowers nothing stops the
+solve as stalled. `max_iterations` bounds the L-BFGS iterations and, separately, the
+refreshes.
+
+Without preconditioning (`precondition=False`) one cycle runs plain optax L-BFGS on x until
+|grad E|_inf <= gtol (cycles only for multiplier updates); the final refresh certifies.
 """
 
 from __future__ import annotations
@@ -24,97 +43,253 @@ import jax.numpy as jnp
 import optax
 
 from . import _status
-from ._newton import MinimiseResult, certificate, damped_factor, scaling
+from ._newton import (
+    ARMIJO,
+    ESCAPE_ITERATIONS,
+    PD_SHIFT,
+    MinimiseResult,
+    damped_factor,
+    leftmost_direction,
+    scaling,
+)
 
 DEBUG = False
+# Measured on the ellipsoid, the saddle helix and the cylinder (64-256 nodes): windows of 5
+# iterations take 10-45% fewer L-BFGS iterations than windows of 10 or 20, for a few more
+# refreshes (benchmarks/lbfgs.py has the resulting rows).
+WINDOW = 5  # iterations over which |g_z|^2 must fall by STALL_FACTOR, else refresh
+STALL_FACTOR = 1e-1
+INNER_FRACTION = 1e-1  # inner tolerance / rtol (extensible): the refresh then usually confirms
+CONSTRAINED_INNER_FRACTION = 1e-6  # the multiplier estimate lam + rho c is only as good as the inner solve
+ESCAPE_HALVINGS = 30
 
 
-class _State(NamedTuple):
+class LbfgsSettings(NamedTuple):
+    """Static options of an L-BFGS solve."""
+
+    max_iterations: int
+    gtol: float
+    rtol: float
+    ctol: float
+    memory: int
+    precondition: bool
+
+
+class LbfgsState(NamedTuple):
+    """A solve's state between cycles (`lbfgs_init`, `lbfgs_cycle` until `done`,
+    `lbfgs_result`); inside a cycle, the L-BFGS iterations update z and opt_state."""
+
+    anchor: jax.Array  # x where z = 0 (the factor's point, or a saddle escape from it)
+    factor: object  # damped Cholesky factor of the Hessian at the last refresh
     z: jax.Array
     lam: jax.Array
     opt_state: object
-    iteration: jax.Array
+    iteration: jax.Array  # L-BFGS iterations, every cycle
+    refreshes: jax.Array  # exact Hessians factored
+    cycle_value: jax.Array  # objective at the cycle's first L-BFGS evaluation
+    cycle_steps: jax.Array  # L-BFGS iterations in the current cycle
+    window_start: jax.Array  # iteration where the stall window began
+    window_measure: jax.Array  # |g_z|^2 / 2 there
+    cycle_over: jax.Array
+    nonfinite: jax.Array  # an L-BFGS evaluation was not finite
     done: jax.Array
     status: jax.Array
+    # What the last refresh evaluated at its point (the final point once done).
+    f: jax.Array
+    g: jax.Array
+    decrement_sq: jax.Array
+    pd: jax.Array
+    hessian: object
+    g_full: jax.Array
+    hessian_full: object
+
+
+def _solver(settings):
+    # In the preconditioned variables the identity is already the right initial inverse
+    # Hessian (the first step is Newton's); optax's rescaling of it by s^T y / y^T y cost
+    # 0-55% more iterations there. Plain L-BFGS needs the rescaling.
+    return optax.lbfgs(memory_size=settings.memory, scale_init_precond=not settings.precondition,
+                       linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
+
+
+def _to_x(objective, state, z, settings):
+    if settings.precondition:
+        return state.anchor + state.factor.solve_upper(z * objective.mask) * objective.mask
+    return state.anchor + z * objective.mask
+
+
+def _inner_tolerance(objective, settings, value):
+    fraction = CONSTRAINED_INNER_FRACTION if objective.constrained else INNER_FRACTION
+    return fraction * settings.rtol * (jnp.abs(value) + objective.problem.energy_floor)
+
+
+def lbfgs_init(objective, x0, lam0, settings: LbfgsSettings) -> LbfgsState:
+    hessian = objective.hessian_placeholder()
+    factor = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda h: h.cholesky()[0], hessian))
+    z0 = jnp.zeros_like(x0)
+    zero, false = jnp.asarray(0), jnp.asarray(False)
+    return LbfgsState(
+        anchor=x0, factor=factor, z=z0, lam=lam0, opt_state=_solver(settings).init(z0), iteration=zero,
+        refreshes=zero, cycle_value=jnp.asarray(jnp.inf), cycle_steps=zero, window_start=zero,
+        window_measure=jnp.asarray(jnp.inf), cycle_over=false, nonfinite=false, done=false,
+        status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0), g=z0, decrement_sq=jnp.asarray(0.0),
+        pd=false, hessian=hessian, g_full=z0, hessian_full=hessian)
+
+
+def _refresh(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsState:
+    """The exact Hessian at the current point: stop (converged, or why not), or update the
+    multipliers, or escape a saddle; then a fresh L-BFGS memory anchored there."""
+    mask = objective.mask
+    energy_floor = objective.problem.energy_floor
+    x = state.anchor  # the cycle before moved it to its last iterate
+    (f, g_full), hessian_full = objective.derivatives(x, state.lam)
+    g, hessian = g_full * mask, hessian_full.pinned(mask)
+    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
+    scale = scaling(hessian)
+    factor, pd, _ = damped_factor(hessian, scale)
+    decrement_sq = g @ factor.solve(g)
+    if settings.precondition:
+        small = 0.5 * decrement_sq <= settings.rtol * (jnp.abs(f) + energy_floor)
+        inner_small = 0.5 * decrement_sq <= _inner_tolerance(objective, settings, f)
+    else:
+        small = inner_small = jnp.max(jnp.abs(g)) <= settings.gtol
+    if objective.constrained:
+        c, _ = objective.constraint(x)
+        constraint_ok = jnp.max(jnp.abs(c)) <= settings.ctol
+        lam_next = state.lam + objective.rho * c  # Objective.multiplier_update, from this c
+    else:
+        constraint_ok = jnp.asarray(True)
+        lam_next = state.lam
+    # Plain L-BFGS leaves the positive-definiteness to the certificate, as before.
+    converged = (pd | (not settings.precondition)) & small & constraint_ok
+    # A cycle that took steps but lowered nothing: the line search has no way down.
+    stalled = (state.cycle_steps > 0) & ~(f < state.cycle_value) & ~converged
+    out_of_budget = (state.iteration >= settings.max_iterations) | (state.refreshes >= settings.max_iterations)
+    trapped = settings.precondition & ~pd & inner_small  # at (or near) a saddle
+    update = objective.constrained & (pd | (not settings.precondition)) & inner_small & ~constraint_ok
+
+    # Leave a saddle along the direction of most negative curvature, downhill, with the
+    # length whose quadratic model would release the energy at stake, halved until the
+    # objective falls (Newton's escape, without its trust radius).
+    lam = state.lam
+
+    def escape():
+        direction, curvature = leftmost_direction(factor, hessian, scale, mask, ESCAPE_ITERATIONS)
+        direction = jnp.where(g @ direction > 0, -direction, direction)
+        size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_floor) / jnp.maximum(-curvature, 1e-300))
+
+        def accept(t):
+            f_new = objective.merit(x + t * direction, lam)
+            return jnp.isfinite(f_new) & (f_new - f <= ARMIJO * 0.5 * t**2 * jnp.minimum(curvature, 0.0))
+
+        def body(carry):
+            t, k, _ = carry
+            t = jnp.where(k == 0, size, 0.5 * t)
+            return t, k + 1, accept(t)
+
+        # Started as done where no escape is needed: under vmap the cond below runs this
+        # branch for every element, and the loop then runs only for the trapped ones.
+        t, _, ok = jax.lax.while_loop(lambda carry: ~carry[2] & (carry[1] < ESCAPE_HALVINGS), body,
+                                      (size, jnp.asarray(0), ~needed))
+        ok = ok & needed & (curvature < -PD_SHIFT)
+        return jnp.where(ok, x + t * direction, x), ok
+
+    stop_now = converged | ~finite | state.nonfinite | out_of_budget | stalled
+    needed = trapped & ~stop_now
+    anchor, escaped = jax.lax.cond(needed, escape, lambda: (x, jnp.asarray(False)))
+    escape_failed = trapped & ~stop_now & ~escaped
+    stop = stop_now | escape_failed
+    status = jnp.select(
+        [converged, ~finite | state.nonfinite, out_of_budget, stalled | escape_failed],
+        [_status.CONVERGED, _status.NONFINITE, _status.MAX_ITERATIONS, _status.STALLED], _status.RUNNING)
+    if DEBUG:
+        jax.debug.print("refresh {r} it {i} f {f:.10e} dec2 {d:.3e} pd {p} trapped {t} escaped {e} update {u}",
+                        r=state.refreshes, i=state.iteration, f=f, d=decrement_sq, p=pd, t=trapped, e=escaped,
+                        u=update)
+    z0 = jnp.zeros_like(state.z)
+    return state._replace(
+        anchor=jnp.where(stop, x, anchor), factor=factor, z=z0,
+        lam=jnp.where(update & ~stop, lam_next, state.lam),
+        opt_state=_solver(settings).init(z0), refreshes=state.refreshes + 1,
+        cycle_value=jnp.asarray(jnp.inf), cycle_steps=jnp.asarray(0), window_start=state.iteration,
+        window_measure=jnp.asarray(jnp.inf), cycle_over=stop, done=stop, status=status,
+        f=f, g=g, decrement_sq=jnp.where(pd, decrement_sq, jnp.inf), pd=pd, hessian=hessian,
+        g_full=g_full, hessian_full=hessian_full)
+
+
+def _iterate(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsState:
+    """One L-BFGS iteration in the variables of the current factor (or the end of the cycle)."""
+    solver = _solver(settings)
+    fun = lambda z: objective.value(_to_x(objective, state, z, settings), state.lam)  # noqa: E731
+    value, grad_z = optax.value_and_grad_from_state(fun)(state.z, state=state.opt_state)
+    finite = jnp.isfinite(value) & jnp.all(jnp.isfinite(grad_z))
+    if settings.precondition:
+        measure = 0.5 * grad_z @ grad_z
+        inner_done = measure <= _inner_tolerance(objective, settings, value)
+        # The stall window: after WINDOW iterations the measure must have fallen by
+        # STALL_FACTOR since the window began, else the factor is stale.
+        window_full = state.iteration - state.window_start >= WINDOW
+        stale = window_full & (measure > STALL_FACTOR * state.window_measure)
+    else:
+        measure = jnp.max(jnp.abs(grad_z))
+        inner_done = measure <= settings.gtol
+        window_full = stale = jnp.asarray(False)
+    out_of_budget = state.iteration >= settings.max_iterations
+    over = inner_done | ~finite | out_of_budget | stale
+
+    updates, opt_state = solver.update(grad_z, state.opt_state, state.z, value=value, grad=grad_z, value_fn=fun)
+    z_next = optax.apply_updates(state.z, updates)
+    first = state.cycle_steps == 0
+    new_window = first | window_full
+    if DEBUG:
+        jax.debug.print("  it {i} f {f:.10e} m {m:.3e} over {o}", i=state.iteration, f=value, m=measure, o=over)
+    return state._replace(
+        z=jnp.where(over, state.z, z_next),
+        opt_state=jax.tree_util.tree_map(lambda new, old: jnp.where(over, old, new), opt_state, state.opt_state),
+        iteration=state.iteration + jnp.where(over, 0, 1),
+        cycle_value=jnp.where(first, value, state.cycle_value),
+        cycle_steps=state.cycle_steps + jnp.where(over, 0, 1),
+        window_start=jnp.where(new_window, state.iteration, state.window_start),
+        window_measure=jnp.where(new_window, measure, state.window_measure),
+        cycle_over=over,
+        nonfinite=~finite,
+    )
+
+
+def lbfgs_cycle(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsState:
+    """A refresh, then L-BFGS iterations until the cycle is over."""
+    state = _refresh(objective, state, settings)
+    state = jax.lax.while_loop(lambda s: ~s.cycle_over, lambda s: _iterate(objective, s, settings), state)
+    # The next refresh is made at the last iterate: anchor it there.
+    x = jnp.where(state.done, state.anchor, _to_x(objective, state, state.z, settings))
+    return state._replace(anchor=x, z=jnp.zeros_like(state.z))
+
+
+def lbfgs_done(state: LbfgsState):
+    return state.done
+
+
+def lbfgs_result(objective, state: LbfgsState) -> MinimiseResult:
+    """The finished solve, certified from the last refresh (made at the returned point)."""
+    _, min_eigenvalue = leftmost_direction(state.factor, state.hessian, scaling(state.hessian), objective.mask)
+    return MinimiseResult(
+        x=state.anchor, lam=state.lam, iterations=state.iteration, status=state.status, objective=state.f,
+        grad=state.g, decrement_sq=state.decrement_sq, min_eigenvalue=min_eigenvalue,
+        positive_definite=state.pd, grad_full=state.g_full, hessian_full=state.hessian_full)
+
+
+def lbfgs_run(objective, x0, lam0, settings: LbfgsSettings) -> LbfgsState:
+    # optax mixes int32 and int64 counters internally; allow that under strict promotion.
+    with jax.numpy_dtype_promotion("standard"):
+        state = lbfgs_init(objective, x0, lam0, settings)
+        return jax.lax.while_loop(lambda s: ~lbfgs_done(s), lambda s: lbfgs_cycle(objective, s, settings), state)
 
 
 def lbfgs(objective, x0, lam0, energy_floor, *, max_iterations, gtol, rtol, ctol, memory, precondition):
-    # optax mixes int32 and int64 counters internally; allow that under strict promotion.
+    """A whole L-BFGS solve in one traced program. `energy_floor` is the problem's (kept
+    for the caller's signature)."""
+    del energy_floor  # objective.problem.energy_floor
+    settings = LbfgsSettings(max_iterations, gtol, rtol, ctol, memory, precondition)
+    state = lbfgs_run(objective, x0, lam0, settings)
     with jax.numpy_dtype_promotion("standard"):
-        return _lbfgs(objective, x0, lam0, energy_floor, max_iterations=max_iterations, gtol=gtol,
-                      rtol=rtol, ctol=ctol, memory=memory, precondition=precondition)
-
-
-def _lbfgs(objective, x0, lam0, energy_floor, *, max_iterations, gtol, rtol, ctol, memory, precondition):
-    solver = optax.lbfgs(memory_size=memory,
-                         linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
-    mask = objective.mask
-    # The inner test is tighter than the certificate's so that a point that passes it also
-    # passes the exact-Hessian check; for inextensible rods tighter still, because the
-    # multiplier estimate lam + rho c is only as good as the inner solve.
-    inner_rtol = 1e-2 * rtol if not objective.constrained else 1e-6 * rtol
-    if precondition:
-        _, hessian0 = objective.value_grad_hessian(x0, lam0)
-        factor, _, _ = damped_factor(hessian0, scaling(hessian0))
-        to_x = lambda z: x0 + factor.solve_upper(z * mask) * mask  # noqa: E731
-    else:
-        factor = None
-        to_x = lambda z: x0 + z * mask  # noqa: E731
-
-    def body(state: _State) -> _State:
-        fun = lambda z: objective.value(to_x(z), state.lam)  # noqa: E731
-        value, grad_z = optax.value_and_grad_from_state(fun)(state.z, state=state.opt_state)
-        finite = jnp.isfinite(value) & jnp.all(jnp.isfinite(grad_z))
-        if precondition:
-            inner_done = 0.5 * grad_z @ grad_z <= inner_rtol * (jnp.abs(value) + energy_floor)
-        else:
-            inner_done = jnp.max(jnp.abs(grad_z)) <= gtol
-        if objective.constrained:
-            c, _ = objective.constraint(to_x(state.z))
-            constraint_ok = jnp.max(jnp.abs(c)) <= ctol
-        else:
-            constraint_ok = jnp.asarray(True)
-        out_of_budget = state.iteration >= max_iterations
-        stop = (inner_done & constraint_ok) | ~finite | out_of_budget
-        update_multipliers = inner_done & ~constraint_ok & ~stop
-
-        updates, opt_state = solver.update(grad_z, state.opt_state, state.z, value=value,
-                                           grad=grad_z, value_fn=fun)
-        z_next = optax.apply_updates(state.z, updates)
-        lam = state.lam
-        if objective.constrained:
-            lam = jnp.where(update_multipliers, objective.multiplier_update(to_x(state.z), state.lam), lam)
-            restart = solver.init(state.z)
-            opt_state = jax.tree_util.tree_map(
-                lambda fresh, old: jnp.where(update_multipliers, fresh, old), restart, opt_state)
-            z_next = jnp.where(update_multipliers, state.z, z_next)
-        if DEBUG:
-            jax.debug.print("it {i} f {f:.8e} gz2 {g:.3e} c {c:.3e} upd {u}", i=state.iteration, f=value,
-                            g=0.5 * grad_z @ grad_z, c=jnp.max(jnp.abs(c)) if objective.constrained else 0.0,
-                            u=update_multipliers)
-        status = jnp.select([inner_done & constraint_ok, ~finite, out_of_budget],
-                            [_status.CONVERGED, _status.NONFINITE, _status.MAX_ITERATIONS],
-                            _status.RUNNING)
-        return _State(
-            z=jnp.where(stop, state.z, z_next),
-            lam=lam,
-            opt_state=jax.tree_util.tree_map(lambda new, old: jnp.where(stop, old, new), opt_state,
-                                             state.opt_state),
-            iteration=state.iteration + jnp.where(stop, 0, 1),
-            done=stop,
-            status=status,
-        )
-
-    z0 = jnp.zeros_like(x0)
-    state = _State(z=z0, lam=lam0, opt_state=solver.init(z0), iteration=jnp.asarray(0),
-                   done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING))
-    state = jax.lax.while_loop(lambda s: ~s.done, body, state)
-    x = to_x(state.z)
-    (f, g_full), hessian_full = objective.derivatives(x, state.lam)
-    g, hessian = g_full * mask, hessian_full.pinned(mask)
-    pd, decrement_sq, min_eigenvalue = certificate(hessian, g, mask)
-    return MinimiseResult(
-        x=x, lam=state.lam, iterations=state.iteration, status=state.status, objective=f,
-        grad=g, decrement_sq=decrement_sq, min_eigenvalue=min_eigenvalue, positive_definite=pd,
-        grad_full=g_full, hessian_full=hessian_full,
-    )
+        return lbfgs_result(objective, state)
