@@ -219,8 +219,9 @@ def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
         ctol: tolerance on |Lam^2 - 1| for inextensible rods.
         gtol: plain L-BFGS (precondition=False) stops when |grad E|_inf <= gtol.
         linear_solver: "auto", "banded" (block-tridiagonal Cholesky) or "dense".
-        precondition: L-BFGS works in variables preconditioned by one Cholesky factor of
-            the starting Hessian (default); False runs plain optax L-BFGS.
+        precondition: L-BFGS works in variables preconditioned by the Cholesky factor of
+            the exact Hessian, refreshed where progress stalls (default; see `_lbfgs`);
+            False runs plain optax L-BFGS.
         specialise: compile only what the scene needs (e.g. kbar = 0 eliminates phi);
             False runs the general path, for checking.
         fields: names of the per-node fields to compute (default all, see NODE_FIELDS);
