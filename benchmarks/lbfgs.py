@@ -145,11 +145,45 @@ def child(name, quick, out):
         json.dump({"rows": rows, "sizes": sizes}, handle)
 
 
-def run_child(code, name, quick):
+def count_refreshes(name, quick, out):
+    """Exact Hessians the re-preconditioned L-BFGS factors per row (this checkout only; no
+    timing, so it needs no lock): the minimisation stage rerun with its state returned."""
+    import elasticurve as ec
+
+    ec.use_fast_compilation()
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    ec.enable_cache()
+    from elasticurve import _lbfgs, _solve
+
+    scene = scenes(ec, jnp)[name]
+    counts = {}
+    for disc, nodes in grid(name, quick):
+        options = _solve.make_options(nodes, "lbfgs", disc, scene=scene)
+        start_o, minimise_o, _ = _solve._stage_options(options)
+        problem, x0 = jax.jit(_solve.problem_and_start, static_argnames="options")(scene, options=start_o)
+
+        def run(problem, x0, o=minimise_o):
+            objective = _solve._objective_from(problem, x0, o)
+            settings = _lbfgs.LbfgsSettings(o.max_iterations, o.gtol, o.rtol, o.ctol, o.memory, o.precondition)
+            state = _lbfgs.lbfgs_run(objective, objective.tether_values, jnp.zeros(objective.n_constraints), settings)
+            return state.iteration, state.refreshes
+
+        iterations, refreshes = jax.jit(run)(problem, x0)
+        counts[f"{disc} {nodes}"] = (int(iterations), int(refreshes))
+        print(name, disc, nodes, "iterations", int(iterations), "refreshes", int(refreshes), flush=True)
+        jax.clear_caches()
+    with open(out, "w") as handle:
+        json.dump(counts, handle)
+
+
+def run_child(code, name, quick, mode="--child"):
     with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as handle:
         out = handle.name
     env = dict(os.environ, PYTHONPATH=code)
-    command = [sys.executable, os.path.abspath(__file__), "--child", name, "--out", out]
+    command = [sys.executable, os.path.abspath(__file__), mode, name, "--out", out]
     command += ["--quick"] if quick else []
     subprocess.run(command, check=True, env=env, cwd=tempfile.gettempdir())
     with open(out) as handle:
@@ -168,11 +202,17 @@ def main(argv=None):
     parser.add_argument("--only", choices=["before", "after"], help="run one of the two codes")
     parser.add_argument("--scene", action="append", choices=SCENE_NAMES,
                         help="rerun only these scenes (with --only), keeping the other rows")
+    parser.add_argument("--refreshes", action="store_true",
+                        help="count the after code's exact Hessians per row into the results (no timing)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
+    parser.add_argument("--refresh-child", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         child(args.child, args.quick, args.out)
+        return 0
+    if args.refresh_child:
+        count_refreshes(args.refresh_child, args.quick, args.out)
         return 0
     os.makedirs(RESULTS, exist_ok=True)
     raw_path = os.path.join(RESULTS, "lbfgs_raw.json")
@@ -180,6 +220,19 @@ def main(argv=None):
     if os.path.exists(raw_path) and args.only:
         with open(raw_path) as handle:
             results = json.load(handle)
+    if args.refreshes:
+        with open(raw_path) as handle:
+            results = json.load(handle)
+        for name in args.scene or SCENE_NAMES:
+            counts = run_child(ROOT, name, args.quick, "--refresh-child")
+            for row in results["after"]["rows"]:
+                if row["scene"] == name and f"{row['discretisation']} {row['nodes']}" in counts:
+                    row["lbfgs_refresh_iterations"], row["lbfgs_refreshes"] = \
+                        counts[f"{row['discretisation']} {row['nodes']}"]
+        with open(raw_path, "w") as handle:
+            json.dump(results, handle, indent=1)
+        write(results)
+        return 0
     with tempfile.TemporaryDirectory() as before_dir:
         archive = subprocess.run(["git", "-C", ROOT, "archive", BEFORE_COMMIT, "elasticurve"],
                                  check=True, capture_output=True).stdout
@@ -228,7 +281,11 @@ def write(results):
              "on the machine at the time, so timings may be a little high. Status: 0 converged, 1 iteration",
              "limit, 4 saddle, 7 tolerance (see `_status.py`). `dE/E`: |E_lbfgs - E_newton| / |E_newton|",
              "(|E_lbfgs - E_newton| where |E_newton| <= 1e-20); where Newton did not converge in its default 200",
-             f"iterations, E_newton is from a Newton solve with max_iterations={LONG_NEWTON} (shown after ';').", ""]
+             f"iterations, E_newton is from a Newton solve with max_iterations={LONG_NEWTON} (shown after ';').",
+             "`(k H)` after L-BFGS's iterations: the exact Hessians it factored (refreshes, the last one the",
+             "certificate; `--refreshes` counts them, untimed, in a separate compile of the minimisation; where",
+             "rounding in that compile changed the iteration count, `in j it` gives its count). Main's L-BFGS",
+             "factors two: at the start and for the certificate.", ""]
     for name in dict.fromkeys(k[0] for k in keys):
         lines += [f"### {name}", "",
                   "| disc | N | Newton it | Newton ms | L-BFGS before: it / status / ms / dE/E "
@@ -239,9 +296,15 @@ def write(results):
             cells = []
             for table in (before, after):
                 r = table.get(key)
+                refreshes = ""
+                if r is not None and "lbfgs_refreshes" in r:
+                    refreshes = f" ({r['lbfgs_refreshes']} H"
+                    if r["lbfgs_refresh_iterations"] != r["lbfgs_iterations"]:
+                        refreshes += f" in {r['lbfgs_refresh_iterations']} it"
+                    refreshes += ")"
                 cells.append("-" if r is None else
-                             f"{r['lbfgs_iterations']} / {r['lbfgs_status']} / {r['lbfgs_time'] * 1e3:.1f} / "
-                             f"{r['relative_difference']:.1e}")
+                             f"{r['lbfgs_iterations']}{refreshes} / {r['lbfgs_status']} / "
+                             f"{r['lbfgs_time'] * 1e3:.1f} / {r['relative_difference']:.1e}")
             newton = f"{ref['newton_iterations']} ({ref['newton_status']})"
             if "newton_long_iterations" in ref:
                 newton += f"; with {LONG_NEWTON}: {ref['newton_long_iterations']} ({ref['newton_long_status']})"
