@@ -68,3 +68,18 @@ def test_lbfgs_out_of_budget_says_so():
     lbfgs = ec.solve(saddle_helix_scene(), nodes=32, method="lbfgs", max_iterations=3, warn=False)
     assert int(lbfgs.status) == _status.MAX_ITERATIONS and not bool(lbfgs.converged)
     assert int(lbfgs.iterations) <= 3
+
+
+@pytest.mark.slow
+def test_lbfgs_under_vmap_matches_single_solves():
+    # A sweep batches the refresh cycles and the L-BFGS iterations of every element (nested
+    # while loops under vmap); each element must reach the single solve's minimum.
+    scene = saddle_helix_scene()
+    kappas = np.array([-1.4, -1.2, -1.0])
+    swept = ec.sweep(scene, {"kappa": kappas}, nodes=32, method="lbfgs", progress=False)
+    assert np.all(np.asarray(swept.status) == _status.CONVERGED)
+    for kappa, energy in zip(kappas, np.asarray(swept.energy), strict=True):
+        single = ec.solve(scene.replace(reference=ec.ReferenceCurve(kappa=float(kappa), tau=-0.3)), nodes=32,
+                          method="lbfgs")
+        assert int(single.status) == _status.CONVERGED
+        assert float(energy) == pytest.approx(float(single.energy), rel=1e-10)
