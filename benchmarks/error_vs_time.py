@@ -227,12 +227,20 @@ def main(argv=None):
     parser.add_argument("--part", help=argparse.SUPPRESS)  # child: where to write its rows
     parser.add_argument("--only", help="comma-separated discretisations to rerun; the rows of the others are "
                                        "kept from the existing results/error_vs_time.csv (their 'measured' column says when)")
+    parser.add_argument("--from-csv", action="store_true",
+                        help="rewrite the table, figure and targets from results/error_vs_time.csv, solving nothing")
     parser.add_argument("--solvers", help="comma-separated solver labels to rerun (e.g. newton), with --only")
     args = parser.parse_args(argv)
     only = None if args.only is None else args.only.split(",")
     solvers = None if args.solvers is None else args.solvers.split(",")
     repeats = 2 if args.quick else args.repeats
     os.makedirs(RESULTS, exist_ok=True)
+    if args.from_csv:
+        rows = kept_rows([])
+        write_table(rows)
+        plot(rows)
+        write_targets(rows, previous_references())
+        return 0
     if args.scene is None:
         rows, references = [], {}
         for index in range(len(scenes())):
@@ -274,6 +282,18 @@ def _line(row):
 FIELDS = ["scene", "solver", "discretisation", "nodes", "energy", "reference", "error", "relative_error",
           "grad_norm", "iterations", "converged", "warm_time", "compile_time", "peak_bytes", "measured"]
 TODAY = time.strftime("%Y-%m-%d")
+
+
+def previous_references():
+    """The reference energies of the last full run, read back from its targets file."""
+    references = {}
+    with open(os.path.join(RESULTS, "error_vs_time_targets.md")) as handle:
+        for line in handle:
+            if line.startswith("- ") and " vs " in line and "(relative difference" in line:
+                name, rest = line[2:].split(": ", 1)
+                cheb, rich = rest.split(" (")[0].split(" vs ")
+                references[name] = (float(cheb), float(rich))
+    return references
 
 
 def kept_rows(only, solvers=None):
@@ -347,9 +367,14 @@ def plot(rows):
     fig.savefig(os.path.join(RESULTS, "error_vs_time.png"), dpi=120)
 
 
+# Below this relative error the solver's own tolerance shows: rtol (|E| + floor), with the
+# floor 1e-4 of the bending scale, is ~2e-11 of E on the cylinder helix (E ~ 7e-9).
+ORDER_FIT_FLOOR = 1e-10
+
+
 def fitted_order(rs):
-    """Slope of log |error| against log N over the rows above the rounding floor."""
-    rs = [r for r in sorted(rs, key=lambda r: r["nodes"]) if r["relative_error"] > 1e-12]
+    """Slope of log |error| against log N over the rows above ORDER_FIT_FLOOR."""
+    rs = [r for r in sorted(rs, key=lambda r: r["nodes"]) if r["relative_error"] > ORDER_FIT_FLOOR]
     if len(rs) < 3:
         return float("nan"), rs
     slope = np.polyfit(np.log([r["nodes"] for r in rs]), np.log([r["error"] for r in rs]), 1)[0]
