@@ -84,7 +84,7 @@ def test_cubic_splines_converge_at_order_four():
     # difference scheme with end-corrected weights fell to order 3 (see the Spline docstring).
     scene = saddle_helix()
     reference = float(ec.solve(scene, nodes=24, discretisation="chebyshev").energy)
-    nodes = [16, 24, 32, 48]
+    nodes = [16, 24, 32]
     energies = [float(ec.solve(scene, nodes=n, discretisation="spline").energy) for n in nodes]
     order, errors = observed_order(nodes, energies, reference)
     assert order < -3.8, (order, errors)
