@@ -36,6 +36,8 @@ def assert_same_minimum(lbfgs, newton):
     np.testing.assert_allclose(np.asarray(lbfgs.nodes)[:, :2], np.asarray(newton.nodes)[:, :2], rtol=0, atol=1e-6)
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_lbfgs_leaves_the_saddle_start_on_the_ellipsoid():
     # The start (the equator, heading pi/2) is a saddle with a small gradient: main's
     # L-BFGS met its test there after 4 iterations (status "saddle", energy 2.43e-3 where

@@ -29,6 +29,8 @@ def test_eliminating_phi_for_straight_rods_matches_the_general_path(extensible):
     assert float(lean.energy_parts["twist"]) == 0.0
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_eliminating_phi_with_chebyshev_converges_to_the_same_energy():
     scene = straight_rod()
     lean = ec.solve(scene, nodes=16, discretisation="chebyshev")
@@ -65,6 +67,8 @@ def test_closed_form_geometry_matches_autodiff_in_a_solve(make, tether):
     np.testing.assert_allclose(lean.xyz, general.xyz, atol=1e-8)
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_umbilic_shortcut_on_the_sphere_matches_the_general_path():
     scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.4, tau=0.2), ec.Rod(gamma=0.1, nu=0.5),
                      tether=(1.0, 0.0), heading=0.3)
@@ -85,6 +89,8 @@ def test_unrequested_fields_are_not_returned():
         ec.solve(scene, nodes=32, fields=("curvature",))
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_eliminating_phi_with_splines_matches_the_general_path():
     scene = straight_rod()
     lean = ec.solve(scene, nodes=24, discretisation="spline")

@@ -53,6 +53,8 @@ def test_extreme_curvature_and_torsion(kappa, tau):
     assert float(np.max(np.asarray(sol.stretch))) < 2.0
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_tether_next_to_a_pole_and_far_up_a_catenoid():
     near_pole = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1, nu=0.5),
                          tether=(1e-6, 0.0), heading=0.0)
@@ -95,6 +97,8 @@ def test_a_torn_element_is_reported_not_converged():
     assert int(sol.status) == ec._status.TORN and not bool(sol.converged)
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_extreme_torsion_on_the_saddle_never_converges_torn():
     """taubar = 10 on the hyperbolic paraboloid drives Newton towards a tear at 64 nodes;
     the line search refuses to cross Lam^2 = 5/3, and the result either converges inside
@@ -122,6 +126,8 @@ def test_coarse_to_fine_start_reaches_the_untorn_minimum():
     assert np.max(_edge_stretch_sq(scene, fine)) < 1.01
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_long_rods_wrapping_several_times():
     t = math.pi / 3
     latitude = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1 / math.sin(t), length=20.0),

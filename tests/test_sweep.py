@@ -176,6 +176,8 @@ def test_zipped_sweep_of_every_kind_of_value_equals_solve(grid):
         assert_matches(result, i, loop_solve(scene))
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_warm_start_continues_from_the_neighbour(grid):
     taus = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
     result = run({"tau": taus}, warm_start=True)  # four lanes of two neighbours each
@@ -300,6 +302,8 @@ def test_one_iteration_passes_retrace_solve_from_torn_starts(extensible):
     assert statuses >= ({0, 1, 9} if extensible else {0})  # the mix the test is for
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_spline_sweep_equals_a_loop_of_solve():
     # The pool starts from node values and works on control points: the conversion must be
     # the one ec.solve makes.

@@ -402,6 +402,8 @@ def _ellipsoid(u, v):
     return jnp.stack([1.5 * jnp.sin(u) * jnp.cos(v), jnp.sin(u) * jnp.sin(v), 0.7 * jnp.cos(u)])
 
 
+# Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
+@pytest.mark.slow
 def test_ellipsoid_valley_is_reported_with_its_direction():
     """kbar = 1, L = 2 on the ellipsoid (1.5, 1, 0.7), a user lambda with no domain:
     E* falls from 4.6e-5 to 6e-11 into a valley of nearly stress-free tethers (outer
