@@ -52,7 +52,7 @@ def test_twist_elimination_is_chosen_only_when_kbar_is_known_to_vanish():
 # whole solve is compared. Autodiff geometry compiles slowly, so only one surface runs by
 # default and the others with --runslow.
 @pytest.mark.parametrize("make, tether", [
-    (lambda: surfaces.hyperbolic_paraboloid(), (0.1, -0.2)),
+    pytest.param(lambda: surfaces.hyperbolic_paraboloid(), (0.1, -0.2), marks=pytest.mark.slow),
     pytest.param(lambda: surfaces.sphere(1.3), (1.0, 0.2), marks=pytest.mark.slow),
     pytest.param(lambda: surfaces.catenoid(), (0.3, 0.4), marks=pytest.mark.slow),
     pytest.param(lambda: surfaces.torus(2.0, 0.7), (0.2, 0.5), marks=pytest.mark.slow),

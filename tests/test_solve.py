@@ -78,8 +78,14 @@ ZERO_ENERGY = {
 }
 
 
-@pytest.mark.parametrize("extensible", [True, False])
-@pytest.mark.parametrize("name", list(ZERO_ENERGY))
+# The inextensible variants of the helicoid, catenoid and plane scenes run with --runslow
+# (compile-bound; the sphere and cylinder keep an inextensible analytic case in the default suite).
+SLOW_INEXTENSIBLE = {"helicoid helix at u0 = 1", "helicoid axis, straight rod", "catenoid neck", "plane circle"}
+
+
+@pytest.mark.parametrize("name, extensible", [
+    pytest.param(name, extensible, marks=[pytest.mark.slow] if not extensible and name in SLOW_INEXTENSIBLE else [])
+    for name in ZERO_ENERGY for extensible in (True, False)])
 def test_zero_energy_scenes(name, extensible):
     surface, kappa, tau, tether, heading, init = ZERO_ENERGY[name]
     scene = ec.Scene(surface, ec.ReferenceCurve(kappa=kappa, tau=tau, length=1.0),

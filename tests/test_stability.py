@@ -112,6 +112,7 @@ def test_extreme_torsion_on_the_saddle_never_converges_torn():
     assert np.all(np.isfinite(np.asarray(sol.stretch)))
 
 
+@pytest.mark.slow
 def test_coarse_to_fine_start_reaches_the_untorn_minimum():
     """The same scene solved at 32 nodes and resampled (ec.resample) as the 64-node start
     converges, within 1 % of the coarse energy (the discretisation error at 32 nodes)."""

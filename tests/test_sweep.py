@@ -278,7 +278,7 @@ def test_sharded_sweep_over_two_cpu_devices(grid, sharded_process):
     assert report["iterations"] == [int(result.iterations[i]) for i in index]
 
 
-@pytest.mark.parametrize("extensible", [True, False])
+@pytest.mark.parametrize("extensible", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_one_iteration_passes_retrace_solve_from_torn_starts(extensible):
     """A sweep capped at one Newton iteration per call continues each element exactly where
     the uninterrupted solve goes: multipliers, escape radius and failure count travel with
