@@ -27,6 +27,8 @@ import subprocess
 import sys
 import tempfile
 
+from compile_time import count_equations  # the same count as compile_time.py (nested jaxprs included)
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results")
@@ -74,21 +76,6 @@ def grid(name, quick):
         return [("fd2", 16), ("fd2", 64), ("fd2", 256), ("chebyshev", 16), ("chebyshev", 32)]
     return [("fd2", 16), ("fd2", 64), ("fd2", 256), ("fd2", 1024), ("chebyshev", 8), ("chebyshev", 16),
             ("chebyshev", 32), ("chebyshev", 64)]
-
-
-def count_equations(jaxpr) -> int:
-    """Equations of a jaxpr, the jaxprs nested in its loops and branches included
-    (as benchmarks/compile_time.py counts them)."""
-    n = 0
-    for eqn in jaxpr.eqns:
-        n += 1
-        for param in eqn.params.values():
-            for item in param if isinstance(param, (tuple, list)) else (param,):
-                inner = getattr(item, "jaxpr", None)
-                inner = getattr(inner, "jaxpr", inner)
-                if inner is not None and hasattr(inner, "eqns"):
-                    n += count_equations(inner)
-    return n
 
 
 def relative_difference(row):
