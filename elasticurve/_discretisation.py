@@ -255,6 +255,20 @@ def _lagrange_rows(n, degree):
     return rows, first
 
 
+@functools.lru_cache(maxsize=None)
+def _constant_factor(n, degree, points_key, weights_key, derivative, pin_first):
+    """Cholesky factor of the normal equations `_bspline.normal_blocks` (with the first
+    unknown pinned when `pin_first`): a constant of the node count, factorised once per
+    process and embedded in the programs that use it rather than factorised in every call."""
+    diag, lower = _bspline.normal_blocks(n, degree, points_key, weights_key, derivative, degree)
+    with jax.ensure_compile_time_eval():
+        matrix = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), n)
+        if pin_first:
+            matrix = matrix.pinned(jnp.ones(n).at[0].set(0.0))
+        factor, _ = matrix.cholesky()
+    return factor
+
+
 @dataclasses.dataclass(frozen=True)
 class Spline:
     """Cubic B-splines, a Ritz method: the unknowns are control points, and the energy is
@@ -281,8 +295,12 @@ class Spline:
     min_nodes: int = 6
     degree: int = 3
     quadrature_points: int = 3  # per knot interval
-    bandwidth: int | None = 3  # = degree
     constraints_at_first_samples: bool = False  # Lam = 1 at the N-1 midpoints of the nodes
+
+    @property
+    def bandwidth(self) -> int:
+        """Hessian half-bandwidth in control points: a point sees degree + 1 of them."""
+        return self.degree
 
     def nodes(self, length, n):
         """The Greville abscissae of the control points, where node values are reported."""
@@ -318,7 +336,7 @@ class Spline:
         return both, both
 
     def values_at_nodes(self, unknowns, length):
-        """The spline at the N equally spaced nodes: (N, C) from control points (N, C)."""
+        """The spline at the N nodes (Greville abscissae): (N, C) from control points (N, C)."""
         n = unknowns.shape[0]
         rows, first = self._rows(n, self._unit_nodes(n), 0)
         return _apply_rows(rows[0], first, unknowns)
@@ -329,9 +347,7 @@ class Spline:
         del length
         n = values.shape[0]
         rows, first = self._rows(n, self._unit_nodes(n), 0)
-        diag, lower = _bspline.normal_blocks(n, self.degree, tuple(self._unit_nodes(n)),
-                                             (1.0,) * n, 0, self.degree)
-        factor, _ = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), n).cholesky()
+        factor = _constant_factor(n, self.degree, tuple(self._unit_nodes(n)), (1.0,) * n, 0, False)
         rhs = _apply_rows_transposed(rows[0], first, values, n)
         return jax.vmap(factor.solve, in_axes=1, out_axes=1)(rhs)
 
@@ -369,10 +385,8 @@ class Spline:
         quadrature points in the quadrature's least-squares sense (banded normal equations)."""
         t, weights = self._gauss(n)
         rows, first = self._rows(n, t, 1)
-        diag, lower = _bspline.normal_blocks(n, self.degree, tuple(t), tuple(weights), 1, self.degree)
+        factor = _constant_factor(n, self.degree, tuple(t), tuple(weights), 1, True)
         pin = jnp.ones(n).at[0].set(0.0)
-        matrix = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), n).pinned(pin)
-        factor, _ = matrix.cholesky()
         rhs = _apply_rows_transposed(rows[1], first, jnp.asarray(weights) * rate * length, n) * pin
         return factor.solve(rhs)
 
