@@ -31,11 +31,12 @@ from . import _checks, _programs
 from . import _discretisation as disc_mod
 from ._energy import make_problem
 from ._newton import PD_SHIFT, scaling
-from ._objective import al_weight, make_objective, tether_mask
+from ._objective import tether_mask
 from ._solve import (
     check_initial_nodes,
     check_solve_arguments,
     make_options,
+    objective_at,
     run_stages,
     traced_stages,
 )
@@ -47,8 +48,7 @@ HESSIAN_ROUNDING = 1e-12
 def _objective(scene, x, options):
     """The inner objective of `scene` at flat nodes x; its pinned entries are scene.tether."""
     problem = make_problem(scene, options.nodes, disc_mod.get(options.discretisation))
-    return make_objective(problem, x, rho=al_weight(problem), linear_solver=options.linear_solver,
-                          block_nodes=options.block_nodes), problem
+    return objective_at(problem, x, options), problem
 
 
 def _factor(hessian):

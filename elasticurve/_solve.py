@@ -255,9 +255,10 @@ def starting_nodes(scene: Scene, problem, options: SolveOptions):
     kappa, tau = problem.kappa_nodes, problem.tau_nodes  # sampled once, in the problem
     if options.start == "geodesic":
         return geodesic_guess(scene, s_nodes, kappa, tau)
-    disc = problem.discretisation
-    return best_start(scene, s_nodes, lambda nodes: total_energy(problem, disc.unknowns_from_values(nodes, problem.length)),
-                      kappa, tau)
+    def energy_of(nodes):  # the shots are node values: the energy reads the unknowns
+        return total_energy(problem, problem.discretisation.unknowns_from_values(nodes, problem.length))
+
+    return best_start(scene, s_nodes, energy_of, kappa, tau)
 
 
 def start_is_unresolved(problem, nodes, tether):
@@ -336,11 +337,17 @@ def problem_and_start(scene: Scene, options: SolveOptions):
     return problem, starting_nodes(scene, problem, options)
 
 
+def objective_at(problem, x, options: SolveOptions):
+    """The objective at the discretisation's unknowns x (only its pinned entries are read,
+    and they are the tether's)."""
+    return make_objective(problem, x.reshape(-1), rho=al_weight(problem),
+                          linear_solver=options.linear_solver, block_nodes=options.block_nodes)
+
+
 def _objective_from(problem, x0, options: SolveOptions):
     """The objective from node values x0 (a start or an init), in the discretisation's unknowns."""
     x0 = problem.discretisation.unknowns_from_values(x0.reshape(problem.nodes, 3), problem.length)
-    return make_objective(problem, x0.reshape(-1), rho=al_weight(problem),
-                          linear_solver=options.linear_solver, block_nodes=options.block_nodes)
+    return objective_at(problem, x0, options)
 
 
 def _objective_of(scene: Scene, x0, options: SolveOptions):
@@ -367,7 +374,7 @@ def report(problem, x0, from_start, result, options: SolveOptions):
     """Stage 3: certificate, one status classification and the fields, as a dict of arrays.
     `from_start` (a bool, traced) says x0 was the solver's own start, whose resolution
     then explains a failure."""
-    objective = _objective_from(problem, x0, options)
+    objective = objective_at(problem, result.x, options)  # x0 is not converted twice
     disc = problem.discretisation
     nodes_out = objective.nodes(result.x)
     if options.twist_eliminated:

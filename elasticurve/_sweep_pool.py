@@ -37,8 +37,7 @@ import numpy as np
 from . import _programs, _status
 from ._energy import ENERGY_PARTS
 from ._newton import NewtonSettings, newton_init, newton_result, newton_step
-from ._objective import al_weight, make_objective
-from ._solve import problem_of, report, start_is_unresolved, starting_nodes
+from ._solve import objective_at, problem_of, report, start_is_unresolved, starting_nodes
 
 DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py)
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
@@ -50,12 +49,6 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not Linux
         return max(1, os.cpu_count() or 1)
-
-
-def _objective(problem, x, options):
-    # As _solve.minimise: pinned entries come from the tether, so any nodes give the same objective.
-    return make_objective(problem, x.reshape(-1), rho=al_weight(problem), linear_solver=options.linear_solver,
-                          block_nodes=options.block_nodes)
 
 
 def _settings(options):
@@ -70,7 +63,7 @@ def sweep_start(scenes, init, cold, options):
         start = starting_nodes(scene, problem, options)
         x = jnp.where(use_start, start, x0)  # node values: the discretisation's unknowns from them
         x = problem.discretisation.unknowns_from_values(x.reshape(problem.nodes, 3), problem.length)
-        objective = _objective(problem, x, options)
+        objective = objective_at(problem, x, options)
         state = newton_init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
         return state, use_start & start_is_unresolved(problem, start, scene.tether)
 
@@ -82,7 +75,7 @@ def sweep_advance(scenes, states, options, steps):
     settings = _settings(options)
 
     def one(scene, state):
-        objective = _objective(problem_of(scene, options), state.x, options)
+        objective = objective_at(problem_of(scene, options), state.x, options)
 
         def body(carry):
             st, k = carry
@@ -98,7 +91,7 @@ def sweep_finish(scenes, states, options):
     """`_solve.report` of finished states: solve_raw's dict with a leading axis B."""
     def one(scene, state):
         problem = problem_of(scene, options)
-        objective = _objective(problem, state.x, options)
+        objective = objective_at(problem, state.x, options)
         result = newton_result(objective, state)
         x = objective.nodes(state.x)
         # The start's resolution is applied by the driver, which knows each element's start.
