@@ -226,7 +226,8 @@ def main(argv=None):
     parser.add_argument("--scene", type=int, help=argparse.SUPPRESS)  # child: one scene
     parser.add_argument("--part", help=argparse.SUPPRESS)  # child: where to write its rows
     parser.add_argument("--only", help="comma-separated discretisations to rerun; the rows of the others are "
-                                       "kept from the existing results/error_vs_time.csv (their 'measured' column says when)")
+                                       "kept from the existing results/error_vs_time.csv "
+                                       "(their 'measured' column says when)")
     parser.add_argument("--from-csv", action="store_true",
                         help="rewrite the table, figure and targets from results/error_vs_time.csv, solving nothing")
     parser.add_argument("--solvers", help="comma-separated solver labels to rerun (e.g. newton), with --only")
@@ -248,7 +249,8 @@ def main(argv=None):
             part = os.path.join(RESULTS, f".error_vs_time_part{index}.json")
             command = [sys.executable, os.path.abspath(__file__), "--scene", str(index), "--part", part,
                        "--repeats", str(args.repeats)] + (["--quick"] if args.quick else []) + (
-                       ["--only", args.only] if args.only else []) + (["--solvers", args.solvers] if args.solvers else [])
+                       ["--only", args.only] if args.only else []) + (
+                       ["--solvers", args.solvers] if args.solvers else [])
             subprocess.run(command, check=True)
             with open(part) as handle:
                 data = json.load(handle)
@@ -399,7 +401,8 @@ def spline_targets(rows, find):
             ratio = s64["warm_time"] / f64["warm_time"]
             lines.append(f"- {name}: warm time at 64 nodes {s64['warm_time'] * 1e3:.2f} ms against fd2's "
                          f"{f64['warm_time'] * 1e3:.2f} ms = {ratio:.2f}x (target <= 1.5x): "
-                         f"{'met' if ratio <= 1.5 else 'missed'}; iterations {s64['iterations']} vs {f64['iterations']}")
+                         f"{'met' if ratio <= 1.5 else 'missed'}; "
+                         f"iterations {s64['iterations']} vs {f64['iterations']}")
         s256, s1024 = find(name, "newton", "spline", 256), find(name, "newton", "spline", 1024)
         if s256 and s1024:
             per = [r["warm_time"] / max(r["iterations"], 1) / r["nodes"] for r in (s256, s1024)]
