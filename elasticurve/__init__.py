@@ -17,6 +17,9 @@ _EXPORTS = {
     "default_cache_dir": "._compilation",
     "enable_cache": "._compilation",
     "use_fast_compilation": "._compilation",
+    "Chebyshev": "._discretisation",
+    "FiniteDifference": "._discretisation",
+    "Spline": "._discretisation",
     "node_positions": "._discretisation",
     "resample": "._discretisation",
     "energy": "._energy",
@@ -29,6 +32,8 @@ _EXPORTS = {
     "solve": "._solve",
     "Surface": "._surface",
     "SurfaceGeometry": "._surface",
+    "LBFGS": "._lbfgs",
+    "Newton": "._newton",
     "SweepResult": "._sweep",
     "sweep": "._sweep",
     "TetherPath": "._tether",
@@ -57,11 +62,16 @@ if TYPE_CHECKING:  # the same names, for type checkers and readers
     from ._compilation import default_cache_dir as default_cache_dir
     from ._compilation import enable_cache as enable_cache
     from ._compilation import use_fast_compilation as use_fast_compilation
+    from ._discretisation import Chebyshev as Chebyshev
+    from ._discretisation import FiniteDifference as FiniteDifference
+    from ._discretisation import Spline as Spline
     from ._discretisation import node_positions as node_positions
     from ._discretisation import resample as resample
     from ._energy import energy as energy
     from ._envelope import equilibrium_energy as equilibrium_energy
     from ._fields import curve_fields as curve_fields
+    from ._lbfgs import LBFGS as LBFGS
+    from ._newton import Newton as Newton
     from ._reference import ReferenceCurve as ReferenceCurve
     from ._rod import Rod as Rod
     from ._scene import Scene as Scene

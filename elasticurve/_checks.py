@@ -91,3 +91,27 @@ def finite_float(name: str, value) -> float:
     if not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value!r}.")
     return number
+
+
+LINEAR_SOLVERS = ("auto", "banded", "dense")
+
+
+def positive_float(name: str, value) -> float:
+    """A finite, strictly positive Python float (static options such as tolerances)."""
+    number = finite_float(name, value)
+    if number <= 0:
+        raise ValueError(f"{name} must be positive, got {value!r}.")
+    return number
+
+
+def positive_int(name: str, value) -> int:
+    """A Python integer >= 1 (iteration budgets, memory sizes)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+    return int(value)
+
+
+def boolean(name: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}.")
+    return bool(value)

@@ -21,8 +21,6 @@ _TESTED = ("0.8.", "0.9.", "0.10.")
 
 def use_fast_compilation() -> bool:
     """Add FLAG to XLA_FLAGS if it is safe and still in time; True when it is in effect."""
-    import jax._src.xla_bridge as xla_bridge
-
     flags = os.environ.get("XLA_FLAGS", "")
     if FLAG in flags:
         return True
@@ -30,10 +28,23 @@ def use_fast_compilation() -> bool:
         version = importlib.metadata.version("jaxlib")
     except importlib.metadata.PackageNotFoundError:
         return False
-    if not version.startswith(_TESTED) or xla_bridge.backends_are_initialized():
+    if not version.startswith(_TESTED) or _backend_started():
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
     return True
+
+
+def _backend_started() -> bool:
+    """Has this process created a JAX backend (after which XLA has read its flags)? Every
+    computation and device query reaches the backend through `get_backend`, a cached
+    function: its cache is empty until then (public API only; JAX has no public flag)."""
+    import sys
+
+    if "jax" not in sys.modules:
+        return False
+    from jax.extend.backend import get_backend
+
+    return get_backend.cache_info().currsize > 0
 
 
 def default_cache_dir() -> str:

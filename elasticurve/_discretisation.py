@@ -48,6 +48,7 @@ class FiniteDifference:
     """Second-order finite differences on equally spaced nodes (the default)."""
 
     name: str = "fd2"
+    banded: bool = True  # the Hessian is banded: factorised in O(N)
     min_nodes: int = 4
     bandwidth: int | None = 2  # Hessian half-bandwidth, in nodes
     # Lam = 1 is imposed at the edge midpoints, the first samples of the energy.
@@ -152,6 +153,7 @@ class Chebyshev:
     """
 
     name: str = "chebyshev"
+    banded: bool = False  # every node couples to every other: dense Hessian
     min_nodes: int = 5
     bandwidth: int | None = None  # dense Hessian
     constraints_at_first_samples: bool = False  # constrained at the nodes
@@ -292,6 +294,7 @@ class Spline:
     """
 
     name: str = "spline"
+    banded: bool = True
     min_nodes: int = 6
     degree: int = 3
     quadrature_points: int = 3  # per knot interval
@@ -402,8 +405,20 @@ DISCRETISATIONS = {"fd2": FiniteDifference(), "spline": Spline(), "chebyshev": C
 DEFAULT_DISCRETISATION = "fd2"
 
 
-def get(name: str):
-    return DISCRETISATIONS[name]
+def get(discretisation):
+    """The discretisation object for a name or an object."""
+    return DISCRETISATIONS[discretisation] if isinstance(discretisation, str) else discretisation
+
+
+def as_discretisation(value, argument: str = "discretisation"):
+    """A discretisation object from an entry point's argument: a name ("fd2", "spline",
+    "chebyshev") or an object (`ec.FiniteDifference()`, `ec.Spline()`, `ec.Chebyshev()`)."""
+    if isinstance(value, (FiniteDifference, Spline, Chebyshev)):
+        return value
+    if not isinstance(value, str) or value not in DISCRETISATIONS:
+        raise ValueError(f"{argument} must be one of {sorted(DISCRETISATIONS)} or an elasticurve.FiniteDifference, "
+                         f"Spline or Chebyshev, got {value!r}.")
+    return DISCRETISATIONS[value]
 
 
 def node_positions(nodes: int, length: float = 1.0, discretisation: str = DEFAULT_DISCRETISATION):

@@ -36,13 +36,14 @@ Without preconditioning (`precondition=False`) one cycle runs plain optax L-BFGS
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optax
 
-from . import _status
+from . import _checks, _status
 from ._newton import (
     ARMIJO,
     ESCAPE_ITERATIONS,
@@ -64,15 +65,50 @@ CONSTRAINED_INNER_FRACTION = 1e-6  # the multiplier estimate lam + rho c is only
 ESCAPE_HALVINGS = 30
 
 
-class LbfgsSettings(NamedTuple):
-    """Static options of an L-BFGS solve."""
+class LBFGS(eqx.Module):
+    """This module's L-BFGS with its options, checked once here.
 
-    max_iterations: int
-    gtol: float
-    rtol: float
-    ctol: float
-    memory: int
-    precondition: bool
+    rtol, ctol: as Newton's (the final refresh applies Newton's test); gtol: plain L-BFGS
+    (precondition=False) stops its cycle when |grad E|_inf <= gtol; memory: optax's history
+    length; precondition: work in the variables of the exact Hessian's factor (see above);
+    max_steps: budget of L-BFGS iterations and, separately, of refreshes; linear_solver:
+    "auto", "banded" or "dense" for the refreshes' factorisations.
+    """
+
+    rtol: float = eqx.field(static=True)
+    ctol: float = eqx.field(static=True)
+    gtol: float = eqx.field(static=True)
+    memory: int = eqx.field(static=True)
+    precondition: bool = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    linear_solver: str = eqx.field(static=True)
+    name: ClassVar[str] = "lbfgs"
+
+    def __init__(self, rtol=1e-12, ctol=1e-10, gtol=1e-9, memory=10, precondition=True, max_steps=20000,
+                 linear_solver="auto"):
+        self.rtol = _checks.positive_float("rtol", rtol)
+        self.ctol = _checks.positive_float("ctol", ctol)
+        self.gtol = _checks.positive_float("gtol", gtol)
+        self.memory = _checks.positive_int("memory", memory)
+        self.precondition = _checks.boolean("precondition", precondition)
+        self.max_steps = _checks.positive_int("max_iterations", max_steps)
+        self.linear_solver = _checks.one_of("linear_solver", linear_solver, _checks.LINEAR_SOLVERS)
+
+    # optax mixes int32 and int64 counters internally; allow that under strict promotion.
+    def init(self, objective, x0, lam0):
+        with jax.numpy_dtype_promotion("standard"):
+            return lbfgs_init(objective, x0, lam0, self)
+
+    def step(self, objective, state):
+        with jax.numpy_dtype_promotion("standard"):
+            return lbfgs_cycle(objective, state, self)
+
+    def done(self, state):
+        return state.done
+
+    def result(self, objective, state):
+        with jax.numpy_dtype_promotion("standard"):
+            return lbfgs_result(objective, state)
 
 
 class LbfgsState(NamedTuple):
@@ -104,39 +140,39 @@ class LbfgsState(NamedTuple):
     hessian_full: object
 
 
-def _solver(settings):
+def _optax_lbfgs(lbfgs):
     # In the preconditioned variables the identity is already the right initial inverse
     # Hessian (the first step is Newton's); optax's rescaling of it by s^T y / y^T y cost
     # 0-55% more iterations there. Plain L-BFGS needs the rescaling.
-    return optax.lbfgs(memory_size=settings.memory, scale_init_precond=not settings.precondition,
+    return optax.lbfgs(memory_size=lbfgs.memory, scale_init_precond=not lbfgs.precondition,
                        linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
 
 
-def _to_x(objective, state, z, settings):
-    if settings.precondition:
+def _to_x(objective, state, z, lbfgs):
+    if lbfgs.precondition:
         return state.anchor + state.factor.solve_upper(z * objective.mask) * objective.mask
     return state.anchor + z * objective.mask
 
 
-def _inner_tolerance(objective, settings, value):
+def _inner_tolerance(objective, lbfgs, value):
     fraction = CONSTRAINED_INNER_FRACTION if objective.constrained else INNER_FRACTION
-    return fraction * settings.rtol * (jnp.abs(value) + objective.problem.energy_floor)
+    return fraction * lbfgs.rtol * (jnp.abs(value) + objective.problem.energy_floor)
 
 
-def lbfgs_init(objective, x0, lam0, settings: LbfgsSettings) -> LbfgsState:
+def lbfgs_init(objective, x0, lam0, lbfgs: LBFGS) -> LbfgsState:
     hessian = objective.hessian_placeholder()
     factor = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda h: h.cholesky()[0], hessian))
     z0 = jnp.zeros_like(x0)
     zero, false = jnp.asarray(0), jnp.asarray(False)
     return LbfgsState(
-        anchor=x0, factor=factor, z=z0, lam=lam0, opt_state=_solver(settings).init(z0), iteration=zero,
+        anchor=x0, factor=factor, z=z0, lam=lam0, opt_state=_optax_lbfgs(lbfgs).init(z0), iteration=zero,
         refreshes=zero, cycle_value=jnp.asarray(jnp.inf), cycle_steps=zero, window_start=zero,
         window_measure=jnp.asarray(jnp.inf), cycle_over=false, nonfinite=false, done=false,
         status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0), g=z0, decrement_sq=jnp.asarray(0.0),
         pd=false, hessian=hessian, g_full=z0, hessian_full=hessian)
 
 
-def _refresh(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsState:
+def _refresh(objective, state: LbfgsState, lbfgs: LBFGS) -> LbfgsState:
     """The exact Hessian at the current point: stop (converged, or why not), or update the
     multipliers, or escape a saddle; then a fresh L-BFGS memory anchored there."""
     mask = objective.mask
@@ -148,25 +184,25 @@ def _refresh(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsStat
     scale = scaling(hessian)
     factor, pd, _ = damped_factor(hessian, scale)
     decrement_sq = g @ factor.solve(g)
-    if settings.precondition:
-        small = 0.5 * decrement_sq <= settings.rtol * (jnp.abs(f) + energy_floor)
-        inner_small = 0.5 * decrement_sq <= _inner_tolerance(objective, settings, f)
+    if lbfgs.precondition:
+        small = 0.5 * decrement_sq <= lbfgs.rtol * (jnp.abs(f) + energy_floor)
+        inner_small = 0.5 * decrement_sq <= _inner_tolerance(objective, lbfgs, f)
     else:
-        small = inner_small = jnp.max(jnp.abs(g)) <= settings.gtol
+        small = inner_small = jnp.max(jnp.abs(g)) <= lbfgs.gtol
     if objective.constrained:
         c, _ = objective.constraint(x)
-        constraint_ok = jnp.max(jnp.abs(c)) <= settings.ctol
+        constraint_ok = jnp.max(jnp.abs(c)) <= lbfgs.ctol
         lam_next = state.lam + objective.rho * c  # Objective.multiplier_update, from this c
     else:
         constraint_ok = jnp.asarray(True)
         lam_next = state.lam
     # Plain L-BFGS leaves the positive-definiteness to the certificate, as before.
-    converged = (pd | (not settings.precondition)) & small & constraint_ok
+    converged = (pd | (not lbfgs.precondition)) & small & constraint_ok
     # A cycle that took steps but lowered nothing: the line search has no way down.
     stalled = (state.cycle_steps > 0) & ~(f < state.cycle_value) & ~converged
-    out_of_budget = (state.iteration >= settings.max_iterations) | (state.refreshes >= settings.max_iterations)
-    trapped = settings.precondition & ~pd & inner_small  # at (or near) a saddle
-    update = objective.constrained & (pd | (not settings.precondition)) & inner_small & ~constraint_ok
+    out_of_budget = (state.iteration >= lbfgs.max_steps) | (state.refreshes >= lbfgs.max_steps)
+    trapped = lbfgs.precondition & ~pd & inner_small  # at (or near) a saddle
+    update = objective.constrained & (pd | (not lbfgs.precondition)) & inner_small & ~constraint_ok
 
     # Leave a saddle along the direction of most negative curvature, downhill, with the
     # length whose quadratic model would release the energy at stake, halved until the
@@ -210,34 +246,34 @@ def _refresh(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsStat
     return state._replace(
         anchor=jnp.where(stop, x, anchor), factor=factor, z=z0,
         lam=jnp.where(update & ~stop, lam_next, state.lam),
-        opt_state=_solver(settings).init(z0), refreshes=state.refreshes + 1,
+        opt_state=_optax_lbfgs(lbfgs).init(z0), refreshes=state.refreshes + 1,
         cycle_value=jnp.asarray(jnp.inf), cycle_steps=jnp.asarray(0), window_start=state.iteration,
         window_measure=jnp.asarray(jnp.inf), cycle_over=stop, done=stop, status=status,
         f=f, g=g, decrement_sq=jnp.where(pd, decrement_sq, jnp.inf), pd=pd, hessian=hessian,
         g_full=g_full, hessian_full=hessian_full)
 
 
-def _iterate(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsState:
+def _iterate(objective, state: LbfgsState, lbfgs: LBFGS) -> LbfgsState:
     """One L-BFGS iteration in the variables of the current factor (or the end of the cycle)."""
-    solver = _solver(settings)
-    fun = lambda z: objective.value(_to_x(objective, state, z, settings), state.lam)  # noqa: E731
+    optimiser = _optax_lbfgs(lbfgs)
+    fun = lambda z: objective.value(_to_x(objective, state, z, lbfgs), state.lam)  # noqa: E731
     value, grad_z = optax.value_and_grad_from_state(fun)(state.z, state=state.opt_state)
     finite = jnp.isfinite(value) & jnp.all(jnp.isfinite(grad_z))
-    if settings.precondition:
+    if lbfgs.precondition:
         measure = 0.5 * grad_z @ grad_z
-        inner_done = measure <= _inner_tolerance(objective, settings, value)
+        inner_done = measure <= _inner_tolerance(objective, lbfgs, value)
         # The stall window: after WINDOW iterations the measure must have fallen by
         # STALL_FACTOR since the window began, else the factor is stale.
         window_full = state.iteration - state.window_start >= WINDOW
         stale = window_full & (measure > STALL_FACTOR * state.window_measure)
     else:
         measure = jnp.max(jnp.abs(grad_z))
-        inner_done = measure <= settings.gtol
+        inner_done = measure <= lbfgs.gtol
         window_full = stale = jnp.asarray(False)
-    out_of_budget = state.iteration >= settings.max_iterations
+    out_of_budget = state.iteration >= lbfgs.max_steps
     over = inner_done | ~finite | out_of_budget | stale
 
-    updates, opt_state = solver.update(grad_z, state.opt_state, state.z, value=value, grad=grad_z, value_fn=fun)
+    updates, opt_state = optimiser.update(grad_z, state.opt_state, state.z, value=value, grad=grad_z, value_fn=fun)
     z_next = optax.apply_updates(state.z, updates)
     first = state.cycle_steps == 0
     new_window = first | window_full
@@ -256,17 +292,13 @@ def _iterate(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsStat
     )
 
 
-def lbfgs_cycle(objective, state: LbfgsState, settings: LbfgsSettings) -> LbfgsState:
+def lbfgs_cycle(objective, state: LbfgsState, lbfgs: LBFGS) -> LbfgsState:
     """A refresh, then L-BFGS iterations until the cycle is over."""
-    state = _refresh(objective, state, settings)
-    state = jax.lax.while_loop(lambda s: ~s.cycle_over, lambda s: _iterate(objective, s, settings), state)
+    state = _refresh(objective, state, lbfgs)
+    state = jax.lax.while_loop(lambda s: ~s.cycle_over, lambda s: _iterate(objective, s, lbfgs), state)
     # The next refresh is made at the last iterate: anchor it there.
-    x = jnp.where(state.done, state.anchor, _to_x(objective, state, state.z, settings))
+    x = jnp.where(state.done, state.anchor, _to_x(objective, state, state.z, lbfgs))
     return state._replace(anchor=x, z=jnp.zeros_like(state.z))
-
-
-def lbfgs_done(state: LbfgsState):
-    return state.done
 
 
 def lbfgs_result(objective, state: LbfgsState) -> MinimiseResult:
@@ -276,20 +308,3 @@ def lbfgs_result(objective, state: LbfgsState) -> MinimiseResult:
         x=state.anchor, lam=state.lam, iterations=state.iteration, status=state.status, objective=state.f,
         grad=state.g, decrement_sq=state.decrement_sq, min_eigenvalue=min_eigenvalue,
         positive_definite=state.pd, grad_full=state.g_full, hessian_full=state.hessian_full)
-
-
-def lbfgs_run(objective, x0, lam0, settings: LbfgsSettings) -> LbfgsState:
-    # optax mixes int32 and int64 counters internally; allow that under strict promotion.
-    with jax.numpy_dtype_promotion("standard"):
-        state = lbfgs_init(objective, x0, lam0, settings)
-        return jax.lax.while_loop(lambda s: ~lbfgs_done(s), lambda s: lbfgs_cycle(objective, s, settings), state)
-
-
-def lbfgs(objective, x0, lam0, energy_floor, *, max_iterations, gtol, rtol, ctol, memory, precondition):
-    """A whole L-BFGS solve in one traced program. `energy_floor` is the problem's (kept
-    for the caller's signature)."""
-    del energy_floor  # objective.problem.energy_floor
-    settings = LbfgsSettings(max_iterations, gtol, rtol, ctol, memory, precondition)
-    state = lbfgs_run(objective, x0, lam0, settings)
-    with jax.numpy_dtype_promotion("standard"):
-        return lbfgs_result(objective, state)

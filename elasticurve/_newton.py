@@ -25,12 +25,13 @@ certificate always belong to the returned point.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _status
+from . import _checks, _status
 
 # Smallest relative shift of the Jacobi-scaled Hessian. Zero modes (symmetries of the
 # surface, such as rotating a curve about the tether on a sphere) sit at rounding level,
@@ -166,18 +167,44 @@ class NewtonState(NamedTuple):
     hessian_full: object
 
 
-class NewtonSettings(NamedTuple):
-    """Static options of a Newton solve (hashable: part of the compiled program's key)."""
+class Newton(eqx.Module):
+    """Newton's method of this module with its options, checked once here.
 
-    max_iterations: int
-    rtol: float
-    ctol: float
+    rtol: converged when the predicted energy error delta^2 / 2 <= rtol (|E| + energy floor);
+    ctol: inextensible rods, max |Lam^2 - 1| <= ctol; max_steps: iteration budget;
+    linear_solver: "auto", "banded" (block-tridiagonal Cholesky) or "dense".
+    The options are static: they are part of a compiled program's key.
+    """
+
+    rtol: float = eqx.field(static=True)
+    ctol: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    linear_solver: str = eqx.field(static=True)
+    name: ClassVar[str] = "newton"
+
+    def __init__(self, rtol=1e-12, ctol=1e-10, max_steps=200, linear_solver="auto"):
+        self.rtol = _checks.positive_float("rtol", rtol)
+        self.ctol = _checks.positive_float("ctol", ctol)
+        self.max_steps = _checks.positive_int("max_iterations", max_steps)
+        self.linear_solver = _checks.one_of("linear_solver", linear_solver, _checks.LINEAR_SOLVERS)
+
+    def init(self, objective, x0, lam0):
+        return newton_init(objective, x0, lam0)
+
+    def step(self, objective, state):
+        return newton_step(objective, state, self)
+
+    def done(self, state):
+        return state.done
+
+    def result(self, objective, state):
+        return newton_result(objective, state)
 
 
-def newton_step(objective, state: NewtonState, settings: NewtonSettings) -> NewtonState:
+def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     """One Newton iteration from `state`: evaluate, test, step (or stop at x)."""
     mask = objective.mask
-    max_iterations, rtol, ctol = settings
+    max_iterations, rtol, ctol = solver.max_steps, solver.rtol, solver.ctol
     energy_floor = objective.problem.energy_floor
     x, lam = state.x, state.lam
     (f, g_full), hessian_full = objective.derivatives(x, lam)
@@ -327,15 +354,6 @@ def newton_init(objective, x0, lam0, escape_size=0.0, failures=0, just_updated=F
     )
 
 
-def newton_done(state: NewtonState):
-    return state.done
-
-
-def newton_run(objective, state: NewtonState, settings: NewtonSettings) -> NewtonState:
-    """`newton_step` until done, in one `lax.while_loop`."""
-    return jax.lax.while_loop(lambda st: ~newton_done(st), lambda st: newton_step(objective, st, settings), state)
-
-
 def newton_result(objective, state: NewtonState) -> MinimiseResult:
     """The finished solve: the smallest scaled eigenvalue at the final iterate (the
     certificate, from the factor the last iteration computed)."""
@@ -349,13 +367,3 @@ def newton_result(objective, state: NewtonState) -> MinimiseResult:
         grad_full=state.g_full,
         hessian_full=state.hessian_full,
     )
-
-
-def newton(objective, x0, lam0, *, max_iterations, rtol, ctol, carry=None) -> MinimiseResult:
-    """A whole Newton solve in one traced program (for callers under jit or vmap)."""
-    if carry is None:
-        state = newton_init(objective, x0, lam0)
-    else:  # a continuation: the multipliers come with the carry
-        state = newton_init(objective, x0, carry.lam, carry.escape_size, carry.failures, carry.just_updated)
-    state = newton_run(objective, state, NewtonSettings(max_iterations, rtol, ctol))
-    return newton_result(objective, state)

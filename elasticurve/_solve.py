@@ -17,39 +17,58 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _programs, _status
+from . import _checks, _programs, _solvers, _status
 from . import _discretisation as disc_mod
 from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_energy, twist_rate
 from ._fields import node_fields
 from ._initial_guess import STARTS, best_start, geodesic_guess
-from ._newton import PD_SHIFT, NewtonCarry, newton
+from ._lbfgs import LBFGS
+from ._newton import PD_SHIFT, Newton, NewtonCarry, newton_init
 from ._objective import al_weight, make_objective
 from ._scene import Scene
 
-METHODS = ("newton", "lbfgs")
-LINEAR_SOLVERS = ("auto", "banded", "dense")
 # Dense Cholesky beats the block-tridiagonal scan up to about this many unknowns (3N);
-# measured on this 2-core CPU: N = 32 dense 1.9 ms vs banded 2.6 ms, N = 64 7.6 vs 4.1 ms.
+# measured on this 2-core CPU (benchmarks/README.md): dense is faster at N = 32, slower at 64.
 DENSE_BELOW = 100
 
 
 class SolveOptions(NamedTuple):
-    """Static settings of one compiled solve (hashable)."""
+    """Static settings of one compiled solve (hashable): the node count, the solver object
+    (its options, with linear_solver resolved), the discretisation object and what the
+    solve computes."""
 
     nodes: int
-    method: str
-    discretisation: str
-    max_iterations: int
-    rtol: float
-    ctol: float
-    gtol: float
-    linear_solver: str
-    block_nodes: int
-    memory: int
-    precondition: bool
+    solver: Newton | LBFGS
+    discretisation: object  # _discretisation.FiniteDifference, Spline or Chebyshev
+    block_nodes: int = 2
     twist_eliminated: bool = False  # kbar = 0 everywhere: phi solved in closed form
     fields: tuple | None = None  # per-node fields to return; None means all of them
     start: str = "auto"  # initial guess when no init is given (see _initial_guess)
+
+    # The solver's options, read through the options (callers and the status tests use them).
+    @property
+    def method(self) -> str:
+        return self.solver.name
+
+    @property
+    def max_iterations(self) -> int:
+        return self.solver.max_steps
+
+    @property
+    def rtol(self) -> float:
+        return self.solver.rtol
+
+    @property
+    def ctol(self) -> float:
+        return self.solver.ctol
+
+    @property
+    def linear_solver(self) -> str:
+        return self.solver.linear_solver
+
+    def with_solver(self, **fields) -> SolveOptions:
+        """The same options with some of the solver's options changed."""
+        return self._replace(solver=_solvers.replace(self.solver, **fields))
 
 
 # Per-node fields a solve can return (`fields=` chooses a subset); u, v, phi, s, energy and
@@ -131,40 +150,37 @@ class Solution(eqx.Module):
         )
 
 
-def check_solve_arguments(scene, nodes, method, discretisation, linear_solver):
+def check_solve_arguments(scene, nodes, method, discretisation, linear_solver=None):
+    """The checks every entry point makes before anything is traced: the scene, the
+    solver's name or object, the discretisation and the node count."""
     _checks.require_x64()
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be an elasticurve Scene, got {type(scene).__name__}.")
-    _checks.one_of("method", method, METHODS)
-    _checks.one_of("discretisation", discretisation, disc_mod.DISCRETISATIONS)
-    _checks.one_of("linear_solver", linear_solver, LINEAR_SOLVERS)
-    disc = disc_mod.get(discretisation)
+    if not isinstance(method, (Newton, LBFGS)):
+        _checks.one_of("method", method, _solvers.SOLVERS)
+    disc = disc_mod.as_discretisation(discretisation)
+    if linear_solver is not None:
+        _checks.one_of("linear_solver", linear_solver, _checks.LINEAR_SOLVERS)
     _checks.node_count("nodes", nodes, disc.min_nodes)
     return disc
 
 
-def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=1e-12, ctol=1e-10,
-                 gtol=None, linear_solver="auto", block_nodes=2, memory=10,
-                 precondition=True, scene=None, specialise=True, fields=None,
+def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=None, ctol=None,
+                 gtol=None, linear_solver=None, block_nodes=2, memory=None,
+                 precondition=None, scene=None, specialise=True, fields=None,
                  start="auto") -> SolveOptions:
-    """Static settings of a solve. With `scene` and `specialise`, the choices that depend on
-    the scene's concrete values are made here (see `scene_variant`); without a scene, or
-    under tracing, the general path is used."""
-    if max_iterations is None:
-        max_iterations = 200 if method == "newton" else 20000
-    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 1:
-        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations!r}.")
-    rtol = _checks.finite_float("rtol", rtol)
-    ctol = _checks.finite_float("ctol", ctol)
-    if rtol <= 0 or ctol <= 0:
-        raise ValueError(f"rtol and ctol must be positive, got rtol={rtol}, ctol={ctol}.")
-    gtol = 1e-9 if gtol is None else _checks.finite_float("gtol", gtol)
-    if linear_solver == "auto":
-        linear_solver = "dense" if 3 * nodes <= DENSE_BELOW or discretisation == "chebyshev" else "banded"
-    if not isinstance(precondition, bool):
-        raise ValueError(f"precondition must be True or False, got {precondition!r}.")
-    if not isinstance(specialise, bool):
-        raise ValueError(f"specialise must be True or False, got {specialise!r}.")
+    """Static settings of a solve. `method` is a solver object or its name, with its
+    options as keywords (None: the solver's default; see `_solvers.as_solver`). With
+    `scene` and `specialise`, the choices that depend on the scene's concrete values are
+    made here (see `scene_variant`); without a scene, or under tracing, the general path
+    is used."""
+    solver = _solvers.as_solver(method, max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol,
+                                memory=memory, precondition=precondition, linear_solver=linear_solver)
+    discretisation = disc_mod.as_discretisation(discretisation)
+    if solver.linear_solver == "auto":
+        dense = 3 * nodes <= DENSE_BELOW or not discretisation.banded
+        solver = _solvers.replace(solver, linear_solver="dense" if dense else "banded")
+    _checks.boolean("specialise", specialise)
     twist_eliminated = specialise and scene is not None and scene_is_straight(scene)
     if fields is not None:
         if isinstance(fields, str) or not all(isinstance(f, str) for f in fields):
@@ -174,9 +190,7 @@ def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=1e-
             raise ValueError(f"fields has unknown name(s) {unknown}; known: {list(NODE_FIELDS)}.")
         fields = tuple(f for f in NODE_FIELDS if f in set(fields))
     _checks.one_of("start", start, STARTS)
-    return SolveOptions(int(nodes), method, discretisation, int(max_iterations), rtol, ctol, gtol,
-                        linear_solver, int(block_nodes), int(memory), precondition, twist_eliminated,
-                        fields, start)
+    return SolveOptions(int(nodes), solver, discretisation, int(block_nodes), twist_eliminated, fields, start)
 
 
 def scene_is_straight(scene) -> bool:
@@ -196,54 +210,52 @@ def check_initial_nodes(init, nodes):
     return jnp.asarray(array)
 
 
-def solve(scene: Scene, nodes: int = 64, method: str = "newton", *,
-          discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None,
-          max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
-          gtol: float | None = None, linear_solver: str = "auto", precondition: bool = True,
-          specialise: bool = True, fields=None, start: str = "auto", warn: bool = True) -> Solution:
+def solve(scene: Scene, nodes: int = 64, solver="newton", *,
+          discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None, specialise: bool = True,
+          fields=None, start: str = "auto", warn: bool = True, method=None, **solver_options) -> Solution:
     """Equilibrium of the rod in `scene` with the tether fixed.
 
     Args:
         scene: what to solve.
         nodes: number of nodes N, both ends included.
-        method: "newton" (exact Hessian, the default) or "lbfgs" (optax L-BFGS).
-        discretisation: "fd2" (second-order finite differences) or "chebyshev".
+        solver: "newton" (exact Hessian, the default) or "lbfgs", or a solver object
+            (`ec.Newton(...)`, `ec.LBFGS(...)`) carrying its options. `method` is the older
+            name of the same argument.
+        **solver_options: the solver's options when `solver` is a name: max_iterations
+            (Newton 200, L-BFGS 20000), rtol (converged when the predicted energy error is
+            below rtol (|E| + scale)), ctol (|Lam^2 - 1| for inextensible rods),
+            linear_solver ("auto", "banded" block-tridiagonal Cholesky, or "dense"), and for
+            L-BFGS gtol, memory and precondition (see `ec.LBFGS`). An option the solver has
+            no use for is refused.
+        discretisation: "fd2" (second-order finite differences), "spline" (cubic B-splines,
+            fourth order) or "chebyshev", or the object (`ec.FiniteDifference()`,
+            `ec.Spline()`, `ec.Chebyshev()`).
         init: optional starting nodes (N, 3) with columns u, v, phi; the tether replaces
             node 0's (u, v).
         start: without init, "auto" (default) starts from the lowest-energy of three shots
             along `scene.heading`: the geodesic and the two curves that follow the
             reference curvature as far as the surface allows; "geodesic" keeps to the
             geodesic.
-        max_iterations: iteration budget (Newton 200, L-BFGS 20000 by default).
-        rtol: converged when the predicted energy error is below rtol (|E| + scale).
-        ctol: tolerance on |Lam^2 - 1| for inextensible rods.
-        gtol: plain L-BFGS (precondition=False) stops when |grad E|_inf <= gtol.
-        linear_solver: "auto", "banded" (block-tridiagonal Cholesky) or "dense".
-        precondition: L-BFGS works in variables preconditioned by the Cholesky factor of
-            the exact Hessian, refreshed where progress stalls (default; see `_lbfgs`);
-            False runs plain optax L-BFGS.
         specialise: compile only what the scene needs (e.g. kbar = 0 eliminates phi);
             False runs the general path, for checking.
         fields: names of the per-node fields to compute (default all, see NODE_FIELDS);
             the others are None in the result.
         warn: emit a RuntimeWarning when the solve did not converge.
     """
-    disc = check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
-    options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,
-                           ctol=ctol, gtol=gtol, linear_solver=linear_solver,
-                           precondition=precondition, scene=scene, specialise=specialise,
-                           fields=fields, start=start)
+    solver = _solvers.from_arguments(solver, method, solver_options)
+    discretisation = check_solve_arguments(scene, nodes, solver, discretisation)
+    options = make_options(nodes, solver, discretisation, scene=scene, specialise=specialise, fields=fields,
+                           start=start)
     init = check_initial_nodes(init, nodes)
-    del disc
     if not specialise:
         scene = scene.replace(surface=scene.surface.general())
     if all(_checks.is_concrete(leaf) for leaf in jax.tree_util.tree_leaves((scene, init))):
         raw, _, timing = run_stages(scene, init, options)
     else:  # under jit or vmap: one traced program
-        start = time.perf_counter()
+        began = time.perf_counter()
         raw = _solve_compiled(scene, init, options)
-        timing = dict(time=time.perf_counter() - start, compile_time=0.0)
-    solution = Solution(**raw, **timing, method=method, discretisation=discretisation)
+        timing = dict(time=time.perf_counter() - began, compile_time=0.0)
+    solution = Solution(**raw, **timing, method=solver.name, discretisation=discretisation.name)
     if warn and not bool(np.all(np.asarray(solution.converged))):
         warnings.warn(f"elasticurve.solve did not converge: {solution.message}", RuntimeWarning, stacklevel=2)
     return solution
@@ -273,11 +285,11 @@ def _stage_options(options: SolveOptions):
     """The options each stage depends on; the rest are set to fixed values so that a stage
     compiled for one solve serves every solve that differs only elsewhere (for example
     `fields=` changes only the report, `start=` only the start)."""
-    neutral = SolveOptions(options.nodes, "newton", options.discretisation, 1, 1e-12, 1e-10, 1e-9,
-                           "dense", 2, 10, True, options.twist_eliminated, None, "auto")
+    neutral = SolveOptions(options.nodes, Newton(max_steps=1, linear_solver="dense"), options.discretisation,
+                           twist_eliminated=options.twist_eliminated)
     start = neutral._replace(start=options.start)
     minimise = options._replace(fields=None, start="auto")
-    report = neutral._replace(rtol=options.rtol, ctol=options.ctol, fields=options.fields)
+    report = neutral._replace(fields=options.fields).with_solver(rtol=options.rtol, ctol=options.ctol)
     return start, minimise, report
 
 
@@ -359,15 +371,13 @@ def minimise(problem, x0, options: SolveOptions, carry=None):
     """Stage 2: the minimisation from nodes x0 (N, 3), tether pinned; a MinimiseResult.
     `carry` (a NewtonCarry) continues a Newton solve stopped by its budget."""
     objective = _objective_from(problem, x0, options)
+    solver = options.solver
     lam0 = jnp.zeros(objective.n_constraints)
-    if options.method == "newton":
-        return newton(objective, objective.tether_values, lam0, max_iterations=options.max_iterations,
-                      rtol=options.rtol, ctol=options.ctol, carry=carry)
-    from ._lbfgs import lbfgs
-
-    return lbfgs(objective, objective.tether_values, lam0, problem.energy_floor,
-                 max_iterations=options.max_iterations, gtol=options.gtol, rtol=options.rtol,
-                 ctol=options.ctol, memory=options.memory, precondition=options.precondition)
+    state = None
+    if carry is not None:  # a continuation: the multipliers come with the carry
+        state = newton_init(objective, objective.tether_values, carry.lam, carry.escape_size, carry.failures,
+                            carry.just_updated)
+    return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0, state))
 
 
 def report(problem, x0, from_start, result, options: SolveOptions):

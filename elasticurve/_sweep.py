@@ -504,7 +504,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
           warm_start: bool = False, init=None, start: str = "auto", progress: bool = True, devices=None,
           discretisation: str = disc_mod.DEFAULT_DISCRETISATION, max_iterations: int | None = None,
           rtol: float = 1e-12, ctol: float = 1e-10, gtol: float | None = None,
-          linear_solver: str = "auto", precondition: bool = True, workers="auto", client=None,
+          linear_solver: str = "auto", precondition: bool | None = None, workers="auto", client=None,
           client_chunk: int | None = None, warn: bool = True) -> SweepResult:
     """Solve `scene` for every combination of swept values, batched through `jax.vmap`.
 
@@ -585,7 +585,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         if options.linear_solver == "dense" and linear_solver == "auto" and discretisation == "fd2":
             # Dense triangular solves hang when several CPU devices run them at once (XLA
             # CPU runtime, jax 0.10.2); the banded solver agrees with them to rounding.
-            options = options._replace(linear_solver="banded")
+            options = options.with_solver(linear_solver="banded")
         if options.linear_solver == "dense":
             raise ValueError("sweeps over several devices need the banded linear solver (dense "
                              "triangular solves hang on concurrent CPU devices); use discretisation="
@@ -597,7 +597,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
             # Dense triangular solves hang when two threads run them at once (XLA CPU
             # runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
             # with them to rounding.
-            options = options._replace(linear_solver="banded")
+            options = options.with_solver(linear_solver="banded")
         else:
             workers = 1  # the dense solver, asked for or needed (Chebyshev): one thread
     if pooled:

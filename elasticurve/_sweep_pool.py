@@ -36,7 +36,7 @@ import numpy as np
 
 from . import _programs, _status
 from ._energy import ENERGY_PARTS
-from ._newton import NewtonSettings, newton_init, newton_result, newton_step
+from ._newton import newton_init, newton_result
 from ._solve import objective_at, problem_of, report, start_is_unresolved, starting_nodes
 
 DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py)
@@ -49,10 +49,6 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not Linux
         return max(1, os.cpu_count() or 1)
-
-
-def _settings(options):
-    return NewtonSettings(options.max_iterations, options.rtol, options.ctol)
 
 
 def sweep_start(scenes, init, cold, options):
@@ -72,14 +68,14 @@ def sweep_start(scenes, init, cold, options):
 
 def sweep_advance(scenes, states, options, steps):
     """At most `steps` Newton iterations of every slot; (states, iterations evaluated per slot)."""
-    settings = _settings(options)
+    newton = options.solver
 
     def one(scene, state):
         objective = objective_at(problem_of(scene, options), state.x, options)
 
         def body(carry):
             st, k = carry
-            return newton_step(objective, st, settings), k + 1
+            return newton.step(objective, st), k + 1
 
         state, k = jax.lax.while_loop(lambda c: ~c[0].done & (c[1] < steps), body, (state, jnp.asarray(0)))
         return state, k

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _newton, _solve, _status
+from elasticurve import _newton, _solve, _solvers, _status
 from elasticurve._linalg import BlockTridiagonal, Dense
 
 
@@ -146,10 +146,10 @@ def test_damped_factor_of_a_positive_definite_matrix_is_unshifted():
 
 # The explicit Newton state
 
-SETTINGS = _newton.NewtonSettings(max_iterations=200, rtol=1e-12, ctol=1e-10)
-newton_step = eqx.filter_jit(_newton.newton_step)
-newton_run = eqx.filter_jit(_newton.newton_run)
-newton_result = eqx.filter_jit(_newton.newton_result)
+NEWTON = _newton.Newton(rtol=1e-12, ctol=1e-10, max_steps=200)
+newton_step = eqx.filter_jit(NEWTON.step)
+newton_run = eqx.filter_jit(lambda objective, state: _solvers.run(NEWTON, objective, None, None, state))
+newton_result = eqx.filter_jit(NEWTON.result)
 
 
 @pytest.fixture(scope="module", params=[True, False], ids=["extensible", "inextensible"])
@@ -159,9 +159,9 @@ def stepped(request):
     state = _newton.newton_init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
     states = [state]
     while not bool(states[-1].done):
-        assert len(states) <= SETTINGS.max_iterations + 1
-        states.append(newton_step(objective, states[-1], SETTINGS))
-    return objective, state, states, newton_run(objective, state, SETTINGS)
+        assert len(states) <= NEWTON.max_steps + 1
+        states.append(newton_step(objective, states[-1]))
+    return objective, state, states, newton_run(objective, state)
 
 
 def assert_same_solve(a, b):
@@ -187,16 +187,16 @@ def test_python_stepping_matches_the_compiled_loop(stepped):
         assert any(bool(s.just_updated) for s in states)
         assert float(jnp.max(jnp.abs(final.lam))) > 0.0
         c, _ = objective.constraint(final.x)
-        assert float(jnp.max(jnp.abs(c))) <= SETTINGS.ctol
+        assert float(jnp.max(jnp.abs(c))) <= NEWTON.ctol
 
 
 def test_pausing_and_resuming_takes_the_same_steps(stepped):
     objective, _, states, looped = stepped
     assert len(states) >= 4
     for k in range(1, len(states) - 1):
-        assert_same_solve(newton_run(objective, states[k], SETTINGS), looped)
+        assert_same_solve(newton_run(objective, states[k]), looped)
     # Resuming a finished state does nothing.
-    assert_same_solve(newton_run(objective, looped, SETTINGS), looped)
+    assert_same_solve(newton_run(objective, looped), looped)
 
 
 def test_newton_result_certifies_the_final_state(stepped):
@@ -224,7 +224,7 @@ def test_newton_result_certifies_the_final_state(stepped):
     np.testing.assert_array_equal(np.asarray(result.grad_full) * np.asarray(objective.mask), g)
     assert np.any(np.asarray(result.grad_full)[~free] != 0.0)  # the tether's own rows are kept
     assert float(result.decrement_sq) == pytest.approx(float(g @ newton_step_dense), rel=1e-6, abs=1e-30)
-    assert 0.5 * float(result.decrement_sq) <= SETTINGS.rtol * (abs(float(result.objective))
+    assert 0.5 * float(result.decrement_sq) <= NEWTON.rtol * (abs(float(result.objective))
                                                                  + float(objective.problem.energy_floor))
 
 
