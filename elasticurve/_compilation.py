@@ -1,9 +1,8 @@
 """Compiler settings that shorten JAX's compile times on CPU.
 
 XLA's CPU backend spends most of its compile time in its fusion emitters; turning them
-off (`--xla_cpu_use_fusion_emitters=false`) shortens the first solve of the default scene
-by 12-27 % (5.3-5.7 s against 6.5-7.3 s on the 2-core benchmark machine) with unchanged
-results and run times (benchmarks/README.md, compile_time.py). XLA reads its flags when the
+off (`--xla_cpu_use_fusion_emitters=false`) shortens first solves with unchanged results
+and run times (benchmarks/README.md, design choices; compile_time.py). XLA reads its flags when the
 backend starts, so this must run before the first JAX computation of the process; the
 library never does it on import. The CLI, the tests and the benchmarks call it; users
 can too, or set XLA_FLAGS themselves.

@@ -55,9 +55,8 @@ from ._newton import (
 )
 
 DEBUG = False
-# Measured on the ellipsoid, the saddle helix and the cylinder (64-256 nodes): windows of 5
-# iterations take 10-45% fewer L-BFGS iterations than windows of 10 or 20, for a few more
-# refreshes (benchmarks/lbfgs.py has the resulting rows).
+# A short window refreshes a stale factor sooner; 5 took the fewest L-BFGS iterations of
+# the windows tried (benchmarks/README.md, design choices; benchmarks/lbfgs.py).
 WINDOW = 5  # iterations over which |g_z|^2 must fall by STALL_FACTOR, else refresh
 STALL_FACTOR = 1e-1
 INNER_FRACTION = 1e-1  # inner tolerance / rtol (extensible): the refresh then usually confirms
@@ -142,8 +141,8 @@ class LbfgsState(NamedTuple):
 
 def _optax_lbfgs(lbfgs):
     # In the preconditioned variables the identity is already the right initial inverse
-    # Hessian (the first step is Newton's); optax's rescaling of it by s^T y / y^T y cost
-    # 0-55% more iterations there. Plain L-BFGS needs the rescaling.
+    # Hessian (the first step is Newton's); optax's rescaling of it by s^T y / y^T y costs
+    # iterations there (benchmarks/README.md, design choices). Plain L-BFGS needs it.
     return optax.lbfgs(memory_size=lbfgs.memory, scale_init_precond=not lbfgs.precondition,
                        linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
 

@@ -42,8 +42,7 @@ INVERSE_ITERATIONS = 12  # for the certificate, once per solve
 ESCAPE_ITERATIONS = 8  # for the escape direction, in the loop: the factor's shift is within
 # ten times -lambda_min, so a few steps already point along the unstable mode; under vmap
 # every branch of the loop runs for every element, so this count is paid each iteration.
-# Measured: 4 leaves a 20-length inextensible rod on the sphere (benchmarks/stability.py)
-# stalled near a saddle; 6 and 8 converge in 19 iterations, as 12 does.
+# Fewer than 6 left a long rod stalled near a saddle (benchmarks/README.md, design choices).
 MAX_HALVINGS = 40
 ARMIJO = 1e-4
 MAX_FAILURES = 3

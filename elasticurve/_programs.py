@@ -85,7 +85,7 @@ def compile_chain(stages):
         return programs, 0.0, 0.0  # nothing traced or compiled: the store had every stage
     traced = time.perf_counter()
     # Compile only once everything is traced: a compilation running beside tracing slows
-    # both (measured: 5.8 s against 3.5 s for the default scene's first solve).
+    # both, as they contend for the interpreter lock (benchmarks/README.md, design choices).
     futures = {index: _pool().submit(lowered.compile) for index, (_, lowered) in pending.items()}
     for index, (key, lowered) in pending.items():
         programs[index] = futures[index].result()

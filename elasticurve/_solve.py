@@ -27,8 +27,8 @@ from ._newton import PD_SHIFT, Newton, NewtonCarry, newton_init
 from ._objective import al_weight, make_objective
 from ._scene import Scene
 
-# Dense Cholesky beats the block-tridiagonal scan up to about this many unknowns (3N);
-# measured on this 2-core CPU (benchmarks/README.md): dense is faster at N = 32, slower at 64.
+# Dense Cholesky beats the block-tridiagonal scan up to about this many unknowns (3N)
+# (benchmarks/README.md, design choices).
 DENSE_BELOW = 100
 
 
