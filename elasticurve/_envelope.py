@@ -27,9 +27,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _checks, _programs
+from . import _checks, _programs, _tether_kkt
 from . import _discretisation as disc_mod
 from ._energy import make_problem
+from ._linalg import BlockTridiagonal
 from ._newton import PD_SHIFT, scaling
 from ._objective import tether_mask
 from ._solve import (
@@ -206,6 +207,40 @@ def equilibrium_energy(scene, nodes: int = 64, method: str = "newton", *,
     return (energy, aux) if has_aux else energy
 
 
+def _constrained_tangent(lin, h_full, z):
+    """(dx/dp (3N, 2), dmu/dp (M, 2), c_p (M, 2), the constraint's part of d2E*/dp2) of an
+    inextensible rod, from the KKT system [[H, J^T], [J, 0]] [dx; dmu] = -[r; c_p] of the
+    inner problem, H the augmented Lagrangian's Hessian (definite at a minimum; its
+    rho J^T W J part leaves the solution unchanged because J dx = -c_p).
+
+    With z = H^-1 r (the unconstrained tangent, one Cholesky solve) and w = c_p - J z, the
+    multipliers' part solves the same system with right-hand side [0; w]: dx = -z - a,
+    dmu = -b, and d2E*/dp2 = (L_pp - r^T z) + w^T dmu. L_pp - r^T z cancels to ~1e-10 of
+    L_pp (the stiff rho term), which Cholesky resolves; the second term is of the size of
+    the result, so an indefinite elimination is accurate enough for it. Banded Hessians:
+    the KKT matrix eliminated block by block, O(N) (`_tether_kkt`); dense ones: through the
+    Schur complement S = J H^-1 J^T."""
+    objective, mask, pinned = lin["objective"], lin["objective"].mask, lin["pinned"]
+    constraint = lambda y: lin["free"].constraint(y)[0]  # noqa: E731
+    bandwidth = objective.problem.discretisation.bandwidth
+    if isinstance(h_full, BlockTridiagonal):
+        components = objective.components
+        windows = _tether_kkt.banded_jacobian(constraint, lin["x_full"], objective.problem.nodes, components,
+                                              bandwidth)
+        c_p = _tether_kkt.window_columns(windows, pinned, components, bandwidth)
+        windows = _tether_kkt.mask_windows(windows, mask, components, bandwidth)
+        w = c_p - _tether_kkt.window_matvec(windows, z, components, bandwidth)
+        a, b = _tether_kkt.kkt_solve(h_full.pinned(mask), windows, jnp.zeros_like(z), w, components, bandwidth)
+        return -z - a, -b, w.T @ -b
+    jac_full = jax.jacfwd(constraint)(lin["x_full"])  # (m, 3N)
+    c_p = jac_full[:, pinned]
+    jac = jac_full * mask[None, :]
+    y = jax.vmap(lin["factor"].solve, in_axes=0, out_axes=1)(jac)  # (3N, m)
+    w = c_p - jac @ z
+    dmu = jnp.linalg.solve(jac @ y, w)
+    return -(z + y @ dmu), dmu, w.T @ dmu
+
+
 def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     """Everything the outer loop needs at one inner solution, from the inner solver's last
     derivatives (so this program holds no second derivative of its own): corrected E* and
@@ -217,20 +252,11 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     gradient = lin["grad_p"] - r.T @ delta  # d/dp [L - grad_x L . Delta]
     z = jax.vmap(factor.solve, in_axes=1, out_axes=1)(r)
     if lin["objective"].constrained:
-        # KKT system [[H, J^T], [J, 0]] [dx; dmu] = -[r; c_p] through the Schur complement
-        # S = J H^-1 J^T; H is the augmented Lagrangian's, definite at a minimum, and its
-        # rho J^T W J part leaves the solution unchanged because J dx = -c_p.
-        mask = lin["objective"].mask
-        jac_full = jax.jacfwd(lambda y: lin["free"].constraint(y)[0])(lin["x_full"])  # (m, 3N)
-        c_p = jac_full[:, lin["pinned"]]
-        jac = jac_full * mask[None, :]
-        y = jax.vmap(factor.solve, in_axes=0, out_axes=1)(jac)  # (3N, m)
-        dmu = jnp.linalg.solve(jac @ y, c_p - jac @ z)
-        dx = -(z + y @ dmu)
-        hessian = lin["l_pp"] + r.T @ dx + c_p.T @ dmu
+        dx, _, constraint_part = _constrained_tangent(lin, h_full, z)
+        hessian = (lin["l_pp"] - r.T @ z) + constraint_part
     else:
         dx = -z
-        hessian = lin["l_pp"] + r.T @ dx
+        hessian = lin["l_pp"] - r.T @ z
     hessian = 0.5 * (hessian + hessian.T)
     # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
     noise = HESSIAN_ROUNDING * jnp.max(jnp.abs(lin["l_pp"]))

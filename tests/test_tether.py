@@ -17,7 +17,7 @@ import pytest
 
 import elasticurve as ec
 from elasticurve import _envelope, _tether, _trust_region, surfaces
-from elasticurve._solve import make_options, solve_raw
+from elasticurve._solve import make_options, run_stages, solve_raw
 from elasticurve._surface import geometry_from_derivatives
 
 N = 32
@@ -443,3 +443,112 @@ def test_long_descent_to_the_box_corner_is_fast():
     assert result.inner_solves <= 5
     accepted = np.asarray(result.path.energy)[np.asarray(result.path.accepted)]
     assert np.all(np.diff(accepted) < 0)
+
+
+# ---------------------------------------------------------------------------------------
+# The inextensible outer Hessian in O(N) (issue 13): the KKT system of the inner problem
+# eliminated block by block (`_tether_kkt`) against the dense Schur complement it replaces.
+# ---------------------------------------------------------------------------------------
+
+def test_block_kkt_solve_matches_a_dense_solve():
+    """Random banded constraint windows (bandwidth 2, N - 1 constraints as fd2 has) and a
+    random definite block-tridiagonal H: the block elimination solves the KKT system, and
+    the windows read back from coloured JVPs are the Jacobian's entries."""
+    from elasticurve import _tether_kkt
+    from elasticurve._linalg import BlockTridiagonal
+
+    rng = np.random.default_rng(3)
+    nodes, components, bandwidth, block = 11, 3, 2, 2
+    size, blocks = nodes * components, -(-nodes // block)
+    # A definite banded H (half-bandwidth 2 nodes), padded to the blocks with the identity.
+    a = np.zeros((size, size))
+    for i in range(size):
+        for j in range(size):
+            if abs(i // components - j // components) <= bandwidth:
+                a[i, j] = rng.normal()
+    h = a @ a.T
+    h = np.where(np.abs(np.arange(size)[:, None] // 3 - np.arange(size)[None, :] // 3) <= bandwidth, h, 0.0)
+    h += size * np.eye(size)
+    padded = np.eye(blocks * block * components)
+    padded[:size, :size] = h
+    b = block * components
+    diag = np.stack([padded[k * b:(k + 1) * b, k * b:(k + 1) * b] for k in range(blocks)])
+    lower = np.stack([padded[(k + 1) * b:(k + 2) * b, k * b:(k + 1) * b] for k in range(blocks - 1)])
+    matrix = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), size)
+    np.testing.assert_allclose(np.asarray(matrix.to_dense()), h, atol=1e-12)
+    m = nodes - 1
+    windows = rng.normal(size=(m, 2 * bandwidth + 1, components))
+    jac = np.zeros((m, size))
+    for j in range(m):
+        for o in range(2 * bandwidth + 1):
+            n = j + o - bandwidth
+            if 0 <= n < nodes:
+                jac[j, n * components:(n + 1) * components] = windows[j, o]
+            else:
+                windows[j, o] = 0.0
+    rhs_x, rhs_mu = rng.normal(size=(size, 2)), rng.normal(size=(m, 2))
+    dx, dmu = _tether_kkt.kkt_solve(matrix, jnp.asarray(windows), jnp.asarray(rhs_x), jnp.asarray(rhs_mu),
+                                    components, bandwidth)
+    kkt = np.block([[h, jac.T], [jac, np.zeros((m, m))]])
+    expected = np.linalg.solve(kkt, np.concatenate([rhs_x, rhs_mu]))
+    np.testing.assert_allclose(np.asarray(dx), expected[:size], rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(dmu), expected[size:], rtol=1e-9, atol=1e-11)
+    # The windows of a nonlinear constraint with that support, from coloured JVPs.
+    coupling = jnp.asarray(windows)
+
+    def constraint(x):
+        local = x.reshape(nodes, components)
+        padded_nodes = jnp.concatenate([jnp.zeros((bandwidth, components)), local,
+                                        jnp.zeros((bandwidth, components))])
+        stacked = jnp.stack([padded_nodes[o:o + m] for o in range(2 * bandwidth + 1)], axis=1)
+        return jnp.sum(coupling * jnp.sin(stacked), axis=(1, 2))
+
+    x = jnp.asarray(rng.normal(size=size))
+    got = _tether_kkt.banded_jacobian(constraint, x, nodes, components, bandwidth)
+    dense = np.asarray(jax.jacfwd(constraint)(x))
+    np.testing.assert_allclose(np.asarray(_tether_kkt.window_matvec(got, jnp.eye(size), components, bandwidth)),
+                               dense, atol=1e-13)
+
+
+def _dense_outer_hessian(lin, h_dense):
+    """The outer Hessian as it was built before issue 13: the dense (M, 3N) constraint
+    Jacobian, M solves for y = H^-1 J^T and the dense Schur complement J y."""
+    factor, ok = _envelope._factor(h_dense.pinned(lin["objective"].mask))
+    r = lin["r"]
+    z = jax.vmap(factor.solve, in_axes=1, out_axes=1)(r)
+    jac_full = jax.jacfwd(lambda y: lin["free"].constraint(y)[0])(lin["x_full"])
+    c_p = jac_full[:, lin["pinned"]]
+    jac = jac_full * lin["objective"].mask[None, :]
+    y = jax.vmap(factor.solve, in_axes=0, out_axes=1)(jac)
+    dmu = jnp.linalg.solve(jac @ y, c_p - jac @ z)
+    dx = -(z + y @ dmu)
+    hessian = lin["l_pp"] + r.T @ dx + c_p.T @ dmu
+    return 0.5 * (hessian + hessian.T), dx
+
+
+def test_banded_outer_hessian_equals_the_dense_one():
+    """Inextensible helicoid helix at u0 = 0.9 (the solve the helicoid test compiles): the
+    O(N) outer Hessian and tangent dx*/dp from the banded Hessian equal the old dense
+    construction, to far below the outer Hessian's rounding level (1e-12 |L_pp|)."""
+    scene = helicoid_scene(0.9, INEXTENSIBLE)
+    options = make_options(N, "newton", "fd2")
+    raw, result, _ = run_stages(scene, None, options)
+    assert int(raw["status"]) == 0
+    x = _envelope.raw_nodes(raw).reshape(-1)
+    banded = make_options(N, "newton", "fd2", linear_solver="banded")
+
+    @jax.jit
+    def both(x, lam):
+        objective, _ = _envelope._objective(scene, x, banded)
+        (value, grad_full), h_full = objective.derivatives(objective.tether_values, lam)
+        model = _envelope._tether_model(scene, x, lam, value, grad_full, h_full, banded)
+        lin = _envelope._linearisation_from(scene, x, lam, value, grad_full, h_full, banded)
+        dense = _dense_outer_hessian(lin, ec._linalg.Dense(h_full.to_dense()))
+        return model, dense, type(h_full).__name__ == "BlockTridiagonal", lin["l_pp"]
+
+    lam = result.lam
+    (energy, gradient, hessian, dx, floor, noise), (hessian_dense, dx_dense), _, l_pp = both(x, lam)
+    assert float(noise) == pytest.approx(1e-12 * float(jnp.max(jnp.abs(l_pp))))
+    np.testing.assert_allclose(np.asarray(hessian), np.asarray(hessian_dense), rtol=0, atol=1e-3 * float(noise))
+    assert abs(float(hessian[0, 0])) > 1e3 * float(noise)  # the u0 curvature is resolved, not noise
+    np.testing.assert_allclose(np.asarray(dx), np.asarray(dx_dense), rtol=0, atol=1e-6 * float(jnp.max(jnp.abs(dx))))
