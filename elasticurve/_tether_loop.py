@@ -1,0 +1,252 @@
+"""The outer loop over the tether: one trust-region Newton step on E*(u0, v0) per inner
+solve, driven from Python over compiled programs.
+
+Each inner solve is `solve`'s (its shared compiled stages); the outer model at it comes
+from the inner solver's last Hessian (`_envelope._tether_model`: exact outer gradient and
+Hessian, and dx*/dp, which also predicts the next inner starting point, so warm starts are
+first-order accurate in the step); the acceptance and the next trial are one small
+compiled program (`_advance`, with the two-dimensional subproblem of `_trust_region`).
+K headings run one after another. The outer tolerance is relative to E* and floored at the
+inner solve's energy accuracy; a nearly singular outer Hessian at the end is a valley of
+minima (status 5, its direction returned) rather than something to creep along.
+
+Shapes: tether p (2,); nodes (N, 3) with columns u, v, phi; path arrays (steps, ...).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import _programs
+from . import _status as inner_status
+from ._envelope import _tether_model, raw_nodes
+from ._solve import _stage_options, problem_and_start, run_stages
+from ._trust_region import (
+    _active,
+    _restrict,
+    _truncate,
+    newton_decrement,
+    trust_region_step,
+    valley_split,
+    wrap,
+)
+
+# Outer status codes (the table with their messages is _status.OUTER).
+CONVERGED = inner_status.OUTER_CONVERGED
+BOUNDARY = inner_status.OUTER_BOUNDARY
+MAX_STEPS = inner_status.OUTER_MAX_STEPS
+STALLED = inner_status.OUTER_STALLED
+START_FAILED = inner_status.OUTER_START_FAILED
+VALLEY = inner_status.OUTER_VALLEY
+MINIMA = (CONVERGED, VALLEY)  # the statuses of a minimum of E* (`TetherResult.converged`)
+# Trust-region constants (Nocedal & Wright, alg. 4.1).
+ACCEPT_RATIO = 0.1
+SHRINK_RATIO = 0.25
+GROW_RATIO = 0.75
+# An accepted step on the trust boundary whose ratio exceeds GROW_RATIO triples the radius:
+# a long monotone descent (to a far minimum or a box corner) then takes log3 of the
+# distance in steps, not log2.
+EXPAND = 3.0
+# Relative level below which energy differences are rounding.
+ROUNDING = 1e-13
+
+
+
+class OuterSettings(NamedTuple):
+    """Static settings of one compiled outer loop (hashable)."""
+
+    inner: tuple  # SolveOptions
+    max_steps: int
+    outer_rtol: float
+    valley_rtol: float
+    radius: float  # initial trust radius, in units of the rod's reference length
+    max_radius: float
+
+
+class _Loop(NamedTuple):
+    step: jax.Array  # inner solves so far
+    done: jax.Array
+    status: jax.Array
+    radius: jax.Array
+    trial: jax.Array  # (2,) tether of the next inner solve
+    trial_init: jax.Array  # (N, 3) its starting nodes
+    tether: jax.Array  # (2,) accepted
+    energy: jax.Array
+    gradient: jax.Array
+    hessian: jax.Array
+    tangent: jax.Array  # (3N, 2) dx*/dp
+    raw: dict  # inner solution at the accepted tether
+    path_tether: jax.Array  # (max_steps, 2) every trial
+    path_energy: jax.Array
+    path_accepted: jax.Array
+    decrement: jax.Array  # outer Newton decrement^2 / 2 at the accepted point
+    active: jax.Array  # (2,) bool
+    noise: jax.Array  # rounding level of the outer Hessian at the accepted point
+    accuracy: jax.Array  # the inner solve's energy accuracy at the accepted point
+    valley: jax.Array  # (2,) valley direction (unit in the surface metric), zero if none
+
+
+def _inner(scene, p, start, options):
+    """One inner solve at tether p from nodes `start` (N, 3), through `solve`'s compiled
+    stages, and the outer model there (corrected E*, dE*/dp, d2E*/dp2, dx*/dp, floor,
+    noise) from one more compiled program."""
+    sc = eqx.tree_at(lambda s: s.tether, scene, p)
+    raw, result, _ = run_stages(sc, start, options)
+    x = raw_nodes(raw).reshape(-1)
+    # The multipliers Newton minimised the augmented Lagrangian with, from its state.
+    args = (sc, x, result.lam, result.objective, result.grad_full, result.hessian_full)
+    (model,), _, _ = _programs.compile_chain([("tether_model", _tether_model, {"options": options}, lambda: args)])
+    return (raw,) + tuple(model(*args))
+
+
+def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) -> _Loop:
+    """The outer loop's step after the inner solve at `st.trial`: acceptance, trust radius,
+    convergence test and the next trial with its warm start (one compiled program)."""
+    length = scene.reference.length
+    n = settings.inner.nodes
+
+    def metric_at(p):
+        g = scene.surface.geometry(p[0], p[1])
+        return jnp.array([[g.a_uu, g.a_uv], [g.a_uv, g.a_vv]])
+
+    def model_step(p, g, h, radius, noise, reach):
+        active = _active(p, g, lo, hi)
+        gf, hf, mf = _restrict(g, h, metric_at(p), ~active)
+        s = trust_region_step(gf, hf, mf, radius, noise)
+        s = jnp.where(active, 0.0, s)
+        # After a well-predicted step on the trust boundary (`reach`), a step that the
+        # model says still descends where its ray meets the box goes on to that face, if
+        # the face lies within max_radius (the ratio test checks the longer step).
+        face = _truncate(p, s, lo, hi, limit=jnp.inf)
+        slope_at_face = g @ s + face * (s @ h @ s)
+        length_at_face = face * jnp.sqrt(s @ metric_at(p) @ s)
+        to_face = reach & (face > 1.0) & (slope_at_face < 0) & (length_at_face <= settings.max_radius * length)
+        s = s * jnp.where(to_face, face, 1.0)
+        # A step that crosses a face is projected onto the box (the coordinate that meets
+        # it stops there, the other goes on), not shortened along its ray.
+        s = jnp.clip(p + s, lo, hi) - p
+        predicted = -(g @ s + 0.5 * s @ h @ s)
+        return s, predicted, active, gf, hf
+
+    first = st.step == 0
+    raw, energy, gradient, hessian, tangent, floor, noise = inner
+    finite = jnp.isfinite(energy) & jnp.all(jnp.isfinite(gradient))
+    ok = (raw["status"] == inner_status.CONVERGED) & finite
+    hessian = jnp.where(ok, hessian, jnp.nan)
+    # Acceptance: the first solve if it converged; later ones by the trust-region ratio.
+    s_taken = st.trial - st.tether
+    safe_periods = jnp.where(periods > 0, periods, 1.0)
+    s_taken = jnp.where(periods > 0, s_taken - periods * jnp.round(s_taken / safe_periods), s_taken)
+    predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
+    actual = st.energy - energy
+    rounding = ROUNDING * (jnp.abs(st.energy) + floor)
+    ratio = actual / jnp.where(jnp.abs(predicted) > 0, predicted, 1.0)
+    tiny = (jnp.abs(predicted) <= rounding) & (actual >= -rounding)
+    accept = ok & (first | (ratio > ACCEPT_RATIO) | tiny)
+    step_norm = jnp.sqrt(s_taken @ metric_at(st.tether) @ s_taken)
+    grow = ok & ~first & (ratio > GROW_RATIO) & (step_norm >= 0.99 * st.radius)
+    radius = jnp.where(first, st.radius,
+                       jnp.where(~ok | (ratio < SHRINK_RATIO) & ~tiny, SHRINK_RATIO * step_norm,
+                                 jnp.where(grow, jnp.minimum(EXPAND * jnp.maximum(st.radius, step_norm),
+                                                             settings.max_radius * length),
+                                           st.radius)))
+
+    def pick(new, old):
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
+
+    tether, e_acc, g_acc, h_acc, t_acc, raw_acc, noise_acc = pick(
+        (st.trial, energy, gradient, hessian, tangent, raw, noise),
+        (st.tether, st.energy, st.gradient, st.hessian, st.tangent, st.raw, st.noise))
+
+    # Convergence at the accepted point: Newton decrement on the free coordinates, against
+    # a tolerance relative to E* itself, floored at the inner solve's own energy accuracy
+    # rtol (|E*| + floor) (below it the decrement is the inner error, not the outer one).
+    s, _, active, gf, hf = model_step(tether, g_acc, h_acc, radius, noise_acc, grow)
+    decrement = newton_decrement(gf, hf, noise_acc)
+    accuracy = jnp.where(accept, settings.inner.rtol * (jnp.abs(energy) + floor), st.accuracy)
+    converged = decrement <= settings.outer_rtol * jnp.abs(e_acc) + accuracy
+    # A valley: a near-null curvature, along which the Newton model gains at most
+    # valley_rtol E* (no creeping along it), and across it converged to the outer
+    # tolerance or to the gain left along it, whichever is larger (in a curved valley each
+    # step along it disturbs the other direction by about as much as it gains).
+    tolerance = settings.outer_rtol * jnp.abs(e_acc) + accuracy
+    near_null, across, along, direction = valley_split(g_acc, h_acc, metric_at(tether), noise_acc)
+    interior = ~jnp.any(active)
+    valley = interior & near_null & (converged | (
+        (across <= jnp.maximum(tolerance, along)) & (along <= settings.valley_rtol * jnp.abs(e_acc) + accuracy)))
+    stop = converged | valley
+    status = jnp.select(
+        [first & ~ok, stop & ~interior, valley, converged,
+         radius <= 1e-12 * length, st.step + 1 >= settings.max_steps],
+        [START_FAILED, BOUNDARY, VALLEY, CONVERGED, STALLED, MAX_STEPS], MAX_STEPS)
+    done = (first & ~ok) | stop | (radius <= 1e-12 * length) | (st.step + 1 >= settings.max_steps)
+
+    # Next trial: the model's step, wrapped; warm start predicted by dx*/dp.
+    trial = jnp.clip(tether + s, lo, hi)
+    wrapped = wrap(trial, periods)
+    start = raw_nodes(raw_acc) + (t_acc @ s).reshape(n, 3)
+    start = start.at[:, :2].add(wrapped - trial)
+    state = _Loop(
+        step=st.step + 1, done=done, status=status, radius=radius, trial=wrapped,
+        trial_init=start, tether=tether, energy=e_acc, gradient=g_acc, hessian=h_acc,
+        tangent=t_acc, raw=raw_acc,
+        path_tether=st.path_tether.at[st.step].set(st.trial),
+        path_energy=st.path_energy.at[st.step].set(energy),
+        path_accepted=st.path_accepted.at[st.step].set(accept),
+        decrement=decrement, active=active, noise=noise_acc, accuracy=accuracy,
+        valley=jnp.where(valley, direction, 0.0),
+    )
+    # Strong dtypes throughout (a select over Python ints is weakly typed), so the state it
+    # returns has the structure it was given and the next call reuses this program.
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
+
+
+def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loop:
+    """One outer loop, driven from Python: inner solves through the shared stages, the
+    outer step through one small compiled program."""
+    options = settings.inner
+    if init is None:  # the same start as `solve` (options.start), so the first inner solve is solve's
+        start_options = _stage_options(options)[0]
+        (start_program,), _, _ = _programs.compile_chain(
+            [("start", problem_and_start, {"options": start_options}, lambda: (scene,))])
+        _, x0 = start_program(scene)  # solve's own first stage, shared with it
+    else:
+        x0 = init
+    p0 = scene.tether
+    nan2 = jnp.full((2,), jnp.nan)
+    inner = _inner(scene, p0, x0, options)
+    raw0 = jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype)
+                                  if jnp.issubdtype(a.dtype, jnp.floating) else jnp.zeros(a.shape, a.dtype),
+                                  inner[0])
+    state = _Loop(
+        step=jnp.asarray(0), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
+        radius=jnp.asarray(settings.radius) * scene.reference.length, trial=p0, trial_init=x0,
+        tether=p0, energy=jnp.asarray(jnp.nan), gradient=nan2, hessian=jnp.full((2, 2), jnp.nan),
+        tangent=jnp.zeros((3 * options.nodes, 2)), raw=raw0,
+        path_tether=jnp.full((settings.max_steps, 2), jnp.nan),
+        path_energy=jnp.full((settings.max_steps,), jnp.nan),
+        path_accepted=jnp.zeros((settings.max_steps,), bool),
+        decrement=jnp.asarray(jnp.inf), active=jnp.zeros((2,), bool), noise=jnp.asarray(0.0),
+        accuracy=jnp.asarray(0.0), valley=jnp.zeros((2,)),
+    )
+    # Strong dtypes, as the compiled step returns them, so its second call reuses its program.
+    state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
+    while True:
+        args = (scene, lo, hi, periods, state, inner)
+        (advance,), _, _ = _programs.compile_chain(
+            [("tether_advance", _advance, {"settings": settings}, lambda: args)])  # noqa: B023 (called at once)
+        state = advance(*args)
+        if bool(state.done):
+            return state
+        inner = _inner(scene, state.trial, state.trial_init, options)
+
+
+def _optimize_many(scene, headings, init, lo, hi, periods, settings):
+    """The outer loop from each heading in turn, results stacked along a leading axis."""
+    states = [_optimize_one(eqx.tree_at(lambda s: s.heading, scene, heading), init, lo, hi, periods, settings)
+              for heading in headings]
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
