@@ -43,9 +43,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
+from elasticurve import _envelope, surfaces  # noqa: E402
 from elasticurve import _status as ec_status  # noqa: E402
-from elasticurve import surfaces  # noqa: E402
-from elasticurve._solve import make_options, solve_raw  # noqa: E402
+from elasticurve._objective import tether_mask  # noqa: E402
+from elasticurve._solve import make_options, run_stages, solve_raw  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 INEXTENSIBLE = ec.Rod(gamma=0.1, nu=0.0, extensible=False)  # the paper's helicoid runs
@@ -216,40 +217,71 @@ def main():
 
 
 def helicoid_branches(nodes):
-    """E*(u0) of the helicoid helix (extensible), v0 = 0: fresh solves from the geodesic
-    start at each u0, and continuation (each solve warm-started from the previous one,
-    its nodes moved by the change of u0) upwards from u0 = 0.6 and downwards from 0.99."""
+    """E*(u0) of the helicoid helix (extensible), v0 = 0, along branches of inner minima:
+    continuation in steps of 0.005 with the outer loop's own predictor (nodes + dx*/dp du0,
+    `_envelope._tether_model`), recording E*, dE*/du0, d2E*/du0^2 and the lowest eigenvalue
+    of the inner Hessian (pinned tether), which falls to ~0 where a branch ends at a fold.
+    Branches: A from the geodesic start at u0 = 0.6 upwards (the one the loop follows from
+    there), C from the compatible helix at u0 = 1 downwards, B from the geodesic start at
+    u0 = 0.8 both ways."""
     scene = scenes(nodes)[4][1]
     options = make_options(nodes, "newton", "fd2")
-    solve = jax.jit(lambda sc, x0: solve_raw(sc, x0, options))
-    fresh_solve = jax.jit(lambda sc: solve_raw(sc, None, options))
+    model = jax.jit(lambda sc, x, lam, v, g, h: _envelope._tether_model(sc, x, lam, v, g, h, options))
+    mask = tether_mask(nodes, 3)
 
-    def at(u0):
-        return eqx.tree_at(lambda sc: sc.tether, scene, jnp.asarray([u0, 0.0]))
+    def solve(u0, init):
+        sc = eqx.tree_at(lambda s: s.tether, scene, jnp.asarray([u0, 0.0]))
+        raw, res, _ = run_stages(sc, init, options)
+        x = _envelope.raw_nodes(raw).reshape(-1)
+        energy, gradient, hessian, tangent, _, _ = model(sc, x, res.lam, res.objective, res.grad_full,
+                                                         res.hessian_full)
+        lowest = float(np.linalg.eigvalsh(np.asarray(res.hessian_full.pinned(mask).to_dense()))[0])
+        return dict(energy=float(energy), dE_du0=float(gradient[0]), d2E_du02=float(hessian[0, 0]),
+                    inner_lowest_eig=lowest, status=int(raw["status"]), iterations=int(raw["iterations"]),
+                    nodes=np.asarray(_envelope.raw_nodes(raw)), tangent=np.asarray(tangent))
 
-    def continuation(grid):
-        out, init = {}, None
-        for u0 in grid:
-            raw = fresh_solve(at(u0)) if init is None else solve(at(u0), jnp.asarray(init))
-            init = np.stack([np.asarray(raw["u"]), np.asarray(raw["v"]), np.asarray(raw["phi"])], 1)
-            out[round(float(u0), 4)] = (float(raw["energy"]), int(raw["status"]), float(init[:, 0].min()),
-                                       float(init[:, 0].max()))
-            init[:, 0] += 0.01 * (1 if grid[-1] > grid[0] else -1)
+    def follow(label, start, stop, step):
+        out, u0 = [], start
+        current = solve(u0, None)
+        while (stop - u0) * math.copysign(1.0, step) >= -1e-12:
+            out.append(dict(branch=label, u0=round(u0, 6), **{k: v for k, v in current.items()
+                                                             if k not in ("nodes", "tangent")},
+                            u_min=float(current["nodes"][:, 0].min()), u_max=float(current["nodes"][:, 0].max())))
+            guess = current["nodes"] + (current["tangent"] @ np.array([step, 0.0])).reshape(nodes, 3)
+            u0 += step
+            current = solve(u0, jnp.asarray(guess))
         return out
 
-    grid = np.round(np.arange(0.60, 1.1001, 0.01), 4)
-    up = continuation(grid)
-    down = continuation(grid[grid <= 0.99][::-1])
-    rows = []
-    for u0 in grid:
-        raw = fresh_solve(at(float(u0)))
-        key = round(float(u0), 4)
-        rows.append(dict(u0=key, fresh_energy=float(raw["energy"]), fresh_status=int(raw["status"]),
-                         up_energy=up[key][0], up_status=up[key][1], up_u_min=up[key][2], up_u_max=up[key][3],
-                         down_energy=down.get(key, (math.nan,) * 4)[0],
-                         down_status=down.get(key, (-1,) * 4)[1],
-                         down_u_min=down.get(key, (math.nan,) * 4)[2], down_u_max=down.get(key, (math.nan,) * 4)[3]))
-    return rows
+    return (follow("A", 0.6, 0.80, 0.005) + follow("C", 1.0, 0.76, -0.005)
+            + follow("B", 0.8, 0.74, -0.005) + follow("B", 0.805, 1.05, 0.005))
+
+
+def branch_summary(branches):
+    """Lines for tether.md: each branch's minima and where its continuation left it (the
+    step where max u along the rod jumps, the lowest inner eigenvalue just before)."""
+    lines = []
+    for label in ("A", "C", "B"):
+        rows = sorted((r for r in branches if r["branch"] == label), key=lambda r: r["u0"])
+        u0 = np.array([r["u0"] for r in rows])
+        energy = np.array([r["energy"] for r in rows])
+        u_max = np.array([r["u_max"] for r in rows])
+        # A jump of the rod's shape between neighbouring steps: a change of max u several
+        # times the step of u0 (on a smooth branch it moves by about the step).
+        jumps = np.flatnonzero(np.abs(np.diff(u_max)) > 4 * np.abs(np.diff(u0)))
+        minima = [i for i in range(1, len(rows) - 1) if energy[i] < energy[i - 1] and energy[i] < energy[i + 1]]
+        text = f"* branch {label}: " + ", ".join(f"local minimum E* = {energy[i]:.4e} at u0 = {u0[i]:.3f}"
+                                                 for i in minima)
+        for i in jumps:
+            lo, hi = rows[i], rows[i + 1]
+            text += (f"; continuation leaves it between u0 = {lo['u0']:.3f} and {hi['u0']:.3f} (max u "
+                     f"{lo['u_max']:.4f} -> {hi['u_max']:.4f}; E* {lo['energy']:.4e} -> {hi['energy']:.4e}; "
+                     f"lowest inner eigenvalue {min(lo['inner_lowest_eig'], hi['inner_lowest_eig']):.2e}, "
+                     f"against {max(r['inner_lowest_eig'] for r in rows):.2e} elsewhere on it: a fold)")
+        if energy.size:
+            top = int(np.argmax(energy))
+            text += f"; highest E* on it {energy[top]:.4e} at u0 = {u0[top]:.3f}"
+        lines.append(text + ".")
+    return lines
 
 
 def write(rows, paths, nodes, branches):
@@ -284,6 +316,10 @@ def write(rows, paths, nodes, branches):
     starts = [f"* {r['scene']}, 8 headings: {r['multi_starts']}." for r in rows if r["multi_inner_solves"]]
     if starts:
         lines += ["", "Multi-starts, per start:", ""] + starts
+    if branches:
+        lines += ["", "Branches of inner minima of the helicoid helix (extensible), E*(u0) at v0 = 0, continued "
+                  "in steps of 0.005 with the loop's predictor dx*/dp (tether_branches.csv):", ""]
+        lines += branch_summary(branches)
     (RESULTS / f"tether{suffix}.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 

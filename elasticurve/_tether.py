@@ -79,7 +79,7 @@ def _box(scene, box, margin):
 def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
                     discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
-                    radius: float = 0.1, max_radius: float = 1.0, margin: float = 1e-3,
+                    radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3,
                     max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
                     linear_solver: str = "auto",
                     warn: bool = True) -> TetherResult:
@@ -108,7 +108,10 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
             status 5 with `valley_direction`, instead of creeping along the valley.
         radius, max_radius: initial and largest trust radius, in units of the rod length
             (distances on the surface); an accepted step on the trust boundary that the
-            model predicted well triples the radius.
+            model predicted well triples the radius. A trial whose inner solution is not
+            the continuation of the accepted one (it misses the warm start dx*/dp s by more
+            than half that predicted change: another branch of inner minima) is rejected
+            and the radius shrinks, so a long first step cannot leave the start's branch.
         warn: warn when the result is not an interior minimum.
 
     Where E* has no minimum inside the box (the tether is pushed onto a face and the

@@ -4,8 +4,11 @@ solve, driven from Python over compiled programs.
 Each inner solve is `solve`'s (its shared compiled stages); the outer model at it comes
 from the inner solver's last Hessian (`_envelope._tether_model`: exact outer gradient and
 Hessian, and dx*/dp, which also predicts the next inner starting point, so warm starts are
-first-order accurate in the step); the acceptance and the next trial are one small
-compiled program (`_advance`, with the two-dimensional subproblem of `_trust_region`).
+first-order accurate in the step, and a trial whose inner solution misses that prediction by
+more than BRANCH_RATIO of it has jumped to another branch of inner minima and is
+rejected: the loop follows one branch continuously); the acceptance and the next trial
+are one small compiled program (`_advance`, with the two-dimensional subproblem of
+`_trust_region`).
 K headings run one after another. The outer tolerance is relative to E* and floored at the
 inner solve's energy accuracy; a nearly singular outer Hessian at the end is a valley of
 minima (status 5, its direction returned) rather than something to creep along.
@@ -24,6 +27,7 @@ import jax.numpy as jnp
 from . import _programs
 from . import _status as inner_status
 from ._envelope import _tether_model, raw_nodes
+from ._objective import tether_mask
 from ._solve import _stage_options, problem_and_start, run_stages
 from ._trust_region import (
     _active,
@@ -51,6 +55,11 @@ GROW_RATIO = 0.75
 # a long monotone descent (to a far minimum or a box corner) then takes log3 of the
 # distance in steps, not log2.
 EXPAND = 3.0
+# A trial whose inner solution misses its warm start dx*/dp s by more than BRANCH_RATIO
+# of that predicted change (max norm over the free unknowns, plus BRANCH_FLOOR in node
+# units for steps at rounding level) has jumped to another branch of inner minima.
+BRANCH_RATIO = 0.5
+BRANCH_FLOOR = 1e-8
 # Relative level below which energy differences are rounding.
 ROUNDING = 1e-13
 
@@ -141,6 +150,15 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
     s_taken = st.trial - st.tether
     safe_periods = jnp.where(periods > 0, periods, 1.0)
     s_taken = jnp.where(periods > 0, s_taken - periods * jnp.round(s_taken / safe_periods), s_taken)
+    # The branch is carried continuously: the trial's inner solution must lie within
+    # BRANCH_RATIO of the predicted change dx*/dp s from the warm start (a step along a
+    # smooth branch misses it by O(|s|^2): 0.001-0.26 measured; a jump to another branch
+    # of inner minima by 0.7). A jump is rejected like a failed solve.
+    pinned = tether_mask(n, 3) == 0
+    change = jnp.max(jnp.abs(st.tangent @ s_taken))
+    miss = jnp.max(jnp.where(pinned, 0.0, jnp.abs(raw_nodes(raw).reshape(-1) - st.trial_init.reshape(-1))))
+    continuous = first | (miss <= BRANCH_RATIO * change + BRANCH_FLOOR)
+    ok = ok & continuous
     predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
     actual = st.energy - energy
     rounding = ROUNDING * (jnp.abs(st.energy) + floor)

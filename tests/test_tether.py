@@ -362,7 +362,13 @@ def test_helicoid_helix_reaches_the_compatible_tether(rod):
     assert bool(result.converged) and int(result.status) == _tether.VALLEY
     assert float(result.energy) <= 1e-20
     assert abs(float(result.tether[0]) - 1.0) <= 1e-3
-    assert result.inner_solves <= 10
+    assert result.inner_solves <= 6
+    # The first step (the Newton step, to u0 = 1.125) lands on another branch of inner
+    # minima, lower than the start (1.2e-9 against 1.9e-9) but not the continuation of the
+    # start's solution: rejected by the branch test, not by its energy. Accepted, it led
+    # to that branch's minimum, 1.19e-10 at u0 = 1.249 (measured before the test).
+    assert not bool(result.path.accepted[1]) and float(result.path.energy[1]) < float(result.path.energy[0])
+    assert float(result.path.tether[1, 0]) > 1.1
     direction = np.asarray(result.valley_direction)
     # Unit in the metric a_vv = 1 + u^2 = 2, along v.
     assert abs(direction[0]) <= 1e-6 and direction[1] == pytest.approx(1 / math.sqrt(2), rel=1e-6)
@@ -429,18 +435,20 @@ def test_ellipsoid_valley_is_reported_with_its_direction():
     assert "valley direction" in result.summary()
 
 
-def test_long_descent_to_the_box_corner_is_fast():
-    """The paper's planar rod kbar = -1.1 on the hyperbolic paraboloid: E* falls to the box
-    corner (1, 1), 1.3 rod lengths away; the trust region triples after each
-    well-predicted step on its boundary, a step that crosses a face is projected onto it
-    and, when the model still descends there, goes on to the face, so the corner is
-    reached and certified in 5 inner solves (measured; 6 with doubling and ray
-    truncation; Nelder-Mead 32)."""
-    scene = ec.Scene(hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.1), EXTENSIBLE, tether=(0.1, 0.1))
+@pytest.mark.parametrize("kappa, tau, corner, solves", [(-1.1, 0.0, (1.0, 1.0), 4), (-1.2, -0.3, (1.0, -1.0), 5)],
+                         ids=["planar", "helix"])
+def test_long_descent_to_the_box_corner_is_fast(kappa, tau, corner, solves):
+    """The paper's planar rod kbar = -1.1 and helix kbar = -1.2, taubar = -0.3 on the
+    hyperbolic paraboloid: E* falls to a box corner, 1.3 rod lengths away. The trust region
+    starts at half a rod length and triples after each well-predicted step on its boundary;
+    a step that crosses a face is projected onto it and, when the model still descends
+    there, goes on to the face. Measured: 4 and 5 inner solves (5 and 6 from radius 0.1;
+    Nelder-Mead 32 and 26 at 64 nodes)."""
+    scene = ec.Scene(hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=kappa, tau=tau), EXTENSIBLE, tether=(0.1, 0.1))
     result = ec.optimize_tether(scene, N, box=((-1.0, 1.0), (-1.0, 1.0)), warn=False)
     assert int(result.status) == _tether.BOUNDARY and not bool(result.converged)
-    np.testing.assert_allclose(np.asarray(result.tether), [1.0, 1.0])
-    assert result.inner_solves <= 5
+    np.testing.assert_allclose(np.asarray(result.tether), corner)
+    assert result.inner_solves <= solves
     accepted = np.asarray(result.path.energy)[np.asarray(result.path.accepted)]
     assert np.all(np.diff(accepted) < 0)
 
