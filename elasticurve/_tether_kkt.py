@@ -2,7 +2,8 @@
 block tridiagonal once unknowns and multipliers are ordered by node blocks.
 
 For an inextensible rod the outer Hessian is d2E*/dp2 = L_pp + r^T dx + c_p^T dmu, with
-(dx, dmu) the solution of the inner problem's KKT system (PHYSICS.md, tether Hessian)
+(dx, dmu) the solution of the inner problem's KKT system (implicit differentiation of its
+optimality conditions; the tether gradient of PHYSICS.md differentiated once more)
 
     [[H, J^T], [J, 0]] [dx; dmu] = -[r; c_p],
 

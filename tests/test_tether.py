@@ -418,7 +418,10 @@ def test_ellipsoid_valley_is_reported_with_its_direction():
     valley's direction, an eigenvector of the near-null curvature."""
     scene = ec.Scene(ec.Surface(_ellipsoid), ec.ReferenceCurve(kappa=1.0, length=2.0), ec.Rod(gamma=0.05, nu=0.3),
                      tether=(math.pi / 2, 0.3), heading=math.pi / 2)
-    result = ec.optimize_tether(scene, N, max_steps=30, warn=False)
+    # radius 0.1: from the default 0.5 the first steps land further along the valley, at
+    # another local minimum along it (2.89e-10 at (0.638, -0.851), soft curvature 4.5e-9 > 0,
+    # 14 solves; measured), which this test of the valley's floor is not about.
+    result = ec.optimize_tether(scene, N, max_steps=30, warn=False, radius=0.1)
     assert int(result.status) == _tether.VALLEY and bool(result.converged)
     assert float(result.energy) <= 1.1 * 5.998e-11 and float(result.energy) < 2e-6 * float(result.path.energy[0])
     assert result.inner_solves <= 16
