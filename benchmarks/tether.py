@@ -160,7 +160,13 @@ def main():
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--nodes", type=int, default=64)
     parser.add_argument("--only", type=int, nargs="*", help="indices of scenes to run")
+    parser.add_argument("--markdown", action="store_true",
+                        help="only rewrite tether.md from this node count's tether.csv and tether_branches.csv")
     args = parser.parse_args()
+    if args.markdown:
+        rows, branches = read_results(args.nodes)
+        write_markdown(rows, args.nodes, branches)
+        return
     RESULTS.mkdir(parents=True, exist_ok=True)
     rows, paths = [], []
     for index, (name, scene, box, init, note) in enumerate(scenes(args.nodes)):
@@ -257,29 +263,40 @@ def helicoid_branches(nodes):
 
 
 def branch_summary(branches):
-    """Lines for tether.md: each branch's minima and where its continuation left it (the
-    step where max u along the rod jumps, the lowest inner eigenvalue just before)."""
+    """Lines for tether.md, one per continuation (rows in the order they were solved): its
+    local minima and highest E* while it stays on its branch, and where it leaves it (the
+    first step where max u along the rod jumps by several times the step of u0, with the
+    lowest eigenvalue of the inner Hessian there against the one at its start)."""
+    segments, current = [], []
+    for row in branches:
+        if current and (row["branch"] != current[-1]["branch"] or len(current) >= 2 and (
+                (row["u0"] - current[-1]["u0"]) * (current[-1]["u0"] - current[-2]["u0"]) < 0)):
+            segments.append(current)
+            current = []
+        current.append(row)
+    segments.append(current)
     lines = []
-    for label in ("A", "C", "B"):
-        rows = sorted((r for r in branches if r["branch"] == label), key=lambda r: r["u0"])
+    for rows in segments:
         u0 = np.array([r["u0"] for r in rows])
         energy = np.array([r["energy"] for r in rows])
         u_max = np.array([r["u_max"] for r in rows])
-        # A jump of the rod's shape between neighbouring steps: a change of max u several
-        # times the step of u0 (on a smooth branch it moves by about the step).
         jumps = np.flatnonzero(np.abs(np.diff(u_max)) > 4 * np.abs(np.diff(u0)))
-        minima = [i for i in range(1, len(rows) - 1) if energy[i] < energy[i - 1] and energy[i] < energy[i + 1]]
-        text = f"* branch {label}: " + ", ".join(f"local minimum E* = {energy[i]:.4e} at u0 = {u0[i]:.3f}"
-                                                 for i in minima)
-        for i in jumps:
-            lo, hi = rows[i], rows[i + 1]
-            text += (f"; continuation leaves it between u0 = {lo['u0']:.3f} and {hi['u0']:.3f} (max u "
-                     f"{lo['u_max']:.4f} -> {hi['u_max']:.4f}; E* {lo['energy']:.4e} -> {hi['energy']:.4e}; "
-                     f"lowest inner eigenvalue {min(lo['inner_lowest_eig'], hi['inner_lowest_eig']):.2e}, "
-                     f"against {max(r['inner_lowest_eig'] for r in rows):.2e} elsewhere on it: a fold)")
-        if energy.size:
-            top = int(np.argmax(energy))
-            text += f"; highest E* on it {energy[top]:.4e} at u0 = {u0[top]:.3f}"
+        end = int(jumps[0]) + 1 if jumps.size else len(rows)
+        on = slice(0, end)
+        direction = "up" if u0[-1] > u0[0] else "down"
+        minima = [i for i in range(1, end - 1) if energy[i] < energy[i - 1] and energy[i] < energy[i + 1]]
+        top = int(np.argmax(energy[on]))
+        text = (f"* branch {rows[0]['branch']}, continued {direction} from u0 = {u0[0]:.3f}: E* from "
+                f"{energy[0]:.4e}; " + "".join(f"local minimum {energy[i]:.4e} at u0 = {u0[i]:.3f}; " for i in minima)
+                + f"highest {energy[top]:.4e} at u0 = {u0[top]:.3f}")
+        if jumps.size:
+            last, landed = rows[end - 1], rows[end]
+            text += (f"; it ends between u0 = {last['u0']:.3f} and {landed['u0']:.3f}, where the inner Hessian's "
+                     f"lowest eigenvalue has fallen to {last['inner_lowest_eig']:.2e} (from "
+                     f"{rows[0]['inner_lowest_eig']:.2e} at its start: a fold); the next solve lands on another "
+                     f"branch (max u {last['u_max']:.4f} -> {landed['u_max']:.4f}, E* {landed['energy']:.4e})")
+        else:
+            text += f"; no jump up to u0 = {u0[-1]:.3f} (E* {energy[-1]:.4e})"
         lines.append(text + ".")
     return lines
 
@@ -295,6 +312,33 @@ def write(rows, paths, nodes, branches):
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+    write_markdown(rows, nodes, branches)
+    write_paths(paths, nodes)
+
+
+def read_results(nodes):
+    """(rows, branches) back from the CSVs `write` wrote, numbers as numbers."""
+    suffix = "" if nodes == 64 else f"_n{nodes}"
+
+    def number(text):
+        try:
+            value = float(text)
+        except ValueError:
+            return text
+        return int(value) if value.is_integer() and "." not in text and "e" not in text.lower() else value
+
+    def load(name):
+        path = RESULTS / name
+        if not path.exists():
+            return None
+        with open(path, newline="") as handle:
+            return [{k: number(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+
+    return load(f"tether{suffix}.csv"), load(f"tether_branches{suffix}.csv")
+
+
+def write_markdown(rows, nodes, branches):
+    suffix = "" if nodes == 64 else f"_n{nodes}"
     lines = [f"Tether optimisation, {nodes} nodes (fd2, Newton inner solves, rtol 1e-12). Wall times exclude "
              "compilation; the machine was shared.", "",
              "| scene | method | E*/Sigma | (u0, v0) | inner solves | wall time [s] | status |",
@@ -321,6 +365,10 @@ def write(rows, paths, nodes, branches):
                   "in steps of 0.005 with the loop's predictor dx*/dp (tether_branches.csv):", ""]
         lines += branch_summary(branches)
     (RESULTS / f"tether{suffix}.md").write_text("\n".join(lines) + "\n")
+
+
+def write_paths(paths, nodes):
+    suffix = "" if nodes == 64 else f"_n{nodes}"
     import matplotlib
 
     matplotlib.use("Agg")
