@@ -79,7 +79,7 @@ def _box(scene, box, margin):
 def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
                     discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
-                    radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3,
+                    radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3, follow_branch: bool = True,
                     max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
                     linear_solver: str = "auto",
                     warn: bool = True) -> TetherResult:
@@ -112,6 +112,9 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
             the continuation of the accepted one (it misses the warm start dx*/dp s by more
             than half that predicted change: another branch of inner minima) is rejected
             and the radius shrinks, so a long first step cannot leave the start's branch.
+        follow_branch: that test on (the default); False accepts a trial on another branch
+            when the ratio test does (the loop then minimises a patchwork of branches, as
+            Nelder-Mead does, and may land lower or higher than its start's branch would).
         warn: warn when the result is not an interior minimum.
 
     Where E* has no minimum inside the box (the tether is pushed onto a face and the
@@ -130,6 +133,8 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
             raise ValueError(f"{name} must be positive, got {value!r}.")
     if not _checks.finite_float("margin", margin) >= 0:
         raise ValueError(f"margin must be non-negative, got {margin!r}.")
+    if not isinstance(follow_branch, bool):
+        raise ValueError(f"follow_branch must be True or False, got {follow_branch!r}.")
     if not _checks.is_concrete(scene.tether):
         raise ValueError("optimize_tether needs a concrete scene (it checks the box in Python).")
     lo, hi, periods, box_used = _box(scene, box, float(margin))
@@ -143,7 +148,7 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
         if batch.shape[0] < 1:
             raise ValueError("headings must hold at least one heading.")
     settings = OuterSettings(options, int(max_steps), float(outer_rtol), float(valley_rtol), float(radius),
-                             float(max_radius))
+                             float(max_radius), follow_branch)
     start = time.perf_counter()
     states = jax.block_until_ready(_optimize_many(scene, batch, init, lo, hi, periods, settings))
     elapsed = time.perf_counter() - start

@@ -74,6 +74,7 @@ class OuterSettings(NamedTuple):
     valley_rtol: float
     radius: float  # initial trust radius, in units of the rod's reference length
     max_radius: float
+    follow_branch: bool = True  # reject trials whose inner solution jumped to another branch
 
 
 class _Loop(NamedTuple):
@@ -157,7 +158,7 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
     pinned = tether_mask(n, 3) == 0
     change = jnp.max(jnp.abs(st.tangent @ s_taken))
     miss = jnp.max(jnp.where(pinned, 0.0, jnp.abs(raw_nodes(raw).reshape(-1) - st.trial_init.reshape(-1))))
-    continuous = first | (miss <= BRANCH_RATIO * change + BRANCH_FLOOR)
+    continuous = first | (miss <= BRANCH_RATIO * change + BRANCH_FLOOR) | (not settings.follow_branch)
     ok = ok & continuous
     predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
     actual = st.energy - energy
