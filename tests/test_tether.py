@@ -379,7 +379,7 @@ def test_helicoid_helix_reaches_the_compatible_tether(rod):
 def test_follow_branch_false_accepts_the_jump():
     """With the branch test off, the same first step from u0 = 0.95 (to 1.125, onto another
     branch of inner minima with lower E*) passes the ratio test, and the loop ends at that
-    branch's minimum, 1.19e-10 at u0 = 1.249, not at the compatible helix (measured)."""
+    branch's minimum, 1.18e-10 at u0 = 1.249, not at the compatible helix (measured)."""
     result = ec.optimize_tether(helicoid_scene(0.95), N, max_steps=30, warn=False, follow_branch=False)
     assert bool(result.path.accepted[1]) and float(result.path.tether[1, 0]) > 1.1
     assert bool(result.converged) and float(result.energy) > 1e-11
