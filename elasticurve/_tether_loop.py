@@ -64,7 +64,6 @@ BRANCH_FLOOR = 1e-8
 ROUNDING = 1e-13
 
 
-
 class OuterSettings(NamedTuple):
     """Static settings of one compiled outer loop (hashable)."""
 
@@ -153,8 +152,8 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
     s_taken = jnp.where(periods > 0, s_taken - periods * jnp.round(s_taken / safe_periods), s_taken)
     # The branch is carried continuously: the trial's inner solution must lie within
     # BRANCH_RATIO of the predicted change dx*/dp s from the warm start (a step along a
-    # smooth branch misses it by O(|s|^2): 0.001-0.26 measured; a jump to another branch
-    # of inner minima by 0.7). A jump is rejected like a failed solve.
+    # smooth branch misses it by O(|s|^2); the measured misses are in benchmarks/README.md,
+    # tether.py). A jump to another branch of inner minima is rejected like a failed solve.
     pinned = tether_mask(n, 3) == 0
     change = jnp.max(jnp.abs(st.tangent @ s_taken))
     miss = jnp.max(jnp.where(pinned, 0.0, jnp.abs(raw_nodes(raw).reshape(-1) - st.trial_init.reshape(-1))))
