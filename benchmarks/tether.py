@@ -160,11 +160,16 @@ def main():
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--nodes", type=int, default=64)
     parser.add_argument("--only", type=int, nargs="*", help="indices of scenes to run")
+    parser.add_argument("--branches", action="store_true",
+                        help="only rerun the helicoid branches (tether_branches.csv) and rewrite tether.md")
     parser.add_argument("--markdown", action="store_true",
                         help="only rewrite tether.md from this node count's tether.csv and tether_branches.csv")
     args = parser.parse_args()
-    if args.markdown:
+    if args.markdown or args.branches:
         rows, branches = read_results(args.nodes)
+        if args.branches:
+            branches = helicoid_branches(args.nodes)
+            write_branches(branches, args.nodes)
         write_markdown(rows, args.nodes, branches)
         return
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -229,7 +234,8 @@ def helicoid_branches(nodes):
     of the inner Hessian (pinned tether), which falls to ~0 where a branch ends at a fold.
     Branches: A from the geodesic start at u0 = 0.6 upwards (the one the loop follows from
     there), C from the compatible helix at u0 = 1 downwards, B from the geodesic start at
-    u0 = 0.8 both ways."""
+    u0 = 0.8 both ways. Beside each, a fresh solve from the geodesic start at that u0
+    (fresh_energy, fresh_u_max: the landscape of independent solves)."""
     scene = scenes(nodes)[4][1]
     options = make_options(nodes, "newton", "fd2")
     model = jax.jit(lambda sc, x, lam, v, g, h: _envelope._tether_model(sc, x, lam, v, g, h, options))
@@ -250,9 +256,11 @@ def helicoid_branches(nodes):
         out, u0 = [], start
         current = solve(u0, None)
         while (stop - u0) * math.copysign(1.0, step) >= -1e-12:
+            fresh = solve(u0, None)  # from the geodesic start, as ec.solve(scene) would
             out.append(dict(branch=label, u0=round(u0, 6), **{k: v for k, v in current.items()
                                                              if k not in ("nodes", "tangent")},
-                            u_min=float(current["nodes"][:, 0].min()), u_max=float(current["nodes"][:, 0].max())))
+                            u_min=float(current["nodes"][:, 0].min()), u_max=float(current["nodes"][:, 0].max()),
+                            fresh_energy=fresh["energy"], fresh_u_max=float(fresh["nodes"][:, 0].max())))
             guess = current["nodes"] + (current["tangent"] @ np.array([step, 0.0])).reshape(nodes, 3)
             u0 += step
             current = solve(u0, jnp.asarray(guess))
@@ -262,11 +270,10 @@ def helicoid_branches(nodes):
             + follow("B", 0.8, 0.74, -0.005) + follow("B", 0.805, 1.05, 0.005))
 
 
-def branch_summary(branches):
-    """Lines for tether.md, one per continuation (rows in the order they were solved): its
-    local minima and highest E* while it stays on its branch, and where it leaves it (the
-    first step where max u along the rod jumps by several times the step of u0, with the
-    lowest eigenvalue of the inner Hessian there against the one at its start)."""
+def _segments(branches):
+    """The continuations (rows in the order they were solved), each split where the label
+    changes or u0 turns, and the index where each first jumps to another branch (a change
+    of max u along the rod of several times the step of u0; len(rows) if it never does)."""
     segments, current = [], []
     for row in branches:
         if current and (row["branch"] != current[-1]["branch"] or len(current) >= 2 and (
@@ -275,13 +282,24 @@ def branch_summary(branches):
             current = []
         current.append(row)
     segments.append(current)
-    lines = []
+    out = []
     for rows in segments:
         u0 = np.array([r["u0"] for r in rows])
-        energy = np.array([r["energy"] for r in rows])
         u_max = np.array([r["u_max"] for r in rows])
         jumps = np.flatnonzero(np.abs(np.diff(u_max)) > 4 * np.abs(np.diff(u0)))
-        end = int(jumps[0]) + 1 if jumps.size else len(rows)
+        out.append((rows, int(jumps[0]) + 1 if jumps.size else len(rows)))
+    return out
+
+
+def branch_summary(branches):
+    """Lines for tether.md, one per continuation (rows in the order they were solved): its
+    local minima and highest E* while it stays on its branch, and where it leaves it (the
+    first step where max u along the rod jumps by several times the step of u0, with the
+    lowest eigenvalue of the inner Hessian there against the one at its start)."""
+    lines = []
+    for rows, end in _segments(branches):
+        u0 = np.array([r["u0"] for r in rows])
+        energy = np.array([r["energy"] for r in rows])
         on = slice(0, end)
         direction = "up" if u0[-1] > u0[0] else "down"
         minima = [i for i in range(1, end - 1) if energy[i] < energy[i - 1] and energy[i] < energy[i + 1]]
@@ -289,7 +307,7 @@ def branch_summary(branches):
         text = (f"* branch {rows[0]['branch']}, continued {direction} from u0 = {u0[0]:.3f}: E* from "
                 f"{energy[0]:.4e}; " + "".join(f"local minimum {energy[i]:.4e} at u0 = {u0[i]:.3f}; " for i in minima)
                 + f"highest {energy[top]:.4e} at u0 = {u0[top]:.3f}")
-        if jumps.size:
+        if end < len(rows):
             last, landed = rows[end - 1], rows[end]
             text += (f"; it ends between u0 = {last['u0']:.3f} and {landed['u0']:.3f}, where the inner Hessian's "
                      f"lowest eigenvalue has fallen to {last['inner_lowest_eig']:.2e} (from "
@@ -301,19 +319,40 @@ def branch_summary(branches):
     return lines
 
 
+def fresh_summary(branches):
+    """E* of a fresh solve at a few u0, and the continued branch it lands on (the one whose
+    E* there agrees to 1e-8 relative, continuations counted only until they jump)."""
+    on_branch = [row for rows, end in _segments(branches) for row in rows[:end]]
+    parts = []
+    for u0 in (0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0):
+        rows = [r for r in branches if abs(r["u0"] - u0) < 1e-9]
+        if not rows:
+            continue
+        fresh = rows[0]["fresh_energy"]
+        on = sorted({r["branch"] for r in on_branch
+                     if abs(r["u0"] - u0) < 1e-9 and abs(r["energy"] - fresh) <= 1e-8 * abs(fresh) + 1e-20})
+        parts.append(f"u0 = {u0:.2f}: {fresh:.3e} ({'/'.join(on) if on else 'none of the continued branches'})")
+    return "; ".join(parts)
+
+
 def write(rows, paths, nodes, branches):
     suffix = "" if nodes == 64 else f"_n{nodes}"
     if branches:
-        with open(RESULTS / f"tether_branches{suffix}.csv", "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(branches[0]))
-            writer.writeheader()
-            writer.writerows(branches)
+        write_branches(branches, nodes)
     with open(RESULTS / f"tether{suffix}.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     write_markdown(rows, nodes, branches)
     write_paths(paths, nodes)
+
+
+def write_branches(branches, nodes):
+    suffix = "" if nodes == 64 else f"_n{nodes}"
+    with open(RESULTS / f"tether_branches{suffix}.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(branches[0]))
+        writer.writeheader()
+        writer.writerows(branches)
 
 
 def read_results(nodes):
@@ -364,6 +403,9 @@ def write_markdown(rows, nodes, branches):
         lines += ["", "Branches of inner minima of the helicoid helix (extensible), E*(u0) at v0 = 0, continued "
                   "in steps of 0.005 with the loop's predictor dx*/dp (tether_branches.csv):", ""]
         lines += branch_summary(branches)
+        if "fresh_energy" in branches[0]:
+            lines += ["", "Fresh solves from the geodesic start (the landscape of independent solves, as "
+                      "`ec.solve` at each tether): " + fresh_summary(branches) + "."]
     (RESULTS / f"tether{suffix}.md").write_text("\n".join(lines) + "\n")
 
 
