@@ -43,9 +43,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
+from elasticurve import _envelope, surfaces  # noqa: E402
 from elasticurve import _status as ec_status  # noqa: E402
-from elasticurve import surfaces  # noqa: E402
-from elasticurve._solve import make_options, solve_raw  # noqa: E402
+from elasticurve._objective import tether_mask  # noqa: E402
+from elasticurve._solve import make_options, run_stages, solve_raw  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 INEXTENSIBLE = ec.Rod(gamma=0.1, nu=0.0, extensible=False)  # the paper's helicoid runs
@@ -159,7 +160,18 @@ def main():
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--nodes", type=int, default=64)
     parser.add_argument("--only", type=int, nargs="*", help="indices of scenes to run")
+    parser.add_argument("--branches", action="store_true",
+                        help="only rerun the helicoid branches (tether_branches.csv) and rewrite tether.md")
+    parser.add_argument("--markdown", action="store_true",
+                        help="only rewrite tether.md from this node count's tether.csv and tether_branches.csv")
     args = parser.parse_args()
+    if args.markdown or args.branches:
+        rows, branches = read_results(args.nodes)
+        if args.branches:
+            branches = helicoid_branches(args.nodes)
+            write_branches(branches, args.nodes)
+        write_markdown(rows, args.nodes, branches)
+        return
     RESULTS.mkdir(parents=True, exist_ok=True)
     rows, paths = [], []
     for index, (name, scene, box, init, note) in enumerate(scenes(args.nodes)):
@@ -216,53 +228,156 @@ def main():
 
 
 def helicoid_branches(nodes):
-    """E*(u0) of the helicoid helix (extensible), v0 = 0: fresh solves from the geodesic
-    start at each u0, and continuation (each solve warm-started from the previous one,
-    its nodes moved by the change of u0) upwards from u0 = 0.6 and downwards from 0.99."""
+    """E*(u0) of the helicoid helix (extensible), v0 = 0, along branches of inner minima:
+    continuation in steps of 0.005 with the outer loop's own predictor (nodes + dx*/dp du0,
+    `_envelope._tether_model`), recording E*, dE*/du0, d2E*/du0^2 and the lowest eigenvalue
+    of the inner Hessian (pinned tether), which falls to ~0 where a branch ends at a fold.
+    Branches: A from the geodesic start at u0 = 0.6 upwards (the one the loop follows from
+    there), C from the compatible helix at u0 = 1 downwards, B from the geodesic start at
+    u0 = 0.8 both ways. Beside each, a fresh solve from the geodesic start at that u0
+    (fresh_energy, fresh_u_max: the landscape of independent solves)."""
     scene = scenes(nodes)[4][1]
     options = make_options(nodes, "newton", "fd2")
-    solve = jax.jit(lambda sc, x0: solve_raw(sc, x0, options))
-    fresh_solve = jax.jit(lambda sc: solve_raw(sc, None, options))
+    model = jax.jit(lambda sc, x, lam, v, g, h: _envelope._tether_model(sc, x, lam, v, g, h, options))
+    mask = tether_mask(nodes, 3)
 
-    def at(u0):
-        return eqx.tree_at(lambda sc: sc.tether, scene, jnp.asarray([u0, 0.0]))
+    def solve(u0, init):
+        sc = eqx.tree_at(lambda s: s.tether, scene, jnp.asarray([u0, 0.0]))
+        raw, res, _ = run_stages(sc, init, options)
+        x = _envelope.raw_nodes(raw).reshape(-1)
+        energy, gradient, hessian, tangent, _, _ = model(sc, x, res.lam, res.objective, res.grad_full,
+                                                         res.hessian_full)
+        lowest = float(np.linalg.eigvalsh(np.asarray(res.hessian_full.pinned(mask).to_dense()))[0])
+        return dict(energy=float(energy), dE_du0=float(gradient[0]), d2E_du02=float(hessian[0, 0]),
+                    inner_lowest_eig=lowest, status=int(raw["status"]), iterations=int(raw["iterations"]),
+                    nodes=np.asarray(_envelope.raw_nodes(raw)), tangent=np.asarray(tangent))
 
-    def continuation(grid):
-        out, init = {}, None
-        for u0 in grid:
-            raw = fresh_solve(at(u0)) if init is None else solve(at(u0), jnp.asarray(init))
-            init = np.stack([np.asarray(raw["u"]), np.asarray(raw["v"]), np.asarray(raw["phi"])], 1)
-            out[round(float(u0), 4)] = (float(raw["energy"]), int(raw["status"]), float(init[:, 0].min()),
-                                       float(init[:, 0].max()))
-            init[:, 0] += 0.01 * (1 if grid[-1] > grid[0] else -1)
+    def follow(label, start, stop, step):
+        out, u0 = [], start
+        current = solve(u0, None)
+        while (stop - u0) * math.copysign(1.0, step) >= -1e-12:
+            fresh = solve(u0, None)  # from the geodesic start, as ec.solve(scene) would
+            out.append(dict(branch=label, u0=round(u0, 6), **{k: v for k, v in current.items()
+                                                             if k not in ("nodes", "tangent")},
+                            u_min=float(current["nodes"][:, 0].min()), u_max=float(current["nodes"][:, 0].max()),
+                            fresh_energy=fresh["energy"], fresh_u_max=float(fresh["nodes"][:, 0].max())))
+            guess = current["nodes"] + (current["tangent"] @ np.array([step, 0.0])).reshape(nodes, 3)
+            u0 += step
+            current = solve(u0, jnp.asarray(guess))
         return out
 
-    grid = np.round(np.arange(0.60, 1.1001, 0.01), 4)
-    up = continuation(grid)
-    down = continuation(grid[grid <= 0.99][::-1])
-    rows = []
-    for u0 in grid:
-        raw = fresh_solve(at(float(u0)))
-        key = round(float(u0), 4)
-        rows.append(dict(u0=key, fresh_energy=float(raw["energy"]), fresh_status=int(raw["status"]),
-                         up_energy=up[key][0], up_status=up[key][1], up_u_min=up[key][2], up_u_max=up[key][3],
-                         down_energy=down.get(key, (math.nan,) * 4)[0],
-                         down_status=down.get(key, (-1,) * 4)[1],
-                         down_u_min=down.get(key, (math.nan,) * 4)[2], down_u_max=down.get(key, (math.nan,) * 4)[3]))
-    return rows
+    return (follow("A", 0.6, 0.80, 0.005) + follow("C", 1.0, 0.76, -0.005)
+            + follow("B", 0.8, 0.74, -0.005) + follow("B", 0.805, 1.05, 0.005))
+
+
+def _segments(branches):
+    """The continuations (rows in the order they were solved), each split where the label
+    changes or u0 turns, and the index where each first jumps to another branch (a change
+    of max u along the rod of several times the step of u0; len(rows) if it never does)."""
+    segments, current = [], []
+    for row in branches:
+        if current and (row["branch"] != current[-1]["branch"] or len(current) >= 2 and (
+                (row["u0"] - current[-1]["u0"]) * (current[-1]["u0"] - current[-2]["u0"]) < 0)):
+            segments.append(current)
+            current = []
+        current.append(row)
+    segments.append(current)
+    out = []
+    for rows in segments:
+        u0 = np.array([r["u0"] for r in rows])
+        u_max = np.array([r["u_max"] for r in rows])
+        jumps = np.flatnonzero(np.abs(np.diff(u_max)) > 4 * np.abs(np.diff(u0)))
+        out.append((rows, int(jumps[0]) + 1 if jumps.size else len(rows)))
+    return out
+
+
+def branch_summary(branches):
+    """Lines for tether.md, one per continuation (rows in the order they were solved): its
+    local minima and highest E* while it stays on its branch, and where it leaves it (the
+    first step where max u along the rod jumps by several times the step of u0, with the
+    lowest eigenvalue of the inner Hessian there against the one at its start)."""
+    lines = []
+    for rows, end in _segments(branches):
+        u0 = np.array([r["u0"] for r in rows])
+        energy = np.array([r["energy"] for r in rows])
+        on = slice(0, end)
+        direction = "up" if u0[-1] > u0[0] else "down"
+        minima = [i for i in range(1, end - 1) if energy[i] < energy[i - 1] and energy[i] < energy[i + 1]]
+        top = int(np.argmax(energy[on]))
+        text = (f"* branch {rows[0]['branch']}, continued {direction} from u0 = {u0[0]:.3f}: E* from "
+                f"{energy[0]:.4e}; " + "".join(f"local minimum {energy[i]:.4e} at u0 = {u0[i]:.3f}; " for i in minima)
+                + f"highest {energy[top]:.4e} at u0 = {u0[top]:.3f}")
+        if end < len(rows):
+            last, landed = rows[end - 1], rows[end]
+            text += (f"; it ends between u0 = {last['u0']:.3f} and {landed['u0']:.3f}, where the inner Hessian's "
+                     f"lowest eigenvalue has fallen to {last['inner_lowest_eig']:.2e} (from "
+                     f"{rows[0]['inner_lowest_eig']:.2e} at its start: a fold); the next solve lands on another "
+                     f"branch (max u {last['u_max']:.4f} -> {landed['u_max']:.4f}, E* {landed['energy']:.4e})")
+        else:
+            text += f"; no jump up to u0 = {u0[-1]:.3f} (E* {energy[-1]:.4e})"
+        lines.append(text + ".")
+    return lines
+
+
+def fresh_summary(branches):
+    """E* of a fresh solve at a few u0, and the continued branch it lands on (the one whose
+    E* there agrees to 1e-8 relative, continuations counted only until they jump)."""
+    on_branch = [row for rows, end in _segments(branches) for row in rows[:end]]
+    parts = []
+    for u0 in (0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0):
+        rows = [r for r in branches if abs(r["u0"] - u0) < 1e-9]
+        if not rows:
+            continue
+        fresh = rows[0]["fresh_energy"]
+        on = sorted({r["branch"] for r in on_branch
+                     if abs(r["u0"] - u0) < 1e-9 and abs(r["energy"] - fresh) <= 1e-8 * abs(fresh) + 1e-20})
+        parts.append(f"u0 = {u0:.2f}: {fresh:.3e} ({'/'.join(on) if on else 'none of the continued branches'})")
+    return "; ".join(parts)
 
 
 def write(rows, paths, nodes, branches):
     suffix = "" if nodes == 64 else f"_n{nodes}"
     if branches:
-        with open(RESULTS / f"tether_branches{suffix}.csv", "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(branches[0]))
-            writer.writeheader()
-            writer.writerows(branches)
+        write_branches(branches, nodes)
     with open(RESULTS / f"tether{suffix}.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+    write_markdown(rows, nodes, branches)
+    write_paths(paths, nodes)
+
+
+def write_branches(branches, nodes):
+    suffix = "" if nodes == 64 else f"_n{nodes}"
+    with open(RESULTS / f"tether_branches{suffix}.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(branches[0]))
+        writer.writeheader()
+        writer.writerows(branches)
+
+
+def read_results(nodes):
+    """(rows, branches) back from the CSVs `write` wrote, numbers as numbers."""
+    suffix = "" if nodes == 64 else f"_n{nodes}"
+
+    def number(text):
+        try:
+            value = float(text)
+        except ValueError:
+            return text
+        return int(value) if value.is_integer() and "." not in text and "e" not in text.lower() else value
+
+    def load(name):
+        path = RESULTS / name
+        if not path.exists():
+            return None
+        with open(path, newline="") as handle:
+            return [{k: number(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+
+    return load(f"tether{suffix}.csv"), load(f"tether_branches{suffix}.csv")
+
+
+def write_markdown(rows, nodes, branches):
+    suffix = "" if nodes == 64 else f"_n{nodes}"
     lines = [f"Tether optimisation, {nodes} nodes (fd2, Newton inner solves, rtol 1e-12). Wall times exclude "
              "compilation; the machine was shared.", "",
              "| scene | method | E*/Sigma | (u0, v0) | inner solves | wall time [s] | status |",
@@ -284,7 +399,18 @@ def write(rows, paths, nodes, branches):
     starts = [f"* {r['scene']}, 8 headings: {r['multi_starts']}." for r in rows if r["multi_inner_solves"]]
     if starts:
         lines += ["", "Multi-starts, per start:", ""] + starts
+    if branches:
+        lines += ["", "Branches of inner minima of the helicoid helix (extensible), E*(u0) at v0 = 0, continued "
+                  "in steps of 0.005 with the loop's predictor dx*/dp (tether_branches.csv):", ""]
+        lines += branch_summary(branches)
+        if "fresh_energy" in branches[0]:
+            lines += ["", "Fresh solves from the geodesic start (the landscape of independent solves, as "
+                      "`ec.solve` at each tether): " + fresh_summary(branches) + "."]
     (RESULTS / f"tether{suffix}.md").write_text("\n".join(lines) + "\n")
+
+
+def write_paths(paths, nodes):
+    suffix = "" if nodes == 64 else f"_n{nodes}"
     import matplotlib
 
     matplotlib.use("Agg")
