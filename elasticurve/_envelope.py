@@ -35,8 +35,7 @@ from ._newton import PD_SHIFT, scaling
 from ._objective import tether_mask
 from ._solve import (
     check_initial_nodes,
-    check_solve_arguments,
-    make_options,
+    entry_options,
     objective_at,
     run_stages,
     traced_stages,
@@ -174,10 +173,9 @@ def raw_nodes(raw):
     return jnp.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
 
 
-def equilibrium_energy(scene, nodes: int = 64, method: str = "newton", *,
-                       discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None,
-                       max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
-                       linear_solver: str = "auto", correction: bool = True, has_aux: bool = False):
+def equilibrium_energy(scene, nodes: int = 64, solver="newton", *,
+                       discretisation=disc_mod.DEFAULT_DISCRETISATION, init=None, correction: bool = True,
+                       has_aux: bool = False, method=None, **solver_options):
     """The equilibrium energy E*/Sigma of `scene` as a differentiable JAX function.
 
     `jax.grad(equilibrium_energy)(scene, ...)` gives dE*/d(every traced scene value):
@@ -188,7 +186,8 @@ def equilibrium_energy(scene, nodes: int = 64, method: str = "newton", *,
     (`correction=True`). For inextensible rods the envelope is that of the Lagrangian, so
     the constraint's reaction enters through the multipliers.
 
-    Args are those of `ec.solve`; additionally
+    Args are those of `ec.solve` (solver, its options as keywords, discretisation, init);
+    additionally
         correction: apply the one-solve correction (value and gradient).
         has_aux: return (energy, aux) with aux a dict of the inner solve's status,
             converged, nodes, multipliers, iterations and energy_error_estimate, e.g. for
@@ -197,9 +196,7 @@ def equilibrium_energy(scene, nodes: int = 64, method: str = "newton", *,
     Works under `jit`, `vmap` and `grad`. The energy belongs to the branch the inner solve
     reaches from `init` (default: the geodesic along `scene.heading`); check aux["status"].
     """
-    check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
-    options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,
-                           ctol=ctol, linear_solver=linear_solver)
+    options = entry_options(scene, nodes, solver, method, discretisation, solver_options)
     init = check_initial_nodes(init, nodes)
     if not isinstance(correction, bool):
         raise ValueError(f"correction must be True or False, got {correction!r}.")

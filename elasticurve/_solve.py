@@ -193,6 +193,16 @@ def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=Non
     return SolveOptions(int(nodes), solver, discretisation, int(block_nodes), twist_eliminated, fields, start)
 
 
+def entry_options(scene, nodes, solver, method, discretisation, solver_options: dict, **options) -> SolveOptions:
+    """What every entry point does with its solver and discretisation arguments, before
+    anything is traced: the solver from `solver=` (or `method=`) and its keyword options,
+    every argument checked, and the static options of the solve (`options` are
+    make_options' own: scene, specialise, fields, start)."""
+    solver = _solvers.from_arguments(solver, method, solver_options)
+    discretisation = check_solve_arguments(scene, nodes, solver, discretisation)
+    return make_options(nodes, solver, discretisation, **options)
+
+
 def scene_is_straight(scene) -> bool:
     """kbar = 0 everywhere, known now: a constant curvature whose concrete value is zero."""
     kappa = scene.reference.kappa
@@ -242,10 +252,8 @@ def solve(scene: Scene, nodes: int = 64, solver="newton", *,
             the others are None in the result.
         warn: emit a RuntimeWarning when the solve did not converge.
     """
-    solver = _solvers.from_arguments(solver, method, solver_options)
-    discretisation = check_solve_arguments(scene, nodes, solver, discretisation)
-    options = make_options(nodes, solver, discretisation, scene=scene, specialise=specialise, fields=fields,
-                           start=start)
+    options = entry_options(scene, nodes, solver, method, discretisation, solver_options, scene=scene,
+                            specialise=specialise, fields=fields, start=start)
     init = check_initial_nodes(init, nodes)
     if not specialise:
         scene = scene.replace(surface=scene.surface.general())
@@ -255,7 +263,7 @@ def solve(scene: Scene, nodes: int = 64, solver="newton", *,
         began = time.perf_counter()
         raw = _solve_compiled(scene, init, options)
         timing = dict(time=time.perf_counter() - began, compile_time=0.0)
-    solution = Solution(**raw, **timing, method=solver.name, discretisation=discretisation.name)
+    solution = Solution(**raw, **timing, method=options.method, discretisation=options.discretisation.name)
     if warn and not bool(np.all(np.asarray(solution.converged))):
         warnings.warn(f"elasticurve.solve did not converge: {solution.message}", RuntimeWarning, stacklevel=2)
     return solution

@@ -19,7 +19,7 @@ import numpy as np
 from . import _checks
 from . import _discretisation as disc_mod
 from . import _status as inner_status
-from ._solve import check_initial_nodes, check_solve_arguments, make_options
+from ._solve import check_initial_nodes, entry_options
 from ._tether_loop import (  # noqa: F401 (the status codes are part of this module's interface)
     BOUNDARY,
     CONVERGED,
@@ -76,13 +76,11 @@ def _box(scene, box, margin):
             tuple(zip(lo, hi, strict=True)))
 
 
-def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
-                    discretisation: str = disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
+def optimize_tether(scene, nodes: int = 64, solver="newton", *,
+                    discretisation=disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
                     radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3, follow_branch: bool = True,
-                    max_iterations: int | None = None, rtol: float = 1e-12, ctol: float = 1e-10,
-                    linear_solver: str = "auto",
-                    warn: bool = True) -> TetherResult:
+                    warn: bool = True, method=None, **solver_options) -> TetherResult:
     """Minimise the equilibrium energy E*(u0, v0) over the tether point.
 
     A trust-region Newton loop on (u0, v0) with the exact outer gradient (envelope
@@ -91,7 +89,8 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
     inner solve, warm-started from the accepted solution moved by dx*/dp times the step.
     Periodic coordinates are wrapped into [0, period); the tether stays in `box`.
 
-    Args (beyond those of `ec.solve`):
+    Args (beyond those of `ec.solve`: solver and its options as keywords, discretisation,
+    init; the inner solves' budget is `max_iterations`):
         headings: optional (K,) initial headings: K outer loops run batched through
             `jax.vmap`; the result is the lowest, `result.starts` holds all K.
         box: ((u_min, u_max), (v_min, v_max)), None for an axis (or the whole box) means
@@ -122,9 +121,7 @@ def optimize_tether(scene, nodes: int = 64, method: str = "newton", *,
     says so; `converged` is True only for an interior minimum, at a point (status 0) or
     in a valley (status 5, with `valley_direction`).
     """
-    check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
-    options = make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol,
-                           ctol=ctol, linear_solver=linear_solver)
+    options = entry_options(scene, nodes, solver, method, discretisation, solver_options)
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}.")
     for name, value in (("outer_rtol", outer_rtol), ("valley_rtol", valley_rtol), ("radius", radius),
