@@ -33,8 +33,8 @@ def as_solver(solver, argument="solver", **keywords):
     for is refused, so no option is silently ignored."""
     unknown = sorted(set(keywords) - set(KEYWORD_FIELDS))
     if unknown:
-        raise ValueError(f"unknown keyword argument(s) {unknown}: the solver options are "
-                         f"{sorted(KEYWORD_FIELDS)}.")
+        raise ValueError(f"unknown keyword argument(s) {unknown}: neither an argument of this function nor "
+                         f"a solver option (those are {sorted(KEYWORD_FIELDS)}).")
     given = {name: value for name, value in keywords.items() if value is not None}
     if isinstance(solver, (Newton, LBFGS)):
         if given:
