@@ -46,11 +46,11 @@ from . import _checks, _programs, _status, _sweep_pool
 from . import _discretisation as disc_mod
 from . import surfaces as builtin_surfaces
 from ._energy import ENERGY_PARTS, make_problem
-from ._newton import NewtonCarry
 from ._scene import Scene
 from ._solve import check_solve_arguments, make_options, solve_raw, start_is_unresolved, starting_nodes
 
 MODES = ("grid", "zip")
+ENGINES = ("auto", "solves", "batched")
 # Per-node outputs of solve_raw; everything else it returns is one number per element.
 NODE_FIELDS = ("u", "v", "phi", "s", "xyz", "stretch", "k_g", "k_n", "k_n2", "tau_g", "H", "K",
                "kappa_bar", "tau_bar", "axial_stress", "multipliers")
@@ -394,34 +394,36 @@ def _tether_geometry(surfaces, tether):
 
 # --------------------------------------------------------------------------- the program
 
-def _solve_chunk(scenes, init, cold, carry, options):
-    """Solve B scenes (every leaf batched) from `init` (B, N, 3) continuing with the
-    Newton `carry` (B,), or from solve_raw's own start where `cold` (B,) is True. Returns
-    solve_raw's dict with a leading axis B, `unresolved_start` (B,) for cold elements whose
-    start the nodes do not resolve, and the carry for continuing (`carry_*` keys)."""
-    disc = disc_mod.get(options.discretisation)
+def _solve_chunk(scenes, init, cold, fresh, states, options, steps):
+    """One call of the refill engine on B slots. Newton: slots where `fresh` (B,) take a new
+    element, started from `init` (B, N, 3) or, where `cold`, from `ec.solve`'s own start
+    (`_sweep_pool.sweep_start`); every slot then runs at most `steps` iterations from its
+    explicit Newton state (`_sweep_pool.sweep_advance`), and the report is made of every
+    slot (`_sweep_pool.sweep_finish`; the driver keeps the finished ones). Returns (report
+    dict with a leading axis B, the states, unresolved cold starts). L-BFGS (`states` None)
+    runs each element to completion through `solve_raw`."""
+    if options.method != "newton":
+        disc = disc_mod.get(options.discretisation)
 
-    def one(scene, x0, use_start, carry):
-        # solve_raw takes either its own start or an init; a batch mixes both, so the
-        # start is made here, with solve_raw's own functions, and selected per element.
-        problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
-        start = starting_nodes(scene, problem, options)
-        fresh = NewtonCarry.fresh(carry.lam.shape[0])
-        carry = jax.tree_util.tree_map(lambda a, c: jnp.where(use_start, a, c), fresh, carry)
-        out, carry, minimiser_status = solve_raw(scene, jnp.where(use_start, start, x0), options, carry=carry,
-                                                 return_carry=True)
-        unresolved = start_is_unresolved(problem, start, scene.tether)
-        return dict(out, unresolved_start=use_start & unresolved, carry_escape_size=carry.escape_size,
-                    carry_failures=carry.failures, carry_lam=carry.lam, carry_just_updated=carry.just_updated,
-                    stopped_by_budget=minimiser_status == _status.MAX_ITERATIONS)
+        def one(scene, x0, use_start):
+            problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
+            start = starting_nodes(scene, problem, options)
+            out = solve_raw(scene, jnp.where(use_start, start, x0), options)
+            return out, use_start & start_is_unresolved(problem, start, scene.tether)
 
-    return jax.vmap(one)(scenes, init, cold, carry)
+        raw, unresolved = jax.vmap(one)(scenes, init, cold)
+        return raw, None, unresolved
+    started, unresolved = _sweep_pool.sweep_start(scenes, init, cold, options)
+    states = jax.tree_util.tree_map(
+        lambda new, old: jnp.where(fresh.reshape(fresh.shape + (1,) * (new.ndim - 1)), new, old), started, states)
+    states, _ = _sweep_pool.sweep_advance(scenes, states, options, steps)
+    return _sweep_pool.sweep_finish(scenes, states, options), states, unresolved
 
 
-_solve_chunk_compiled = jax.jit(_solve_chunk, static_argnames=("options",))
+_solve_chunk_compiled = jax.jit(_solve_chunk, static_argnames=("options", "steps"))
 
 
-def _solve_sharded(scenes, init, cold, carry, options, mesh):
+def _solve_sharded(scenes, init, cold, fresh, states, options, steps, mesh):
     """`_solve_chunk` with the batch split over the devices of `mesh`. Each device runs
     its own vmapped loops on its share: it waits only for its own slowest element and
     needs no collective, where jit's automatic partitioning of the same program keeps one
@@ -429,15 +431,14 @@ def _solve_sharded(scenes, init, cold, carry, options, mesh):
     check_vma is off because the solver linearises with tangents that do not vary over
     devices, which shard_map's type check rejects although all the work is per device.
     On CPU host devices the shards share the machine's cores, so the split saves little
-    there (benchmarks/sweep.py: 5.8 s on two host devices against 6.1 s on one); it pays
-    on several accelerators."""
+    there (benchmarks/sweep.py); it pays on several accelerators."""
     spec = jax.sharding.PartitionSpec("sweep")
-    per_device = jax.shard_map(lambda a, b, c, d: _solve_chunk(a, b, c, d, options), mesh=mesh,
-                               in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
-    return per_device(scenes, init, cold, carry)
+    per_device = jax.shard_map(lambda a, b, c, d, e: _solve_chunk(a, b, c, d, e, options, steps), mesh=mesh,
+                               in_specs=spec, out_specs=spec, check_vma=False)
+    return per_device(scenes, init, cold, fresh, states)
 
 
-_solve_sharded_compiled = jax.jit(_solve_sharded, static_argnames=("options", "mesh"))
+_solve_sharded_compiled = jax.jit(_solve_sharded, static_argnames=("options", "steps", "mesh"))
 _PROGRAM_NAMES = ("_solve_chunk", "_solve_sharded")
 
 
@@ -490,13 +491,13 @@ def _devices(devices):
     return devices
 
 
-def _call(mesh, scenes, init, cold, carry, options):
+def _call(mesh, scenes, init, cold, fresh, states, options, steps):
     """One call of the batched program, on one device or split over a mesh."""
     if mesh is None:
-        return _solve_chunk_compiled(scenes, init, cold, carry, options=options)
+        return _solve_chunk_compiled(scenes, init, cold, fresh, states, options=options, steps=steps)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sweep"))
-    scenes, init, cold, carry = jax.device_put((scenes, init, cold, carry), sharding)
-    return _solve_sharded_compiled(scenes, init, cold, carry, options=options, mesh=mesh)
+    scenes, init, cold, fresh, states = jax.device_put((scenes, init, cold, fresh, states), sharding)
+    return _solve_sharded_compiled(scenes, init, cold, fresh, states, options=options, steps=steps, mesh=mesh)
 
 
 def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *, mode: str = "grid",
@@ -505,7 +506,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
           discretisation: str = disc_mod.DEFAULT_DISCRETISATION, max_iterations: int | None = None,
           rtol: float = 1e-12, ctol: float = 1e-10, gtol: float | None = None,
           linear_solver: str = "auto", precondition: bool = True, workers="auto", client=None,
-          client_chunk: int | None = None, warn: bool = True) -> SweepResult:
+          client_chunk: int | None = None, engine: str = "auto", warn: bool = True) -> SweepResult:
     """Solve `scene` for every combination of swept values, batched through `jax.vmap`.
 
     Args:
@@ -564,22 +565,29 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
     workers = _sweep_pool.default_workers() if isinstance(workers, str) and workers == "auto" else \
         _checks.node_count("workers", workers, 1)
     devices = _devices(devices)
-    pooled = method == "newton" and not warm_start and len(devices) == 1
+    _checks.one_of("engine", engine, ENGINES)
+    if engine == "auto":
+        engine = "solves" if len(devices) == 1 else "batched"
+    if engine == "solves" and len(devices) > 1:
+        raise ValueError("engine='solves' runs on one device; pass devices=jax.devices()[:1] or engine='batched'.")
+    pooled = engine == "batched" and not warm_start and len(devices) == 1
     if pooled:
-        steps = _pool_steps(pass_iterations, budget)
-        cap = budget  # the pool's states carry the whole budget
+        steps = _pool_steps(pass_iterations, method, budget)
     else:
-        cap = _pass_cap(pass_iterations, method, budget)
-    # No scene: the general program, whatever the values (solve specialises kbar = 0 scenes).
-    options = make_options(nodes, method, discretisation, max_iterations=cap, rtol=rtol, ctol=ctol,
+        steps = _pass_cap(pass_iterations, method, budget) if method == "newton" else budget
+        # (L-BFGS runs each element of the refill engine to its end, see _solve_chunk)
+    # The element's whole budget: the solver states carry it over the calls. Without a
+    # scene, the batched engines run the general program, whatever the values (solve,
+    # and so the solves engine, specialises kbar = 0 scenes).
+    options = make_options(nodes, method, discretisation, max_iterations=budget, rtol=rtol, ctol=ctol,
                            gtol=gtol, linear_solver=linear_solver, precondition=precondition, start=start)
     names, shape, echo, flat = _resolve(scene, params, mode)
     n = int(np.prod(shape, dtype=int))
     batched = _batched_scene(scene, flat, n)
     _check_surfaces_and_tethers(scene, batched, flat)
     starts = _check_init(init, shape, nodes)
-    n_devices = len(devices)
-    chunk = -(-chunk_size // n_devices) * n_devices
+    n_devices = 1 if engine == "solves" else len(devices)
+    chunk = 1 if engine == "solves" else -(-chunk_size // n_devices) * n_devices
     mesh = None
     if n_devices > 1:
         if options.linear_solver == "dense" and linear_solver == "auto" and discretisation == "fd2":
@@ -594,25 +602,31 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
 
     if pooled and workers > 1 and options.linear_solver == "dense":
         if linear_solver == "auto" and discretisation == "fd2":
-            # Dense triangular solves hang when two threads run them at once (XLA CPU
-            # runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
+            # Dense triangular solves hang when two threads run vmapped ones at once (XLA
+            # CPU runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
             # with them to rounding.
             options = options._replace(linear_solver="banded")
         else:
             workers = 1  # the dense solver, asked for or needed (Chebyshev): one thread
-    if pooled:
+    if engine == "solves":
+        # ec.solve's own programs: its options (fields=None: its report, every field computed).
+        lanes = _lanes(_snake_order(shape), min(chunk_size, n)) if warm_start else None
+        out, stats, elapsed, compile_time, compilations = _run_solves(
+            batched, n, starts, options, workers, progress, fields, lanes)
+        cap = budget  # each element runs to its end in one go
+    elif pooled:
         out, stats, elapsed, compile_time, compilations = _run_pooled(
             batched, n, starts, options, chunk, steps, workers, progress, fields, devices[0])
         cap = steps
     else:
         with _CompileMonitor() as monitor:
             start_time, cpu = time.perf_counter(), time.process_time()
-            out, stats = _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh,
+            out, stats = _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh,
                               progress, fields)
             elapsed = time.perf_counter() - start_time - monitor.seconds
             stats["cpu"] = time.process_time() - cpu  # compilation included, if any
         compile_time, compilations = monitor.seconds, monitor.compilations
-        workers = 1
+        workers, cap = 1, steps
 
     def shaped(a):
         return a.reshape(shape + a.shape[1:])
@@ -676,13 +690,33 @@ def _pass_cap(pass_iterations, method, budget):
     return min(cap, budget)
 
 
-def _pool_steps(pass_iterations, budget):
-    """Newton iterations per call of the pool's advance program."""
+def _pool_steps(pass_iterations, method, budget):
+    """Steps per call of the pool's advance program: Newton iterations, or L-BFGS cycles."""
     if isinstance(pass_iterations, str) and pass_iterations == "auto":
-        return min(_sweep_pool.DEFAULT_STEPS, budget)
+        return min(_sweep_pool.DEFAULT_STEPS if method == "newton" else 1, budget)
     if pass_iterations is None:
         return budget
     return min(_checks.node_count("pass_iterations", pass_iterations, 1), budget)
+
+
+def _run_solves(batched, n, starts, options, workers, progress, fields, lanes):
+    """Every element by `ec.solve`'s own programs on worker threads (`_sweep_pool.run_threads`):
+    (out, stats, seconds solving, seconds compiling, programs compiled)."""
+    from tqdm import tqdm
+
+    before = _programs.compiled_count()
+    began, cpu = time.perf_counter(), time.process_time()
+    out = {}
+    with tqdm(total=n, disable=not progress, unit="scene", desc="sweep", smoothing=0.1) as bar:
+        def on_done(count):
+            bar.update(count)
+            bar.set_postfix_str(f"{int(np.sum(out['converged']))} converged", refresh=False)
+
+        solves, compile_time = _sweep_pool.run_threads(batched, n, starts, options, workers, on_done, fields, out,
+                                                       lanes)
+    elapsed = time.perf_counter() - began - compile_time
+    stats = dict(calls=solves, efficiency=1.0, cpu=time.process_time() - cpu)
+    return out, stats, elapsed, compile_time, _programs.compiled_count() - before
 
 
 def _run_pooled(batched, n, starts, options, chunk, steps, workers, progress, fields, device):
@@ -719,33 +753,38 @@ def _check_init(init, shape, nodes):
     return array.reshape((-1, nodes, 3))
 
 
-def _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh, progress, fields):
+def _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh, progress, fields):
     """Drive the batched program over all elements: a pool of `chunk` slots; a slot whose
     element has finished takes the next element (the next of its lane, for warm starts);
-    a slot whose element reached the per-call cap keeps it and goes on from its nodes."""
+    a slot whose element has not keeps its explicit Newton state and goes on from it in the
+    next call, `steps` iterations at most per call (L-BFGS runs each element to the end)."""
     from tqdm import tqdm
 
     nodes = options.nodes
+    newton = options.method == "newton"
     lanes = _lanes(_snake_order(shape), min(chunk, n)) if warm_start else [list(range(n))]
     lane_of_slot = np.arange(chunk) if warm_start else np.zeros(chunk, int)
     element = np.full(chunk, -1)
     x0 = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
-    constraints = 0 if batched.rod.extensible else disc_mod.get(options.discretisation).constraint_count(nodes)
-    carry = NewtonCarry(escape_size=np.zeros(chunk), failures=np.zeros(chunk, np.int64),
-                        lam=np.zeros((chunk, constraints)), just_updated=np.zeros(chunk, bool))
-    spent = np.zeros(chunk, np.int64)
+    fresh = np.ones(chunk, bool)
+    states = None
+    if newton:  # placeholders: every slot is fresh in the first call
+        shapes = jax.eval_shape(lambda sc: _sweep_pool.sweep_start(sc, x0, cold, options)[0],
+                                jax.tree_util.tree_map(lambda leaf: leaf[np.zeros(chunk, int)], batched))
+        states = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), shapes)
     unresolved = np.zeros(chunk, bool)  # the element's cold start was not resolved
     last = {}  # lane -> (nodes, converged) of its latest finished element
     out = None
     calls, executed, useful = 0, 0, 0
+    done_before = np.zeros(chunk, np.int64)  # iterations of the slot's element before this call
 
     def take_next(slot):
         lane = lane_of_slot[slot]
         if lane >= len(lanes) or not lanes[lane]:
             return
         e = lanes[lane].pop(0)
-        element[slot], spent[slot], unresolved[slot] = e, 0, False
+        element[slot], fresh[slot], done_before[slot] = e, True, 0
         if warm_start and lane in last:
             x0[slot], cold[slot] = last[lane][0], not last[lane][1]
         elif starts is not None:
@@ -765,31 +804,27 @@ def _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh, pr
             source = np.where(element >= 0, np.arange(chunk), live[0])
             ids = element[source]
             scenes = jax.tree_util.tree_map(lambda leaf, ids=ids: leaf[ids], batched)
-            raw = _call(mesh, scenes, x0[source], cold[source], NewtonCarry(*(c[source] for c in carry)), options)
-            raw = jax.device_get(raw)
+            slot_states = None if states is None else jax.tree_util.tree_map(lambda a, s=source: a[s], states)
+            raw, new_states, new_unresolved = jax.device_get(
+                _call(mesh, scenes, x0[source], cold[source], fresh[source], slot_states, options, steps))
             calls += 1
             its = np.asarray(raw["iterations"])
-            executed += chunk * int(its.max())
-            useful += int(its[live].sum())
+            ran = its - np.where(fresh[source], 0, done_before[source])
+            executed += chunk * int(ran.max())
+            useful += int(ran[live].sum())
             if out is None:
                 out = _allocate(raw, n, fields)
-            total = spent + its
-            unresolved[:] = np.where(cold[source], raw["unresolved_start"], unresolved)
+            unresolved[:] = np.where(fresh, np.asarray(new_unresolved), unresolved)
+            finished = np.ones(chunk, bool) if states is None else np.asarray(new_states.done)
+            if states is not None:
+                states = new_states
             # As solve_raw does for its own start: a failure from an unresolved start says so.
-            # The minimiser's own budget stop decides the continuation: the report may call
-            # the nodes it stopped at torn, say, where the uninterrupted solve goes on.
-            more = raw["stopped_by_budget"] & (total < budget)
-            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved & ~more,
+            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved,
                                      _status.UNRESOLVED_START, raw["status"])
-            solved = np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
-            going, done = live[more[live]], live[~more[live]]
-            x0[going], cold[going], spent[going] = solved[going], False, total[going]
-            carry.escape_size[going] = raw["carry_escape_size"][going]
-            carry.failures[going] = raw["carry_failures"][going]
-            carry.lam[going] = raw["carry_lam"][going]
-            carry.just_updated[going] = raw["carry_just_updated"][going]
+            going, done = live[~finished[live]], live[finished[live]]
+            fresh[live], done_before[going] = False, its[going]
             _store(out, raw, done, element[done], fields)
-            out["iterations"][element[done]] = total[done]
+            solved = np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
             for slot in done:
                 last[lane_of_slot[slot]] = (solved[slot], bool(raw["converged"][slot]))
             element[done] = -1

@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,11 +38,13 @@ import numpy as np
 
 from . import _programs, _status
 from ._energy import ENERGY_PARTS
+from ._lbfgs import LbfgsSettings, lbfgs_cycle, lbfgs_init, lbfgs_result
 from ._newton import NewtonSettings, newton_init, newton_result, newton_step
 from ._solve import objective_at, problem_of, report, start_is_unresolved, starting_nodes
 
 DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py)
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
+SLOTS = "slots"  # the vmapped axis of the slots (Newton skips its escape where no slot needs it)
 
 
 def default_workers() -> int:
@@ -51,49 +55,82 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _settings(options):
-    return NewtonSettings(options.max_iterations, options.rtol, options.ctol)
+class _Solver(NamedTuple):
+    """The explicit-state solver of a sweep: Newton (a step is one iteration) or L-BFGS (a
+    step is one cycle: a refresh and its L-BFGS iterations), as `ec.solve` runs it."""
+
+    init: Callable  # (objective, x0, lam0) -> state
+    step: Callable  # (objective, state) -> state
+    result: Callable  # (objective, state) -> MinimiseResult
+
+
+def _solver(options) -> _Solver:
+    if options.method == "newton":
+        settings = NewtonSettings(options.max_iterations, options.rtol, options.ctol)
+        return _Solver(newton_init, lambda objective, state: newton_step(objective, state, settings, SLOTS),
+                       newton_result)
+    settings = LbfgsSettings(options.max_iterations, options.gtol, options.rtol, options.ctol, options.memory,
+                             options.precondition)
+
+    def standard(function):  # optax mixes int32 and int64 counters (as _lbfgs.lbfgs_run allows)
+        def call(*args):
+            with jax.numpy_dtype_promotion("standard"):
+                return function(*args)
+        return call
+
+    return _Solver(standard(lambda objective, x0, lam0: lbfgs_init(objective, x0, lam0, settings)),
+                   standard(lambda objective, state: lbfgs_cycle(objective, state, settings)),
+                   standard(lbfgs_result))
 
 
 def sweep_start(scenes, init, cold, options):
-    """Initial Newton states (B,) from `init` (B, N, 3), or from `ec.solve`'s own start
+    """Initial solver states (B,) from `init` (B, N, 3), or from `ec.solve`'s own start
     where `cold`; and for cold elements whether the nodes resolve that start."""
+    solver = _solver(options)
+
     def one(scene, x0, use_start):
         problem = problem_of(scene, options)
         start = starting_nodes(scene, problem, options)
         x = jnp.where(use_start, start, x0)  # node values: the discretisation's unknowns from them
         x = problem.discretisation.unknowns_from_values(x.reshape(problem.nodes, 3), problem.length)
         objective = objective_at(problem, x, options)
-        state = newton_init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
+        state = solver.init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
         return state, use_start & start_is_unresolved(problem, start, scene.tether)
 
     return jax.vmap(one)(scenes, init, cold)
 
 
+def _point(state):
+    """The state's current unknowns (Newton's x; L-BFGS's anchor, where each cycle ends)."""
+    return state.x if hasattr(state, "x") else state.anchor
+
+
 def sweep_advance(scenes, states, options, steps):
-    """At most `steps` Newton iterations of every slot; (states, iterations evaluated per slot)."""
-    settings = _settings(options)
+    """At most `steps` solver steps of every slot; (states, steps evaluated per slot)."""
+    solver = _solver(options)
 
     def one(scene, state):
-        objective = objective_at(problem_of(scene, options), state.x, options)
+        objective = objective_at(problem_of(scene, options), _point(state), options)
 
         def body(carry):
             st, k = carry
-            return newton_step(objective, st, settings), k + 1
+            return solver.step(objective, st), k + 1
 
         state, k = jax.lax.while_loop(lambda c: ~c[0].done & (c[1] < steps), body, (state, jnp.asarray(0)))
         return state, k
 
-    return jax.vmap(one)(scenes, states)
+    return jax.vmap(one, axis_name=SLOTS)(scenes, states)
 
 
 def sweep_finish(scenes, states, options):
     """`_solve.report` of finished states: solve_raw's dict with a leading axis B."""
+    solver = _solver(options)
+
     def one(scene, state):
         problem = problem_of(scene, options)
-        objective = objective_at(problem, state.x, options)
-        result = newton_result(objective, state)
-        x = objective.nodes(state.x)
+        objective = objective_at(problem, _point(state), options)
+        result = solver.result(objective, state)
+        x = objective.nodes(result.x)
         # The start's resolution is applied by the driver, which knows each element's start.
         return report(problem, x, jnp.asarray(False), result, options)
 
@@ -282,3 +319,87 @@ def store(out, raw, elements, fields):
         out["energy_parts"][k][elements] = raw["energy_parts"][k]
     out["max_stretch"][elements] = np.max(raw["stretch"], axis=-1)
     out["min_stretch"][elements] = np.min(raw["stretch"], axis=-1)
+
+
+# --------------------------------------------------------------------------- solve threads
+
+def run_threads(batched, n, starts, options, workers, on_done, fields, out, lanes=None):
+    """Solve elements 0..n-1 of `batched` with `ec.solve`'s own compiled stage programs
+    (`_solve.run_stages`), one element at a time on each of `workers` threads, taking
+    elements from one shared queue. `options` are the sweep's; each element gets the
+    options `ec.solve` would make for its scene (kbar = 0 exactly: phi eliminated), so it
+    runs the programs `ec.solve` runs and equals it bit for bit.
+
+    `lanes` (lists of element ids) make warm starts: a thread takes a whole lane and starts
+    each element from its predecessor's nodes when that one converged (else from the
+    element's own start). Returns (solves, seconds compiling)."""
+    from ._solve import run_stages, scene_is_straight
+
+    lock = threading.Lock()
+    errors = []
+    work = [[i] for i in range(n)] if lanes is None else [list(lane) for lane in lanes]
+    queue = _Queue(len(work))
+    compile_seconds = [0.0]
+
+    def solve(element, init):
+        scene = jax.tree_util.tree_map(lambda leaf: leaf[element], batched)
+        opts = options._replace(twist_eliminated=scene_is_straight(scene))
+        raw, _, timing = run_stages(scene, init, opts)
+        raw = jax.device_get(raw)
+        with lock:
+            compile_seconds[0] += timing["compile_time"]
+            one = {k: (np.asarray(v)[None] if not isinstance(v, dict) else
+                       {p: np.asarray(q)[None] for p, q in v.items()}) for k, v in raw.items() if v is not None}
+            if not out:
+                out.update(allocate(n, one, fields))
+            store(out, one, np.array([element]), fields)
+            on_done(1)
+        return raw
+
+    seeds = {}  # work item -> (nodes, converged) of the element solved before its first
+
+    def run_item(item, count=None):
+        previous = seeds.pop(item, None)  # (nodes, converged) of the lane's last element
+        for element in work[item][:count]:
+            if stop.is_set():
+                return
+            if previous is not None:  # warm: from the predecessor, if it converged
+                init = previous[0] if previous[1] else None
+            else:
+                init = None if starts is None else starts[element]
+            raw = solve(element, init)
+            previous = (np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1), bool(raw["converged"]))
+        if count is not None:
+            work[item], seeds[item] = work[item][count:], previous
+
+    def worker():
+        while not stop.is_set():
+            ids = queue.take(1)
+            if ids.size == 0:
+                return
+            run_item(int(ids[0]))
+
+    def guarded():
+        try:
+            worker()
+        except BaseException as error:  # re-raised in the calling thread
+            errors.append(error)
+            stop.set()
+
+    stop = threading.Event()
+    # The first element here, before the threads start: it compiles (or loads) the
+    # programs once, where every thread would otherwise compile them at the same time.
+    run_item(0, count=1)
+    threads = [threading.Thread(target=guarded, name=f"elasticurve-solve-{i}", daemon=True)
+               for i in range(workers)]
+    for thread in threads:
+        thread.start()
+    try:
+        for thread in threads:
+            thread.join()
+    except BaseException:
+        stop.set()
+        raise
+    if errors:
+        raise errors[0]
+    return n, compile_seconds[0]
