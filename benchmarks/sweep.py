@@ -10,13 +10,17 @@ statuses are compared with the Python loop over ec.solve:
   lax.map        one program, elements one after another (jax.lax.map over solve_raw)
   scan warm      one program, jax.lax.scan along a snake through the grid, each element
                  starting from the previous solution
-  pool B/K xW    ec.sweep's state pool: W worker threads, each with B slots advanced K Newton
-                 iterations per call, finished slots refilled (the default: B 16, K 4, one
-                 thread per core); "to completion": K = the budget, one thread
-  warm 16/20     the per-call refill engine with each element starting from its grid
-                 neighbour's solution (warm_start=True)
-  2 devices      the refill engine on two CPU devices (XLA_FLAGS=--xla_force_host_platform_device_count=2,
-                 run in a subprocess)
+  solves xW      ec.sweep's default engine ("solves"): W worker threads (default one per core),
+                 each solving one element at a time with ec.solve's own compiled stage
+                 programs, elements taken from one queue
+  batched B/K xW ec.sweep(engine="batched"), the state pool: W worker threads, each with B
+                 slots of explicit Newton states advanced K iterations per call, finished
+                 slots refilled; "to completion": K = the budget, one thread
+  warm           the solves engine with each element starting from its grid neighbour's
+                 solution (warm_start=True, 16 lanes along the snake)
+  warm batched   the batched refill engine with warm starts (16 slots, 20 iterations per call)
+  2 devices      the batched refill engine on two CPU devices
+                 (XLA_FLAGS=--xla_force_host_platform_device_count=2, run in a subprocess)
   dask 2x1       ec.sweep(..., client=) on a LocalCluster of 2 worker processes of 1 thread
                  (127.0.0.1), after one warm-up sweep that loads the programs on each worker
 
@@ -29,8 +33,15 @@ More grids, default sweep against the loop over the same scenes (result.scene_at
 
 A vmapped while loop runs until its slowest member stops: "slot-iterations" counts what the
 batched loops executed (chunk size x the slowest element, summed over calls) against the
-iterations the elements needed ("efficiency"). Wall times exclude compilation; CPU time
+iterations the elements needed ("efficiency"). Wall times exclude compilation (the persistent cache is on, so a program compiled by an
+earlier run is loaded); CPU time
 (process time, all threads) is reported too, and cpu/wall says how many cores were busy.
+"x kernel/cores" is the wall time per element against the loop's single-solve kernel time
+(Solution.time, the compiled programs running) per element divided by the cores.
+
+First sweep after a solve (issue 12): in a fresh process without the persistent cache,
+ec.solve of the template, then ec.sweep of 4 elements of the same scene: the seconds the
+sweep took beyond its run time, for each engine.
 The machine is shared: other sessions' jobs take cores, and wall times there are inflated.
 Results: benchmarks/results/sweep.csv, sweep.md, sweep_grids.csv, sweep_*.png.
 
@@ -52,6 +63,7 @@ import time
 import elasticurve as ec
 
 ec.use_fast_compilation()
+ec.enable_cache()  # the persistent compilation cache: "compile s" is then mostly loading
 
 import jax  # noqa: E402
 
@@ -66,6 +78,7 @@ from elasticurve._energy import make_problem  # noqa: E402
 from elasticurve._solve import make_options, solve_raw, starting_nodes  # noqa: E402
 from elasticurve._sweep import _batched_scene, _resolve, _snake_order  # noqa: E402
 
+CORES = len(os.sched_getaffinity(0))
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 ROD = dict(gamma=0.1, nu=0.5)
 
@@ -191,8 +204,8 @@ def run_sweep(kappas, taus, nodes, order=None, **kwargs):
     useful = int(np.sum(result.iterations))
     executed = int(round(useful / result.efficiency)) if result.efficiency > 0 else useful
     # The sweep's own CPU time while solving (all threads, compilation excluded).
-    pooled = not kwargs.get("warm_start", False) and result.devices == 1
-    # The pool's CPU time excludes compilation; the refill engine's includes it: scale it.
+    pooled = kwargs.get("engine") == "batched" and not kwargs.get("warm_start", False) and result.devices == 1
+    # The pool's CPU time excludes compilation; the other engines' include it: scale it.
     cpu = result.cpu_time if pooled or result.compilations == 0 else \
         result.cpu_time * result.time / max(result.time + result.compile_time, 1e-9)
     return dict(out, wall=result.time, cpu=cpu, compile=result.compile_time, executed=executed,
@@ -210,6 +223,42 @@ def run_devices(kappas, taus, nodes, count):
     shape = (len(kappas), len(taus))
     arrays = {k: np.array(report[k]).reshape(shape) for k in ("energy", "status", "iterations")}
     return dict(arrays, **{k: report[k] for k in ("wall", "cpu", "compile", "executed", "calls", "devices")})
+
+
+FIRST_SWEEP = """
+import json, sys, time
+import elasticurve as ec
+ec.use_fast_compilation()
+import jax
+jax.config.update("jax_enable_x64", True)
+scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1, nu=0.5),
+                 tether=(0.0, 0.0), heading=1.0)
+began = time.perf_counter()
+ec.solve(scene, nodes=int(sys.argv[2]), warn=False)
+solved = time.perf_counter()
+r = ec.sweep(scene, {"kappa": [0.6, 0.7], "tau": [0.3, 0.4]}, nodes=int(sys.argv[2]), engine=sys.argv[1],
+             progress=False, warn=False)
+done = time.perf_counter()
+print(json.dumps(dict(solve=solved - began, sweep=done - solved, run=r.time, compile=r.compile_time,
+                      compilations=r.compilations)))
+"""
+
+
+def first_sweeps(nodes):
+    """Fresh processes without the persistent cache: ec.solve, then a 4-element sweep of the
+    same scene, per engine; the sweep's seconds beyond its run time."""
+    rows = []
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    for engine in ("solves", "batched"):
+        done = subprocess.run([sys.executable, "-c", FIRST_SWEEP, engine, str(nodes)], env=env,
+                              capture_output=True, text=True, check=True)
+        report = json.loads(done.stdout.strip().splitlines()[-1])
+        rows.append(dict(engine=engine, first_solve_s=round(report["solve"], 2), sweep_s=round(report["sweep"], 2),
+                         run_s=round(report["run"], 3), beyond_run_s=round(report["sweep"] - report["run"], 2),
+                         compilations=report["compilations"]))
+        print(f"  first sweep after a solve, {engine}: {report['sweep']:.2f} s ({report['run']:.3f} s running, "
+              f"{report['compilations']} programs compiled)", flush=True)
+    return rows
 
 
 def child(args):
@@ -267,13 +316,14 @@ def other_grids(nodes, out):
               {"kappa": np.linspace(0.2, 3.0, 30), "gamma": np.geomspace(0.01, 0.3, 8)}, "grid"),
              ("one slow element", cylinder, slow, "zip")]
     rows = []
-    for name, scene, params, mode in cases:
-        ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False)  # compiles once
-        result = ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False)
-        energy, status, loop_clock = loop_over(result)
+    for (name, scene, params, mode), engine in [(case, engine) for case in cases for engine in ("solves", "batched")]:
+        ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False, engine=engine)  # compiles once
+        result = ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False, engine=engine)
+        if engine == "solves":  # the loop once per grid, in the same run
+            energy, status, loop_clock = loop_over(result)
         differ, status_differ, _ = compare(dict(energy=result.energy, status=result.status),
                                            dict(energy=energy, status=status))
-        row = dict(grid=name, elements=result.size, loop_wall_s=round(loop_clock.wall, 3),
+        row = dict(grid=name, engine=engine, elements=result.size, loop_wall_s=round(loop_clock.wall, 3),
                    loop_cpu_s=round(loop_clock.cpu, 3), sweep_wall_s=round(result.time, 3),
                    sweep_cpu_s=round(result.cpu_time, 3),
                    cores_busy=round(result.cpu_time / max(result.time, 1e-9), 2),
@@ -282,7 +332,7 @@ def other_grids(nodes, out):
                    iterations=int(result.iterations.sum()), max_iterations=int(result.iterations.max()),
                    efficiency=round(result.efficiency, 3), energy_differs=differ, status_differs=status_differ,
                    converged=int(result.converged.sum()))
-        print(f"  {name:30s} loop {loop_clock.wall:6.2f} s, sweep {result.time:6.2f} s "
+        print(f"  {name:30s} {engine:8s} loop {loop_clock.wall:6.2f} s, sweep {result.time:6.2f} s "
               f"({row['speedup_wall']:.2f}x wall, {row['speedup_cpu']:.2f}x cpu, {row['cores_busy']:.2f} cores), "
               f"max {row['max_iterations']} iterations, {differ} energies differ", flush=True)
         rows.append(row)
@@ -331,19 +381,23 @@ def main():
     record("loop", run_loop(kappas, taus, args.nodes))
     record("lax.map", run_lax_map(kappas, taus, args.nodes))
     record("scan warm", run_scan_warm(kappas, taus, args.nodes))
-    record("pool 16/4 x2 (default)", run_sweep(kappas, taus, args.nodes))
-    record("pool 16/4 x1", run_sweep(kappas, taus, args.nodes, workers=1))
-    record("pool 16/2 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=2))
-    record("pool 16/8 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=8))
-    record("pool 8/4 x2", run_sweep(kappas, taus, args.nodes, chunk_size=8))
-    record("pool 32/4 x2", run_sweep(kappas, taus, args.nodes, chunk_size=32))
-    record("vmap 16 to completion x1", run_sweep(kappas, taus, args.nodes, pass_iterations=None, workers=1))
-    record("warm 16/20", run_sweep(kappas, taus, args.nodes, chunk_size=16, pass_iterations=20,
-                                   warm_start=True))
+    record("solves x2 (default)", run_sweep(kappas, taus, args.nodes))
+    record("solves x1", run_sweep(kappas, taus, args.nodes, workers=1))
+    batched = dict(engine="batched")
+    record("batched 16/4 x2", run_sweep(kappas, taus, args.nodes, **batched))
+    record("batched 16/4 x1", run_sweep(kappas, taus, args.nodes, workers=1, **batched))
+    record("batched 16/2 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=2, **batched))
+    record("batched 32/4 x2", run_sweep(kappas, taus, args.nodes, chunk_size=32, **batched))
+    record("vmap 16 to completion x1", run_sweep(kappas, taus, args.nodes, pass_iterations=None, workers=1,
+                                                 **batched))
+    record("warm x2", run_sweep(kappas, taus, args.nodes, warm_start=True))
+    record("warm batched 16/20", run_sweep(kappas, taus, args.nodes, chunk_size=16, pass_iterations=20,
+                                           warm_start=True, **batched))
     record("2 devices", run_devices(kappas, taus, args.nodes, 2))
     record("dask 2x1", run_dask(kappas, taus, args.nodes))
 
     loop = runs["loop"]
+    kernel = loop["inside_solve"] / n  # seconds of compiled programs per element (Solution.time)
     rows = []
     for name, out in runs.items():
         differ, status_differ, lower = compare(out, loop)
@@ -352,23 +406,26 @@ def main():
                          compile_s=round(out["compile"], 1), ms_per_element=round(1e3 * out["wall"] / n, 2),
                          speedup_vs_loop_wall=round(loop["wall"] / out["wall"], 2),
                          speedup_vs_loop_cpu=round(loop["cpu"] / out["cpu"], 2),
-                         cores_busy=round(out["cpu"] / max(out["wall"], 1e-9), 2), iterations=useful,
+                         cores_busy=round(out["cpu"] / max(out["wall"], 1e-9), 2),
+                         per_element_vs_kernel=round(out["wall"] / n / (kernel / CORES), 2), iterations=useful,
                          slot_iterations=out["executed"],
                          efficiency=round(useful / max(out["executed"], 1), 3),
                          calls=out.get("calls", ""), energy_differs=differ, lower_energy=lower,
-                         status_differs=status_differ, converged=int(np.sum(out["status"] == 0))))
+                         status_differs=status_differ, converged=int(np.sum(out["status"] == 0)),
+                         kernel_ms=round(1e3 * kernel, 3)))
     path = os.path.join(args.out, "sweep.csv")
     with open(path, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     grid_rows = other_grids(args.nodes, args.out)
-    write_markdown(rows, args, kappas, taus, grid_rows)
+    first_rows = first_sweeps(args.nodes)
+    write_markdown(rows, args, kappas, taus, grid_rows, first_rows)
     figures(runs, kappas, taus, args)
     print(f"wrote {path}, sweep.md and figures to {args.out}")
 
 
-def write_markdown(rows, args, kappas, taus, grid_rows):
+def write_markdown(rows, args, kappas, taus, grid_rows, first_rows):
     lines = [
         f"# Sweep strategies: {len(kappas)} x {len(taus)} (kappa, tau) grid, unit cylinder, "
         f"{args.nodes} nodes",
@@ -381,26 +438,38 @@ def write_markdown(rows, args, kappas, taus, grid_rows):
         + ("" if (args.kappas, args.taus, args.nodes) == (25, 40, 64)
            else f" --kappas {args.kappas} --taus {args.taus} --nodes {args.nodes}") + "`.",
         "",
-        "| strategy | wall s | cpu s | cores busy | compile s | ms/element | x loop (wall) | x loop (cpu) | "
-        "iterations | slot-iterations | efficiency | energy differs (lower) | status differs | converged |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"Loop: {rows[0]['kernel_ms']:.2f} ms of single-solve kernel time per element (Solution.time), "
+        f"{CORES} cores.",
+        "",
+        "| strategy | wall s | cpu s | cores busy | compile s | ms/element | x kernel/cores | x loop (wall) | "
+        "x loop (cpu) | iterations | slot-iterations | efficiency | energy differs (lower) | status differs | "
+        "converged |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(f"| {r['strategy']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['cores_busy']:.2f} | "
-                     f"{r['compile_s']:.1f} | "
-                     f"{r['ms_per_element']:.1f} | {r['speedup_vs_loop_wall']:.2f} | "
+                     f"{r['compile_s']:.1f} | {r['ms_per_element']:.1f} | {r['per_element_vs_kernel']:.2f} | "
+                     f"{r['speedup_vs_loop_wall']:.2f} | "
                      f"{r['speedup_vs_loop_cpu']:.2f} | {r['iterations']} | {r['slot_iterations']} | "
                      f"{r['efficiency']:.2f} | {r['energy_differs']} ({r['lower_energy']}) | "
                      f"{r['status_differs']} | {r['converged']} |")
-    lines += ["", "Default sweep against a loop of ec.solve over the same scenes, other grids:", "",
-              "| grid | elements | loop wall s | loop cpu s | sweep wall s | sweep cpu s | cores busy | "
+    lines += ["", "The default sweep (solves) and the batched engine against a loop of ec.solve over the same "
+              "scenes, other grids:", "",
+              "| grid | engine | elements | loop wall s | loop cpu s | sweep wall s | sweep cpu s | cores busy | "
               "x loop (wall) | x loop (cpu) | iterations (max) | efficiency | energy differs | status differs | "
-              "converged |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "converged |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in grid_rows:
-        lines.append(f"| {r['grid']} | {r['elements']} | {r['loop_wall_s']:.2f} | {r['loop_cpu_s']:.2f} | "
+        lines.append(f"| {r['grid']} | {r['engine']} | {r['elements']} | {r['loop_wall_s']:.2f} | "
+                     f"{r['loop_cpu_s']:.2f} | "
                      f"{r['sweep_wall_s']:.2f} | {r['sweep_cpu_s']:.2f} | {r['cores_busy']:.2f} | "
                      f"{r['speedup_wall']:.2f} | {r['speedup_cpu']:.2f} | {r['iterations']} ({r['max_iterations']}) | "
                      f"{r['efficiency']:.2f} | {r['energy_differs']} | {r['status_differs']} | {r['converged']} |")
+    lines += ["", "First sweep (4 elements) after ec.solve of the same scene, fresh process, no persistent cache:", "",
+              "| engine | first solve s | sweep s | of which running s | beyond its run s | programs compiled |",
+              "|---|---|---|---|---|---|"]
+    for r in first_rows:
+        lines.append(f"| {r['engine']} | {r['first_solve_s']:.2f} | {r['sweep_s']:.2f} | {r['run_s']:.3f} | "
+                     f"{r['beyond_run_s']:.2f} | {r['compilations']} |")
     lines.append("")
     with open(os.path.join(args.out, "sweep.md"), "w") as handle:
         handle.write("\n".join(lines))
@@ -414,7 +483,7 @@ def figures(runs, kappas, taus, args):
 
     from elasticurve import plot
 
-    result = runs["pool 16/4 x2 (default)"]["result"]
+    result = runs["solves x2 (default)"]["result"]
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
     for ax, color in zip(axes, ("energy", "max_stretch", "status"), strict=True):
         plot.phase_diagram(result, x="tau", y="kappa", color=color, ax=ax)
