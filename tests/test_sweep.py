@@ -2,8 +2,9 @@
 stay per element, checks before batching, progress, plots, and CPU devices in a subprocess.
 
 Every sweep here uses the cylinder at 32 nodes with max_iterations=12, pass_iterations=6 and
-chunk_size=4, so they all share one compiled program: elements needing 7-12 iterations run
-over two calls, the ones needing more fail.
+chunk_size=4. The default engine runs ec.solve's own programs (one set for every sweep and
+solve here); the batched engine's sweeps, at pass caps 1, 3 and "auto", have elements that
+run over several calls, and the ones needing more than 12 iterations fail.
 """
 
 import json
@@ -130,6 +131,9 @@ def test_grid_equals_python_loop_over_solve(grid, loop):
     result, _, _ = grid
     for index, sol in loop.items():
         assert_matches(result, index, sol)
+        # The default engine runs ec.solve's own programs: equal bit for bit.
+        assert result.energy[index] == float(sol.energy), index
+        np.testing.assert_array_equal(result.nodes_at(index), np.asarray(sol.nodes))
     # The scene mix is what the test is for: one-call, two-call and failed elements.
     its = result.iterations
     assert np.any(its <= PASS) and np.any((its > PASS) & result.converged) and np.any(~result.converged)
@@ -154,6 +158,9 @@ def test_one_compilation_for_the_whole_sweep(grid):
     again = run({"kappa": [0.5, 0.6, 0.8, 0.9, 1.1], "tau": [0.1] * 5}, mode="zip")
     assert again.compilations == 0 and _programs.compiled_count() == before
     assert again.shape == (5,) and np.all(again.converged)
+    # ... and they are ec.solve's programs: a solve of the same structure compiles nothing.
+    loop_solve(template())
+    assert _programs.compiled_count() == before
 
 
 def test_zipped_sweep_of_every_kind_of_value_equals_solve(grid):
@@ -178,9 +185,10 @@ def test_zipped_sweep_of_every_kind_of_value_equals_solve(grid):
 
 # Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
 @pytest.mark.slow
-def test_warm_start_continues_from_the_neighbour(grid):
+@pytest.mark.parametrize("engine", ["solves", "batched"])
+def test_warm_start_continues_from_the_neighbour(grid, engine):
     taus = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
-    result = run({"tau": taus}, warm_start=True)  # four lanes of two neighbours each
+    result = run({"tau": taus}, warm_start=True, engine=engine)  # four lanes of two neighbours each
     previous = None
     for j, tau in enumerate(taus):
         scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=tau),
@@ -278,11 +286,15 @@ def test_sharded_sweep_over_two_cpu_devices(grid, sharded_process):
     assert report["iterations"] == [int(result.iterations[i]) for i in index]
 
 
-@pytest.mark.parametrize("extensible", [True, pytest.param(False, marks=pytest.mark.slow)])
-def test_one_iteration_passes_retrace_solve_from_torn_starts(extensible):
-    """A sweep capped at one Newton iteration per call continues each element exactly where
-    the uninterrupted solve goes: multipliers, escape radius and failure count travel with
-    the nodes, and a pass that stops on its cap at nodes the report calls torn goes on.
+@pytest.mark.parametrize("extensible, cap", [
+    (True, 1), (True, "auto"), pytest.param(True, 3, marks=pytest.mark.slow),
+    pytest.param(False, 1, marks=pytest.mark.slow), pytest.param(False, 3, marks=pytest.mark.slow),
+    pytest.param(False, "auto", marks=pytest.mark.slow)])
+def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
+    """The batched engine, capped at 1, 3 or "auto" (4) Newton iterations per call,
+    continues each element exactly where the uninterrupted solve goes: the explicit state
+    (multipliers, escape radius, failure count, ...) stays in its slot, and a pass that stops
+    on its cap at nodes the report would call torn goes on.
     Starts: the converged rod with a jump in v of 0.029-0.038 at mid-length."""
     scene = template(extensible=extensible)
     base = np.asarray(loop_solve(scene).nodes)
@@ -292,13 +304,15 @@ def test_one_iteration_passes_retrace_solve_from_torn_starts(extensible):
         start[NODES // 2:, 1] += jump
         starts.append(start)
     result = ec.sweep(scene, {"kappa": [0.7] * 4}, mode="zip", init=np.stack(starts), nodes=NODES,
-                      max_iterations=BUDGET, pass_iterations=1, chunk_size=CHUNK, progress=False, warn=False)
+                      max_iterations=BUDGET, pass_iterations=cap, chunk_size=CHUNK, progress=False, warn=False,
+                      engine="batched")
+    assert result.pass_iterations == (4 if cap == "auto" else cap)
     statuses = set()
     for k, start in enumerate(starts):
         sol = loop_solve(scene, init=start)
         assert_matches(result, (k,), sol)
         statuses.add(int(sol.status))
-    assert int(result.iterations.max()) > 1  # every element ran over several one-iteration calls
+    assert int(result.iterations.max()) > result.pass_iterations  # some element ran over several calls
     assert statuses >= ({0, 1, 9} if extensible else {0})  # the mix the test is for
 
 
@@ -319,3 +333,23 @@ def test_spline_sweep_equals_a_loop_of_solve():
     np.testing.assert_allclose(np.asarray(result.energy), [float(s.energy) for s in loop], rtol=1e-12, atol=1e-20)
     assert np.asarray(result.iterations).tolist() == [int(s.iterations) for s in loop]
     np.testing.assert_allclose(np.asarray(result.fields["u"]), np.stack([s.u for s in loop]), atol=1e-10)
+
+
+# Slow: L-BFGS programs are compile-bound (the batched ones ~45 s on a loaded machine).
+@pytest.mark.slow
+@pytest.mark.parametrize("engine, cap", [("solves", "auto"), ("batched", 1), ("batched", 3), ("batched", "auto")])
+def test_lbfgs_sweep_with_any_pass_cap_equals_solve(engine, cap):
+    """L-BFGS in the batched engine keeps its explicit state (anchor, factor, optax memory)
+    per slot and advances it `cap` cycles per call; every element equals ec.solve."""
+    kappas = [0.1, 0.7, 2.0]
+    result = run({"kappa": kappas, "tau": [0.4] * 3}, mode="zip", method="lbfgs", max_iterations=None,
+                 pass_iterations=cap, engine=engine)
+    for i, kappa in enumerate(kappas):
+        scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=kappa, tau=0.4), ec.Rod(gamma=0.1, nu=0.5),
+                         tether=(0.0, 0.0), heading=HEADING)
+        assert_matches(result, (i,), ec.solve(scene, nodes=NODES, method="lbfgs", warn=False))
+
+
+def test_engine_is_checked():
+    with pytest.raises(ValueError, match="engine must be one of"):
+        run({"kappa": [0.7]}, engine="vmap")
