@@ -1,31 +1,36 @@
-"""Parameter sweeps: many scenes of one structure solved by one compiled, vmapped program.
+"""Parameter sweeps: many scenes of one structure, each solved as `ec.solve` solves it.
 
 A sweep varies traced values of a template scene (curvature, torsion, sizes, Poisson ratio,
 tether, heading, surface parameters) over a grid (outer product of 1D axes) or over zipped
 arrays of one length. Every array leaf of the scene is batched, shape (n, ...) with n the
-number of elements in C order, whichever values are swept: the compiled program depends
-only on the scene's structure (its functions and flags), the node count N, the solver
-options, the chunk size B and the devices, so any later sweep of the same scene reuses it.
+number of elements in C order, whichever values are swept: the compiled programs depend
+only on the scene's structure (its functions and flags), the node count N and the solver
+options, so any later sweep of the same scene reuses them.
 
-Two engines. The default for Newton on one device is the state pool (`_sweep_pool`):
-three batched programs (start, advance by a few Newton iterations, finish) over explicit
-Newton states, slots refilled as elements finish, one worker thread per core; every
-element takes exactly `ec.solve`'s steps. Warm starts, several devices and L-BFGS use the
-per-call refill engine below, and `client=` sends zipped chunks to a Dask cluster
-(`_sweep_dask`).
+Engines (`engine=`), every one on explicit solver states (`_newton`'s and `_lbfgs`'s
+init/step/result), none continuing a solve through `solve_raw`:
 
-The refill engine solves B elements at once (`jax.vmap` over `solve_raw`), each from the start
-`ec.solve` would take (the lowest-energy shot along the heading) or from given nodes
-(B, N, 3). A vmapped `while_loop` runs until its slowest member stops, so by default each
-call runs at most `pass_iterations` Newton iterations: elements that stop free their slot
-for the next element, elements that reach the cap go on from their nodes in the next call.
-For extensible rods with Newton the continued trajectory is the uninterrupted one (an
-iteration depends only on the current nodes and the small carry it hands on, the trust
-radius of the negative-curvature escape and the count of failed steps, which the sweep
-keeps per slot), so results equal `ec.solve`'s element by element; inextensible rods
-restart their multipliers at each call, which changes the iteration count, not the answer.
-The last, partial call is padded with copies of live slots, never recompiled. With several
-devices each call is split over them (`shard_map`).
+  solves   (the default on one device) `ec.solve`'s own three compiled stage programs
+           (`_solve.run_stages`) on one worker thread per core, one element at a time per
+           thread from a shared queue (`_sweep_pool.run_threads`). It compiles nothing a
+           solve of the same structure has not compiled (and a later solve compiles
+           nothing), every element equals `ec.solve` bit for bit (kbar = 0 elements take
+           its specialised program too), and a slow element holds one thread only.
+           Warm starts run lanes along a snake through the grid, one lane per thread at
+           a time.
+  batched  the state pool (`_sweep_pool.run_pool`, one device): B slots per worker
+           thread of explicit Newton states (or L-BFGS states, a step being a cycle),
+           advanced `pass_iterations` steps per call of one vmapped program, finished
+           slots refilled. With warm starts or several devices, the refill engine below.
+
+The refill engine (`_run`) calls one program on B slots: slots that take a new element
+start it (`ec.solve`'s start or the given nodes), every slot advances at most
+`pass_iterations` Newton iterations from its state, and the report is made of each slot;
+finished slots take the next element (the next of their lane, for warm starts), the
+others keep their state. With several devices each call is split over them
+(`shard_map`). L-BFGS there runs each element to its end. The last, partial call is
+padded with copies of live slots, never recompiled. `client=` sends zipped chunks to a
+Dask cluster (`_sweep_dask`).
 
 Shapes: a grid sweep over axes of lengths (m_1, ..., m_k) has result arrays of shape
 (m_1, ..., m_k); a zipped sweep of length n has shape (n,); per-node fields add (N,) or
@@ -523,14 +528,17 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         fields: per-node fields to keep ("u", "v", "phi", "xyz", "stretch", ...; "all").
         chunk_size: elements solved at once, 16 by default (rounded up to a multiple of the
             device count).
-        pass_iterations: Newton iterations per call of the batched program; elements that
-            have not finished go on in the next call, so one slow element does not hold a
-            whole chunk. "auto": 4 (the state pool, `_sweep_pool`), 20 with warm starts or
-            several devices (calls that restart from nodes), no cap for L-BFGS (a restart
-            would discard its memory). None: each chunk runs to completion.
-        workers: threads driving their own pools of chunk_size slots (Newton, one device,
-            cold starts or init): "auto" is one per core; 1 keeps to the calling thread's
-            core.
+        pass_iterations: the batched engines' steps per call (Newton iterations; L-BFGS
+            cycles in the state pool); elements that have not finished go on from their
+            state in the next call, so one slow element does not hold a whole chunk.
+            "auto": 4 (1 L-BFGS cycle) in the state pool, 20 in the refill engine (warm
+            starts, several devices), where L-BFGS is not capped. None: each chunk runs to
+            completion. The solves engine runs every element to its end in one go.
+        workers: threads of the solves engine or of the state pool (each with its own
+            chunk_size slots): "auto" is one per core; 1 keeps to the calling thread.
+        engine: "auto" ("solves" on one device, else "batched"), "solves" (ec.solve's
+            programs on worker threads) or "batched" (vmapped explicit solver states;
+            see the module docstring).
         client: a `dask.distributed.Client`: the elements run on its workers in zipped
             chunks of `client_chunk` elements (default: about four chunks per worker
             thread), each worker sweeping its chunk locally (see `_sweep_dask`).
@@ -554,7 +562,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
                                start=start, progress=progress, discretisation=discretisation,
                                max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol,
                                linear_solver=linear_solver, precondition=precondition,
-                               client_chunk=client_chunk, warm_start=warm_start, warn=warn)
+                               client_chunk=client_chunk, warm_start=warm_start, warn=warn, engine=engine)
     check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
     _checks.one_of("mode", mode, MODES)
     fields = _check_fields(fields)

@@ -9,9 +9,10 @@ swept or computed parameter, its starting nodes if given, and the solver options
 worker enables JAX's persistent compilation cache in the client's cache directory
 (a shared file system lets every worker load what one compiled), then runs a local
 zipped `ec.sweep` of its chunk (one thread: Dask's worker threads and processes are the
-parallelism) and returns plain arrays. So each worker process traces and compiles the
-sweep's three programs once, or loads them, and later chunks of any sweep of the same
-scene structure reuse them.
+parallelism; the engine the client asked for, by default `ec.solve`'s own programs) and
+returns plain arrays. So each worker process traces and compiles the three stage programs
+of that engine once, or loads them, and later chunks of any sweep (or solve, for the
+default engine) of the same scene structure reuse them.
 
 Failures: a chunk whose worker process dies is rerun by the scheduler on another worker
 (Dask's `allowed-failures`, 3 by default); a chunk that raises is retried once
@@ -72,7 +73,7 @@ def _check_picklable(scene):
 
 def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk_size, pass_iterations, init,
                     start, progress, discretisation, max_iterations, rtol, ctol, gtol, linear_solver,
-                    precondition, client_chunk, warm_start, warn):
+                    precondition, client_chunk, warm_start, warn, engine="auto"):
     import jax
     from tqdm import tqdm
 
@@ -90,6 +91,7 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
                          "use warm_start=False with client=.")
     check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
     _checks.one_of("mode", mode, ("grid", "zip"))
+    _checks.one_of("engine", engine, ("auto", "solves", "batched"))
     fields = _check_fields(fields)
     make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol,
                  linear_solver=linear_solver, precondition=precondition, start=start)  # checks them
@@ -106,7 +108,7 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
     options = dict(nodes=nodes, method=method, fields=fields, chunk_size=chunk_size,
                    pass_iterations=pass_iterations, start=start, discretisation=discretisation,
                    max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol, linear_solver=linear_solver,
-                   precondition=precondition)
+                   precondition=precondition, engine=engine)
     cache_dir = jax.config.jax_compilation_cache_dir
     began, cpu = time.perf_counter(), time.process_time()
     chunks = [np.arange(i, min(i + client_chunk, n)) for i in range(0, n, client_chunk)]

@@ -1,28 +1,34 @@
-"""The default sweep engine for Newton: explicit Newton states in a pool of slots, a few
-iterations per call, finished slots refilled, on one worker thread per core.
+"""The sweep's local engines: ec.solve's programs on worker threads (`run_threads`, the
+default), and a pool of explicit solver states, a few steps per call, finished slots
+refilled (`run_pool`, engine="batched").
 
-A solve is `newton_init`, then `newton_step` until done, then `newton_result` and the
-report (`_newton`, `_solve.report`). The sweep splits it the same way into three batched
-programs, each `jax.vmap` over B slots:
+Threads. XLA's CPU runtime runs a compiled program outside the Python lock, so `workers`
+threads (one per core by default) each solve one element at a time with `ec.solve`'s own
+compiled stage programs (`_solve.run_stages`: start, minimisation, report), taking elements
+from one shared queue. Nothing is compiled that a solve of the same structure did not
+compile, and every element equals `ec.solve` bit for bit.
+
+The state pool. A solve is the solver's init, then steps until done, then its result and
+the report (`_newton`, `_lbfgs`, `_solve.report`). The pool splits it the same way into
+three batched programs, each `jax.vmap` over B slots:
 
   start    B elements: problem, starting nodes (the one `ec.solve` takes), initial state;
-  advance  B states: at most K Newton iterations (a vmapped while loop that stops when
-           every slot is done or after K iterations), the states back;
-  finish   B finished states: the certificate (`newton_result`) and `_solve.report`.
+  advance  B states: at most K steps (Newton iterations or L-BFGS cycles; a vmapped while
+           loop that stops when every slot is done or after K steps), the states back;
+  finish   B finished states: the certificate and `_solve.report`.
 
 A worker keeps B slots. After each call of `advance`, the slots whose element is done
 hand their state to the finish buffer and take an element started earlier; the finish and
 start programs run on full batches of B (only the last batch of each is padded). So a
-slot idles at most K - 1 iterations per element, whatever the slowest element needs: an
-element that runs to its budget of 200 iterations holds one slot, never its batch. The
-state is Newton's whole state (nodes, multipliers, escape radius, failures, the last
-Hessian and factor), so a continued slot takes exactly the steps of the uninterrupted
-solve, for extensible and inextensible rods alike, and every element equals `ec.solve`.
-
-XLA's CPU runtime runs a compiled program outside the Python lock, on the calling thread,
-and one small program keeps one core busy; so `workers` threads (one per core by
-default) each drive their own pool of B slots through the same compiled programs, taking
-elements from one shared queue. All arrays between calls are NumPy arrays on the host.
+slot idles at most K - 1 steps per element, whatever the slowest element needs. The state
+is the solver's whole state (Newton: nodes, multipliers, escape radius, failures, the last
+Hessian and factor; L-BFGS: anchor, factor, optax memory, ...), so a continued slot takes
+exactly the steps of the uninterrupted solve, and every element equals `ec.solve` (to
+rounding: batched linear algebra). Under vmap a branch on a per-slot value runs both sides
+for every slot; Newton's escape direction and line search branch on the whole batch
+instead (`newton_step(batch_axis=)`), so they run only when some slot needs them.
+`workers` threads each drive their own pool through the same programs. All arrays
+between calls are NumPy arrays on the host.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from ._lbfgs import LbfgsSettings, lbfgs_cycle, lbfgs_init, lbfgs_result
 from ._newton import NewtonSettings, newton_init, newton_result, newton_step
 from ._solve import objective_at, problem_of, report, start_is_unresolved, starting_nodes
 
-DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py)
+DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py); L-BFGS: 1 cycle
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
 SLOTS = "slots"  # the vmapped axis of the slots (Newton skips its escape where no slot needs it)
 
