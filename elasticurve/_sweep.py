@@ -81,10 +81,11 @@ class SweepResult(eqx.Module):
     the sweep's shape. `names` lists the swept names in axis order. `fields` holds the
     chosen per-node fields, shape + (N,) (xyz: shape + (N, 3)). Statistics: `time` is the
     wall time without compilation, `compile_time` the tracing and compilation inside the
-    sweep, `compilations` how many times the batched program was compiled (0 when an
-    earlier sweep compiled it), `calls` the calls of the batched program, and
-    `efficiency` the useful share of the iterations the batched loops executed
-    (sum of iterations over chunk size x sum over calls of the slowest slot), `workers`
+    sweep, `compilations` how many programs it compiled (0 when an earlier sweep, or for
+    the solves engine an earlier solve, compiled them), `calls` the calls of the batched
+    program (the solves engine: elements solved), and `efficiency` the useful share of
+    the steps the batched loops executed (sum over elements over chunk size x sum over
+    calls of the slowest slot; 1 for the solves engine), `workers`
     the threads (or, with `client=`, the cluster's worker threads), `cpu_time` the process
     CPU time while solving (cpu_time / time: cores busy). With `client=`, `errors` lists
     (flat index, message) of elements whose chunk failed (status WORKER_FAILED) and
