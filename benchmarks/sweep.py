@@ -33,8 +33,8 @@ More grids, default sweep against the loop over the same scenes (result.scene_at
 
 A vmapped while loop runs until its slowest member stops: "slot-iterations" counts what the
 batched loops executed (chunk size x the slowest element, summed over calls) against the
-iterations the elements needed ("efficiency"). Wall times exclude compilation (the persistent cache is on, so a program compiled by an
-earlier run is loaded); CPU time
+iterations the elements needed ("efficiency"). Wall times exclude compilation (the
+persistent cache is on, so a program compiled by an earlier run is loaded); CPU time
 (process time, all threads) is reported too, and cpu/wall says how many cores were busy.
 "x kernel/cores" is the wall time per element against the loop's single-solve kernel time
 (Solution.time, the compiled programs running) per element divided by the cores.
@@ -79,6 +79,7 @@ from elasticurve._solve import make_options, solve_raw, starting_nodes  # noqa: 
 from elasticurve._sweep import _batched_scene, _resolve, _snake_order  # noqa: E402
 
 CORES = len(os.sched_getaffinity(0))
+LOAD_START = os.getloadavg()[0]
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 ROD = dict(gamma=0.1, nu=0.5)
 
@@ -429,6 +430,9 @@ def write_markdown(rows, args, kappas, taus, grid_rows, first_rows):
     lines = [
         f"# Sweep strategies: {len(kappas)} x {len(taus)} (kappa, tau) grid, unit cylinder, "
         f"{args.nodes} nodes",
+        "",
+        f"Load average (1 min) at the start and end of the run: {LOAD_START:.1f}, {os.getloadavg()[0]:.1f} "
+        f"on {CORES} cores (other sessions' jobs; the cores busy column is this process's share).",
         "",
         f"kbar in [{kappas[0]:.2f}, {kappas[-1]:.2f}], taubar in [{taus[0]:.1f}, {taus[-1]:.1f}], gamma 0.1, "
         "nu 0.5, heading atan2(kbar, taubar). Wall times exclude compilation. The machine is shared: "
