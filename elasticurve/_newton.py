@@ -174,13 +174,8 @@ class NewtonSettings(NamedTuple):
     ctol: float
 
 
-def newton_step(objective, state: NewtonState, settings: NewtonSettings, batch_axis=None) -> NewtonState:
-    """One Newton iteration from `state`: evaluate, test, step (or stop at x).
-
-    `batch_axis`: the name of a `jax.vmap` axis this step runs under (the sweep's slots).
-    Under vmap a branch on a per-slot value runs both sides for every slot; with the axis
-    named, the escape direction is computed only in iterations where some slot needs it
-    (the other slots ignore it, so every slot takes the single solve's step)."""
+def newton_step(objective, state: NewtonState, settings: NewtonSettings) -> NewtonState:
+    """One Newton iteration from `state`: evaluate, test, step (or stop at x)."""
     mask = objective.mask
     max_iterations, rtol, ctol = settings
     energy_floor = objective.problem.energy_floor
@@ -208,9 +203,8 @@ def newton_step(objective, state: NewtonState, settings: NewtonSettings, batch_a
 
     # The escape direction when H is indefinite (the certificate is computed once,
     # after the loop, from the factor carried out of it).
-    no_escape = pd if batch_axis is None else _none_of(~pd & ~state.done, batch_axis)
     direction, curvature = jax.lax.cond(
-        no_escape,
+        pd,
         lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
         lambda: leftmost_direction(factor, hessian, scale, mask, ESCAPE_ITERATIONS),
     )
@@ -276,12 +270,8 @@ def newton_step(objective, state: NewtonState, settings: NewtonSettings, batch_a
         return t, acceptable(t, f_new), trial
 
     skip_search = stop | update_multipliers
-    skip_all = skip_search if batch_axis is None else _none_of(~skip_search & ~state.done, batch_axis)
     t, accepted, trial = jax.lax.cond(
-        skip_all, lambda: (jnp.asarray(0.0), jnp.asarray(False), x), line_search)
-    if batch_axis is not None:  # the slots that skip it ignore the search the others ran
-        t, accepted, trial = (jnp.where(skip_search, 0.0, t), accepted & ~skip_search,
-                              jnp.where(skip_search, x, trial))
+        skip_search, lambda: (jnp.asarray(0.0), jnp.asarray(False), x), line_search)
     x_next = jnp.where(accepted, trial, x)
     failures = jnp.where(accepted | update_multipliers, 0, state.failures + 1)
 
@@ -318,11 +308,6 @@ def newton_step(objective, state: NewtonState, settings: NewtonSettings, batch_a
         g_full=g_full,
         hessian_full=hessian_full,
     )
-
-
-def _none_of(flags, batch_axis):
-    """True when `flags` is False in every slot of the vmapped axis (one value for all)."""
-    return jax.lax.psum(flags.astype(jnp.int32), batch_axis) == 0
 
 
 def newton_init(objective, x0, lam0, escape_size=0.0, failures=0, just_updated=False) -> NewtonState:

@@ -25,8 +25,10 @@ is the solver's whole state (Newton: nodes, multipliers, escape radius, failures
 Hessian and factor; L-BFGS: anchor, factor, optax memory, ...), so a continued slot takes
 exactly the steps of the uninterrupted solve, and every element equals `ec.solve` (to
 rounding: batched linear algebra). Under vmap a branch on a per-slot value runs both sides
-for every slot; Newton's escape direction and line search branch on the whole batch
-instead (`newton_step(batch_axis=)`), so they run only when some slot needs them.
+for every slot (Newton's escape direction, its line search); branching on the whole batch
+instead (run the escape only when some slot needs it) saved 4 % of CPU time on the
+benchmark grid (5.96 against 6.23 s), as one slot of 16 almost always needs it (22 % of
+the loop's iterations are indefinite, 90 % of first iterations), so it is not done.
 `workers` threads each drive their own pool through the same programs. All arrays
 between calls are NumPy arrays on the host.
 """
@@ -50,7 +52,6 @@ from ._solve import objective_at, problem_of, report, start_is_unresolved, start
 
 DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py); L-BFGS: 1 cycle
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
-SLOTS = "slots"  # the vmapped axis of the slots (Newton skips its escape where no slot needs it)
 
 
 def default_workers() -> int:
@@ -73,8 +74,7 @@ class _Solver(NamedTuple):
 def _solver(options) -> _Solver:
     if options.method == "newton":
         settings = NewtonSettings(options.max_iterations, options.rtol, options.ctol)
-        return _Solver(newton_init, lambda objective, state: newton_step(objective, state, settings, SLOTS),
-                       newton_result)
+        return _Solver(newton_init, lambda objective, state: newton_step(objective, state, settings), newton_result)
     settings = LbfgsSettings(options.max_iterations, options.gtol, options.rtol, options.ctol, options.memory,
                              options.precondition)
 
@@ -125,7 +125,7 @@ def sweep_advance(scenes, states, options, steps):
         state, k = jax.lax.while_loop(lambda c: ~c[0].done & (c[1] < steps), body, (state, jnp.asarray(0)))
         return state, k
 
-    return jax.vmap(one, axis_name=SLOTS)(scenes, states)
+    return jax.vmap(one)(scenes, states)
 
 
 def sweep_finish(scenes, states, options):
