@@ -128,6 +128,7 @@ class SweepResult(eqx.Module):
     # compilation, the other engines include it when they compiled): / time = cores busy
     errors: tuple = eqx.field(static=True, default=())  # (flat index, message) of elements not solved
     chunks: tuple = eqx.field(static=True, default=())  # client= sweeps: what each chunk's worker reported
+    engine: str = eqx.field(static=True, default="solves")  # "solves" or "batched" (see the module docstring)
 
     @property
     def size(self) -> int:
@@ -167,8 +168,10 @@ class SweepResult(eqx.Module):
                 f"converged; {energy}\n"
                 f"{self.method} on {self.nodes} nodes: {int(np.sum(self.iterations))} iterations, "
                 f"{self.time:.2f} s after {self.compile_time:.1f} s compilation "
-                f"({self.compilations} compiled), {self.calls} calls of {self.chunk_size} slots, "
-                f"loop efficiency {self.efficiency:.0%}\nstatus: {self.message}")
+                f"({self.compilations} compiled), " + (
+                    f"{self.calls} solves on {self.workers} threads" if self.engine == "solves" else
+                    f"{self.calls} calls of {self.chunk_size} slots, loop efficiency {self.efficiency:.0%}")
+                + f"\nstatus: {self.message}")
 
 
 # --------------------------------------------------------------------------- parameters
@@ -664,7 +667,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         efficiency=stats["efficiency"],
         names=names, mode=mode, shape=shape, nodes=nodes, method=method,
         discretisation=discretisation, chunk_size=chunk, pass_iterations=cap, warm_start=warm_start,
-        devices=n_devices, workers=workers, cpu_time=stats["cpu"],
+        devices=n_devices, workers=workers, cpu_time=stats["cpu"], engine=engine,
     )
     if warn and not np.all(result.converged):
         failed = int(np.sum(~result.converged))

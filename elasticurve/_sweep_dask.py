@@ -177,7 +177,7 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
         chunk_size=chunk_size, pass_iterations=stats[0]["pass_iterations"] if stats else 0, warm_start=False,
         devices=0, workers=threads,
         cpu_time=sum(s["cpu_time"] for s in stats) + time.process_time() - cpu,
-        errors=tuple(errors), chunks=tuple(stats),
+        errors=tuple(errors), chunks=tuple(stats), engine="batched" if engine == "batched" else "solves",
     )
     if warn and not np.all(result.converged):
         failed = int(np.sum(~result.converged))
