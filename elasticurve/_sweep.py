@@ -540,7 +540,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
             completion. The solves engine runs every element to its end in one go.
         workers: threads of the solves engine or of the state pool (each with its own
             chunk_size slots): "auto" is one per core; 1 keeps to the calling thread.
-        engine: "auto" ("solves" on one device, else "batched"), "solves" (ec.solve's
+        engine: "auto" ("solves" on the default device alone, else "batched"), "solves" (ec.solve's
             programs on worker threads) or "batched" (vmapped explicit solver states;
             see the module docstring).
         client: a `dask.distributed.Client`: the elements run on its workers in zipped
@@ -578,10 +578,13 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         _checks.node_count("workers", workers, 1)
     devices = _devices(devices)
     _checks.one_of("engine", engine, ENGINES)
+    # ec.solve's programs run on the default device.
+    on_default = devices == [jax.local_devices()[0]]
     if engine == "auto":
-        engine = "solves" if len(devices) == 1 else "batched"
-    if engine == "solves" and len(devices) > 1:
-        raise ValueError("engine='solves' runs on one device; pass devices=jax.devices()[:1] or engine='batched'.")
+        engine = "solves" if on_default else "batched"
+    if engine == "solves" and not on_default:
+        raise ValueError("engine='solves' runs on the default device; pass devices=jax.devices()[:1] or "
+                         "engine='batched'.")
     pooled = engine == "batched" and not warm_start and len(devices) == 1
     if pooled:
         steps = _pool_steps(pass_iterations, method, budget)
