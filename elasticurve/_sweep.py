@@ -124,8 +124,8 @@ class SweepResult(eqx.Module):
     warm_start: bool = eqx.field(static=True)
     devices: int = eqx.field(static=True)
     workers: int = eqx.field(static=True, default=1)
-    cpu_time: float = 0.0  # process CPU time while solving (all threads; the state pool excludes
-    # compilation, the other engines include it when they compiled): / time = cores busy
+    cpu_time: float = 0.0  # process CPU time while solving (all threads; the solves engine and the
+    # state pool exclude compilation, the refill engine includes it when it compiled): / time = cores busy
     errors: tuple = eqx.field(static=True, default=())  # (flat index, message) of elements not solved
     chunks: tuple = eqx.field(static=True, default=())  # client= sweeps: what each chunk's worker reported
     engine: str = eqx.field(static=True, default="solves")  # "solves" or "batched" (see the module docstring)
@@ -720,17 +720,17 @@ def _run_solves(batched, n, starts, options, workers, progress, fields, lanes):
     from tqdm import tqdm
 
     before = _programs.compiled_count()
-    began, cpu = time.perf_counter(), time.process_time()
+    began = time.perf_counter()
     out = {}
     with tqdm(total=n, disable=not progress, unit="scene", desc="sweep", smoothing=0.1) as bar:
         def on_done(count):
             bar.update(count)
             bar.set_postfix_str(f"{int(np.sum(out['converged']))} converged", refresh=False)
 
-        solves, compile_time = _sweep_pool.run_threads(batched, n, starts, options, workers, on_done, fields, out,
-                                                       lanes)
+        solves, compile_time, threads_cpu = _sweep_pool.run_threads(batched, n, starts, options, workers, on_done,
+                                                                    fields, out, lanes)
     elapsed = time.perf_counter() - began - compile_time
-    stats = dict(calls=solves, efficiency=1.0, cpu=time.process_time() - cpu)
+    stats = dict(calls=solves, efficiency=1.0, cpu=threads_cpu)  # without compilation
     return out, stats, elapsed, compile_time, _programs.compiled_count() - before
 
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -338,7 +339,9 @@ def run_threads(batched, n, starts, options, workers, on_done, fields, out, lane
 
     `lanes` (lists of element ids) make warm starts: a thread takes a whole lane and starts
     each element from its predecessor's nodes when that one converged (else from the
-    element's own start). Returns (solves, seconds compiling)."""
+    element's own start). Returns (solves, seconds compiling, process CPU seconds
+    solving: the first element, solved before the threads start, compiles if anything
+    does, and counts with its run time on one core)."""
     from ._solve import run_stages, scene_is_straight
 
     lock = threading.Lock()
@@ -395,7 +398,10 @@ def run_threads(batched, n, starts, options, workers, on_done, fields, out, lane
     stop = threading.Event()
     # The first element here, before the threads start: it compiles (or loads) the
     # programs once, where every thread would otherwise compile them at the same time.
+    began = time.perf_counter()
     run_item(0, count=1)
+    first_cpu = time.process_time()  # after the compilation the first element did, if any
+    first_run = max(time.perf_counter() - began - compile_seconds[0], 0.0)  # on one core
     threads = [threading.Thread(target=guarded, name=f"elasticurve-solve-{i}", daemon=True)
                for i in range(workers)]
     for thread in threads:
@@ -408,4 +414,4 @@ def run_threads(batched, n, starts, options, workers, on_done, fields, out, lane
         raise
     if errors:
         raise errors[0]
-    return n, compile_seconds[0]
+    return n, compile_seconds[0], time.process_time() - first_cpu + first_run
