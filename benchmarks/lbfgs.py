@@ -143,7 +143,7 @@ def count_refreshes(name, quick, out):
 
     jax.config.update("jax_enable_x64", True)
     ec.enable_cache()
-    from elasticurve import _lbfgs, _solve
+    from elasticurve import _solve, _solvers
 
     scene = scenes(ec, jnp)[name]
     counts = {}
@@ -154,8 +154,7 @@ def count_refreshes(name, quick, out):
 
         def run(problem, x0, o=minimise_o):
             objective = _solve._objective_from(problem, x0, o)
-            settings = _lbfgs.LbfgsSettings(o.max_iterations, o.gtol, o.rtol, o.ctol, o.memory, o.precondition)
-            state = _lbfgs.lbfgs_run(objective, objective.tether_values, jnp.zeros(objective.n_constraints), settings)
+            state = _solvers.run(o.solver, objective, objective.tether_values, jnp.zeros(objective.n_constraints))
             return state.iteration, state.refreshes
 
         iterations, refreshes = jax.jit(run)(problem, x0)

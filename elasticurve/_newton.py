@@ -60,24 +60,8 @@ class MinimiseResult(NamedTuple):
     decrement_sq: jax.Array  # g^T H^-1 g at x
     min_eigenvalue: jax.Array  # of D^-1/2 H D^-1/2 at x
     positive_definite: jax.Array
-    carry: object = None  # NewtonCarry to continue from x (Newton only)
     grad_full: object = None  # gradient at x with the tether's u_0, v_0 free (the outer loop's)
     hessian_full: object = None  # Hessian at x with the tether free
-
-
-class NewtonCarry(NamedTuple):
-    """What a Newton solve stopped by its iteration budget hands its continuation besides
-    the nodes: continued from its nodes with this carry, it takes the steps the
-    uninterrupted solve would have taken (the sweep's per-call caps rely on it)."""
-    escape_size: jax.Array
-    failures: jax.Array
-    lam: jax.Array  # the augmented-Lagrangian multipliers (length 0 for extensible rods)
-    just_updated: jax.Array  # the multipliers changed in the iteration before the stop
-
-    @staticmethod
-    def fresh(n_constraints: int = 0):
-        return NewtonCarry(escape_size=jnp.asarray(0.0), failures=jnp.asarray(0),
-                           lam=jnp.zeros(n_constraints), just_updated=jnp.asarray(False))
 
 
 def scaling(hessian):
@@ -336,14 +320,12 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     )
 
 
-def newton_init(objective, x0, lam0, escape_size=0.0, failures=0, just_updated=False) -> NewtonState:
-    """The state before the first iteration. `escape_size`, `failures` and `just_updated`
-    (with the multipliers lam0) carry a solve stopped by its budget over to its
-    continuation (the sweep's passes)."""
+def newton_init(objective, x0, lam0) -> NewtonState:
+    """The state before the first iteration (a paused solve is resumed from its state)."""
     hessian = objective.hessian_placeholder()
     return NewtonState(
-        x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(failures),
-        just_updated=jnp.asarray(just_updated), escape_size=jnp.asarray(escape_size, float),
+        x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(0),
+        just_updated=jnp.asarray(False), escape_size=jnp.asarray(0.0),
         done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
         g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), pd=jnp.asarray(False),
         hessian=hessian,
@@ -361,8 +343,6 @@ def newton_result(objective, state: NewtonState) -> MinimiseResult:
         x=state.x, lam=state.lam, iterations=state.iteration, status=state.status,
         objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
         min_eigenvalue=min_eigenvalue, positive_definite=state.pd,
-        carry=NewtonCarry(escape_size=state.escape_size, failures=state.failures, lam=state.lam,
-                          just_updated=state.just_updated),
         grad_full=state.g_full,
         hessian_full=state.hessian_full,
     )

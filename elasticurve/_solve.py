@@ -23,7 +23,7 @@ from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_e
 from ._fields import node_fields
 from ._initial_guess import STARTS, best_start, geodesic_guess
 from ._lbfgs import LBFGS
-from ._newton import PD_SHIFT, Newton, NewtonCarry, newton_init
+from ._newton import PD_SHIFT, Newton
 from ._objective import al_weight, make_objective
 from ._scene import Scene
 
@@ -193,13 +193,17 @@ def make_options(nodes, method, discretisation, *, max_iterations=None, rtol=Non
     return SolveOptions(int(nodes), solver, discretisation, int(block_nodes), twist_eliminated, fields, start)
 
 
-def entry_options(scene, nodes, solver, method, discretisation, solver_options: dict, **options) -> SolveOptions:
+def entry_options(scene, nodes, solver, method, discretisation, solver_options: dict, *, specialise=None,
+                  **options) -> SolveOptions:
     """What every entry point does with its solver and discretisation arguments, before
     anything is traced: the solver from `solver=` (or `method=`) and its keyword options,
-    every argument checked, and the static options of the solve (`options` are
-    make_options' own: scene, specialise, fields, start)."""
+    every argument checked, and the static options of the solve. With `specialise` (True
+    or False), the options are made for this scene's values (see make_options); `options`
+    are make_options' others (fields, start)."""
     solver = _solvers.from_arguments(solver, method, solver_options)
     discretisation = check_solve_arguments(scene, nodes, solver, discretisation)
+    if specialise is not None:
+        options |= dict(scene=scene, specialise=specialise)
     return make_options(nodes, solver, discretisation, **options)
 
 
@@ -252,7 +256,7 @@ def solve(scene: Scene, nodes: int = 64, solver="newton", *,
             the others are None in the result.
         warn: emit a RuntimeWarning when the solve did not converge.
     """
-    options = entry_options(scene, nodes, solver, method, discretisation, solver_options, scene=scene,
+    options = entry_options(scene, nodes, solver, method, discretisation, solver_options,
                             specialise=specialise, fields=fields, start=start)
     init = check_initial_nodes(init, nodes)
     if not specialise:
@@ -375,17 +379,14 @@ def _objective_of(scene: Scene, x0, options: SolveOptions):
     return problem, _objective_from(problem, x0, options)
 
 
-def minimise(problem, x0, options: SolveOptions, carry=None):
+def minimise(problem, x0, options: SolveOptions):
     """Stage 2: the minimisation from nodes x0 (N, 3), tether pinned; a MinimiseResult.
-    `carry` (a NewtonCarry) continues a Newton solve stopped by its budget."""
+    One driver loop for every solver (`_solvers.run`); callers that pause and resume hold
+    the solver's state themselves (the sweep's engines)."""
     objective = _objective_from(problem, x0, options)
     solver = options.solver
     lam0 = jnp.zeros(objective.n_constraints)
-    state = None
-    if carry is not None:  # a continuation: the multipliers come with the carry
-        state = newton_init(objective, objective.tether_values, carry.lam, carry.escape_size, carry.failures,
-                            carry.just_updated)
-    return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0, state))
+    return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
 
 
 def report(problem, x0, from_start, result, options: SolveOptions):
@@ -438,30 +439,20 @@ def report(problem, x0, from_start, result, options: SolveOptions):
     )
 
 
-def traced_stages(scene: Scene, init, options: SolveOptions, carry=None):
+def traced_stages(scene: Scene, init, options: SolveOptions):
     """The stages of `run_stages` composed in one traced program: (raw dict, MinimiseResult)."""
     if init is None:
         problem, x0 = problem_and_start(scene, options)
     else:
         problem, x0 = problem_of(scene, options), init.reshape(options.nodes, -1)
-    result = minimise(problem, x0, options, carry)
+    result = minimise(problem, x0, options)
     return report(problem, x0, jnp.asarray(init is None), result, options), result
 
 
-def solve_raw(scene: Scene, init, options: SolveOptions, carry=None, return_carry=False):
+def solve_raw(scene: Scene, init, options: SolveOptions):
     """The three stages of `solve` in one traced program: a dict of arrays (vmappable,
-    differentiable), for callers under jit or vmap.
-
-    `carry` (a NewtonCarry) continues a Newton solve stopped by its budget from its nodes
-    `init`; with `return_carry`, the result is (dict, NewtonCarry for the next call, the
-    minimiser's own status: MAX_ITERATIONS where it stopped on its budget, whatever the
-    report then says of the nodes it stopped at).
-    """
-    raw, result = traced_stages(scene, init, options, carry)
-    if return_carry:
-        carry_out = NewtonCarry.fresh(result.lam.shape[0]) if result.carry is None else result.carry
-        return raw, carry_out, result.status
-    return raw
+    differentiable), for callers under jit or vmap."""
+    return traced_stages(scene, init, options)[0]
 
 
 _solve_compiled = jax.jit(solve_raw, static_argnames=("options",))

@@ -1,31 +1,36 @@
-"""Parameter sweeps: many scenes of one structure solved by one compiled, vmapped program.
+"""Parameter sweeps: many scenes of one structure, each solved as `ec.solve` solves it.
 
 A sweep varies traced values of a template scene (curvature, torsion, sizes, Poisson ratio,
 tether, heading, surface parameters) over a grid (outer product of 1D axes) or over zipped
 arrays of one length. Every array leaf of the scene is batched, shape (n, ...) with n the
-number of elements in C order, whichever values are swept: the compiled program depends
-only on the scene's structure (its functions and flags), the node count N, the solver
-options, the chunk size B and the devices, so any later sweep of the same scene reuses it.
+number of elements in C order, whichever values are swept: the compiled programs depend
+only on the scene's structure (its functions and flags), the node count N and the solver
+options, so any later sweep of the same scene reuses them.
 
-Two engines. The default for Newton on one device is the state pool (`_sweep_pool`):
-three batched programs (start, advance by a few Newton iterations, finish) over explicit
-Newton states, slots refilled as elements finish, one worker thread per core; every
-element takes exactly `ec.solve`'s steps. Warm starts, several devices and L-BFGS use the
-per-call refill engine below, and `client=` sends zipped chunks to a Dask cluster
-(`_sweep_dask`).
+Engines (`engine=`), every one on explicit solver states (`_newton`'s and `_lbfgs`'s
+init/step/result), none continuing a solve through `solve_raw`:
 
-The refill engine solves B elements at once (`jax.vmap` over `solve_raw`), each from the start
-`ec.solve` would take (the lowest-energy shot along the heading) or from given nodes
-(B, N, 3). A vmapped `while_loop` runs until its slowest member stops, so by default each
-call runs at most `pass_iterations` Newton iterations: elements that stop free their slot
-for the next element, elements that reach the cap go on from their nodes in the next call.
-For extensible rods with Newton the continued trajectory is the uninterrupted one (an
-iteration depends only on the current nodes and the small carry it hands on, the trust
-radius of the negative-curvature escape and the count of failed steps, which the sweep
-keeps per slot), so results equal `ec.solve`'s element by element; inextensible rods
-restart their multipliers at each call, which changes the iteration count, not the answer.
-The last, partial call is padded with copies of live slots, never recompiled. With several
-devices each call is split over them (`shard_map`).
+  solves   (the default on one device) `ec.solve`'s own three compiled stage programs
+           (`_solve.run_stages`) on one worker thread per core, one element at a time per
+           thread from a shared queue (`_sweep_pool.run_threads`). It compiles nothing a
+           solve of the same structure has not compiled (and a later solve compiles
+           nothing), every element equals `ec.solve` bit for bit (kbar = 0 elements take
+           its specialised program too), and a slow element holds one thread only.
+           Warm starts run lanes along a snake through the grid, one lane per thread at
+           a time.
+  batched  the state pool (`_sweep_pool.run_pool`, one device): B slots per worker
+           thread of explicit Newton states (or L-BFGS states, a step being a cycle),
+           advanced `pass_iterations` steps per call of one vmapped program, finished
+           slots refilled. With warm starts or several devices, the refill engine below.
+
+The refill engine (`_run`) calls one program on B slots: slots that take a new element
+start it (`ec.solve`'s start or the given nodes), every slot advances at most
+`pass_iterations` Newton iterations from its state, and the report is made of each slot;
+finished slots take the next element (the next of their lane, for warm starts), the
+others keep their state. With several devices each call is split over them
+(`shard_map`). L-BFGS there runs each element to its end. The last, partial call is
+padded with copies of live slots, never recompiled. `client=` sends zipped chunks to a
+Dask cluster (`_sweep_dask`).
 
 Shapes: a grid sweep over axes of lengths (m_1, ..., m_k) has result arrays of shape
 (m_1, ..., m_k); a zipped sweep of length n has shape (n,); per-node fields add (N,) or
@@ -42,15 +47,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _programs, _status, _sweep_pool
+from . import _checks, _programs, _solvers, _status, _sweep_pool
 from . import _discretisation as disc_mod
 from . import surfaces as builtin_surfaces
 from ._energy import ENERGY_PARTS, make_problem
-from ._newton import NewtonCarry
 from ._scene import Scene
 from ._solve import check_solve_arguments, make_options, solve_raw, start_is_unresolved, starting_nodes
 
 MODES = ("grid", "zip")
+ENGINES = ("auto", "solves", "batched")
 # Per-node outputs of solve_raw; everything else it returns is one number per element.
 NODE_FIELDS = ("u", "v", "phi", "s", "xyz", "stretch", "k_g", "k_n", "k_n2", "tau_g", "H", "K",
                "kappa_bar", "tau_bar", "axial_stress", "multipliers")
@@ -76,10 +81,11 @@ class SweepResult(eqx.Module):
     the sweep's shape. `names` lists the swept names in axis order. `fields` holds the
     chosen per-node fields, shape + (N,) (xyz: shape + (N, 3)). Statistics: `time` is the
     wall time without compilation, `compile_time` the tracing and compilation inside the
-    sweep, `compilations` how many times the batched program was compiled (0 when an
-    earlier sweep compiled it), `calls` the calls of the batched program, and
-    `efficiency` the useful share of the iterations the batched loops executed
-    (sum of iterations over chunk size x sum over calls of the slowest slot), `workers`
+    sweep, `compilations` how many programs it compiled (0 when an earlier sweep, or for
+    the solves engine an earlier solve, compiled them), `calls` the calls of the batched
+    program (the solves engine: elements solved), and `efficiency` the useful share of
+    the steps the batched loops executed (sum over elements over chunk size x sum over
+    calls of the slowest slot; 1 for the solves engine), `workers`
     the threads (or, with `client=`, the cluster's worker threads), `cpu_time` the process
     CPU time while solving (cpu_time / time: cores busy). With `client=`, `errors` lists
     (flat index, message) of elements whose chunk failed (status WORKER_FAILED) and
@@ -118,10 +124,11 @@ class SweepResult(eqx.Module):
     warm_start: bool = eqx.field(static=True)
     devices: int = eqx.field(static=True)
     workers: int = eqx.field(static=True, default=1)
-    cpu_time: float = 0.0  # process CPU time while solving (all threads; the state pool excludes
-    # compilation, the other engines include it when they compiled): / time = cores busy
+    cpu_time: float = 0.0  # process CPU time while solving (all threads; the solves engine and the
+    # state pool exclude compilation, the refill engine includes it when it compiled): / time = cores busy
     errors: tuple = eqx.field(static=True, default=())  # (flat index, message) of elements not solved
     chunks: tuple = eqx.field(static=True, default=())  # client= sweeps: what each chunk's worker reported
+    engine: str = eqx.field(static=True, default="solves")  # "solves" or "batched" (see the module docstring)
 
     @property
     def size(self) -> int:
@@ -161,8 +168,10 @@ class SweepResult(eqx.Module):
                 f"converged; {energy}\n"
                 f"{self.method} on {self.nodes} nodes: {int(np.sum(self.iterations))} iterations, "
                 f"{self.time:.2f} s after {self.compile_time:.1f} s compilation "
-                f"({self.compilations} compiled), {self.calls} calls of {self.chunk_size} slots, "
-                f"loop efficiency {self.efficiency:.0%}\nstatus: {self.message}")
+                f"({self.compilations} compiled), " + (
+                    f"{self.calls} solves on {self.workers} threads" if self.engine == "solves" else
+                    f"{self.calls} calls of {self.chunk_size} slots, loop efficiency {self.efficiency:.0%}")
+                + f"\nstatus: {self.message}")
 
 
 # --------------------------------------------------------------------------- parameters
@@ -394,34 +403,36 @@ def _tether_geometry(surfaces, tether):
 
 # --------------------------------------------------------------------------- the program
 
-def _solve_chunk(scenes, init, cold, carry, options):
-    """Solve B scenes (every leaf batched) from `init` (B, N, 3) continuing with the
-    Newton `carry` (B,), or from solve_raw's own start where `cold` (B,) is True. Returns
-    solve_raw's dict with a leading axis B, `unresolved_start` (B,) for cold elements whose
-    start the nodes do not resolve, and the carry for continuing (`carry_*` keys)."""
-    disc = disc_mod.get(options.discretisation)
+def _solve_chunk(scenes, init, cold, fresh, states, options, steps):
+    """One call of the refill engine on B slots. Newton: slots where `fresh` (B,) take a new
+    element, started from `init` (B, N, 3) or, where `cold`, from `ec.solve`'s own start
+    (`_sweep_pool.sweep_start`); every slot then runs at most `steps` iterations from its
+    explicit Newton state (`_sweep_pool.sweep_advance`), and the report is made of every
+    slot (`_sweep_pool.sweep_finish`; the driver keeps the finished ones). Returns (report
+    dict with a leading axis B, the states, unresolved cold starts). L-BFGS (`states` None)
+    runs each element to completion through `solve_raw`."""
+    if options.method != "newton":
+        disc = disc_mod.get(options.discretisation)
 
-    def one(scene, x0, use_start, carry):
-        # solve_raw takes either its own start or an init; a batch mixes both, so the
-        # start is made here, with solve_raw's own functions, and selected per element.
-        problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
-        start = starting_nodes(scene, problem, options)
-        fresh = NewtonCarry.fresh(carry.lam.shape[0])
-        carry = jax.tree_util.tree_map(lambda a, c: jnp.where(use_start, a, c), fresh, carry)
-        out, carry, minimiser_status = solve_raw(scene, jnp.where(use_start, start, x0), options, carry=carry,
-                                                 return_carry=True)
-        unresolved = start_is_unresolved(problem, start, scene.tether)
-        return dict(out, unresolved_start=use_start & unresolved, carry_escape_size=carry.escape_size,
-                    carry_failures=carry.failures, carry_lam=carry.lam, carry_just_updated=carry.just_updated,
-                    stopped_by_budget=minimiser_status == _status.MAX_ITERATIONS)
+        def one(scene, x0, use_start):
+            problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
+            start = starting_nodes(scene, problem, options)
+            out = solve_raw(scene, jnp.where(use_start, start, x0), options)
+            return out, use_start & start_is_unresolved(problem, start, scene.tether)
 
-    return jax.vmap(one)(scenes, init, cold, carry)
+        raw, unresolved = jax.vmap(one)(scenes, init, cold)
+        return raw, None, unresolved
+    started, unresolved = _sweep_pool.sweep_start(scenes, init, cold, options)
+    states = jax.tree_util.tree_map(
+        lambda new, old: jnp.where(fresh.reshape(fresh.shape + (1,) * (new.ndim - 1)), new, old), started, states)
+    states, _ = _sweep_pool.sweep_advance(scenes, states, options, steps)
+    return _sweep_pool.sweep_finish(scenes, states, options), states, unresolved
 
 
-_solve_chunk_compiled = jax.jit(_solve_chunk, static_argnames=("options",))
+_solve_chunk_compiled = jax.jit(_solve_chunk, static_argnames=("options", "steps"))
 
 
-def _solve_sharded(scenes, init, cold, carry, options, mesh):
+def _solve_sharded(scenes, init, cold, fresh, states, options, steps, mesh):
     """`_solve_chunk` with the batch split over the devices of `mesh`. Each device runs
     its own vmapped loops on its share: it waits only for its own slowest element and
     needs no collective, where jit's automatic partitioning of the same program keeps one
@@ -429,15 +440,14 @@ def _solve_sharded(scenes, init, cold, carry, options, mesh):
     check_vma is off because the solver linearises with tangents that do not vary over
     devices, which shard_map's type check rejects although all the work is per device.
     On CPU host devices the shards share the machine's cores, so the split saves little
-    there (benchmarks/sweep.py: 5.8 s on two host devices against 6.1 s on one); it pays
-    on several accelerators."""
+    there (benchmarks/sweep.py); it pays on several accelerators."""
     spec = jax.sharding.PartitionSpec("sweep")
-    per_device = jax.shard_map(lambda a, b, c, d: _solve_chunk(a, b, c, d, options), mesh=mesh,
-                               in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
-    return per_device(scenes, init, cold, carry)
+    per_device = jax.shard_map(lambda a, b, c, d, e: _solve_chunk(a, b, c, d, e, options, steps), mesh=mesh,
+                               in_specs=spec, out_specs=spec, check_vma=False)
+    return per_device(scenes, init, cold, fresh, states)
 
 
-_solve_sharded_compiled = jax.jit(_solve_sharded, static_argnames=("options", "mesh"))
+_solve_sharded_compiled = jax.jit(_solve_sharded, static_argnames=("options", "steps", "mesh"))
 _PROGRAM_NAMES = ("_solve_chunk", "_solve_sharded")
 
 
@@ -490,22 +500,21 @@ def _devices(devices):
     return devices
 
 
-def _call(mesh, scenes, init, cold, carry, options):
+def _call(mesh, scenes, init, cold, fresh, states, options, steps):
     """One call of the batched program, on one device or split over a mesh."""
     if mesh is None:
-        return _solve_chunk_compiled(scenes, init, cold, carry, options=options)
+        return _solve_chunk_compiled(scenes, init, cold, fresh, states, options=options, steps=steps)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sweep"))
-    scenes, init, cold, carry = jax.device_put((scenes, init, cold, carry), sharding)
-    return _solve_sharded_compiled(scenes, init, cold, carry, options=options, mesh=mesh)
+    scenes, init, cold, fresh, states = jax.device_put((scenes, init, cold, fresh, states), sharding)
+    return _solve_sharded_compiled(scenes, init, cold, fresh, states, options=options, steps=steps, mesh=mesh)
 
 
-def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *, mode: str = "grid",
+def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode: str = "grid",
           fields=("u", "v", "phi"), chunk_size: int = DEFAULT_CHUNK, pass_iterations="auto",
           warm_start: bool = False, init=None, start: str = "auto", progress: bool = True, devices=None,
-          discretisation: str = disc_mod.DEFAULT_DISCRETISATION, max_iterations: int | None = None,
-          rtol: float = 1e-12, ctol: float = 1e-10, gtol: float | None = None,
-          linear_solver: str = "auto", precondition: bool | None = None, workers="auto", client=None,
-          client_chunk: int | None = None, warn: bool = True) -> SweepResult:
+          discretisation=disc_mod.DEFAULT_DISCRETISATION, workers="auto", client=None,
+          client_chunk: int | None = None, engine: str = "auto", warn: bool = True, method=None,
+          **solver_options) -> SweepResult:
     """Solve `scene` for every combination of swept values, batched through `jax.vmap`.
 
     Args:
@@ -516,20 +525,23 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
             ("radius", or "surface.radius"). A value may be a callable: it receives the
             swept values as arrays of the sweep's shape and returns this parameter's values
             (e.g. heading=lambda p: np.arctan2(p["kappa"], p["tau"])).
-        nodes, method, discretisation, max_iterations, rtol, ctol, gtol, linear_solver,
-            precondition: as for `ec.solve`; max_iterations is each element's total budget.
+        nodes, solver (or method), its options as keywords, discretisation: as for
+            `ec.solve`; max_iterations is each element's total budget.
         mode: "grid" (outer product of the arrays, in the order given) or "zip".
         fields: per-node fields to keep ("u", "v", "phi", "xyz", "stretch", ...; "all").
         chunk_size: elements solved at once, 16 by default (rounded up to a multiple of the
             device count).
-        pass_iterations: Newton iterations per call of the batched program; elements that
-            have not finished go on in the next call, so one slow element does not hold a
-            whole chunk. "auto": 4 (the state pool, `_sweep_pool`), 20 with warm starts or
-            several devices (calls that restart from nodes), no cap for L-BFGS (a restart
-            would discard its memory). None: each chunk runs to completion.
-        workers: threads driving their own pools of chunk_size slots (Newton, one device,
-            cold starts or init): "auto" is one per core; 1 keeps to the calling thread's
-            core.
+        pass_iterations: the batched engines' steps per call (Newton iterations; L-BFGS
+            cycles in the state pool); elements that have not finished go on from their
+            state in the next call, so one slow element does not hold a whole chunk.
+            "auto": 4 (1 L-BFGS cycle) in the state pool, 20 in the refill engine (warm
+            starts, several devices), where L-BFGS is not capped. None: each chunk runs to
+            completion. The solves engine runs every element to its end in one go.
+        workers: threads of the solves engine or of the state pool (each with its own
+            chunk_size slots): "auto" is one per core; 1 keeps to the calling thread.
+        engine: "auto" ("solves" on the default device alone, else "batched"), "solves" (ec.solve's
+            programs on worker threads) or "batched" (vmapped explicit solver states;
+            see the module docstring).
         client: a `dask.distributed.Client`: the elements run on its workers in zipped
             chunks of `client_chunk` elements (default: about four chunks per worker
             thread), each worker sweeping its chunk locally (see `_sweep_dask`).
@@ -545,44 +557,54 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
     Every element gets a status; failures (non-convergence, non-finite energies, saddles)
     never stop the sweep.
     """
+    solver = _solvers.from_arguments(solver, method, solver_options)
     if client is not None:
         from ._sweep_dask import sweep_on_client
 
-        return sweep_on_client(client, scene, params, nodes, method, mode=mode, fields=fields,
+        return sweep_on_client(client, scene, params, nodes, solver, mode=mode, fields=fields,
                                chunk_size=chunk_size, pass_iterations=pass_iterations, init=init,
                                start=start, progress=progress, discretisation=discretisation,
-                               max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol,
-                               linear_solver=linear_solver, precondition=precondition,
-                               client_chunk=client_chunk, warm_start=warm_start, warn=warn)
-    check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
+                               client_chunk=client_chunk, warm_start=warm_start, warn=warn, engine=engine)
+    disc = check_solve_arguments(scene, nodes, solver, discretisation)
+    method, budget = solver.name, solver.max_steps
+    # The dense solver's threads hang (below) unless "auto" may pick the banded one instead.
+    auto_banded = solver.linear_solver == "auto" and disc.name == "fd2"
     _checks.one_of("mode", mode, MODES)
     fields = _check_fields(fields)
     chunk_size = _checks.node_count("chunk_size", chunk_size, 1)
     if not isinstance(warm_start, bool):
         raise ValueError(f"warm_start must be True or False, got {warm_start!r}.")
-    budget = make_options(nodes, method, discretisation, max_iterations=max_iterations).max_iterations
     workers = _sweep_pool.default_workers() if isinstance(workers, str) and workers == "auto" else \
         _checks.node_count("workers", workers, 1)
     devices = _devices(devices)
-    pooled = method == "newton" and not warm_start and len(devices) == 1
+    _checks.one_of("engine", engine, ENGINES)
+    # ec.solve's programs run on the default device.
+    on_default = devices == [jax.local_devices()[0]]
+    if engine == "auto":
+        engine = "solves" if on_default else "batched"
+    if engine == "solves" and not on_default:
+        raise ValueError("engine='solves' runs on the default device; pass devices=jax.devices()[:1] or "
+                         "engine='batched'.")
+    pooled = engine == "batched" and not warm_start and len(devices) == 1
     if pooled:
-        steps = _pool_steps(pass_iterations, budget)
-        cap = budget  # the pool's states carry the whole budget
+        steps = _pool_steps(pass_iterations, method, budget)
     else:
-        cap = _pass_cap(pass_iterations, method, budget)
-    # No scene: the general program, whatever the values (solve specialises kbar = 0 scenes).
-    options = make_options(nodes, method, discretisation, max_iterations=cap, rtol=rtol, ctol=ctol,
-                           gtol=gtol, linear_solver=linear_solver, precondition=precondition, start=start)
+        steps = _pass_cap(pass_iterations, method, budget) if method == "newton" else budget
+        # (L-BFGS runs each element of the refill engine to its end, see _solve_chunk)
+    # The element's whole budget: the solver states carry it over the calls. Without a
+    # scene, the batched engines run the general program, whatever the values (solve,
+    # and so the solves engine, specialises kbar = 0 scenes).
+    options = make_options(nodes, solver, disc, start=start)
     names, shape, echo, flat = _resolve(scene, params, mode)
     n = int(np.prod(shape, dtype=int))
     batched = _batched_scene(scene, flat, n)
     _check_surfaces_and_tethers(scene, batched, flat)
     starts = _check_init(init, shape, nodes)
-    n_devices = len(devices)
-    chunk = -(-chunk_size // n_devices) * n_devices
+    n_devices = 1 if engine == "solves" else len(devices)
+    chunk = 1 if engine == "solves" else -(-chunk_size // n_devices) * n_devices
     mesh = None
     if n_devices > 1:
-        if options.linear_solver == "dense" and linear_solver == "auto" and discretisation == "fd2":
+        if options.linear_solver == "dense" and auto_banded:
             # Dense triangular solves hang when several CPU devices run them at once (XLA
             # CPU runtime, jax 0.10.2); the banded solver agrees with them to rounding.
             options = options.with_solver(linear_solver="banded")
@@ -593,26 +615,32 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         mesh = jax.sharding.Mesh(np.array(devices), ("sweep",))
 
     if pooled and workers > 1 and options.linear_solver == "dense":
-        if linear_solver == "auto" and discretisation == "fd2":
-            # Dense triangular solves hang when two threads run them at once (XLA CPU
-            # runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
+        if auto_banded:
+            # Dense triangular solves hang when two threads run vmapped ones at once (XLA
+            # CPU runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
             # with them to rounding.
             options = options.with_solver(linear_solver="banded")
         else:
             workers = 1  # the dense solver, asked for or needed (Chebyshev): one thread
-    if pooled:
+    if engine == "solves":
+        # ec.solve's own programs: its options (fields=None: its report, every field computed).
+        lanes = _lanes(_snake_order(shape), min(chunk_size, n)) if warm_start else None
+        out, stats, elapsed, compile_time, compilations = _run_solves(
+            batched, n, starts, options, workers, progress, fields, lanes)
+        cap = budget  # each element runs to its end in one go
+    elif pooled:
         out, stats, elapsed, compile_time, compilations = _run_pooled(
             batched, n, starts, options, chunk, steps, workers, progress, fields, devices[0])
         cap = steps
     else:
         with _CompileMonitor() as monitor:
             start_time, cpu = time.perf_counter(), time.process_time()
-            out, stats = _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh,
+            out, stats = _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh,
                               progress, fields)
             elapsed = time.perf_counter() - start_time - monitor.seconds
             stats["cpu"] = time.process_time() - cpu  # compilation included, if any
         compile_time, compilations = monitor.seconds, monitor.compilations
-        workers = 1
+        workers, cap = 1, steps
 
     def shaped(a):
         return a.reshape(shape + a.shape[1:])
@@ -640,8 +668,8 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, method: str = "newton", *
         calls=stats["calls"],
         efficiency=stats["efficiency"],
         names=names, mode=mode, shape=shape, nodes=nodes, method=method,
-        discretisation=discretisation, chunk_size=chunk, pass_iterations=cap, warm_start=warm_start,
-        devices=n_devices, workers=workers, cpu_time=stats["cpu"],
+        discretisation=disc.name, chunk_size=chunk, pass_iterations=cap, warm_start=warm_start,
+        devices=n_devices, workers=workers, cpu_time=stats["cpu"], engine=engine,
     )
     if warn and not np.all(result.converged):
         failed = int(np.sum(~result.converged))
@@ -676,13 +704,33 @@ def _pass_cap(pass_iterations, method, budget):
     return min(cap, budget)
 
 
-def _pool_steps(pass_iterations, budget):
-    """Newton iterations per call of the pool's advance program."""
+def _pool_steps(pass_iterations, method, budget):
+    """Steps per call of the pool's advance program: Newton iterations, or L-BFGS cycles."""
     if isinstance(pass_iterations, str) and pass_iterations == "auto":
-        return min(_sweep_pool.DEFAULT_STEPS, budget)
+        return min(_sweep_pool.DEFAULT_STEPS if method == "newton" else 1, budget)
     if pass_iterations is None:
         return budget
     return min(_checks.node_count("pass_iterations", pass_iterations, 1), budget)
+
+
+def _run_solves(batched, n, starts, options, workers, progress, fields, lanes):
+    """Every element by `ec.solve`'s own programs on worker threads (`_sweep_pool.run_threads`):
+    (out, stats, seconds solving, seconds compiling, programs compiled)."""
+    from tqdm import tqdm
+
+    before = _programs.compiled_count()
+    began = time.perf_counter()
+    out = {}
+    with tqdm(total=n, disable=not progress, unit="scene", desc="sweep", smoothing=0.1) as bar:
+        def on_done(count):
+            bar.update(count)
+            bar.set_postfix_str(f"{int(np.sum(out['converged']))} converged", refresh=False)
+
+        solves, compile_time, threads_cpu = _sweep_pool.run_threads(batched, n, starts, options, workers, on_done,
+                                                                    fields, out, lanes)
+    elapsed = time.perf_counter() - began - compile_time
+    stats = dict(calls=solves, efficiency=1.0, cpu=threads_cpu)  # without compilation
+    return out, stats, elapsed, compile_time, _programs.compiled_count() - before
 
 
 def _run_pooled(batched, n, starts, options, chunk, steps, workers, progress, fields, device):
@@ -719,33 +767,38 @@ def _check_init(init, shape, nodes):
     return array.reshape((-1, nodes, 3))
 
 
-def _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh, progress, fields):
+def _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh, progress, fields):
     """Drive the batched program over all elements: a pool of `chunk` slots; a slot whose
     element has finished takes the next element (the next of its lane, for warm starts);
-    a slot whose element reached the per-call cap keeps it and goes on from its nodes."""
+    a slot whose element has not keeps its explicit Newton state and goes on from it in the
+    next call, `steps` iterations at most per call (L-BFGS runs each element to the end)."""
     from tqdm import tqdm
 
     nodes = options.nodes
+    newton = options.method == "newton"
     lanes = _lanes(_snake_order(shape), min(chunk, n)) if warm_start else [list(range(n))]
     lane_of_slot = np.arange(chunk) if warm_start else np.zeros(chunk, int)
     element = np.full(chunk, -1)
     x0 = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
-    constraints = 0 if batched.rod.extensible else disc_mod.get(options.discretisation).constraint_count(nodes)
-    carry = NewtonCarry(escape_size=np.zeros(chunk), failures=np.zeros(chunk, np.int64),
-                        lam=np.zeros((chunk, constraints)), just_updated=np.zeros(chunk, bool))
-    spent = np.zeros(chunk, np.int64)
+    fresh = np.ones(chunk, bool)
+    states = None
+    if newton:  # placeholders: every slot is fresh in the first call
+        shapes = jax.eval_shape(lambda sc: _sweep_pool.sweep_start(sc, x0, cold, options)[0],
+                                jax.tree_util.tree_map(lambda leaf: leaf[np.zeros(chunk, int)], batched))
+        states = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), shapes)
     unresolved = np.zeros(chunk, bool)  # the element's cold start was not resolved
     last = {}  # lane -> (nodes, converged) of its latest finished element
     out = None
     calls, executed, useful = 0, 0, 0
+    done_before = np.zeros(chunk, np.int64)  # iterations of the slot's element before this call
 
     def take_next(slot):
         lane = lane_of_slot[slot]
         if lane >= len(lanes) or not lanes[lane]:
             return
         e = lanes[lane].pop(0)
-        element[slot], spent[slot], unresolved[slot] = e, 0, False
+        element[slot], fresh[slot], done_before[slot] = e, True, 0
         if warm_start and lane in last:
             x0[slot], cold[slot] = last[lane][0], not last[lane][1]
         elif starts is not None:
@@ -765,31 +818,27 @@ def _run(batched, n, shape, starts, options, budget, chunk, warm_start, mesh, pr
             source = np.where(element >= 0, np.arange(chunk), live[0])
             ids = element[source]
             scenes = jax.tree_util.tree_map(lambda leaf, ids=ids: leaf[ids], batched)
-            raw = _call(mesh, scenes, x0[source], cold[source], NewtonCarry(*(c[source] for c in carry)), options)
-            raw = jax.device_get(raw)
+            slot_states = None if states is None else jax.tree_util.tree_map(lambda a, s=source: a[s], states)
+            raw, new_states, new_unresolved = jax.device_get(
+                _call(mesh, scenes, x0[source], cold[source], fresh[source], slot_states, options, steps))
             calls += 1
             its = np.asarray(raw["iterations"])
-            executed += chunk * int(its.max())
-            useful += int(its[live].sum())
+            ran = its - np.where(fresh[source], 0, done_before[source])
+            executed += chunk * int(ran.max())
+            useful += int(ran[live].sum())
             if out is None:
                 out = _allocate(raw, n, fields)
-            total = spent + its
-            unresolved[:] = np.where(cold[source], raw["unresolved_start"], unresolved)
+            unresolved[:] = np.where(fresh, np.asarray(new_unresolved), unresolved)
+            finished = np.ones(chunk, bool) if states is None else np.asarray(new_states.done)
+            if states is not None:
+                states = new_states
             # As solve_raw does for its own start: a failure from an unresolved start says so.
-            # The minimiser's own budget stop decides the continuation: the report may call
-            # the nodes it stopped at torn, say, where the uninterrupted solve goes on.
-            more = raw["stopped_by_budget"] & (total < budget)
-            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved & ~more,
+            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved,
                                      _status.UNRESOLVED_START, raw["status"])
-            solved = np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
-            going, done = live[more[live]], live[~more[live]]
-            x0[going], cold[going], spent[going] = solved[going], False, total[going]
-            carry.escape_size[going] = raw["carry_escape_size"][going]
-            carry.failures[going] = raw["carry_failures"][going]
-            carry.lam[going] = raw["carry_lam"][going]
-            carry.just_updated[going] = raw["carry_just_updated"][going]
+            going, done = live[~finished[live]], live[finished[live]]
+            fresh[live], done_before[going] = False, its[going]
             _store(out, raw, done, element[done], fields)
-            out["iterations"][element[done]] = total[done]
+            solved = np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
             for slot in done:
                 last[lane_of_slot[slot]] = (solved[slot], bool(raw["converged"][slot]))
             element[done] = -1

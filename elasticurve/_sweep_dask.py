@@ -9,9 +9,10 @@ swept or computed parameter, its starting nodes if given, and the solver options
 worker enables JAX's persistent compilation cache in the client's cache directory
 (a shared file system lets every worker load what one compiled), then runs a local
 zipped `ec.sweep` of its chunk (one thread: Dask's worker threads and processes are the
-parallelism) and returns plain arrays. So each worker process traces and compiles the
-sweep's three programs once, or loads them, and later chunks of any sweep of the same
-scene structure reuse them.
+parallelism; the engine the client asked for, by default `ec.solve`'s own programs) and
+returns plain arrays. So each worker process traces and compiles the three stage programs
+of that engine once, or loads them, and later chunks of any sweep (or solve, for the
+default engine) of the same scene structure reuse them.
 
 Failures: a chunk whose worker process dies is rerun by the scheduler on another worker
 (Dask's `allowed-failures`, 3 by default); a chunk that raises is retried once
@@ -70,9 +71,8 @@ def _check_picklable(scene):
                              "define its functions at module level or use a built-in surface.") from None
 
 
-def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk_size, pass_iterations, init,
-                    start, progress, discretisation, max_iterations, rtol, ctol, gtol, linear_solver,
-                    precondition, client_chunk, warm_start, warn):
+def sweep_on_client(client, scene, params, nodes, solver, *, mode, fields, chunk_size, pass_iterations, init,
+                    start, progress, discretisation, client_chunk, warm_start, warn, engine="auto"):
     import jax
     from tqdm import tqdm
 
@@ -88,11 +88,11 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
     if warm_start:
         raise ValueError("warm_start=True follows lanes through the grid and cannot be split over a client; "
                          "use warm_start=False with client=.")
-    check_solve_arguments(scene, nodes, method, discretisation, linear_solver)
+    disc = check_solve_arguments(scene, nodes, solver, discretisation)
     _checks.one_of("mode", mode, ("grid", "zip"))
+    _checks.one_of("engine", engine, ("auto", "solves", "batched"))
     fields = _check_fields(fields)
-    make_options(nodes, method, discretisation, max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol,
-                 linear_solver=linear_solver, precondition=precondition, start=start)  # checks them
+    make_options(nodes, solver, disc, start=start)  # checks them
     names, shape, echo, flat = _resolve(scene, params, mode)
     n = int(np.prod(shape, dtype=int))
     batched = _batched_scene(scene, flat, n)
@@ -103,10 +103,8 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
     if client_chunk is None:
         client_chunk = max(chunk_size, -(-n // (4 * threads)))
     client_chunk = _checks.node_count("client_chunk", client_chunk, 1)
-    options = dict(nodes=nodes, method=method, fields=fields, chunk_size=chunk_size,
-                   pass_iterations=pass_iterations, start=start, discretisation=discretisation,
-                   max_iterations=max_iterations, rtol=rtol, ctol=ctol, gtol=gtol, linear_solver=linear_solver,
-                   precondition=precondition)
+    options = dict(nodes=nodes, solver=solver, fields=fields, chunk_size=chunk_size,
+                   pass_iterations=pass_iterations, start=start, discretisation=disc, engine=engine)
     cache_dir = jax.config.jax_compilation_cache_dir
     began, cpu = time.perf_counter(), time.process_time()
     chunks = [np.arange(i, min(i + client_chunk, n)) for i in range(0, n, client_chunk)]
@@ -171,11 +169,11 @@ def sweep_on_client(client, scene, params, nodes, method, *, mode, fields, chunk
         calls=executed,
         efficiency=(sum(s["iterations"] for s in stats) / sum(s["iterations"] / max(s["efficiency"], 1e-300)
                                                                for s in stats)) if stats else 1.0,
-        names=names, mode=mode, shape=shape, nodes=nodes, method=method, discretisation=discretisation,
+        names=names, mode=mode, shape=shape, nodes=nodes, method=solver.name, discretisation=disc.name,
         chunk_size=chunk_size, pass_iterations=stats[0]["pass_iterations"] if stats else 0, warm_start=False,
         devices=0, workers=threads,
         cpu_time=sum(s["cpu_time"] for s in stats) + time.process_time() - cpu,
-        errors=tuple(errors), chunks=tuple(stats),
+        errors=tuple(errors), chunks=tuple(stats), engine="batched" if engine == "batched" else "solves",
     )
     if warn and not np.all(result.converged):
         failed = int(np.sum(~result.converged))

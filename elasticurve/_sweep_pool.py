@@ -1,34 +1,43 @@
-"""The default sweep engine for Newton: explicit Newton states in a pool of slots, a few
-iterations per call, finished slots refilled, on one worker thread per core.
+"""The sweep's local engines: ec.solve's programs on worker threads (`run_threads`, the
+default), and a pool of explicit solver states, a few steps per call, finished slots
+refilled (`run_pool`, engine="batched").
 
-A solve is `newton_init`, then `newton_step` until done, then `newton_result` and the
-report (`_newton`, `_solve.report`). The sweep splits it the same way into three batched
-programs, each `jax.vmap` over B slots:
+Threads. XLA's CPU runtime runs a compiled program outside the Python lock, so `workers`
+threads (one per core by default) each solve one element at a time with `ec.solve`'s own
+compiled stage programs (`_solve.run_stages`: start, minimisation, report), taking elements
+from one shared queue. Nothing is compiled that a solve of the same structure did not
+compile, and every element equals `ec.solve` bit for bit.
+
+The state pool. A solve is the solver's init, then steps until done, then its result and
+the report (`_newton`, `_lbfgs`, `_solve.report`). The pool splits it the same way into
+three batched programs, each `jax.vmap` over B slots:
 
   start    B elements: problem, starting nodes (the one `ec.solve` takes), initial state;
-  advance  B states: at most K Newton iterations (a vmapped while loop that stops when
-           every slot is done or after K iterations), the states back;
-  finish   B finished states: the certificate (`newton_result`) and `_solve.report`.
+  advance  B states: at most K steps (Newton iterations or L-BFGS cycles; a vmapped while
+           loop that stops when every slot is done or after K steps), the states back;
+  finish   B finished states: the certificate and `_solve.report`.
 
 A worker keeps B slots. After each call of `advance`, the slots whose element is done
 hand their state to the finish buffer and take an element started earlier; the finish and
 start programs run on full batches of B (only the last batch of each is padded). So a
-slot idles at most K - 1 iterations per element, whatever the slowest element needs: an
-element that runs to its budget of 200 iterations holds one slot, never its batch. The
-state is Newton's whole state (nodes, multipliers, escape radius, failures, the last
-Hessian and factor), so a continued slot takes exactly the steps of the uninterrupted
-solve, for extensible and inextensible rods alike, and every element equals `ec.solve`.
-
-XLA's CPU runtime runs a compiled program outside the Python lock, on the calling thread,
-and one small program keeps one core busy; so `workers` threads (one per core by
-default) each drive their own pool of B slots through the same compiled programs, taking
-elements from one shared queue. All arrays between calls are NumPy arrays on the host.
+slot idles at most K - 1 steps per element, whatever the slowest element needs. The state
+is the solver's whole state (Newton: nodes, multipliers, escape radius, failures, the last
+Hessian and factor; L-BFGS: anchor, factor, optax memory, ...), so a continued slot takes
+exactly the steps of the uninterrupted solve, and every element equals `ec.solve` (to
+rounding: batched linear algebra). Under vmap a branch on a per-slot value runs both sides
+for every slot (Newton's escape direction, its line search); branching on the whole batch
+instead (run the escape only when some slot needs it) saved 4 % of CPU time on the
+benchmark grid (5.96 against 6.23 s), as one slot of 16 almost always needs it (22 % of
+the loop's iterations are indefinite, 90 % of first iterations), so it is not done.
+`workers` threads each drive their own pool through the same programs. All arrays
+between calls are NumPy arrays on the host.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import time
 
 import jax
 import jax.numpy as jnp
@@ -36,10 +45,9 @@ import numpy as np
 
 from . import _programs, _status
 from ._energy import ENERGY_PARTS
-from ._newton import newton_init, newton_result
 from ._solve import objective_at, problem_of, report, start_is_unresolved, starting_nodes
 
-DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py)
+DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py); L-BFGS: 1 cycle
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
 
 
@@ -52,30 +60,37 @@ def default_workers() -> int:
 
 
 def sweep_start(scenes, init, cold, options):
-    """Initial Newton states (B,) from `init` (B, N, 3), or from `ec.solve`'s own start
+    """Initial solver states (B,) from `init` (B, N, 3), or from `ec.solve`'s own start
     where `cold`; and for cold elements whether the nodes resolve that start."""
+    solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
+
     def one(scene, x0, use_start):
         problem = problem_of(scene, options)
         start = starting_nodes(scene, problem, options)
         x = jnp.where(use_start, start, x0)  # node values: the discretisation's unknowns from them
         x = problem.discretisation.unknowns_from_values(x.reshape(problem.nodes, 3), problem.length)
         objective = objective_at(problem, x, options)
-        state = newton_init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
+        state = solver.init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
         return state, use_start & start_is_unresolved(problem, start, scene.tether)
 
     return jax.vmap(one)(scenes, init, cold)
 
 
+def _point(state):
+    """The state's current unknowns (Newton's x; L-BFGS's anchor, where each cycle ends)."""
+    return state.x if hasattr(state, "x") else state.anchor
+
+
 def sweep_advance(scenes, states, options, steps):
-    """At most `steps` Newton iterations of every slot; (states, iterations evaluated per slot)."""
-    newton = options.solver
+    """At most `steps` solver steps of every slot; (states, steps evaluated per slot)."""
+    solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
 
     def one(scene, state):
-        objective = objective_at(problem_of(scene, options), state.x, options)
+        objective = objective_at(problem_of(scene, options), _point(state), options)
 
         def body(carry):
             st, k = carry
-            return newton.step(objective, st), k + 1
+            return solver.step(objective, st), k + 1
 
         state, k = jax.lax.while_loop(lambda c: ~c[0].done & (c[1] < steps), body, (state, jnp.asarray(0)))
         return state, k
@@ -85,11 +100,13 @@ def sweep_advance(scenes, states, options, steps):
 
 def sweep_finish(scenes, states, options):
     """`_solve.report` of finished states: solve_raw's dict with a leading axis B."""
+    solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
+
     def one(scene, state):
         problem = problem_of(scene, options)
-        objective = objective_at(problem, state.x, options)
-        result = newton_result(objective, state)
-        x = objective.nodes(state.x)
+        objective = objective_at(problem, _point(state), options)
+        result = solver.result(objective, state)
+        x = objective.nodes(result.x)
         # The start's resolution is applied by the driver, which knows each element's start.
         return report(problem, x, jnp.asarray(False), result, options)
 
@@ -278,3 +295,92 @@ def store(out, raw, elements, fields):
         out["energy_parts"][k][elements] = raw["energy_parts"][k]
     out["max_stretch"][elements] = np.max(raw["stretch"], axis=-1)
     out["min_stretch"][elements] = np.min(raw["stretch"], axis=-1)
+
+
+# --------------------------------------------------------------------------- solve threads
+
+def run_threads(batched, n, starts, options, workers, on_done, fields, out, lanes=None):
+    """Solve elements 0..n-1 of `batched` with `ec.solve`'s own compiled stage programs
+    (`_solve.run_stages`), one element at a time on each of `workers` threads, taking
+    elements from one shared queue. `options` are the sweep's; each element gets the
+    options `ec.solve` would make for its scene (kbar = 0 exactly: phi eliminated), so it
+    runs the programs `ec.solve` runs and equals it bit for bit.
+
+    `lanes` (lists of element ids) make warm starts: a thread takes a whole lane and starts
+    each element from its predecessor's nodes when that one converged (else from the
+    element's own start). Returns (solves, seconds compiling, process CPU seconds
+    solving: the first element, solved before the threads start, compiles if anything
+    does, and counts with its run time on one core)."""
+    from ._solve import run_stages, scene_is_straight
+
+    lock = threading.Lock()
+    errors = []
+    work = [[i] for i in range(n)] if lanes is None else [list(lane) for lane in lanes]
+    queue = _Queue(len(work))
+    compile_seconds = [0.0]
+
+    def solve(element, init):
+        scene = jax.tree_util.tree_map(lambda leaf: leaf[element], batched)
+        opts = options._replace(twist_eliminated=scene_is_straight(scene))
+        raw, _, timing = run_stages(scene, init, opts)
+        raw = jax.device_get(raw)
+        with lock:
+            compile_seconds[0] += timing["compile_time"]
+            one = {k: (np.asarray(v)[None] if not isinstance(v, dict) else
+                       {p: np.asarray(q)[None] for p, q in v.items()}) for k, v in raw.items() if v is not None}
+            if not out:
+                out.update(allocate(n, one, fields))
+            store(out, one, np.array([element]), fields)
+            on_done(1)
+        return raw
+
+    seeds = {}  # work item -> (nodes, converged) of the element solved before its first
+
+    def run_item(item, count=None):
+        previous = seeds.pop(item, None)  # (nodes, converged) of the lane's last element
+        for element in work[item][:count]:
+            if stop.is_set():
+                return
+            if previous is not None:  # warm: from the predecessor, if it converged
+                init = previous[0] if previous[1] else None
+            else:
+                init = None if starts is None else starts[element]
+            raw = solve(element, init)
+            previous = (np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1), bool(raw["converged"]))
+        if count is not None:
+            work[item], seeds[item] = work[item][count:], previous
+
+    def worker():
+        while not stop.is_set():
+            ids = queue.take(1)
+            if ids.size == 0:
+                return
+            run_item(int(ids[0]))
+
+    def guarded():
+        try:
+            worker()
+        except BaseException as error:  # re-raised in the calling thread
+            errors.append(error)
+            stop.set()
+
+    stop = threading.Event()
+    # The first element here, before the threads start: it compiles (or loads) the
+    # programs once, where every thread would otherwise compile them at the same time.
+    began = time.perf_counter()
+    run_item(0, count=1)
+    first_cpu = time.process_time()  # after the compilation the first element did, if any
+    first_run = max(time.perf_counter() - began - compile_seconds[0], 0.0)  # on one core
+    threads = [threading.Thread(target=guarded, name=f"elasticurve-solve-{i}", daemon=True)
+               for i in range(workers)]
+    for thread in threads:
+        thread.start()
+    try:
+        for thread in threads:
+            thread.join()
+    except BaseException:
+        stop.set()
+        raise
+    if errors:
+        raise errors[0]
+    return n, compile_seconds[0], time.process_time() - first_cpu + first_run
