@@ -76,7 +76,8 @@ from elasticurve import _discretisation as disc_mod  # noqa: E402
 from elasticurve import surfaces  # noqa: E402
 from elasticurve._energy import make_problem  # noqa: E402
 from elasticurve._solve import make_options, solve_raw, starting_nodes  # noqa: E402
-from elasticurve._sweep import _batched_scene, _resolve, _snake_order  # noqa: E402
+from elasticurve._sweep import _snake_order  # noqa: E402
+from elasticurve._sweep_grid import batched_scene, resolve  # noqa: E402
 
 CORES = len(os.sched_getaffinity(0))
 LOAD_START = os.getloadavg()[0]
@@ -134,8 +135,8 @@ def run_loop(kappas, taus, nodes):
 
 def batched_scenes(kappas, taus):
     params = {"kappa": kappas, "tau": taus, "heading": heading}
-    names, shape, _, flat = _resolve(template(), params, "grid")
-    return _batched_scene(template(), flat, int(np.prod(shape))), shape
+    names, shape, _, flat = resolve(template(), params, "grid")
+    return batched_scene(template(), flat, int(np.prod(shape))), shape
 
 
 def run_lax_map(kappas, taus, nodes, batch_size=None):

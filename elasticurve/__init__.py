@@ -34,7 +34,7 @@ _EXPORTS = {
     "SurfaceGeometry": "._surface",
     "LBFGS": "._lbfgs",
     "Newton": "._newton",
-    "SweepResult": "._sweep",
+    "SweepResult": "._sweep_result",
     "sweep": "._sweep",
     "TetherPath": "._tether",
     "TetherResult": "._tether",
@@ -79,8 +79,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and readers
     from ._solve import solve as solve
     from ._surface import Surface as Surface
     from ._surface import SurfaceGeometry as SurfaceGeometry
-    from ._sweep import SweepResult as SweepResult
     from ._sweep import sweep as sweep
+    from ._sweep_result import SweepResult as SweepResult
     from ._tether import TetherPath as TetherPath
     from ._tether import TetherResult as TetherResult
     from ._tether import optimize_tether as optimize_tether

@@ -77,7 +77,8 @@ def sweep_on_client(client, scene, params, nodes, solver, *, mode, fields, chunk
     from tqdm import tqdm
 
     from ._solve import check_solve_arguments, make_options
-    from ._sweep import SweepResult, _batched_scene, _check_fields, _check_init, _check_surfaces_and_tethers, _resolve
+    from ._sweep_grid import batched_scene, check_fields, check_init, check_surfaces_and_tethers, resolve
+    from ._sweep_result import SweepResult
 
     try:
         from dask.distributed import as_completed
@@ -91,13 +92,13 @@ def sweep_on_client(client, scene, params, nodes, solver, *, mode, fields, chunk
     disc = check_solve_arguments(scene, nodes, solver, discretisation)
     _checks.one_of("mode", mode, ("grid", "zip"))
     _checks.one_of("engine", engine, ("auto", "solves", "batched"))
-    fields = _check_fields(fields)
+    fields = check_fields(fields)
     make_options(nodes, solver, disc, start=start)  # checks them
-    names, shape, echo, flat = _resolve(scene, params, mode)
+    names, shape, echo, flat = resolve(scene, params, mode)
     n = int(np.prod(shape, dtype=int))
-    batched = _batched_scene(scene, flat, n)
-    _check_surfaces_and_tethers(scene, batched, flat)
-    starts = _check_init(init, shape, nodes)
+    batched = batched_scene(scene, flat, n)
+    check_surfaces_and_tethers(scene, batched, flat)
+    starts = check_init(init, shape, nodes)
     _check_picklable(scene)
     threads = sum(w.get("nthreads", 1) for w in client.scheduler_info().get("workers", {}).values()) or 1
     if client_chunk is None:
