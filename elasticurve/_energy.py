@@ -25,7 +25,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _checks
+from . import _atlas, _checks
 from . import _discretisation as disc_mod
 from ._curve_geometry import darboux
 from ._scene import Scene
@@ -101,7 +101,7 @@ def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: boo
         kappa_second=scene.reference.kappa_at(s_second),
         kappa_nodes=scene.reference.kappa_at(s_nodes),
         tau_nodes=scene.reference.tau_at(s_nodes),
-        tether=scene.tether,
+        tether=_atlas.tether_point(scene.surface, scene.tether),  # in its own chart (issue 16)
         heading=scene.heading,
         nu=scene.rod.nu,
         youngs_modulus=scene.rod.youngs_modulus,
@@ -118,6 +118,8 @@ def evaluate(problem: Problem, nodes):
     `nodes` has shape (N, 3): columns u, v, phi. Returns (first, second) where each is a
     tuple (samples, geometry, darboux); for collocation both are the same points.
     """
+    if problem.surface.atlas and _atlas.per_node(problem):  # nodes in several charts (issue 16)
+        return _atlas.evaluate(problem, nodes)
     w, phi = nodes[:, :2], nodes[:, 2]
     disc = problem.discretisation
     first, second = disc.samples(w, phi, problem.length)
@@ -207,19 +209,23 @@ def twist_rate(problem: Problem, nodes):
 def constraint_values(problem: Problem, nodes):
     """Inextensibility Lam^2 - 1 at the discretisation's constraint points, and their
     weights / L (the weights make the augmented Lagrangian an integral)."""
+    if problem.surface.atlas and _atlas.per_node(problem):  # nodes in several charts (issue 16)
+        return _atlas.constraint_values(problem, nodes)
     w, phi = nodes[:, :2], nodes[:, 2]
     points = problem.discretisation.constraint_samples(w, phi, problem.length)
     g = problem.discretisation.constraint_geometry(problem.surface, w, points)
     return stretch_squared(g, points.dw) - 1.0, points.weight / problem.length
 
 
-def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCRETISATION):
+def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCRETISATION, chart: int = 0):
     """E/Sigma (eq.23a) of the curve with node values u, v, phi (each shape (N,)).
 
     Differentiable with `jax.grad` in the node arrays and in every traced scene value.
     `discretisation` must match the one the nodes came from ("fd2" or "chebyshev").
     Returns NaN where the energy is undefined: the curve meets a singular point of the
-    parametrisation (a sphere pole) or two neighbouring nodes coincide.
+    parametrisation (a sphere pole) or two neighbouring nodes coincide. On a surface with
+    charts, u, v are in chart `chart` (0: the surface's own) and each node is evaluated
+    in the chart its point belongs to, so the value does not depend on `chart`.
     """
     _checks.require_x64()
     _checks.one_of("discretisation", discretisation, disc_mod.DISCRETISATIONS)
@@ -232,5 +238,5 @@ def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCR
         raise ValueError(f"u, v and phi must have the same shape, got {u.shape}, {v.shape}, {phi.shape}.")
     _checks.node_count("number of nodes", u.shape[0], disc.min_nodes)
     problem = make_problem(scene, u.shape[0], disc)
-    values = jnp.stack([u, v, phi], axis=1)
+    values = _atlas.chart_values(problem, jnp.stack([u, v, phi], axis=1), chart)
     return total_energy(problem, disc.unknowns_from_values(values, problem.length))

@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import _energy
+from . import _atlas, _energy
 from ._curve_geometry import darboux
 
 
@@ -29,16 +29,25 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
     w, phi = values[:, :2], values[:, 2]
     surface = problem.surface
     geometry = surface.geometry(w[:, 0], w[:, 1])
-    dw, ddw = disc.node_derivatives(nodes[:, :2], problem.length)
+    per_node_charts = surface.atlas and _atlas.per_node(problem)
+    if per_node_charts:  # each node's derivatives in its own chart (issue 16)
+        dw, ddw = _atlas.node_derivatives(surface, nodes[:, :2], problem.length)
+    else:
+        dw, ddw = disc.node_derivatives(nodes[:, :2], problem.length)
     frame = darboux(geometry, dw, ddw)
     xyz = geometry.position
 
     evaluated = _energy.evaluate(problem, nodes)
     (first, g_first, d_first), (_, g_second, d_second) = evaluated
     # The stretch where the discretisation measures it (and constrains it), at the nodes.
-    points = disc.constraint_samples(nodes[:, :2], nodes[:, 2], problem.length)
-    stretch_points = darboux(disc.constraint_geometry(surface, nodes[:, :2], points), points.dw).stretch
+    if per_node_charts:  # fd2 constrains the stretch at its first samples
+        stretch_points = d_first.stretch
+    else:
+        points = disc.constraint_samples(nodes[:, :2], nodes[:, 2], problem.length)
+        stretch_points = darboux(disc.constraint_geometry(surface, nodes[:, :2], points), points.dw).stretch
     stretch = disc.constraint_to_nodes(stretch_points)
+    if surface.atlas:  # u, v are reported in the surface's own chart, unwrapped along the curve
+        w = jnp.stack(surface.in_primary(w[:, 0], w[:, 1]), axis=1)
 
     youngs, nu = problem.youngs_modulus, problem.nu
     if problem.extensible:
@@ -81,11 +90,13 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
     )
 
 
-def curve_fields(scene, u, v, phi, discretisation=None):
+def curve_fields(scene, u, v, phi, discretisation=None, chart=0):
     """Fields of any discrete curve on the scene's surface (no solve): a dict with s, xyz,
     stretch, k_g, k_n, k_n2, tau_g, H, K, energy parts and the H/K residuals.
 
-    The arrays u, v, phi hold node values (shape (N,)) of the given discretisation.
+    The arrays u, v, phi hold node values (shape (N,)) of the given discretisation; on a
+    surface with charts they are in chart `chart` (0: the surface's own), and the fields,
+    u and v included (reported in chart 0), do not depend on it.
     """
     from . import _checks
     from . import _discretisation as disc_mod
@@ -96,10 +107,12 @@ def curve_fields(scene, u, v, phi, discretisation=None):
     nodes = jnp.stack([jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float),
                        jnp.asarray(phi, dtype=float)], axis=1)
     _checks.node_count("number of nodes", nodes.shape[0], disc_mod.get(discretisation).min_nodes)
-    return _curve_fields_compiled(scene, nodes, discretisation)
+    if not (isinstance(chart, int) and 0 <= chart < scene.surface.chart_count):
+        raise ValueError(f"chart must be a chart index in [0, {scene.surface.chart_count}), got {chart!r}.")
+    return _curve_fields_compiled(scene, nodes, discretisation, chart)
 
 
-def _curve_fields(scene, nodes, discretisation):
+def _curve_fields(scene, nodes, discretisation, chart=0):
     from . import _discretisation as disc_mod
     from ._energy import make_problem
 
@@ -108,9 +121,9 @@ def _curve_fields(scene, nodes, discretisation):
     problem = make_problem(scene, n, disc)
     s_nodes = disc.nodes(scene.reference.length, n)
     multipliers = jnp.zeros(disc.constraint_count(n))
-    unknowns = disc.unknowns_from_values(nodes, scene.reference.length)
+    unknowns = disc.unknowns_from_values(_atlas.chart_values(problem, nodes, chart), scene.reference.length)
     return node_fields(problem, unknowns, multipliers, scene.reference.kappa_at(s_nodes),
                        scene.reference.tau_at(s_nodes))
 
 
-_curve_fields_compiled = jax.jit(_curve_fields, static_argnames=("discretisation",))
+_curve_fields_compiled = jax.jit(_curve_fields, static_argnames=("discretisation", "chart"))

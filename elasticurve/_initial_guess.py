@@ -26,6 +26,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import _atlas
 from ._curve_geometry import conormal, darboux
 
 SUBSTEPS = 8
@@ -100,6 +101,8 @@ def shoot(surface, tether, heading, s, kappa, turn):
 
         def body(carry):
             st, left, k = carry
+            if surface.atlas:  # each step in the chart its start belongs to (issue 16)
+                st = _atlas.recharted_state(surface, st)
             h = jnp.minimum(jnp.minimum(left, ds / SUBSTEPS), 0.1 / jnp.maximum(turning_rate(st), 1e-300))
             h = jnp.where(k == MAX_SUBSTEPS - 1, left, h)
             done = ds - left

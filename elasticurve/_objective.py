@@ -19,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _energy
+from . import _atlas, _energy
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
 
@@ -174,6 +174,8 @@ class Objective(eqx.Module):
         w0 = w_new[0]
         _, rest = jax.lax.scan(march, (w0, metric_at(w0)), (edges, target))
         retracted = moved.at[1:, :2].set(rest).reshape(-1)
+        if surface.atlas:  # edges are coordinate differences: only within one chart (issue 16)
+            retracted = jnp.where(_atlas.single_chart(surface, w_new), retracted, x + step)
         return jnp.where(self.mask > 0, retracted, x + step)
 
     def multiplier_update(self, x, lam):

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _programs, _status
+from . import _atlas, _checks, _programs, _status
 from . import _discretisation as disc_mod
 from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_energy, twist_rate
 from ._fields import node_fields
@@ -254,11 +254,12 @@ def starting_nodes(scene: Scene, problem, options: SolveOptions):
     s_nodes = problem.discretisation.nodes(scene.reference.length, options.nodes)
     kappa, tau = problem.kappa_nodes, problem.tau_nodes  # sampled once, in the problem
     if options.start == "geodesic":
-        return geodesic_guess(scene, s_nodes, kappa, tau)
+        return _atlas.chart_values(problem, geodesic_guess(scene, s_nodes, kappa, tau))
     def energy_of(nodes):  # the shots are node values: the energy reads the unknowns
+        nodes = _atlas.chart_values(problem, nodes)  # each node in its chart (issue 16)
         return total_energy(problem, problem.discretisation.unknowns_from_values(nodes, problem.length))
 
-    return best_start(scene, s_nodes, energy_of, kappa, tau)
+    return _atlas.chart_values(problem, best_start(scene, s_nodes, energy_of, kappa, tau))
 
 
 def start_is_unresolved(problem, nodes, tether):
@@ -346,7 +347,8 @@ def objective_at(problem, x, options: SolveOptions):
 
 def _objective_from(problem, x0, options: SolveOptions):
     """The objective from node values x0 (a start or an init), in the discretisation's unknowns."""
-    x0 = problem.discretisation.unknowns_from_values(x0.reshape(problem.nodes, 3), problem.length)
+    x0 = _atlas.chart_values(problem, x0.reshape(problem.nodes, 3))  # each node in its chart (issue 16)
+    x0 = problem.discretisation.unknowns_from_values(x0, problem.length)
     return objective_at(problem, x0, options)
 
 

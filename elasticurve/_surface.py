@@ -83,6 +83,11 @@ def _dot(p, q):
     return jnp.sum(p * q, axis=-1)
 
 
+def _apply(matrices, vectors):
+    """matrices (..., 3, 3) applied to vectors (..., 3)."""
+    return jnp.einsum("...ij,...j->...i", matrices, vectors)
+
+
 def geometry_from_derivatives(position, x_u, x_v, x_uu, x_uv, x_vv) -> SurfaceGeometry:
     """Fundamental forms, Christoffel symbols, H and K from X and its derivatives (..., 3)."""
     a_uu, a_uv, a_vv = _dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)
@@ -142,8 +147,64 @@ def midpoint_geometry(g: SurfaceGeometry) -> SurfaceGeometry:
     )
 
 
+class Chart(eqx.Module):
+    """A further chart of a surface: another parametrisation X_k(u, v) of (part of) the
+    same surface, with the surface's parameters. Two kinds:
+
+    * linear: `Chart(matrix=A)` with `A(**params) -> (3, 3)` an invertible linear map of
+      space that maps the surface onto itself; X_k = A X_0, its inverse is the primary
+      chart's inverse after A^-1, and its geometry comes from the primary's derivatives
+      (with `rotation=True`, A orthogonal with det +1, the fundamental forms are the
+      primary's and only the vectors turn). One evaluation of X_0 serves every chart.
+    * general: `Chart(position, inverse)`: `X_k(u, v, **params) -> (3,)` and
+      `inverse(x, y, z, **params) -> (u, v)`, the chart's coordinates of a point of the
+      surface (arrays of any one shape), finite with finite derivatives everywhere, its
+      own singular points included (guard `atan2(0, 0)` and `sqrt(0)` with the
+      double-where pattern): every chart is evaluated at every point and the unwanted
+      ones selected away. `closed_form` optionally gives its geometry.
+
+    A chart must give the normal X_u x X_v the same side as the primary chart (so phi
+    and k_g keep their meaning), and its u-domain must be finite (chart indices are
+    encoded in u); domain and period default to the primary's for linear charts.
+    """
+
+    position_fn: Callable | None = eqx.field(static=True)
+    inverse_fn: Callable | None = eqx.field(static=True)
+    domain: tuple | None = eqx.field(static=True)
+    period: tuple | None = eqx.field(static=True)
+    closed_form: Callable | None = eqx.field(static=True)
+    matrix_fn: Callable | None = eqx.field(static=True)
+    rotation: bool = eqx.field(static=True)
+
+    def __init__(self, position=None, inverse=None, *, matrix=None, rotation=False, domain=None,
+                 period=None, closed_form=None):
+        if matrix is None and not (callable(position) and callable(inverse)):
+            raise ValueError("a Chart needs matrix(**params) -> (3, 3), or callables "
+                             "position(u, v, **params) and inverse(x, y, z, **params).")
+        if matrix is not None and not callable(matrix):
+            raise ValueError(f"matrix must be a callable matrix(**params) -> (3, 3), got {matrix!r}.")
+        self.position_fn = position
+        self.inverse_fn = inverse
+        self.matrix_fn = matrix
+        self.rotation = bool(rotation)
+        self.domain = None if domain is None and matrix is not None else _normalise_domain(domain)
+        self.period = None if period is None and matrix is not None else _normalise_period(period)
+        self.closed_form = closed_form
+
+
+# A node's chart index is carried in its u coordinate: chart k stores u + k * offset, with
+# offset = CHART_SPACING * (the largest |u| bound of any chart), so rounding u / offset
+# recovers k while Newton steps stay far smaller than the spacing.
+CHART_SPACING = 4.0
+# A point stays in the surface's own chart 0 while that chart's quality there (see
+# `Surface.chart_quality`) is at least this; below it, the chart of best quality is used.
+# For the sphere's polar chart the quality is 2 sin(t) / (1 + sin(t)^2): 0.5 at 15.5
+# degrees from a pole.
+KEEP_PRIMARY_QUALITY = 0.5
+
+
 class Surface(eqx.Module):
-    """A parametrised surface X(u, v).
+    """A parametrised surface X(u, v), optionally with an atlas of further charts.
 
     Args:
         position: JAX function `X(u, v, **params)` returning an array of shape (3,).
@@ -157,6 +218,13 @@ class Surface(eqx.Module):
             the autodiff path (the built-ins test theirs against autodiff).
         umbilic: declare that every point is umbilic (b = H a: spheres and planes), so the
             solver takes k_N = H and tau_g = 0 without computing them.
+        inverse: with `charts`: `inverse(x, y, z, **params) -> (u, v)`, the coordinates of
+            a point in this (the primary) chart; the same contract as `Chart.inverse`.
+        charts: further `Chart`s. Then each node of a curve (fd2) lives in its own chart:
+            the primary chart while its quality there is at least KEEP_PRIMARY_QUALITY,
+            else the chart of best quality, so no node sits near a chart's singular point.
+            Internally chart k's u is stored as u + k * chart_offset; the tether, the
+            heading, `init=` and every reported u, v are in the primary chart.
     """
 
     position_fn: Callable = eqx.field(static=True)
@@ -166,9 +234,11 @@ class Surface(eqx.Module):
     period: tuple = eqx.field(static=True)
     closed_form: Callable | None = eqx.field(static=True)
     umbilic: bool = eqx.field(static=True)  # b = H a everywhere: k_N = H, tau_g = 0
+    inverse_fn: Callable | None = eqx.field(static=True, default=None)
+    charts: tuple = eqx.field(static=True, default=())
 
     def __init__(self, position, params=None, *, name="surface", domain=None, period=None,
-                 closed_form=None, umbilic=False):
+                 closed_form=None, umbilic=False, inverse=None, charts=()):
         if not callable(position):
             raise ValueError(f"position must be a callable X(u, v) -> shape (3,), got {position!r}.")
         params = {} if params is None else dict(params)
@@ -186,53 +256,286 @@ class Surface(eqx.Module):
         if not isinstance(umbilic, bool):
             raise ValueError(f"umbilic must be True or False, got {umbilic!r}.")
         self.umbilic = umbilic
+        charts = tuple(charts or ())
+        for i, chart in enumerate(charts):
+            if not isinstance(chart, Chart):
+                raise ValueError(f"charts[{i}] must be an elasticurve Chart, got {type(chart).__name__}.")
+        charts = tuple(
+            Chart(c.position_fn, c.inverse_fn, matrix=c.matrix_fn, rotation=c.rotation,
+                  domain=self.domain if c.domain is None else c.domain,
+                  period=self.period if c.period is None else c.period, closed_form=c.closed_form)
+            if c.domain is None or c.period is None else c for c in charts)
+        if charts:
+            if not callable(inverse):
+                raise ValueError("a Surface with charts needs inverse(x, y, z, **params) -> (u, v) "
+                                 "for its own (primary) chart.")
+            for i, dom in enumerate([self.domain] + [c.domain for c in charts]):
+                if not all(math.isfinite(b) for b in dom[0]):
+                    raise ValueError(f"chart {i} of surface {self.name!r} needs a finite u-domain "
+                                     f"(chart indices are encoded in u), got u in {dom[0]}.")
+        self.inverse_fn = inverse
+        self.charts = charts
         _check_output_shape(self)
+
+    # --- the atlas -----------------------------------------------------------------------
+
+    @property
+    def atlas(self) -> bool:
+        """True when the surface has further charts (static)."""
+        return bool(self.charts)
+
+    @property
+    def chart_count(self) -> int:
+        return 1 + len(self.charts)
+
+    @property
+    def chart_offset(self) -> float:
+        """Spacing of the encoded charts in u (static)."""
+        bounds = [abs(b) for dom in [self.domain] + [c.domain for c in self.charts] for b in dom[0]]
+        return CHART_SPACING * max(bounds + [1.0])
+
+    def _chart(self, k):
+        """(position_fn, inverse_fn, closed_form, period) of chart k (0 is the primary)."""
+        if k == 0:
+            return self.position_fn, self.inverse_fn, self.closed_form, self.period
+        c = self.charts[k - 1]
+        if c.matrix_fn is not None:
+            def position(u, v, **params):
+                return c.matrix_fn(**params) @ self.position_fn(u, v, **params)
+
+            def inverse(x, y, z, **params):
+                back = c.matrix_fn(**params).T if c.rotation else jnp.linalg.inv(c.matrix_fn(**params))
+                xyz = jnp.einsum("ij,...j->...i", back, jnp.stack([x, y, z], axis=-1))
+                return self.inverse_fn(xyz[..., 0], xyz[..., 1], xyz[..., 2], **params)
+
+            return position, inverse, None, c.period
+        return c.position_fn, c.inverse_fn, c.closed_form, c.period
+
+    @property
+    def linear_atlas(self) -> bool:
+        """Every further chart is a linear image A_k X_0 of the primary (static)."""
+        return self.atlas and all(c.matrix_fn is not None for c in self.charts)
+
+    @property
+    def rotation_atlas(self) -> bool:
+        return self.linear_atlas and all(c.rotation for c in self.charts)
+
+    def _matrices(self, k, inverse=False):
+        """A_k (or A_k^-1) per point, (..., 3, 3), chart 0 the identity."""
+        mats = [jnp.eye(3)] + [c.matrix_fn(**self.params) for c in self.charts]
+        if inverse:  # a rotation's inverse is its transpose
+            mats = [mats[0]] + [m.T if c.rotation else jnp.linalg.inv(m) for m, c in zip(mats[1:], self.charts)]
+        return jnp.take(jnp.stack(mats), k, axis=0)
+
+    def decode(self, u):
+        """(chart index (int array), u in that chart) of encoded u."""
+        u = jnp.asarray(u, dtype=float)
+        if not self.atlas:
+            return jnp.zeros(u.shape, jnp.int32), u
+        k = jnp.clip(jnp.round(u / self.chart_offset), 0, self.chart_count - 1)
+        return k.astype(jnp.int32), u - k * self.chart_offset
+
+    def encode(self, k, u):
+        """Encoded u of chart-k coordinate u."""
+        return u + jnp.asarray(k, dtype=float) * self.chart_offset
+
+    def _select(self, k, values):
+        """values[k] elementwise (values: one pytree per chart, arrays of k's shape (...))."""
+        out = values[0]
+        for j in range(1, len(values)):
+            pick = k == j
+            out = jax.tree_util.tree_map(
+                lambda a, b, pick=pick: jnp.where(pick.reshape(pick.shape + (1,) * (a.ndim - pick.ndim)), b, a),
+                out, values[j])
+        return out
+
+    def _chart_positions(self, k, u, v):
+        position_fn = self._chart(k)[0]
+        flat = jax.vmap(lambda a, b: position_fn(a, b, **self.params))(u.reshape(-1), v.reshape(-1))
+        return flat.reshape(u.shape + (3,))
+
+    def inverse(self, k, xyz):
+        """Chart-k coordinates (u, v) (not encoded) of points xyz (..., 3) of the surface."""
+        inverse_fn = self._chart(k)[1]
+        u, v = inverse_fn(xyz[..., 0], xyz[..., 1], xyz[..., 2], **self.params)
+        return jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float)
+
+    def _inverse_to(self, target, xyz):
+        """Coordinates (u, v) of xyz (..., 3) in chart target (int array (...))."""
+        if self.linear_atlas:
+            back = self._matrices(target, inverse=True)
+            return self.inverse(0, jnp.einsum("...ij,...j->...i", back, xyz))
+        return self._select(target, [self.inverse(j, xyz) for j in range(self.chart_count)])
+
+    def chart_quality(self, k, u, v):
+        """2 sqrt(det a) / (a_uu + a_vv) of chart k at its coordinates u, v: 1 where the
+        chart is conformal, 0 at its singular points (scale-free)."""
+        a_uu, a_uv, a_vv = self._chart_first_form(k, u, v)
+        det = a_uu * a_vv - a_uv**2
+        return 2.0 * jnp.sqrt(jnp.where(det > 0, det, 0.0)) / jnp.maximum(a_uu + a_vv, 1e-300)
+
+    def best_charts(self, xyz):
+        """The chart of each point xyz (...,3) and its coordinates there: the primary chart
+        while its quality is at least KEEP_PRIMARY_QUALITY, else the best chart. Returns
+        (k, u, v) with u, v in chart k, not encoded."""
+        coords = [self.inverse(j, xyz) for j in range(self.chart_count)]
+        quality = jnp.stack([self.chart_quality(j, *coords[j]) for j in range(self.chart_count)])
+        best = jnp.argmax(quality, axis=0)
+        k = jnp.where(quality[0] >= KEEP_PRIMARY_QUALITY, 0, best).astype(jnp.int32)
+        u, v = self._select(k, coords)
+        return k, u, v
+
+    def to_chart(self, target, u, v, near_u=None, near_v=None):
+        """Encoded points (u, v) expressed in chart `target` (int array of u's shape),
+        encoded. Points already in `target` are returned as they are; periodic coordinates
+        of the others are shifted by whole periods to lie nearest to (near_u, near_v)
+        (encoded, in chart `target`) when given."""
+        k, u_local = self.decode(u)
+        xyz = self.positions(u, v)
+        tu, tv = self._inverse_to(target, xyz)
+        if near_u is not None:
+            near = (self.decode(near_u)[1], near_v)
+            periods = [self._chart(j)[3] for j in range(self.chart_count)]
+            shifted = []
+            for axis, value in enumerate((tu, tv)):
+                per_chart = []
+                for j in range(self.chart_count):
+                    p = periods[j][axis]
+                    per_chart.append(value if p is None else value + p * jnp.round((near[axis] - value) / p))
+                same_period = all(q[axis] == periods[0][axis] for q in periods)
+                shifted.append(per_chart[0] if same_period else self._select(target, per_chart))
+            tu, tv = shifted
+        same = k == target
+        return jnp.where(same, u, self.encode(target, tu)), jnp.where(same, v, tv)
+
+    def in_primary(self, u, v):
+        """Encoded points (u, v) along a curve (N,) in the primary chart, plain, with v
+        (and any periodic u) unwrapped along the curve."""
+        u0, v0 = self.to_chart(jnp.zeros(jnp.shape(u), jnp.int32), u, v)
+        out = []
+        for axis, value in enumerate((u0, v0)):
+            p = self.period[axis]
+            out.append(value if p is None else jnp.unwrap(value, period=p))
+        return out[0], out[1]
+
+    def chart_coordinates(self, u, v, chart=1, source=0):
+        """Public transition map: points (u, v) of chart `source` in chart `chart`'s plain
+        coordinates (arrays of one shape)."""
+        for name, value in (("chart", chart), ("source", source)):
+            if not isinstance(value, (int, np.integer)) or not 0 <= value < self.chart_count:
+                raise ValueError(f"{name} must be a chart index in [0, {self.chart_count}), got {value!r}.")
+        u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
+        target = jnp.full(u.shape, chart, jnp.int32)
+        cu, cv = self.to_chart(target, self.encode(source, u), v)
+        return self.decode(cu)[1], cv
+
+    # --- geometry ------------------------------------------------------------------------
 
     def general(self) -> "Surface":
         """The same surface on the general autodiff path (no closed-form geometry)."""
-        if self.closed_form is None and not self.umbilic:
+        if self.closed_form is None and not self.umbilic and all(c.closed_form is None for c in self.charts):
             return self
+        charts = tuple(Chart(c.position_fn, c.inverse_fn, matrix=c.matrix_fn, domain=c.domain, period=c.period)
+                       for c in self.charts)
         return Surface(self.position_fn, self.params, name=self.name, domain=self.domain,
-                       period=self.period, closed_form=None, umbilic=False)
+                       period=self.period, closed_form=None, umbilic=False, inverse=self.inverse_fn,
+                       charts=charts)
 
     def position(self, u, v):
-        """X(u, v) for scalar u, v: shape (3,)."""
-        return self.position_fn(u, v, **self.params)
+        """X(u, v) for scalar u, v: shape (3,) (u encoded when the surface has charts)."""
+        if not self.atlas:
+            return self.position_fn(u, v, **self.params)
+        k, u_local = self.decode(u)
+        if self.linear_atlas:
+            return self._matrices(k) @ self.position_fn(u_local, v, **self.params)
+        return self._select(k, [self._chart(j)[0](u_local, v, **self.params) for j in range(self.chart_count)])
 
     def positions(self, u, v):
         """X at arrays u, v of one shape (...): shape (..., 3)."""
         u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
-        flat = jax.vmap(self.position)(u.reshape(-1), v.reshape(-1))
-        return flat.reshape(u.shape + (3,))
+        if not self.atlas:
+            flat = jax.vmap(self.position)(u.reshape(-1), v.reshape(-1))
+            return flat.reshape(u.shape + (3,))
+        k, u_local = self.decode(u)
+        if self.linear_atlas:
+            return _apply(self._matrices(k), self._chart_positions(0, u_local, v))
+        return self._select(k, [self._chart_positions(j, u_local, v) for j in range(self.chart_count)])
 
     def geometry(self, u, v) -> SurfaceGeometry:
         """Geometry at arrays u, v (any one shape): closed form if the surface has one."""
-        if self.closed_form is not None:
-            u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
-            return self.closed_form(u, v, **self.params)
-        return self.autodiff_geometry(u, v)
+        u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
+        if not self.atlas:
+            return self._chart_geometry(0, u, v)
+        k, u_local = self.decode(u)
+        if self.rotation_atlas:  # X_k = A_k X_0, A_k a rotation: the same forms, turned vectors
+            g = self._chart_geometry(0, u_local, v)
+            m = self._matrices(k)
+            return g._replace(position=_apply(m, g.position), x_u=_apply(m, g.x_u), x_v=_apply(m, g.x_v),
+                              normal=_apply(m, g.normal))
+        if self.linear_atlas:  # derivatives of X_k = A_k X_0 are A_k times X_0's
+            m = self._matrices(k)
+            return geometry_from_derivatives(*(_apply(m, d) for d in self._derivatives(0, u_local, v)))
+        return self._select(k, [self._chart_geometry(j, u_local, v) for j in range(self.chart_count)])
+
+    def _chart_geometry(self, k, u, v) -> SurfaceGeometry:
+        closed_form = self._chart(k)[2]
+        if closed_form is not None:
+            return closed_form(u, v, **self.params)
+        return self._autodiff_geometry(k, u, v)
 
     def first_form(self, u, v):
         """(a_uu, a_uv, a_vv) at arrays u, v: the metric alone, from first derivatives of X
         (or the closed form), for callers that need no curvature."""
-        if self.closed_form is not None:
-            g = self.geometry(u, v)
-            return g.a_uu, g.a_uv, g.a_vv
         u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
+        if not self.atlas:
+            return self._chart_first_form(0, u, v)
+        k, u_local = self.decode(u)
+        if self.rotation_atlas:
+            return self._chart_first_form(0, u_local, v)
+        if self.linear_atlas:
+            m = self._matrices(k)
+            _, x_u, x_v = self._tangents(0, u_local, v)
+            x_u, x_v = _apply(m, x_u), _apply(m, x_v)
+            return _dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)
+        return self._select(k, [self._chart_first_form(j, u_local, v) for j in range(self.chart_count)])
+
+    def _chart_first_form(self, k, u, v):
+        position_fn, _, closed_form, _ = self._chart(k)
+        if closed_form is not None:
+            g = closed_form(u, v, **self.params)
+            return g.a_uu, g.a_uv, g.a_vv
+
+        _, x_u, x_v = self._tangents(k, u, v)
+        return _dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)
+
+    def _tangents(self, k, u, v):
+        """X, X_u, X_v of chart k by forward-mode autodiff, each (..., 3)."""
+        position_fn = self._chart(k)[0]
 
         def tangents(uu, vv):
-            return jax.jacfwd(lambda w: self.position_fn(w[0], w[1], **self.params))(jnp.stack([uu, vv]))
+            return jax.jacfwd(lambda w: position_fn(w[0], w[1], **self.params))(jnp.stack([uu, vv]))
 
         jacobian = jax.vmap(tangents)(u.reshape(-1), v.reshape(-1))
-        x_u, x_v = jacobian[..., 0], jacobian[..., 1]
-        return tuple(a.reshape(u.shape) for a in (_dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)))
+        shape = u.shape + (3,)
+        return None, jacobian[..., 0].reshape(shape), jacobian[..., 1].reshape(shape)
 
     def autodiff_geometry(self, u, v) -> SurfaceGeometry:
         """Geometry at arrays u, v by forward-mode autodiff of X (the general path)."""
         u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
+        if not self.atlas:
+            return self._autodiff_geometry(0, u, v)
+        k, u_local = self.decode(u)
+        return self._select(k, [self._autodiff_geometry(j, u_local, v) for j in range(self.chart_count)])
+
+    def _autodiff_geometry(self, k, u, v) -> SurfaceGeometry:
+        return geometry_from_derivatives(*self._derivatives(k, u, v))
+
+    def _derivatives(self, k, u, v):
+        """X, X_u, X_v, X_uu, X_uv, X_vv of chart k by forward-mode autodiff, each (..., 3)."""
+        position_fn = self._chart(k)[0]
 
         def x_of(w):
-            return self.position_fn(w[0], w[1], **self.params)
+            return position_fn(w[0], w[1], **self.params)
 
         def jacobian_and_aux(w):
             jacobian = jax.jacfwd(x_of)(w)
@@ -245,10 +548,8 @@ class Surface(eqx.Module):
 
         x, d1, d2 = jax.vmap(derivatives)(u.reshape(-1), v.reshape(-1))
         shape = u.shape + (3,)
-        return geometry_from_derivatives(
-            x.reshape(shape), d1[..., 0].reshape(shape), d1[..., 1].reshape(shape),
-            d2[..., 0, 0].reshape(shape), d2[..., 0, 1].reshape(shape), d2[..., 1, 1].reshape(shape),
-        )
+        return (x.reshape(shape), d1[..., 0].reshape(shape), d1[..., 1].reshape(shape),
+                d2[..., 0, 0].reshape(shape), d2[..., 0, 1].reshape(shape), d2[..., 1, 1].reshape(shape))
 
     def in_domain(self, u, v) -> bool:
         """True when (u, v) lies inside the declared open domain (Python floats)."""

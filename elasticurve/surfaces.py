@@ -17,7 +17,7 @@ import math
 import jax.numpy as jnp
 
 from . import _checks
-from ._surface import DEGENERATE_AREA, Surface, SurfaceGeometry
+from ._surface import DEGENERATE_AREA, Chart, Surface, SurfaceGeometry
 
 TWO_PI = 2.0 * math.pi
 
@@ -71,16 +71,86 @@ def _sphere_geometry(u, v, radius):
     )
 
 
-def sphere(radius=1.0, closed_form: bool = True) -> Surface:
+def _safe_hypot(x, y):
+    """sqrt(x^2 + y^2) with a finite derivative at 0 (double-where)."""
+    sq = x**2 + y**2
+    zero = sq <= 0.0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
+
+
+def _safe_atan2(y, x):
+    """atan2(y, x), 0 with a zero derivative at the origin (double-where)."""
+    zero = (x == 0.0) & (y == 0.0)
+    return jnp.where(zero, 0.0, jnp.arctan2(jnp.where(zero, 0.0, y), jnp.where(zero, 1.0, x)))
+
+
+def _polar_angles(x, y, z):
+    """(polar angle from +z, azimuth) of points (x, y, z) (any scale)."""
+    return _safe_atan2(_safe_hypot(x, y), z), _safe_atan2(y, x)
+
+
+def _sphere_inverse(x, y, z, radius):
+    del radius
+    return _polar_angles(x, y, z)
+
+
+# The second polar chart has its poles on the x-axis: X_1(u, v) = P X_0(u, v) with P the
+# cyclic permutation (x, y, z) -> (z, x, y) of the axes, a rotation, so the normal keeps
+# its (outward) side and phi, k_g keep their meaning across charts.
+_CYCLE = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+
+
+def _sphere_rotation(radius):
+    del radius
+    return jnp.asarray(_CYCLE)
+
+
+def sphere(radius=1.0, closed_form: bool = True, atlas: bool = True) -> Surface:
     """eq.51: X = R (sin u cos v, sin u sin v, cos u); u the polar angle, v the azimuth.
 
     The normal X_u x X_v points outwards, so k_N = -1/R for every curve; the poles u = 0, pi
-    are singular points of the parametrisation.
+    are singular points of the parametrisation. With `atlas` (default) a second polar chart
+    X_1 = R (cos u, sin u cos v, sin u sin v), poles on the x-axis, takes the nodes within
+    15.5 degrees of a pole, so curves cross the poles; `atlas=False` is the single chart.
     """
     radius = _checks.positive("radius", radius)
+    charts = ()
+    if atlas:
+        charts = (Chart(matrix=_sphere_rotation, rotation=True),)
     return Surface(_sphere, {"radius": radius}, name="sphere",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
-                   closed_form=_sphere_geometry if closed_form else None, umbilic=closed_form)
+                   closed_form=_sphere_geometry if closed_form else None, umbilic=closed_form,
+                   inverse=_sphere_inverse if atlas else None, charts=charts)
+
+
+def _ellipsoid(u, v, a, b, c):
+    return jnp.stack([a * jnp.sin(u) * jnp.cos(v), b * jnp.sin(u) * jnp.sin(v), c * jnp.cos(u)])
+
+
+def _ellipsoid_inverse(x, y, z, a, b, c):
+    return _polar_angles(x / a, y / b, z / c)
+
+
+def _ellipsoid_map(a, b, c):
+    # D P D^-1 with D = diag(a, b, c): maps the ellipsoid onto itself, and X_1 = D P D^-1 X_0
+    # = D (the sphere's x-polar chart), with the normal on the same (outer) side.
+    scale = jnp.stack([a, b, c])
+    return scale[:, None] * jnp.asarray(_CYCLE) / scale[None, :]
+
+
+def ellipsoid(a=1.0, b=1.0, c=1.0, atlas: bool = True) -> Surface:
+    """X = (a sin u cos v, b sin u sin v, c cos u): semi-axes a, b, c along x, y, z; u the
+    polar angle from +z, v the azimuth; the normal points outwards. With `atlas`
+    (default) a second polar chart about the x-axis, X_1 = (a cos u, b sin u cos v,
+    c sin u sin v), takes the nodes near the poles u = 0, pi. Geometry by autodiff.
+    """
+    a, b, c = (_checks.positive(name, value) for name, value in (("a", a), ("b", b), ("c", c)))
+    charts = ()
+    if atlas:
+        charts = (Chart(matrix=_ellipsoid_map),)
+    return Surface(_ellipsoid, {"a": a, "b": b, "c": c}, name="ellipsoid",
+                   domain=((0.0, math.pi), None), period=(None, TWO_PI),
+                   inverse=_ellipsoid_inverse if atlas else None, charts=charts)
 
 
 def _cylinder(u, v, radius):

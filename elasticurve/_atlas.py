@@ -1,0 +1,202 @@
+"""Curves on a surface with an atlas: nodes in several charts at once.
+
+A `Surface` with `charts` stores each node's chart in its u coordinate (chart k holds
+u + k * offset, `Surface.decode`). Which chart a point uses is a function of the point
+alone (`Surface.best_charts`: the primary chart while its quality is at least 0.5, else
+the best one), so the discrete energy is a function of the curve's points and twist, not
+of the coordinates it was handed in.
+
+fd2 (per node): every stencil is evaluated in the chart of its first node (an edge i,
+i+1) or of its centre node (k_g at node i); the neighbours it reads are carried into
+that chart by the transition map inverse_k(X_j(w)), their periodic coordinates shifted by
+whole periods next to the stencil's node. Where a stencil's nodes share a chart, which is
+nearly everywhere, nothing is transformed and the arithmetic is fd2's own. The energy
+stays local in the nodes, so the Hessian keeps its band.
+
+spline and chebyshev (one chart per curve): their unknowns mix all nodes, so the whole
+curve is put in the chart of its tether point (a re-charting of the whole curve).
+
+Shapes: nodes (N, 3) with columns u (encoded), v, phi; w (N, 2).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._curve_geometry import darboux
+from ._discretisation import Samples
+from ._surface import midpoint_geometry, slice_geometry
+
+
+def per_node(problem) -> bool:
+    """fd2 carries each node in its own chart; the other discretisations one chart per curve."""
+    return problem.discretisation.name == "fd2"
+
+
+def tether_point(surface, tether):
+    """The tether (primary-chart (2,)) in its own chart, encoded (differentiable in tether)."""
+    if not surface.atlas:
+        return tether
+    xyz = surface.positions(tether[0], tether[1])
+    k, u, v = surface.best_charts(jax.lax.stop_gradient(xyz))
+    k = jax.lax.stop_gradient(k)
+    cu, cv = surface.to_chart(k, tether[0], tether[1])
+    return jnp.stack([cu, cv])
+
+
+def chart_values(problem, values, source_chart=0):
+    """Node values (N, 3) (u encoded, or plain in chart `source_chart` when that is > 0)
+    re-charted by the problem's rule: fd2 per node (`Surface.best_charts`), the other
+    discretisations into the tether's chart. Periodic coordinates are unwrapped along each
+    run of nodes in one chart. Identity for surfaces without charts."""
+    surface = problem.surface
+    if not surface.atlas:
+        return values
+    u, v = values[:, 0], values[:, 1]
+    if source_chart:
+        u = surface.encode(source_chart, u)
+    xyz = jax.lax.stop_gradient(surface.positions(u, v))
+    if per_node(problem):
+        k, _, _ = surface.best_charts(xyz)
+    else:
+        k0 = surface.decode(jax.lax.stop_gradient(problem.tether[0]))[0]  # the tether's chart
+        k = jnp.full(u.shape, k0, jnp.int32)
+    k = jax.lax.stop_gradient(k)
+    cu, cv = surface.to_chart(k, u, v)
+    cu, cv = _unwrap_runs(surface, k, cu, cv)
+    return values.at[:, 0].set(cu).at[:, 1].set(cv)
+
+
+def _unwrap_runs(surface, k, u, v):
+    """Shift periodic coordinates by whole periods so that each node lies within half a
+    period of the previous one where both are in the same chart."""
+    periods = [surface._chart(j)[3] for j in range(surface.chart_count)]
+    if all(p == (None, None) for p in periods):
+        return u, v
+
+    def step(prev, node):
+        k_prev, u_prev, v_prev = prev
+        k_i, u_i, v_i = node
+        out = []
+        for axis, (value, before) in enumerate(((u_i, u_prev), (v_i, v_prev))):
+            per_chart = []
+            for j in range(surface.chart_count):
+                p = periods[j][axis]
+                per_chart.append(value if p is None else value + p * jnp.round((before - value) / p))
+            shifted = surface._select(k_i, per_chart)
+            out.append(jnp.where(k_i == k_prev, shifted, value))
+        return (k_i, out[0], out[1]), (out[0], out[1])
+
+    _, (u_rest, v_rest) = jax.lax.scan(step, (k[0], u[0], v[0]), (k[1:], u[1:], v[1:]))
+    return jnp.concatenate([u[:1], u_rest]), jnp.concatenate([v[:1], v_rest])
+
+
+def single_chart(surface, w):
+    """True (traced) when every node of w (N, 2) is in one chart."""
+    k = surface.decode(w[:, 0])[0]
+    return jnp.all(k == k[0])
+
+
+def neighbours(surface, w):
+    """(next, prev): next[i] = w[i+1] in the chart of node i, prev[i] = w[i] in the chart
+    of node i+1 (both (N-1, 2), encoded)."""
+    k = surface.decode(w[:, 0])[0]
+    # One transition for both directions (one trace of the maps): sources, targets, anchors.
+    source = jnp.concatenate([w[1:], w[:-1]])
+    anchor = jnp.concatenate([w[:-1], w[1:]])
+    cu, cv = surface.to_chart(jnp.concatenate([k[:-1], k[1:]]), source[:, 0], source[:, 1],
+                              anchor[:, 0], anchor[:, 1])
+    both = jnp.stack([cu, cv], axis=1)
+    m = w.shape[0] - 1
+    return both[:m], both[m:]
+
+
+def _pair_midpoints(g_a, g_b):
+    """Midpoint geometry of the pairs (g_a[i], g_b[i]), as fd2 averages an edge's ends."""
+    pairs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), g_a, g_b)
+    return slice_geometry(midpoint_geometry(pairs), 0)
+
+
+def fd2_samples(problem, nodes):
+    """fd2's two sample sets and their geometry with every stencil in one chart:
+    ((first, g_first), (second, g_second)), the arithmetic of FiniteDifference.samples."""
+    surface = problem.surface
+    w, phi = nodes[:, :2], nodes[:, 2]
+    n = w.shape[0]
+    ds = problem.length / (n - 1)
+    s_first, s_second = problem.discretisation.sample_positions(problem.length, n)
+    nxt, prv = neighbours(surface, w)
+    first = Samples(s=s_first, w=0.5 * (w[:-1] + nxt), dw=(nxt - w[:-1]) / ds, ddw=None,
+                    phi=0.5 * (phi[1:] + phi[:-1]), dphi=(phi[1:] - phi[:-1]) / ds,
+                    weight=jnp.full((n - 1,), ds))
+    before, after = prv[:-1], nxt[1:]  # w[i-1] and w[i+1] in the chart of node i, i = 1..N-2
+    centre = w[1:-1]
+    second = Samples(s=s_second, w=centre, dw=(after - before) / (2.0 * ds),
+                     ddw=(after - 2.0 * centre + before) / ds**2, phi=phi[1:-1],
+                     dphi=(phi[2:] - phi[:-2]) / (2.0 * ds), weight=jnp.full((n - 2,), ds))
+    points = jnp.concatenate([w, nxt])  # one trace of the geometry for both point sets
+    at_points = surface.geometry(points[:, 0], points[:, 1])
+    at_nodes, at_next = slice_geometry(at_points, slice(0, n)), slice_geometry(at_points, slice(n, None))
+    g_first = _pair_midpoints(slice_geometry(at_nodes, slice(0, -1)), at_next)
+    return (first, g_first), (second, slice_geometry(at_nodes, slice(1, -1)))
+
+
+def evaluate(problem, nodes):
+    """`_energy.evaluate` for fd2 on a surface with charts: the same structure."""
+    (first, g_first), (second, g_second) = fd2_samples(problem, nodes)
+    umbilic = problem.surface.umbilic
+    d_first = darboux(g_first, first.dw, umbilic=umbilic)
+    d_second = darboux(g_second, second.dw, second.ddw, umbilic=umbilic)
+    return (first, g_first, d_first), (second, g_second, d_second)
+
+
+def constraint_values(problem, nodes):
+    """Lam^2 - 1 at fd2's edge midpoints (its constraint points) and their weights / L."""
+    (first, g), _ = fd2_samples(problem, nodes)
+    du, dv = first.dw[:, 0], first.dw[:, 1]
+    c = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2 - 1.0
+    return c, first.weight / problem.length
+
+
+def node_derivatives(surface, w, length):
+    """fd2's second-order w', w'' at every node, each in its node's chart (one-sided at the
+    ends, from nodes 1-3 carried into the end node's chart)."""
+    n = w.shape[0]
+    ds = length / (n - 1)
+    nxt, prv = neighbours(surface, w)
+    before, after, centre = prv[:-1], nxt[1:], w[1:-1]
+    k = surface.decode(w[:, 0])[0]
+
+    def carried(indices, end):
+        target = jnp.full((len(indices),), k[end], jnp.int32)
+        u, v = surface.to_chart(target, w[indices, 0], w[indices, 1],
+                                jnp.full((len(indices),), w[end, 0]), jnp.full((len(indices),), w[end, 1]))
+        return jnp.stack([u, v], axis=1)
+
+    h = carried(jnp.array([1, 2, 3]), 0)
+    t = carried(jnp.array([n - 2, n - 3, n - 4]), n - 1)
+    w0, w1, w2, w3 = w[0], h[0], h[1], h[2]
+    e0, e1, e2, e3 = w[-1], t[0], t[1], t[2]
+    d1 = jnp.concatenate([((-3.0 * w0 + 4.0 * w1 - w2) / (2.0 * ds))[None], (after - before) / (2.0 * ds),
+                          ((3.0 * e0 - 4.0 * e1 + e2) / (2.0 * ds))[None]])
+    d2 = jnp.concatenate([((2.0 * w0 - 5.0 * w1 + 4.0 * w2 - w3) / ds**2)[None],
+                          (after - 2.0 * centre + before) / ds**2,
+                          ((2.0 * e0 - 5.0 * e1 + 4.0 * e2 - e3) / ds**2)[None]])
+    return d1, d2
+
+
+def recharted_state(surface, state):
+    """A shot's state (w, w') (4,) moved to the chart its point belongs to (the rule of
+    `Surface.best_charts`); w' carried by the transition map's Jacobian."""
+    w, dw = state[:2], state[2:]
+    xyz = surface.position(w[0], w[1])
+    k, _, _ = surface.best_charts(xyz[None])
+    target = jax.lax.stop_gradient(k[0])
+
+    def move(p):
+        cu, cv = surface.to_chart(target[None], p[0][None], p[1][None])
+        return jnp.concatenate([cu, cv])
+
+    w_new, dw_new = jax.jvp(move, (w,), (dw,))
+    return jnp.concatenate([w_new, dw_new])
