@@ -39,8 +39,7 @@ def tether_point(surface, tether):
     if not surface.atlas:
         return tether
     xyz = surface.positions(tether[0], tether[1])
-    k, u, v = surface.best_charts(jax.lax.stop_gradient(xyz))
-    k = jax.lax.stop_gradient(k)
+    k = jax.lax.stop_gradient(surface.best_charts(jax.lax.stop_gradient(xyz)))
     cu, cv = surface.to_chart(k, tether[0], tether[1])
     return jnp.stack([cu, cv])
 
@@ -58,7 +57,13 @@ def chart_values(problem, values, source_chart=0):
         u = surface.encode(source_chart, u)
     xyz = jax.lax.stop_gradient(surface.positions(u, v))
     if per_node(problem):
-        k, _, _ = surface.best_charts(xyz)
+        # A node's chart must serve its whole stencil (i-1, i, i+1): each node takes the worst
+        # quality over its stencil; the first node (the tether) its own, as `tether_point`.
+        q = surface.chart_qualities(xyz)
+        q_prev = jnp.concatenate([q[:, :1], q[:, :-1]], axis=1)
+        q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
+        worst = jnp.minimum(q, jnp.minimum(q_prev, q_next)).at[:, 0].set(q[:, 0])
+        k = surface.best_charts(xyz, worst)
     else:
         k0 = surface.decode(jax.lax.stop_gradient(problem.tether[0]))[0]  # the tether's chart
         k = jnp.full(u.shape, k0, jnp.int32)
@@ -191,8 +196,7 @@ def recharted_state(surface, state):
     `Surface.best_charts`); w' carried by the transition map's Jacobian."""
     w, dw = state[:2], state[2:]
     xyz = surface.position(w[0], w[1])
-    k, _, _ = surface.best_charts(xyz[None])
-    target = jax.lax.stop_gradient(k[0])
+    target = jax.lax.stop_gradient(surface.best_charts(xyz[None])[0])
 
     def move(p):
         cu, cv = surface.to_chart(target[None], p[0][None], p[1][None])

@@ -374,16 +374,18 @@ class Surface(eqx.Module):
         det = a_uu * a_vv - a_uv**2
         return 2.0 * jnp.sqrt(jnp.where(det > 0, det, 0.0)) / jnp.maximum(a_uu + a_vv, 1e-300)
 
-    def best_charts(self, xyz):
-        """The chart of each point xyz (...,3) and its coordinates there: the primary chart
-        while its quality is at least KEEP_PRIMARY_QUALITY, else the best chart. Returns
-        (k, u, v) with u, v in chart k, not encoded."""
-        coords = [self.inverse(j, xyz) for j in range(self.chart_count)]
-        quality = jnp.stack([self.chart_quality(j, *coords[j]) for j in range(self.chart_count)])
+    def chart_qualities(self, xyz):
+        """`chart_quality` of every chart at points xyz (..., 3): shape (K, ...)."""
+        return jnp.stack([self.chart_quality(j, *self.inverse(j, xyz)) for j in range(self.chart_count)])
+
+    def best_charts(self, xyz, quality=None):
+        """The chart of each point xyz (..., 3): the primary chart while its quality is at
+        least KEEP_PRIMARY_QUALITY, else the best chart (int array (...)). `quality` (K, ...)
+        replaces the points' own qualities (a curve passes each node's worst over its
+        stencil)."""
+        quality = self.chart_qualities(xyz) if quality is None else quality
         best = jnp.argmax(quality, axis=0)
-        k = jnp.where(quality[0] >= KEEP_PRIMARY_QUALITY, 0, best).astype(jnp.int32)
-        u, v = self._select(k, coords)
-        return k, u, v
+        return jnp.where(quality[0] >= KEEP_PRIMARY_QUALITY, 0, best).astype(jnp.int32)
 
     def to_chart(self, target, u, v, near_u=None, near_v=None):
         """Encoded points (u, v) expressed in chart `target` (int array of u's shape),

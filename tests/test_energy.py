@@ -112,7 +112,9 @@ def test_energy_gradient_with_respect_to_scene_values():
 
 
 def test_energy_is_nan_only_at_a_degenerate_curve():
-    scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0), ec.Rod(), tether=(0.5, 0.0))
+    # One chart (atlas=False): the pole is a singular point of it. With its atlas the sphere
+    # carries the same curve over the pole (tests/test_atlas.py).
+    scene = ec.Scene(surfaces.sphere(atlas=False), ec.ReferenceCurve(kappa=1.0), ec.Rod(), tether=(0.5, 0.0))
     n = 9
     u = np.linspace(0.5, -0.5, n)  # crosses the pole u = 0 at a node
     assert np.isnan(float(ec.energy(scene, u, np.zeros(n), np.zeros(n))))

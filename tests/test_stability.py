@@ -66,8 +66,10 @@ def test_tether_next_to_a_pole_and_far_up_a_catenoid():
 
 def test_a_start_the_nodes_cannot_resolve_fails_with_its_reason():
     # Tangent to a circle of radius 1e-6 round the pole, the azimuth v turns by ~pi within
-    # 1e-6 of arc: no node spacing resolves it in these coordinates. No NaN, a reason.
-    scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1, nu=0.5),
+    # 1e-6 of arc: no node spacing resolves it in these coordinates (the sphere's single
+    # chart, atlas=False; with its atlas the same scene converges, tests/test_atlas.py).
+    # No NaN, a reason.
+    scene = ec.Scene(surfaces.sphere(atlas=False), ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1, nu=0.5),
                      tether=(1e-6, 0.0), heading=math.pi / 2)
     with pytest.warns(RuntimeWarning, match="not resolved by the nodes"):
         sol = ec.solve(scene, nodes=64)

@@ -1,0 +1,119 @@
+"""Atlases (issue 16): rods cross the poles of a parametrisation.
+
+The sphere scenes share one compiled program (64 nodes, fd2, extensible, constant
+curvatures); expected values are the closed forms of PHYSICS.md.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import elasticurve as ec
+from elasticurve import surfaces
+
+NODES = 64
+
+
+def great_circle_energy(kbar, h):
+    """PHYSICS.md: extensible great-circle arc, E = (1 - x)^2 + c (1 - kbar x)^2."""
+    c = h**2 / 3.0
+    x = (1.0 + c * kbar) / (1.0 + c * kbar**2)
+    return (1.0 - x) ** 2 + c * (1.0 - kbar * x) ** 2
+
+
+def issue_scene(heading=math.pi, surface=None):
+    """The issue's rod: kappa 0.5, length 2, gamma 0.05 (h = W = 0.1), tether (0.05, 0)."""
+    return ec.Scene(surface=surfaces.sphere() if surface is None else surface,
+                    reference=ec.ReferenceCurve(kappa=0.5, length=2.0), rod=ec.Rod(gamma=0.05),
+                    tether=(0.05, 0.0), heading=heading)
+
+
+@pytest.fixture(scope="module")
+def over_the_pole():
+    return ec.solve(issue_scene(), nodes=NODES)
+
+
+def test_the_issue_rod_heading_over_the_pole_is_the_great_circle(over_the_pole):
+    sol = over_the_pole
+    assert bool(sol.converged), sol.message
+    assert float(sol.energy) == pytest.approx(great_circle_energy(0.5, 0.1), rel=1e-9)
+    xyz = np.asarray(sol.xyz)
+    # Over the pole: from x > 0 to x < 0 on the meridian plane y = 0, a node within 0.02 of it.
+    assert xyz[0, 0] > 0 > xyz[-1, 0] and np.max(xyz[:, 2]) > math.cos(0.02)
+    # A great circle: every point lies on a plane through the centre (the heading is free,
+    # and every great circle through the tether has this energy).
+    assert np.linalg.svd(xyz, compute_uv=False)[-1] < 1e-6  # fd2: O(ds^2) off the plane
+    assert np.all(np.isfinite(np.asarray(sol.u))) and np.all(np.isfinite(np.asarray(sol.stretch)))
+
+
+def test_energy_and_fields_do_not_depend_on_the_chart(over_the_pole):
+    sol, scene = over_the_pole, issue_scene()
+    surface = scene.surface
+    u1, v1 = surface.chart_coordinates(sol.u, sol.v, chart=1)
+    # The chart-1 coordinates describe the same points ...
+    np.testing.assert_allclose(np.asarray(surface.positions(surface.encode(1, u1), v1)), np.asarray(sol.xyz),
+                               atol=1e-14)
+    e0 = float(ec.energy(scene, sol.u, sol.v, sol.phi))
+    e1 = float(ec.energy(scene, u1, v1, sol.phi, chart=1))
+    assert e0 == pytest.approx(float(sol.energy), rel=1e-12)
+    assert e1 == pytest.approx(e0, rel=1e-12)
+    f0 = ec.curve_fields(scene, sol.u, sol.v, sol.phi)
+    f1 = ec.curve_fields(scene, u1, v1, sol.phi, chart=1)
+    for name in ("xyz", "stretch", "k_g", "k_n", "tau_g", "axial_stress", "u", "v", "phi"):
+        np.testing.assert_allclose(np.asarray(f1[name]), np.asarray(f0[name]), rtol=1e-12, atol=1e-12,
+                                   err_msg=name)
+    np.testing.assert_allclose(np.asarray(f0["stretch"]), np.asarray(sol.stretch), rtol=1e-12)
+
+
+def test_curves_away_from_the_poles_see_only_the_primary_chart():
+    """Where no node needs another chart, the atlas energy is the single chart's energy."""
+    scene = issue_scene(surface=surfaces.sphere()).replace(tether=(1.0, 0.3))
+    plain = scene.replace(surface=surfaces.sphere(atlas=False))
+    s = np.linspace(0.0, 2.0, NODES)
+    u, v, phi = 1.0 + 0.2 * np.sin(s), 0.3 + s, -0.5 + 0.1 * s
+    assert float(ec.energy(scene, u, v, phi)) == float(ec.energy(plain, u, v, phi))
+    # ... and over the pole (u < 0 reflects through it), the single chart's energy is
+    # NaN at a node on the pole while the atlas carries the curve on.
+    u_pole = np.linspace(0.5, -0.5, 9)
+    assert np.isnan(float(ec.energy(plain, u_pole, np.zeros(9), np.zeros(9))))
+    assert np.isfinite(float(ec.energy(scene, u_pole, np.zeros(9), np.zeros(9))))
+
+
+def test_a_circle_of_polar_radius_005_round_the_pole():
+    t = 0.05
+    length = 2.0 * math.pi * math.sin(t)
+    scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0 / math.sin(t), length=length),
+                     ec.Rod(gamma=0.05), tether=(t, 0.0), heading=math.pi / 2)
+    s = ec.node_positions(NODES, length)
+    latitude = np.stack([np.full(NODES, t), s / math.sin(t), np.full(NODES, -t)], axis=1)
+    for sol in (ec.solve(scene, nodes=NODES), ec.solve(scene, nodes=NODES, init=latitude)):
+        assert bool(sol.converged), sol.message
+        assert float(sol.energy) < 1e-12  # compatible: a circle of geodesic radius t
+        xyz = np.asarray(sol.xyz)
+        # The points lie on a plane xyz . c = cos t, |c| = 1 (a circle of polar radius t
+        # about c); from the latitude start c is the pole itself.
+        centre, *_ = np.linalg.lstsq(xyz, np.ones(NODES), rcond=None)
+        centre_norm = np.linalg.norm(centre)
+        assert 1.0 / centre_norm == pytest.approx(math.cos(t), abs=1e-7)
+        assert np.max(np.abs(xyz @ centre / centre_norm - 1.0 / centre_norm)) < 1e-7
+    assert centre[2] / centre_norm > math.cos(0.01)
+
+
+def test_a_rod_of_length_20_wraps_through_both_poles():
+    scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=0.5, length=20.0), ec.Rod(h=0.1, W=0.1),
+                     tether=(math.pi / 2, 0.0), heading=0.0)
+    sol = ec.solve(scene, nodes=NODES)
+    assert bool(sol.converged), sol.message
+    assert float(sol.energy) == pytest.approx(great_circle_energy(0.5, 0.1), rel=1e-9)
+    z = np.asarray(sol.xyz)[:, 2]
+    assert z.max() > 0.99 and z.min() < -0.99  # 3.2 turns, through both poles
+
+
+def test_a_tether_next_to_the_pole_heading_round_it():
+    """test_stability's unresolved start (status 8 on the single chart) converges."""
+    scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1, nu=0.5),
+                     tether=(1e-6, 0.0), heading=math.pi / 2)
+    sol = ec.solve(scene, nodes=NODES)
+    assert bool(sol.converged), sol.message
+    assert 0.0 < float(sol.energy) < 1e-2
