@@ -27,6 +27,7 @@ _EXPORTS = {
     "Scene": "._scene",
     "Solution": "._solve",
     "solve": "._solve",
+    "Chart": "._surface",
     "Surface": "._surface",
     "SurfaceGeometry": "._surface",
     "SweepResult": "._sweep",
@@ -67,6 +68,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and readers
     from ._scene import Scene as Scene
     from ._solve import Solution as Solution
     from ._solve import solve as solve
+    from ._surface import Chart as Chart
     from ._surface import Surface as Surface
     from ._surface import SurfaceGeometry as SurfaceGeometry
     from ._sweep import SweepResult as SweepResult

@@ -68,7 +68,9 @@ def chart_values(problem, values, source_chart=0):
         k0 = surface.decode(jax.lax.stop_gradient(problem.tether[0]))[0]  # the tether's chart
         k = jnp.full(u.shape, k0, jnp.int32)
     k = jax.lax.stop_gradient(k)
-    cu, cv = surface.to_chart(k, u, v)
+    # Through the inverse even within one chart: canonical coordinates (a polar angle u < 0
+    # is the point across the pole, where chart 0's own normal would point inwards).
+    cu, cv = surface.to_chart(k, u, v, keep=False)
     cu, cv = _unwrap_runs(surface, k, cu, cv)
     return values.at[:, 0].set(cu).at[:, 1].set(cv)
 

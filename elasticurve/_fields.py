@@ -127,3 +127,24 @@ def _curve_fields(scene, nodes, discretisation, chart=0):
 
 
 _curve_fields_compiled = jax.jit(_curve_fields, static_argnames=("discretisation", "chart"))
+
+
+# Fields that keep their values whatever the status: the reference and the sample positions.
+KEPT_FIELDS = ("s", "kappa_bar", "tau_bar")
+
+
+def blank_meaningless(fields, status):
+    """`fields` (the dict of `node_fields`, without "degenerate") with every geometric value,
+    the energy and its parts NaN where `status` (traced) says the final nodes are no state
+    of the rod: the curve met a singular point (5), the arithmetic overflowed (3), or the
+    start was not resolved and the solver ran off (8, values such as 1e56)."""
+    from . import _status
+
+    meaningless = ((status == _status.NONFINITE) | (status == _status.DEGENERATE)
+                   | (status == _status.UNRESOLVED_START))
+
+    def blank(value):
+        return jnp.where(meaningless, jnp.nan, value)
+
+    return {k: (v if k in KEPT_FIELDS or v is None else jax.tree_util.tree_map(blank, v))
+            for k, v in fields.items()}

@@ -20,7 +20,7 @@ import numpy as np
 from . import _atlas, _checks, _programs, _status
 from . import _discretisation as disc_mod
 from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_energy, twist_rate
-from ._fields import node_fields
+from ._fields import blank_meaningless, node_fields
 from ._initial_guess import STARTS, best_start, geodesic_guess
 from ._newton import PD_SHIFT, NewtonCarry, newton
 from ._objective import al_weight, make_objective
@@ -266,6 +266,7 @@ def start_is_unresolved(problem, nodes, tether):
     """A unit-speed start has discrete stretch close to 1; far from it (|Lam^2 - 1| >= 0.5)
     the chart is too singular for the node spacing, which then explains a failure."""
     unknowns = problem.discretisation.unknowns_from_values(nodes.reshape(problem.nodes, 3), problem.length)
+    tether = _atlas.tether_point(problem.surface, tether)  # in node 0's chart (issue 16)
     c0, _ = constraint_values(problem, unknowns.at[0, :2].set(tether))
     return ~(jnp.max(jnp.abs(c0)) < 0.5)
 
@@ -406,6 +407,7 @@ def report(problem, x0, from_start, result, options: SolveOptions):
     unresolved = from_start & start_is_unresolved(problem, x0, problem.tether)
     status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
     converged = (status == _status.CONVERGED) & certified
+    fields = blank_meaningless(fields, status)  # NaN, not 1e56, where the nodes mean nothing (issue 16)
     if options.fields is not None:
         # Unrequested fields are not returned, so XLA does not compute them.
         fields = {k: (v if k not in NODE_FIELDS or k in options.fields else None) for k, v in fields.items()}

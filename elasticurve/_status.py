@@ -45,8 +45,9 @@ INNER = {s.code: s for s in (
            "solver stopped, but the exact-Hessian check finds the energy error above tolerance"),
     Status(UNRESOLVED_START, "unresolved start",
            "the starting geodesic is not resolved by the nodes (its discrete stretch is far from 1): the "
-           "parametrisation is nearly singular along it, e.g. a heading tangent to a tiny circle round a "
-           "sphere pole; change the heading or tether, or pass init"),
+           "parametrisation is nearly singular along it (it passes next to a singular point of a chart "
+           "without an atlas to take over); give the surface further charts, change the heading or "
+           "tether, or pass init"),
     Status(TORN, "torn element",
            "an element is stretched past Lam = sqrt(5/3) ~ 1.29, where eq.23a's stretching energy "
            "(1 - Lam^-2)^2 turns concave and stays bounded: the discrete rod tears there, which is not a "

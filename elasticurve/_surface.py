@@ -387,11 +387,13 @@ class Surface(eqx.Module):
         best = jnp.argmax(quality, axis=0)
         return jnp.where(quality[0] >= KEEP_PRIMARY_QUALITY, 0, best).astype(jnp.int32)
 
-    def to_chart(self, target, u, v, near_u=None, near_v=None):
+    def to_chart(self, target, u, v, near_u=None, near_v=None, keep=True):
         """Encoded points (u, v) expressed in chart `target` (int array of u's shape),
-        encoded. Points already in `target` are returned as they are; periodic coordinates
-        of the others are shifted by whole periods to lie nearest to (near_u, near_v)
-        (encoded, in chart `target`) when given."""
+        encoded. Points already in `target` are returned as they are (with `keep`; else
+        they too go through the chart's inverse, which puts them in its canonical range,
+        e.g. a polar angle u < 0 back into (0, pi)); periodic coordinates of the others are
+        shifted by whole periods to lie nearest to (near_u, near_v) (encoded, in chart
+        `target`) when given."""
         k, u_local = self.decode(u)
         xyz = self.positions(u, v)
         tu, tv = self._inverse_to(target, xyz)
@@ -407,6 +409,8 @@ class Surface(eqx.Module):
                 same_period = all(q[axis] == periods[0][axis] for q in periods)
                 shifted.append(per_chart[0] if same_period else self._select(target, per_chart))
             tu, tv = shifted
+        if not keep:
+            return self.encode(target, tu), tv
         same = k == target
         return jnp.where(same, u, self.encode(target, tu)), jnp.where(same, v, tv)
 

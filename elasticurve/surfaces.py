@@ -100,6 +100,11 @@ def _sphere_inverse(x, y, z, radius):
 _CYCLE = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
 
 
+def _rotated(vector):
+    """P vector: the axes permuted (x, y, z) -> (z, x, y)."""
+    return jnp.stack([vector[..., 2], vector[..., 0], vector[..., 1]], axis=-1)
+
+
 def _sphere_rotation(radius):
     del radius
     return jnp.asarray(_CYCLE)
@@ -286,3 +291,48 @@ def torus(R=2.0, r=1.0, closed_form: bool = True) -> Surface:
         raise ValueError(f"torus needs R > r so that it does not self-intersect, got R={float(R)}, r={float(r)}.")
     return Surface(_torus, {"R": R, "r": r}, name="torus", period=(TWO_PI, TWO_PI),
                    closed_form=_torus_geometry if closed_form else None)
+
+
+def _direction_z(u, v):
+    """The unit direction of the z-polar chart."""
+    return _sphere(u, v, 1.0)
+
+
+def _direction_x(u, v):
+    """The unit direction of the x-polar chart (poles on the x-axis)."""
+    return _rotated(_sphere(u, v, 1.0))
+
+
+def revolution(radius, params=None, *, name="revolution", atlas: bool = True) -> Surface:
+    """A closed surface of revolution about the z-axis, star-shaped about the origin:
+    X = R(d_z) d for unit directions d, with `radius(c, **params)` the distance from the
+    origin in the direction whose polar angle has cosine c (a JAX function of c in
+    [-1, 1], positive, smooth in c, so the surface is smooth at its poles c = +-1).
+    Vesicles, prolate or oblate capsules, pear shapes: e.g.
+    `revolution(lambda c, e: 1 + e * c**2, {"e": 0.3})`.
+
+    Chart 0 is d = (sin u cos v, sin u sin v, cos u) (u the polar angle of the direction,
+    v the azimuth, outward normal); with `atlas` (default) chart 1 takes d about the
+    x-axis, (cos u, sin u cos v, sin u sin v), for the nodes near the poles u = 0, pi.
+    Both charts invert by the direction's angles. Geometry by autodiff.
+    """
+    if not callable(radius):
+        raise ValueError(f"radius must be a callable radius(c, **params), got {radius!r}.")
+
+    def position(u, v, **p):
+        d = _direction_z(u, v)
+        return radius(d[2], **p) * d
+
+    def position_x(u, v, **p):
+        d = _direction_x(u, v)
+        return radius(d[2], **p) * d
+
+    def inverse(x, y, z, **p):
+        return _polar_angles(x, y, z)
+
+    def inverse_x(x, y, z, **p):
+        return _polar_angles(y, z, x)
+
+    charts = (Chart(position_x, inverse_x, domain=((0.0, math.pi), None), period=(None, TWO_PI)),) if atlas else ()
+    return Surface(position, params, name=name, domain=((0.0, math.pi), None), period=(None, TWO_PI),
+                   inverse=inverse if atlas else None, charts=charts)

@@ -72,7 +72,7 @@ def test_curves_away_from_the_poles_see_only_the_primary_chart():
     plain = scene.replace(surface=surfaces.sphere(atlas=False))
     s = np.linspace(0.0, 2.0, NODES)
     u, v, phi = 1.0 + 0.2 * np.sin(s), 0.3 + s, -0.5 + 0.1 * s
-    assert float(ec.energy(scene, u, v, phi)) == float(ec.energy(plain, u, v, phi))
+    assert float(ec.energy(scene, u, v, phi)) == pytest.approx(float(ec.energy(plain, u, v, phi)), rel=1e-14)
     # ... and over the pole (u < 0 reflects through it), the single chart's energy is
     # NaN at a node on the pole while the atlas carries the curve on.
     u_pole = np.linspace(0.5, -0.5, 9)
@@ -117,3 +117,55 @@ def test_a_tether_next_to_the_pole_heading_round_it():
     sol = ec.solve(scene, nodes=NODES)
     assert bool(sol.converged), sol.message
     assert 0.0 < float(sol.energy) < 1e-2
+
+
+def test_an_ellipsoid_rod_over_the_pole():
+    surface = surfaces.ellipsoid(1.0, 1.2, 0.8)
+    scene = issue_scene(surface=surface)
+    sol = ec.solve(scene, nodes=32)
+    assert bool(sol.converged), sol.message
+    xyz = np.asarray(sol.xyz)
+    assert xyz[0, 0] > 0 > xyz[-1, 0]  # over the pole (0, 0, 0.8)
+    np.testing.assert_allclose((xyz**2 / np.array([1.0, 1.44, 0.64])).sum(axis=1), 1.0, atol=1e-12)
+    u1, v1 = surface.chart_coordinates(sol.u, sol.v, chart=1)
+    assert float(ec.energy(scene, u1, v1, sol.phi, chart=1)) == pytest.approx(float(sol.energy), rel=1e-12)
+
+
+def test_surfaces_of_revolution_and_the_sphere_agree():
+    """revolution(R = 1) is the sphere in the same two charts: the same energy of the same
+    nodes (autodiff geometry against the sphere's closed form); a pear shape's energy
+    does not depend on the chart the curve is given in."""
+    unit = surfaces.revolution(lambda c: 1.0 + 0.0 * c)
+    s = np.linspace(0.0, 2.0, 16)
+    u, v, phi = 0.4 - s, 0.2 + 0.0 * s, -0.5 + 0.3 * s  # over the pole u = 0
+    reference, rod = ec.ReferenceCurve(kappa=0.7, tau=0.2, length=2.0), ec.Rod(gamma=0.1)
+    on_sphere = ec.Scene(surfaces.sphere(), reference, rod, tether=(0.4, 0.2))
+    e_sphere = float(ec.energy(on_sphere, u, v, phi))
+    assert np.isfinite(e_sphere)
+    assert float(ec.energy(on_sphere.replace(surface=unit), u, v, phi)) == pytest.approx(e_sphere, rel=1e-12)
+    pear = surfaces.revolution(lambda c, e: 1.0 + e * c**2 + 0.1 * e * c**3, {"e": 0.3})
+    scene = on_sphere.replace(surface=pear)
+    u1, v1 = pear.chart_coordinates(u, v, chart=1)
+    e0 = float(ec.energy(scene, u, v, phi))
+    assert np.isfinite(e0) and e0 != pytest.approx(e_sphere, rel=1e-3)
+    assert float(ec.energy(scene, u1, v1, phi, chart=1)) == pytest.approx(e0, rel=1e-12)
+
+
+def test_charts_are_checked_when_a_surface_is_built():
+    with pytest.raises(ValueError, match="needs inverse"):
+        ec.Surface(lambda u, v: jnp_stack(u, v), charts=(ec.Chart(matrix=lambda: np.eye(3)),),
+                   domain=((0.0, 1.0), None))
+    with pytest.raises(ValueError, match="finite u-domain"):
+        ec.Surface(lambda u, v: jnp_stack(u, v), inverse=lambda x, y, z: (x, y),
+                   charts=(ec.Chart(matrix=lambda: np.eye(3)),))
+    with pytest.raises(ValueError, match="charts\\[0\\] must be an elasticurve Chart"):
+        ec.Surface(lambda u, v: jnp_stack(u, v), inverse=lambda x, y, z: (x, y), charts=("x",),
+                   domain=((0.0, 1.0), None))
+    with pytest.raises(ValueError, match="chart must be a chart index"):
+        surfaces.sphere().chart_coordinates(0.5, 0.0, chart=2)
+
+
+def jnp_stack(u, v):
+    import jax.numpy as jnp
+
+    return jnp.stack([u, v, 0.0 * u])

@@ -67,7 +67,7 @@ def test_the_clis_tables_match_the_library():
     # The CLI keeps surface parameters and node minimums in tables so that parsing needs no JAX.
     for name, params in _cli.SURFACES.items():
         signature = inspect.signature(getattr(surfaces, name)).parameters
-        own = {k: p.default for k, p in signature.items() if k != "closed_form"}
+        own = {k: p.default for k, p in signature.items() if k not in ("closed_form", "atlas")}
         assert own == params, name
     for name, least in _cli.MIN_NODES.items():
         assert _discretisation.get(name).min_nodes == least

@@ -75,7 +75,9 @@ def test_a_start_the_nodes_cannot_resolve_fails_with_its_reason():
         sol = ec.solve(scene, nodes=64)
     assert not bool(sol.converged)
     assert int(sol.status) == ec._status.UNRESOLVED_START
-    assert np.isfinite(float(sol.energy))
+    # The nodes the solver ran off to mean nothing: NaN fields, not 1e56 values (issue 16).
+    assert np.isnan(float(sol.energy)) and np.all(np.isnan(np.asarray(sol.u)))
+    assert np.all(np.isfinite(np.asarray(sol.s)))
 
 
 def _edge_stretch_sq(scene, sol):
