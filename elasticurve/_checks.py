@@ -8,6 +8,7 @@ checks skip them; `ec.sweep` checks its arrays before it batches them.
 from __future__ import annotations
 
 import math
+import os
 
 import jax
 import numpy as np
@@ -91,3 +92,50 @@ def finite_float(name: str, value) -> float:
     if not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value!r}.")
     return number
+
+
+# Peak resident memory of a first solve (tracing, compiling and running), fitted to
+# benchmarks/results/memory_per_node.md (fd2, Newton, 1024-65536 nodes): a base plus a
+# cost per node. 10**6 nodes come to ~14 GB (the issue-16 report: past 10 GB while
+# compiling). A dense Hessian (Chebyshev, linear_solver="dense") adds its (3N)^2 floats,
+# counted DENSE_COPIES times (Hessian, factor, shifted factor, products).
+MEMORY_BASE_BYTES = 0.80e9
+MEMORY_PER_NODE_BYTES = 13.5e3
+DENSE_COPIES = 4
+
+
+def available_memory() -> float | None:
+    """Bytes of memory available to a new allocation (Linux MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def memory_estimate(nodes: int, dense: bool = False) -> float:
+    """Bytes a first solve of `nodes` nodes is expected to need at its peak."""
+    estimate = MEMORY_BASE_BYTES + MEMORY_PER_NODE_BYTES * nodes
+    if dense:
+        estimate += DENSE_COPIES * 8.0 * (3 * nodes) ** 2
+    return estimate
+
+
+def program_fits(nodes: int, dense: bool = False, available: float | None = None) -> None:
+    """Refuse a node count whose solve would not fit in memory, before anything compiles."""
+    estimate = memory_estimate(nodes, dense)
+    available = available_memory() if available is None else available
+    if available is not None and estimate > available:
+        raise ValueError(
+            f"nodes={nodes}: the solve would need about {estimate / 1e9:.1f} GB of memory "
+            f"({MEMORY_BASE_BYTES / 1e9:.2f} GB + {MEMORY_PER_NODE_BYTES / 1e3:.1f} kB per node"
+            f"{' + the dense Hessian' if dense else ''}, measured), more than the "
+            f"{available / 1e9:.1f} GB available; use fewer nodes"
+            f"{' or a banded discretisation' if dense else ''}."
+        )

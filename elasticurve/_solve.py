@@ -140,6 +140,8 @@ def check_solve_arguments(scene, nodes, method, discretisation, linear_solver):
     _checks.one_of("linear_solver", linear_solver, LINEAR_SOLVERS)
     disc = disc_mod.get(discretisation)
     _checks.node_count("nodes", nodes, disc.min_nodes)
+    # Before compiling: a program that would not fit the machine is refused (issue 16).
+    _checks.program_fits(nodes, dense=disc.bandwidth is None or linear_solver == "dense")
     return disc
 
 
