@@ -15,7 +15,7 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
-NODES = (1024, 8192, 32768, 65536)
+NODES = (1024, 8192, 32768, 65536, 131072, 262144)
 CHILD = """
 import resource, sys, time, jax
 jax.config.update("jax_enable_x64", True)
@@ -44,8 +44,12 @@ def main():
              "Other sessions were compiling on this 2-core machine at the time (times are high; memory is not",
              "affected).", "", "| nodes | peak RSS (MB) | first solve (s) | status |", "|---|---|---|---|"]
     lines += [f"| {r[0]} | {r[1] / 2**20:.0f} | {r[2]:.1f} | {r[3]} |" for r in rows]
+    marginal = (peak[-1] - peak[-2]) / (n[-1] - n[-2])
     lines += ["", f"Least-squares line: {base / 1e9:.3f} GB + {slope / 1e3:.2f} kB per node "
-                  f"(10^6 nodes: {(base + slope * 1e6) / 1e9:.1f} GB)."]
+                  f"(10^6 nodes: {(base + slope * 1e6) / 1e9:.1f} GB).",
+              f"Marginal cost between the two largest counts: {marginal / 1e3:.2f} kB per node "
+              f"(10^6 nodes: {(peak[-1] + marginal * (1e6 - n[-1])) / 1e9:.1f} GB), the rate "
+              "`_checks.program_fits` uses, with the smallest row as its base."]
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, "memory_per_node.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")

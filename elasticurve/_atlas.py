@@ -13,8 +13,11 @@ whole periods next to the stencil's node. Where a stencil's nodes share a chart,
 nearly everywhere, nothing is transformed and the arithmetic is fd2's own. The energy
 stays local in the nodes, so the Hessian keeps its band.
 
-spline and chebyshev (one chart per curve): their unknowns mix all nodes, so the whole
-curve is put in the chart of its tether point (a re-charting of the whole curve).
+Node 0, the tether, stays in the primary chart it is pinned in; edges are evaluated in
+the chart of their second node, so node 0 is only read carried into node 1's chart.
+
+spline and chebyshev: their unknowns mix all nodes, so the whole curve stays in the
+primary chart (as on a surface without charts).
 
 Shapes: nodes (N, 3) with columns u (encoded), v, phi; w (N, 2).
 """
@@ -30,25 +33,16 @@ from ._surface import midpoint_geometry, slice_geometry
 
 
 def per_node(problem) -> bool:
-    """fd2 carries each node in its own chart; the other discretisations one chart per curve."""
+    """fd2 carries each node in its own chart; the other discretisations the primary chart."""
     return problem.discretisation.name == "fd2"
-
-
-def tether_point(surface, tether):
-    """The tether (primary-chart (2,)) in its own chart, encoded (differentiable in tether)."""
-    if not surface.atlas:
-        return tether
-    xyz = surface.positions(tether[0], tether[1])
-    k = jax.lax.stop_gradient(surface.best_charts(jax.lax.stop_gradient(xyz)))
-    cu, cv = surface.to_chart(k, tether[0], tether[1])
-    return jnp.stack([cu, cv])
 
 
 def chart_values(problem, values, source_chart=0):
     """Node values (N, 3) (u encoded, or plain in chart `source_chart` when that is > 0)
-    re-charted by the problem's rule: fd2 per node (`Surface.best_charts`), the other
-    discretisations into the tether's chart. Periodic coordinates are unwrapped along each
-    run of nodes in one chart. Identity for surfaces without charts."""
+    re-charted by the problem's rule (fd2: `Surface.best_charts` per node over its stencil,
+    node 0 the primary chart, where the tether is pinned; the other discretisations: the
+    primary chart for the whole curve, as without an atlas). Periodic coordinates are
+    unwrapped along each run of nodes in one chart. Identity for surfaces without charts."""
     surface = problem.surface
     if not surface.atlas:
         return values
@@ -58,15 +52,13 @@ def chart_values(problem, values, source_chart=0):
     xyz = jax.lax.stop_gradient(surface.positions(u, v))
     if per_node(problem):
         # A node's chart must serve its whole stencil (i-1, i, i+1): each node takes the worst
-        # quality over its stencil; the first node (the tether) its own, as `tether_point`.
+        # quality over its stencil.
         q = surface.chart_qualities(xyz)
         q_prev = jnp.concatenate([q[:, :1], q[:, :-1]], axis=1)
         q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
-        worst = jnp.minimum(q, jnp.minimum(q_prev, q_next)).at[:, 0].set(q[:, 0])
-        k = surface.best_charts(xyz, worst)
+        k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(0)
     else:
-        k0 = surface.decode(jax.lax.stop_gradient(problem.tether[0]))[0]  # the tether's chart
-        k = jnp.full(u.shape, k0, jnp.int32)
+        k = jnp.zeros(u.shape, jnp.int32)
     k = jax.lax.stop_gradient(k)
     # Through the inverse even within one chart: canonical coordinates (a polar angle u < 0
     # is the point across the pole, where chart 0's own normal would point inwards).
@@ -134,7 +126,10 @@ def fd2_samples(problem, nodes):
     ds = problem.length / (n - 1)
     s_first, s_second = problem.discretisation.sample_positions(problem.length, n)
     nxt, prv = neighbours(surface, w)
-    first = Samples(s=s_first, w=0.5 * (w[:-1] + nxt), dw=(nxt - w[:-1]) / ds, ddw=None,
+    # Edge i in the chart of node i+1: node 0, the tether, keeps the primary chart it is
+    # given in (the tether's derivatives are then in the primary chart's coordinates) and is
+    # only ever read carried into node 1's chart.
+    first = Samples(s=s_first, w=0.5 * (prv + w[1:]), dw=(w[1:] - prv) / ds, ddw=None,
                     phi=0.5 * (phi[1:] + phi[:-1]), dphi=(phi[1:] - phi[:-1]) / ds,
                     weight=jnp.full((n - 1,), ds))
     before, after = prv[:-1], nxt[1:]  # w[i-1] and w[i+1] in the chart of node i, i = 1..N-2
@@ -142,10 +137,10 @@ def fd2_samples(problem, nodes):
     second = Samples(s=s_second, w=centre, dw=(after - before) / (2.0 * ds),
                      ddw=(after - 2.0 * centre + before) / ds**2, phi=phi[1:-1],
                      dphi=(phi[2:] - phi[:-2]) / (2.0 * ds), weight=jnp.full((n - 2,), ds))
-    points = jnp.concatenate([w, nxt])  # one trace of the geometry for both point sets
+    points = jnp.concatenate([w, prv])  # one trace of the geometry for both point sets
     at_points = surface.geometry(points[:, 0], points[:, 1])
-    at_nodes, at_next = slice_geometry(at_points, slice(0, n)), slice_geometry(at_points, slice(n, None))
-    g_first = _pair_midpoints(slice_geometry(at_nodes, slice(0, -1)), at_next)
+    at_nodes, at_prev = slice_geometry(at_points, slice(0, n)), slice_geometry(at_points, slice(n, None))
+    g_first = _pair_midpoints(at_prev, slice_geometry(at_nodes, slice(1, None)))
     return (first, g_first), (second, slice_geometry(at_nodes, slice(1, -1)))
 
 
@@ -167,8 +162,8 @@ def constraint_values(problem, nodes):
 
 
 def node_derivatives(surface, w, length):
-    """fd2's second-order w', w'' at every node, each in its node's chart (one-sided at the
-    ends, from nodes 1-3 carried into the end node's chart)."""
+    """fd2's second-order w', w'' at every node, each in its node's chart, node 0's in node
+    1's chart (one-sided at the ends). Returns (w', w'', w_0 in node 1's chart)."""
     n = w.shape[0]
     ds = length / (n - 1)
     nxt, prv = neighbours(surface, w)
@@ -181,16 +176,17 @@ def node_derivatives(surface, w, length):
                                 jnp.full((len(indices),), w[end, 0]), jnp.full((len(indices),), w[end, 1]))
         return jnp.stack([u, v], axis=1)
 
-    h = carried(jnp.array([1, 2, 3]), 0)
+    # Node 0 (the tether, in the primary chart, perhaps next to its pole) in node 1's chart.
+    h = carried(jnp.array([0, 2, 3]), 1)
     t = carried(jnp.array([n - 2, n - 3, n - 4]), n - 1)
-    w0, w1, w2, w3 = w[0], h[0], h[1], h[2]
+    w0, w1, w2, w3 = h[0], w[1], h[1], h[2]
     e0, e1, e2, e3 = w[-1], t[0], t[1], t[2]
     d1 = jnp.concatenate([((-3.0 * w0 + 4.0 * w1 - w2) / (2.0 * ds))[None], (after - before) / (2.0 * ds),
                           ((3.0 * e0 - 4.0 * e1 + e2) / (2.0 * ds))[None]])
     d2 = jnp.concatenate([((2.0 * w0 - 5.0 * w1 + 4.0 * w2 - w3) / ds**2)[None],
                           (after - 2.0 * centre + before) / ds**2,
                           ((2.0 * e0 - 5.0 * e1 + 4.0 * e2 - e3) / ds**2)[None]])
-    return d1, d2
+    return d1, d2, w0
 
 
 def recharted_state(surface, state):

@@ -101,7 +101,7 @@ def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: boo
         kappa_second=scene.reference.kappa_at(s_second),
         kappa_nodes=scene.reference.kappa_at(s_nodes),
         tau_nodes=scene.reference.tau_at(s_nodes),
-        tether=_atlas.tether_point(scene.surface, scene.tether),  # in its own chart (issue 16)
+        tether=scene.tether,
         heading=scene.heading,
         nu=scene.rod.nu,
         youngs_modulus=scene.rod.youngs_modulus,

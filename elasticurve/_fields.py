@@ -30,8 +30,10 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
     surface = problem.surface
     geometry = surface.geometry(w[:, 0], w[:, 1])
     per_node_charts = surface.atlas and _atlas.per_node(problem)
-    if per_node_charts:  # each node's derivatives in its own chart (issue 16)
-        dw, ddw = _atlas.node_derivatives(surface, nodes[:, :2], problem.length)
+    if per_node_charts:  # each node's derivatives in its own chart, node 0's in node 1's (issue 16)
+        dw, ddw, w0 = _atlas.node_derivatives(surface, nodes[:, :2], problem.length)
+        first_node = surface.geometry(w0[0], w0[1])
+        geometry = jax.tree_util.tree_map(lambda a, b: a.at[0].set(b), geometry, first_node)
     else:
         dw, ddw = disc.node_derivatives(nodes[:, :2], problem.length)
     frame = darboux(geometry, dw, ddw)

@@ -268,7 +268,6 @@ def start_is_unresolved(problem, nodes, tether):
     """A unit-speed start has discrete stretch close to 1; far from it (|Lam^2 - 1| >= 0.5)
     the chart is too singular for the node spacing, which then explains a failure."""
     unknowns = problem.discretisation.unknowns_from_values(nodes.reshape(problem.nodes, 3), problem.length)
-    tether = _atlas.tether_point(problem.surface, tether)  # in node 0's chart (issue 16)
     c0, _ = constraint_values(problem, unknowns.at[0, :2].set(tether))
     return ~(jnp.max(jnp.abs(c0)) < 0.5)
 

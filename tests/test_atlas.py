@@ -169,3 +169,18 @@ def jnp_stack(u, v):
     import jax.numpy as jnp
 
     return jnp.stack([u, v, 0.0 * u])
+
+
+@pytest.mark.slow
+def test_tether_derivatives_next_to_a_pole():
+    """E* of the issue's rod, whose nodes use both charts: the sphere's symmetry makes it the
+    same for every tether, so its envelope gradient (in eq.51's tether coordinates) vanishes,
+    and E* itself does not change when the tether moves 0.01 towards the pole."""
+    import jax
+
+    scene = issue_scene()
+    energy, grad = jax.value_and_grad(lambda sc: ec.equilibrium_energy(sc, nodes=NODES))(scene)
+    assert float(energy) == pytest.approx(great_circle_energy(0.5, 0.1), rel=1e-9)
+    assert np.max(np.abs(np.asarray(grad.tether))) < 1e-10
+    moved = float(ec.equilibrium_energy(scene.replace(tether=(0.04, 0.3)), nodes=NODES))
+    assert moved == pytest.approx(float(energy), rel=1e-9)
