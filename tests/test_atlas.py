@@ -184,3 +184,16 @@ def test_tether_derivatives_next_to_a_pole():
     assert np.max(np.abs(np.asarray(grad.tether))) < 1e-10
     moved = float(ec.equilibrium_energy(scene.replace(tether=(0.04, 0.3)), nodes=NODES))
     assert moved == pytest.approx(float(energy), rel=1e-9)
+
+
+@pytest.mark.slow
+def test_a_sweep_over_headings_crosses_the_pole_as_solve_does():
+    scene = issue_scene()
+    headings = np.array([0.0, math.pi / 2, math.pi])
+    result = ec.sweep(scene, {"heading": headings}, nodes=NODES, progress=False)
+    assert np.all(np.asarray(result.converged))
+    np.testing.assert_allclose(np.asarray(result.energy), great_circle_energy(0.5, 0.1), rtol=1e-9)
+    for i, heading in enumerate(headings):
+        sol = ec.solve(scene.replace(heading=heading), nodes=NODES)
+        assert float(result.energy[i]) == pytest.approx(float(sol.energy), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(result.fields["u"][i]), np.asarray(sol.u), atol=1e-9)
