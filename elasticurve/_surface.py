@@ -276,6 +276,9 @@ class Surface(eqx.Module):
         self.inverse_fn = inverse
         self.charts = charts
         _check_output_shape(self)
+        for i, chart in enumerate(charts):
+            if chart.position_fn is not None:
+                _check_output_shape(self, chart.position_fn, f"chart {i + 1} of ")
 
     # --- the atlas -----------------------------------------------------------------------
 
@@ -324,7 +327,8 @@ class Surface(eqx.Module):
         """A_k (or A_k^-1) per point, (..., 3, 3), chart 0 the identity."""
         mats = [jnp.eye(3)] + [c.matrix_fn(**self.params) for c in self.charts]
         if inverse:  # a rotation's inverse is its transpose
-            mats = [mats[0]] + [m.T if c.rotation else jnp.linalg.inv(m) for m, c in zip(mats[1:], self.charts)]
+            mats = [mats[0]] + [m.T if c.rotation else jnp.linalg.inv(m)
+                                for m, c in zip(mats[1:], self.charts, strict=True)]
         return jnp.take(jnp.stack(mats), k, axis=0)
 
     def decode(self, u):
@@ -603,19 +607,23 @@ def _normalise_period(period):
     return tuple(out)
 
 
-def _check_output_shape(surface: Surface) -> None:
+def _check_output_shape(surface: Surface, position=None, which="") -> None:
     """X must map two real scalars to a real vector of shape (3,); checked without compiling."""
     scalar = jax.ShapeDtypeStruct((), jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    fn = surface.position_fn if position is None else position
+
+    def position(u, v):
+        return fn(u, v, **surface.params)
     try:
-        out = jax.eval_shape(surface.position, scalar, scalar)
+        out = jax.eval_shape(position, scalar, scalar)
     except Exception as error:  # the user's function failed to trace: say so plainly
         raise ValueError(
-            f"position of surface {surface.name!r} failed on scalar (u, v): {error}"
+            f"position of {which}surface {surface.name!r} failed on scalar (u, v): {error}"
         ) from error
     if not hasattr(out, "shape") or out.shape != (3,):
         got = getattr(out, "shape", type(out).__name__)
         raise ValueError(
-            f"position of surface {surface.name!r} must return an array of shape (3,), got {got}."
+            f"position of {which}surface {surface.name!r} must return an array of shape (3,), got {got}."
         )
     if jnp.issubdtype(out.dtype, jnp.complexfloating):
         raise ValueError(

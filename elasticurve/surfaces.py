@@ -4,10 +4,11 @@ Each constructor returns a `Surface` whose parameters (radius, neck radius, pitc
 traced values, so a sweep over them compiles once. Domains are the open boxes where the
 parametrisation is regular; periods mark angular coordinates.
 
-Every built-in carries its geometry in closed form (fundamental forms, Christoffel
-symbols, H, K), which skips the nested autodiff of X: the energy's Hessian would otherwise
-differentiate X four times. `closed_form=False` gives the general autodiff path, and the
-tests check the two against each other.
+Every built-in of the paper carries its geometry in closed form (fundamental forms,
+Christoffel symbols, H, K), which skips the nested autodiff of X: the energy's Hessian would
+otherwise differentiate X four times. `closed_form=False` gives the general autodiff path,
+and the tests check the two against each other. The closed surfaces (`sphere`, `ellipsoid`,
+`revolution`) carry an atlas of two charts, so curves cross the poles (`_atlas`).
 """
 
 from __future__ import annotations

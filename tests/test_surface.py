@@ -133,3 +133,34 @@ def test_surface_parameters_are_checked():
                        (lambda: surfaces.catenoid(0.0), "c"), (lambda: surfaces.torus(1.0, 2.0), "R > r")]:
         with pytest.raises(ValueError, match=name):
             make()
+
+
+def test_the_second_charts_geometry_matches_autodiff_of_its_formula():
+    """The sphere's rotated chart (closed form turned) and the ellipsoid's linear chart
+    (derivatives of X_0 mapped) against autodiff of the charts written out."""
+    u, v = points(n=12, u=(0.3, 2.8))
+    sphere = surfaces.sphere(1.3)
+    written = ec.Surface(lambda a, b, radius: radius * jnp.stack([jnp.cos(a), jnp.sin(a) * jnp.cos(b),
+                                                                  jnp.sin(a) * jnp.sin(b)]), {"radius": 1.3})
+    ellipsoid = surfaces.ellipsoid(1.0, 1.4, 0.7)
+    written_e = ec.Surface(lambda a, b: jnp.stack([jnp.cos(a), 1.4 * jnp.sin(a) * jnp.cos(b),
+                                                   0.7 * jnp.sin(a) * jnp.sin(b)]))
+    for atlas, plain in ((sphere, written), (sphere.general(), written), (ellipsoid, written_e)):
+        g, expected = atlas.geometry(atlas.encode(1, u), v), plain.geometry(u, v)
+        for name in GEOMETRY_FIELDS:
+            np.testing.assert_allclose(getattr(g, name), getattr(expected, name), rtol=1e-12, atol=1e-12,
+                                       err_msg=name)
+        # The normal is on the outer side in both charts.
+        assert np.all(np.sum(np.asarray(g.normal) * np.asarray(g.position), axis=-1) > 0)
+        # Round trips through the transition maps.
+        cu, cv = atlas.chart_coordinates(u, v, chart=0, source=1)
+        bu, bv = atlas.chart_coordinates(cu, cv, chart=1, source=0)
+        np.testing.assert_allclose(np.asarray(bu), u, atol=1e-12)
+        np.testing.assert_allclose(np.mod(np.asarray(bv) - v + np.pi, 2 * np.pi) - np.pi, 0.0, atol=1e-12)
+
+
+def test_a_chart_with_the_wrong_output_shape_is_refused():
+    with pytest.raises(ValueError, match="position of chart 1 of surface"):
+        ec.Surface(lambda u, v: jnp.stack([u, v, u]), inverse=lambda x, y, z: (x, y), domain=((0.0, 1.0), None),
+                   charts=(ec.Chart(lambda u, v: jnp.stack([u, v]), lambda x, y, z: (x, y),
+                                    domain=((0.0, 1.0), None)),))
