@@ -141,7 +141,8 @@ def check_solve_arguments(scene, nodes, method, discretisation, linear_solver):
     disc = disc_mod.get(discretisation)
     _checks.node_count("nodes", nodes, disc.min_nodes)
     # Before compiling: a program that would not fit the machine is refused (issue 16).
-    _checks.program_fits(nodes, dense=disc.bandwidth is None or linear_solver == "dense")
+    banded = getattr(disc, "banded", disc.bandwidth is not None)
+    _checks.program_fits(nodes, dense=not banded or linear_solver == "dense")
     return disc
 
 
