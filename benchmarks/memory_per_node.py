@@ -3,8 +3,9 @@
 Each row is a fresh process (no persistent cache) solving the default scene (unit
 cylinder, kbar 0.7, taubar 0.4, fd2, Newton): its peak resident set (ru_maxrss) covers
 tracing, compiling and running. A least-squares line through the rows gives the base and
-the bytes per node that `elasticurve/_checks.py` uses to refuse node counts whose
-program would not fit the machine. Writes benchmarks/results/memory_per_node.md.
+the cost per node; `elasticurve/_checks.py` takes an upper bound (the smallest row plus the
+largest marginal cost per node) to refuse node counts whose program would not fit the
+machine. Writes benchmarks/results/memory_per_node.md.
 """
 
 import os
@@ -44,12 +45,15 @@ def main():
              "Other sessions were compiling on this 2-core machine at the time (times are high; memory is not",
              "affected).", "", "| nodes | peak RSS (MB) | first solve (s) | status |", "|---|---|---|---|"]
     lines += [f"| {r[0]} | {r[1] / 2**20:.0f} | {r[2]:.1f} | {r[3]} |" for r in rows]
-    marginal = (peak[-1] - peak[-2]) / (n[-1] - n[-2])
+    marginal = np.diff(peak) / np.diff(n)
+    bound = peak[0] + marginal.max() * (1e6 - n[0])
     lines += ["", f"Least-squares line: {base / 1e9:.3f} GB + {slope / 1e3:.2f} kB per node "
                   f"(10^6 nodes: {(base + slope * 1e6) / 1e9:.1f} GB).",
-              f"Marginal cost between the two largest counts: {marginal / 1e3:.2f} kB per node "
-              f"(10^6 nodes: {(peak[-1] + marginal * (1e6 - n[-1])) / 1e9:.1f} GB), the rate "
-              "`_checks.program_fits` uses, with the smallest row as its base."]
+              "Marginal cost between consecutive rows (kB per node): "
+              + ", ".join(f"{m / 1e3:.2f}" for m in marginal) + ".",
+              f"`_checks.program_fits` takes the upper bound {peak[0] / 1e9:.2f} GB (the smallest row) + "
+              f"{marginal.max() / 1e3:.1f} kB per node (the largest marginal cost): 10^6 nodes "
+              f"{bound / 1e9:.1f} GB, above the >10 GB the issue saw while 10^6 nodes compiled."]
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, "memory_per_node.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")

@@ -94,13 +94,14 @@ def finite_float(name: str, value) -> float:
     return number
 
 
-# Peak resident memory of a first solve (tracing, compiling and running), fitted to
-# benchmarks/results/memory_per_node.md (fd2, Newton, 1024-65536 nodes): a base plus a
-# cost per node. 10**6 nodes come to ~14 GB (the issue-16 report: past 10 GB while
-# compiling). A dense Hessian (Chebyshev, linear_solver="dense") adds its (3N)^2 floats,
-# counted DENSE_COPIES times (Hessian, factor, shifted factor, products).
+# Peak resident memory of a first solve (tracing, compiling and running), an upper bound
+# from benchmarks/results/memory_per_node.md (fd2, Newton, 1024-262144 nodes): the smallest
+# row's peak plus the largest marginal cost per node between rows. 10**6 nodes come to
+# ~13 GB (the issue-16 report: past 10 GB while compiling). A dense Hessian (Chebyshev,
+# linear_solver="dense") adds its (3N)^2 floats, counted DENSE_COPIES times (Hessian,
+# factor, shifted factor, products).
 MEMORY_BASE_BYTES = 0.80e9
-MEMORY_PER_NODE_BYTES = 13.5e3
+MEMORY_PER_NODE_BYTES = 12.5e3
 DENSE_COPIES = 4
 
 

@@ -11,11 +11,11 @@ from elasticurve import _checks, surfaces
 def test_a_node_count_that_would_not_fit_is_refused_before_compiling():
     scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1), heading=1.0)
     began = time.perf_counter()
-    with pytest.raises(ValueError, match=r"nodes=100000000: the solve would need about 1350\.\d GB"):
-        ec.solve(scene, nodes=10**8)  # ~1.35 TB by the measured line
+    with pytest.raises(ValueError, match=r"nodes=100000000: the solve would need about 1250\.\d GB"):
+        ec.solve(scene, nodes=10**8)  # ~1.25 TB by the measured bound
     assert time.perf_counter() - began < 2.0  # nothing was traced or compiled
-    # The 10**6 nodes: ~14 GB, refused on an 8 GB machine, with the estimate.
-    with pytest.raises(ValueError, match=r"about 14\.3 GB .* more than the 8\.0 GB available"):
+    # The 10**6 nodes: ~13 GB, refused on an 8 GB machine, with the estimate.
+    with pytest.raises(ValueError, match=r"about 13\.3 GB .* more than the 8\.0 GB available"):
         _checks.program_fits(10**6, available=8e9)
     _checks.program_fits(64, available=8e9)  # the default fits
     # A dense Hessian counts its (3N)^2 floats.
