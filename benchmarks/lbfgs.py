@@ -153,7 +153,7 @@ def count_refreshes(name, quick, out):
         problem, x0 = jax.jit(_solve.problem_and_start, static_argnames="options")(scene, options=start_o)
 
         def run(problem, x0, o=minimise_o):
-            objective = _solve._objective_from(problem, x0, o)
+            objective = _solve.objective_from(problem, x0, o)
             state = _solvers.run(o.solver, objective, objective.tether_values, jnp.zeros(objective.n_constraints))
             return state.iteration, state.refreshes
 

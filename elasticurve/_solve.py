@@ -17,10 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _programs, _solvers, _status
+from . import _atlas, _checks, _programs, _solvers, _status
 from . import _discretisation as disc_mod
 from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_energy, twist_rate
-from ._fields import node_fields
+from ._fields import blank_meaningless, node_fields
 from ._initial_guess import STARTS, best_start, geodesic_guess
 from ._lbfgs import LBFGS
 from ._newton import PD_SHIFT, Newton
@@ -162,6 +162,9 @@ def check_solve_arguments(scene, nodes, method, discretisation, linear_solver=No
     if linear_solver is not None:
         _checks.one_of("linear_solver", linear_solver, _checks.LINEAR_SOLVERS)
     _checks.node_count("nodes", nodes, disc.min_nodes)
+    # Before compiling: a program that would not fit the machine is refused (issue 16).
+    dense_solver = linear_solver == "dense" or getattr(method, "linear_solver", None) == "dense"
+    _checks.program_fits(nodes, dense=not disc.banded or dense_solver)
     return disc
 
 
@@ -278,11 +281,12 @@ def starting_nodes(scene: Scene, problem, options: SolveOptions):
     s_nodes = problem.discretisation.nodes(scene.reference.length, options.nodes)
     kappa, tau = problem.kappa_nodes, problem.tau_nodes  # sampled once, in the problem
     if options.start == "geodesic":
-        return geodesic_guess(scene, s_nodes, kappa, tau)
+        return _atlas.chart_values(problem, geodesic_guess(scene, s_nodes, kappa, tau))
     def energy_of(nodes):  # the shots are node values: the energy reads the unknowns
+        nodes = _atlas.chart_values(problem, nodes)  # each node in its chart (issue 16)
         return total_energy(problem, problem.discretisation.unknowns_from_values(nodes, problem.length))
 
-    return best_start(scene, s_nodes, energy_of, kappa, tau)
+    return _atlas.chart_values(problem, best_start(scene, s_nodes, energy_of, kappa, tau))
 
 
 def start_is_unresolved(problem, nodes, tether):
@@ -368,22 +372,23 @@ def objective_at(problem, x, options: SolveOptions):
                           linear_solver=options.linear_solver, block_nodes=options.block_nodes)
 
 
-def _objective_from(problem, x0, options: SolveOptions):
+def objective_from(problem, x0, options: SolveOptions):
     """The objective from node values x0 (a start or an init), in the discretisation's unknowns."""
-    x0 = problem.discretisation.unknowns_from_values(x0.reshape(problem.nodes, 3), problem.length)
+    x0 = _atlas.chart_values(problem, x0.reshape(problem.nodes, 3))  # each node in its chart (issue 16)
+    x0 = problem.discretisation.unknowns_from_values(x0, problem.length)
     return objective_at(problem, x0, options)
 
 
 def _objective_of(scene: Scene, x0, options: SolveOptions):
     problem = problem_of(scene, options)
-    return problem, _objective_from(problem, x0, options)
+    return problem, objective_from(problem, x0, options)
 
 
 def minimise(problem, x0, options: SolveOptions):
     """Stage 2: the minimisation from nodes x0 (N, 3), tether pinned; a MinimiseResult.
     One driver loop for every solver (`_solvers.run`); callers that pause and resume hold
     the solver's state themselves (the sweep's engines)."""
-    objective = _objective_from(problem, x0, options)
+    objective = objective_from(problem, x0, options)
     solver = options.solver
     lam0 = jnp.zeros(objective.n_constraints)
     return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
@@ -423,6 +428,7 @@ def report(problem, x0, from_start, result, options: SolveOptions):
     unresolved = from_start & start_is_unresolved(problem, x0, problem.tether)
     status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
     converged = (status == _status.CONVERGED) & certified
+    fields = blank_meaningless(fields, status)  # NaN, not 1e56, where the nodes mean nothing (issue 16)
     if options.fields is not None:
         # Unrequested fields are not returned, so XLA does not compute them.
         fields = {k: (v if k not in NODE_FIELDS or k in options.fields else None) for k, v in fields.items()}

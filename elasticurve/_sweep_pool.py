@@ -45,7 +45,7 @@ import numpy as np
 
 from . import _programs, _status
 from ._energy import ENERGY_PARTS
-from ._solve import objective_at, problem_of, report, start_is_unresolved, starting_nodes
+from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 
 DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py); L-BFGS: 1 cycle
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
@@ -67,9 +67,8 @@ def sweep_start(scenes, init, cold, options):
     def one(scene, x0, use_start):
         problem = problem_of(scene, options)
         start = starting_nodes(scene, problem, options)
-        x = jnp.where(use_start, start, x0)  # node values: the discretisation's unknowns from them
-        x = problem.discretisation.unknowns_from_values(x.reshape(problem.nodes, 3), problem.length)
-        objective = objective_at(problem, x, options)
+        # Node values, from which the objective takes the discretisation's unknowns, as ec.solve does.
+        objective = objective_from(problem, jnp.where(use_start, start, x0), options)
         state = solver.init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
         return state, use_start & start_is_unresolved(problem, start, scene.tether)
 

@@ -4,10 +4,11 @@ Each constructor returns a `Surface` whose parameters (radius, neck radius, pitc
 traced values, so a sweep over them compiles once. Domains are the open boxes where the
 parametrisation is regular; periods mark angular coordinates.
 
-Every built-in carries its geometry in closed form (fundamental forms, Christoffel
-symbols, H, K), which skips the nested autodiff of X: the energy's Hessian would otherwise
-differentiate X four times. `closed_form=False` gives the general autodiff path, and the
-tests check the two against each other.
+Every built-in of the paper carries its geometry in closed form (fundamental forms,
+Christoffel symbols, H, K), which skips the nested autodiff of X: the energy's Hessian would
+otherwise differentiate X four times. `closed_form=False` gives the general autodiff path,
+and the tests check the two against each other. The closed surfaces (`sphere`, `ellipsoid`,
+`revolution`) carry an atlas of two charts, so curves cross the poles (`_atlas`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import math
 import jax.numpy as jnp
 
 from . import _checks
-from ._surface import DEGENERATE_AREA, Surface, SurfaceGeometry
+from ._surface import DEGENERATE_AREA, Chart, Surface, SurfaceGeometry
 
 TWO_PI = 2.0 * math.pi
 
@@ -71,16 +72,91 @@ def _sphere_geometry(u, v, radius):
     )
 
 
-def sphere(radius=1.0, closed_form: bool = True) -> Surface:
+def _safe_hypot(x, y):
+    """sqrt(x^2 + y^2) with a finite derivative at 0 (double-where)."""
+    sq = x**2 + y**2
+    zero = sq <= 0.0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
+
+
+def _safe_atan2(y, x):
+    """atan2(y, x), 0 with a zero derivative at the origin (double-where)."""
+    zero = (x == 0.0) & (y == 0.0)
+    return jnp.where(zero, 0.0, jnp.arctan2(jnp.where(zero, 0.0, y), jnp.where(zero, 1.0, x)))
+
+
+def _polar_angles(x, y, z):
+    """(polar angle from +z, azimuth) of points (x, y, z) (any scale)."""
+    return _safe_atan2(_safe_hypot(x, y), z), _safe_atan2(y, x)
+
+
+def _sphere_inverse(x, y, z, radius):
+    del radius
+    return _polar_angles(x, y, z)
+
+
+# The second polar chart has its poles on the x-axis: X_1(u, v) = P X_0(u, v) with P the
+# cyclic permutation (x, y, z) -> (z, x, y) of the axes, a rotation, so the normal keeps
+# its (outward) side and phi, k_g keep their meaning across charts.
+_CYCLE = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+
+
+def _rotated(vector):
+    """P vector: the axes permuted (x, y, z) -> (z, x, y)."""
+    return jnp.stack([vector[..., 2], vector[..., 0], vector[..., 1]], axis=-1)
+
+
+def _sphere_rotation(radius):
+    del radius
+    return jnp.asarray(_CYCLE)
+
+
+def sphere(radius=1.0, closed_form: bool = True, atlas: bool = True) -> Surface:
     """eq.51: X = R (sin u cos v, sin u sin v, cos u); u the polar angle, v the azimuth.
 
     The normal X_u x X_v points outwards, so k_N = -1/R for every curve; the poles u = 0, pi
-    are singular points of the parametrisation.
+    are singular points of the parametrisation. With `atlas` (default) a second polar chart
+    X_1 = R (cos u, sin u cos v, sin u sin v), poles on the x-axis, takes the nodes within
+    15.5 degrees of a pole, so curves cross the poles; `atlas=False` is the single chart.
     """
     radius = _checks.positive("radius", radius)
+    charts = ()
+    if atlas:
+        charts = (Chart(matrix=_sphere_rotation, rotation=True),)
     return Surface(_sphere, {"radius": radius}, name="sphere",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
-                   closed_form=_sphere_geometry if closed_form else None, umbilic=closed_form)
+                   closed_form=_sphere_geometry if closed_form else None, umbilic=closed_form,
+                   inverse=_sphere_inverse if atlas else None, charts=charts)
+
+
+def _ellipsoid(u, v, a, b, c):
+    return jnp.stack([a * jnp.sin(u) * jnp.cos(v), b * jnp.sin(u) * jnp.sin(v), c * jnp.cos(u)])
+
+
+def _ellipsoid_inverse(x, y, z, a, b, c):
+    return _polar_angles(x / a, y / b, z / c)
+
+
+def _ellipsoid_map(a, b, c):
+    # D P D^-1 with D = diag(a, b, c): maps the ellipsoid onto itself, and X_1 = D P D^-1 X_0
+    # = D (the sphere's x-polar chart), with the normal on the same (outer) side.
+    scale = jnp.stack([a, b, c])
+    return scale[:, None] * jnp.asarray(_CYCLE) / scale[None, :]
+
+
+def ellipsoid(a=1.0, b=1.0, c=1.0, atlas: bool = True) -> Surface:
+    """X = (a sin u cos v, b sin u sin v, c cos u): semi-axes a, b, c along x, y, z; u the
+    polar angle from +z, v the azimuth; the normal points outwards. With `atlas`
+    (default) a second polar chart about the x-axis, X_1 = (a cos u, b sin u cos v,
+    c sin u sin v), takes the nodes near the poles u = 0, pi. Geometry by autodiff.
+    """
+    a, b, c = (_checks.positive(name, value) for name, value in (("a", a), ("b", b), ("c", c)))
+    charts = ()
+    if atlas:
+        charts = (Chart(matrix=_ellipsoid_map),)
+    return Surface(_ellipsoid, {"a": a, "b": b, "c": c}, name="ellipsoid",
+                   domain=((0.0, math.pi), None), period=(None, TWO_PI),
+                   inverse=_ellipsoid_inverse if atlas else None, charts=charts)
 
 
 def _cylinder(u, v, radius):
@@ -216,3 +292,48 @@ def torus(R=2.0, r=1.0, closed_form: bool = True) -> Surface:
         raise ValueError(f"torus needs R > r so that it does not self-intersect, got R={float(R)}, r={float(r)}.")
     return Surface(_torus, {"R": R, "r": r}, name="torus", period=(TWO_PI, TWO_PI),
                    closed_form=_torus_geometry if closed_form else None)
+
+
+def _direction_z(u, v):
+    """The unit direction of the z-polar chart."""
+    return _sphere(u, v, 1.0)
+
+
+def _direction_x(u, v):
+    """The unit direction of the x-polar chart (poles on the x-axis)."""
+    return _rotated(_sphere(u, v, 1.0))
+
+
+def revolution(radius, params=None, *, name="revolution", atlas: bool = True) -> Surface:
+    """A closed surface of revolution about the z-axis, star-shaped about the origin:
+    X = R(d_z) d for unit directions d, with `radius(c, **params)` the distance from the
+    origin in the direction whose polar angle has cosine c (a JAX function of c in
+    [-1, 1], positive, smooth in c, so the surface is smooth at its poles c = +-1).
+    Vesicles, prolate or oblate capsules, pear shapes: e.g.
+    `revolution(lambda c, e: 1 + e * c**2, {"e": 0.3})`.
+
+    Chart 0 is d = (sin u cos v, sin u sin v, cos u) (u the polar angle of the direction,
+    v the azimuth, outward normal); with `atlas` (default) chart 1 takes d about the
+    x-axis, (cos u, sin u cos v, sin u sin v), for the nodes near the poles u = 0, pi.
+    Both charts invert by the direction's angles. Geometry by autodiff.
+    """
+    if not callable(radius):
+        raise ValueError(f"radius must be a callable radius(c, **params), got {radius!r}.")
+
+    def position(u, v, **p):
+        d = _direction_z(u, v)
+        return radius(d[2], **p) * d
+
+    def position_x(u, v, **p):
+        d = _direction_x(u, v)
+        return radius(d[2], **p) * d
+
+    def inverse(x, y, z, **p):
+        return _polar_angles(x, y, z)
+
+    def inverse_x(x, y, z, **p):
+        return _polar_angles(y, z, x)
+
+    charts = (Chart(position_x, inverse_x, domain=((0.0, math.pi), None), period=(None, TWO_PI)),) if atlas else ()
+    return Surface(position, params, name=name, domain=((0.0, math.pi), None), period=(None, TWO_PI),
+                   inverse=inverse if atlas else None, charts=charts)

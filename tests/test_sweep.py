@@ -150,9 +150,9 @@ def test_failed_elements_keep_their_status_and_the_sweep_goes_on(grid):
 
 def test_one_compilation_for_the_whole_sweep(grid):
     result, _, new_entries = grid
-    # Six elements on four slots: the last calls are padded, not recompiled. Three programs
-    # (start, advance, finish), compiled here unless an earlier test of this process did.
-    assert result.compilations == new_entries and new_entries in (0, 3) and result.calls >= 2
+    # Six elements on four slots: the last calls are padded, not recompiled. At most three
+    # programs (start, advance, finish): those an earlier test of this process has not.
+    assert result.compilations == new_entries <= 3 and result.calls >= 2
     assert result.workers == default_workers() and 0 < result.efficiency <= 1 and result.cpu_time > 0
     before = _programs.compiled_count()
     again = run({"kappa": [0.5, 0.6, 0.8, 0.9, 1.1], "tau": [0.1] * 5}, mode="zip")
