@@ -52,6 +52,7 @@ class FiniteDifference:
     bandwidth: int | None = 2  # Hessian half-bandwidth, in nodes
     # Lam = 1 is imposed at the edge midpoints, the first samples of the energy.
     constraints_at_first_samples: bool = True
+    stretch_at_constraints = False  # the stretch term is at the first samples (the same points)
 
     def nodes(self, length, n):
         return length * jnp.linspace(0.0, 1.0, n)
@@ -156,6 +157,7 @@ class Chebyshev:
     bandwidth: int | None = None  # dense Hessian
     constraints_at_first_samples: bool = False  # constrained at the nodes
     oversampling: int = 2
+    stretch_at_constraints = False  # the stretch term is at the Gauss points
 
     def nodes(self, length, n):
         return length * jnp.asarray(_chebyshev_unit_nodes(n))
@@ -256,6 +258,15 @@ def _lagrange_rows(n, degree):
 
 
 @functools.lru_cache(maxsize=None)
+def _constraint_bandwidth(n, degree):
+    nodes = _bspline.greville(n, degree)
+    _, first = _bspline.rows_at(n, degree, tuple(0.5 * (nodes[1:] + nodes[:-1])), 0)
+    overlap = np.abs(first[:, None] - first[None, :]) <= degree
+    gap = np.abs(np.arange(n - 1)[:, None] - np.arange(n - 1)[None, :])
+    return int(np.max(np.where(overlap, gap, 0)))
+
+
+@functools.lru_cache(maxsize=None)
 def _constant_factor(n, degree, points_key, weights_key, derivative, pin_first):
     """Cholesky factor of the normal equations `_bspline.normal_blocks` (with the first
     unknown pinned when `pin_first`): a constant of the node count, factorised once per
@@ -296,6 +307,13 @@ class Spline:
     degree: int = 3
     quadrature_points: int = 3  # per knot interval
     constraints_at_first_samples: bool = False  # Lam = 1 at the N-1 midpoints of the nodes
+    # Where the stretch term is sampled: "constraints" (the N-1 midpoints, where an
+    # inextensible rod has Lam = 1) or "gauss" (every quadrature point, which locks).
+    stretch_points: str = "constraints"
+
+    @property
+    def stretch_at_constraints(self) -> bool:
+        return self.stretch_points in ("constraints", "mixed")
 
     @property
     def bandwidth(self) -> int:
@@ -365,13 +383,31 @@ class Spline:
         """Where inextensibility is imposed: the N-1 midpoints between nodes (N - 1
         conditions on the 2N - 2 free coordinates of the curve)."""
         n = w.shape[0]
-        nodes = self._unit_nodes(n)
-        t = 0.5 * (nodes[1:] + nodes[:-1])
+        t, weight = self._constraint_rule(n)
         rows, first = self._rows(n, t, 1)
+        no_phi = phi is None  # callers that need the stretch alone
         return Samples(s=length * jnp.asarray(t), w=_apply_rows(rows[0], first, w),
                        dw=_apply_rows(rows[1], first, w) / length, ddw=None,
-                       phi=_apply_rows(rows[0], first, phi), dphi=_apply_rows(rows[1], first, phi) / length,
-                       weight=length * jnp.asarray(np.diff(nodes)))
+                       phi=None if no_phi else _apply_rows(rows[0], first, phi),
+                       dphi=None if no_phi else _apply_rows(rows[1], first, phi) / length,
+                       weight=length * jnp.asarray(weight))
+
+    def _constraint_rule(self, n):
+        nodes = self._unit_nodes(n)
+        if self.stretch_points == "mixed":
+            x, wg = np.polynomial.legendre.leggauss(2)
+            h = 1.0 / (n - 3)
+            end = 0.5 * (x + 1.0) * h
+            mids = (np.arange(1, n - 4) + 0.5) * h
+            t = np.concatenate([end, mids, 1.0 - end[::-1]])
+            wt = np.concatenate([0.5 * wg * h, np.full(n - 5, h), 0.5 * wg * h])
+            return t, wt
+        return 0.5 * (nodes[1:] + nodes[:-1]), np.diff(nodes)
+
+    def constraint_bandwidth(self, n):
+        """Half-bandwidth of J J^T, J the Jacobian of the stretch at the constraint points:
+        two points couple when their supports of degree + 1 control points overlap."""
+        return _constraint_bandwidth(n, self.degree)
 
     def constraint_geometry(self, surface, w, points):
         del w

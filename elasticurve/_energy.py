@@ -21,6 +21,8 @@ never calls kbar(s) or taubar(s).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -112,11 +114,21 @@ def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: boo
     )
 
 
+class StretchSamples(NamedTuple):
+    """Where the stretch term (and, for inextensible rods, Lam = 1) is evaluated."""
+
+    lam_sq: jax.Array  # Lam^2 (m,)
+    weight: jax.Array  # quadrature weights (m,), in units of length
+
+
 def evaluate(problem: Problem, nodes):
     """Samples, surface geometry and Darboux quantities of the discrete curve.
 
-    `nodes` has shape (N, 3): columns u, v, phi. Returns (first, second) where each is a
-    tuple (samples, geometry, darboux); for collocation both are the same points.
+    `nodes` has shape (N, 3): columns u, v, phi. Returns (first, second, stretch): first
+    and second are tuples (samples, geometry, darboux), the same points for collocation;
+    stretch is a `StretchSamples`, the first samples' stretch unless the discretisation
+    samples the stretch term where it constrains Lam = 1 (`stretch_at_constraints`: the
+    spline's N-1 points, against membrane locking).
     """
     w, phi = nodes[:, :2], nodes[:, 2]
     disc = problem.discretisation
@@ -125,18 +137,39 @@ def evaluate(problem: Problem, nodes):
     umbilic = problem.surface.umbilic
     d_first = darboux(g_first, first.dw, umbilic=umbilic)
     d_second = darboux(g_second, second.dw, second.ddw, umbilic=umbilic)
-    return (first, g_first, d_first), (second, g_second, d_second)
+    if disc.stretch_at_constraints:
+        stretch = constraint_stretch(problem, w)
+    else:
+        stretch = StretchSamples(d_first.stretch**2, first.weight)
+    return (first, g_first, d_first), (second, g_second, d_second), stretch
+
+
+def sample_stretch_squared(problem: Problem, w):
+    """Lam^2 at the first samples of the energy, from the coordinates w (N, 2) alone."""
+    first, _ = problem.discretisation.samples(w, jnp.zeros(w.shape[0]), problem.length)
+    a_uu, a_uv, a_vv = problem.surface.first_form(first.w[:, 0], first.w[:, 1])
+    du, dv = first.dw[..., 0], first.dw[..., 1]
+    return a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2
+
+
+def constraint_stretch(problem: Problem, w):
+    """Lam^2 at the discretisation's constraint points and their weights, from the
+    coordinates w (N, 2) alone and the metric alone (the stretch needs no curvature of X)."""
+    points = problem.discretisation.constraint_samples(w, None, problem.length)
+    a_uu, a_uv, a_vv = problem.surface.first_form(points.w[:, 0], points.w[:, 1])
+    du, dv = points.dw[..., 0], points.dw[..., 1]
+    return StretchSamples(a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2, points.weight)
 
 
 def densities(problem: Problem, evaluated):
     """Energy densities per sample: dict part -> (m,) arrays, and the sample weights."""
-    (first, _, d1), (second, _, d2) = evaluated
+    (first, _, d1), (second, _, d2), stretch_samples = evaluated
     if problem.extensible:
         lam1, lam2 = d1.stretch, d2.stretch
-        stretch = (1.0 - 1.0 / lam1**2) ** 2
+        stretch = (1.0 - 1.0 / stretch_samples.lam_sq) ** 2
     else:
         lam1 = lam2 = 1.0
-        stretch = jnp.zeros_like(d1.stretch)
+        stretch = jnp.zeros_like(stretch_samples.lam_sq)
     kappa1, tau1, kappa2 = problem.kappa_first, problem.tau_first, problem.kappa_second
     if problem.twist_eliminated:
         # kbar = 0: the bending terms do not see phi and the twist term is minimised to zero.
@@ -149,16 +182,17 @@ def densities(problem: Problem, evaluated):
                  * (d1.tau_g - (tau1 - first.dphi) / lam1) ** 2)
         bend_g = problem.bend_g_modulus * (d2.k_g - kappa2 * jnp.cos(second.phi) / lam2**2) ** 2
     parts = {"stretch": stretch, "bend_g": bend_g, "bend_n": bend_n, "twist": twist}
-    weights = {"stretch": first.weight, "bend_g": second.weight,
+    weights = {"stretch": stretch_samples.weight, "bend_g": second.weight,
                "bend_n": first.weight, "twist": first.weight}
     return parts, weights
 
 
 def is_degenerate(evaluated):
     """True where the curve meets a singular point of X or an element collapses (Lam = 0)."""
-    (_, g1, d1), (_, g2, d2) = evaluated
+    (_, g1, d1), (_, g2, d2), stretch = evaluated
     bad = jnp.any(g1.degenerate) | jnp.any(g2.degenerate)
-    return bad | jnp.any(d1.stretch <= COLLAPSED_STRETCH) | jnp.any(d2.stretch <= COLLAPSED_STRETCH)
+    bad = bad | jnp.any(d1.stretch <= COLLAPSED_STRETCH) | jnp.any(d2.stretch <= COLLAPSED_STRETCH)
+    return bad | jnp.any(stretch.lam_sq <= COLLAPSED_STRETCH**2)
 
 
 def _energy_of(problem: Problem, evaluated):
@@ -179,9 +213,13 @@ def energy_and_constraint(problem: Problem, nodes):
     that a value, a merit or an augmented Lagrangian traces the geometry once."""
     evaluated = evaluate(problem, nodes)
     value = _energy_of(problem, evaluated)
-    if problem.discretisation.constraints_at_first_samples:
-        (first, g_first, _), _ = evaluated
+    disc = problem.discretisation
+    if disc.constraints_at_first_samples:
+        (first, g_first, _), _, _ = evaluated
         return value, stretch_squared(g_first, first.dw) - 1.0, first.weight / problem.length
+    if disc.stretch_at_constraints:
+        _, _, stretch = evaluated
+        return value, stretch.lam_sq - 1.0, stretch.weight / problem.length
     c, weights = constraint_values(problem, nodes)
     return value, c, weights
 
@@ -199,7 +237,7 @@ def total_energy(problem: Problem, nodes):
 def twist_rate(problem: Problem, nodes):
     """The phi' that zeroes the twist term, taubar - Lam tau_g, at the first-order samples
     (reference arc length); with kbar = 0 this is the exact minimiser over phi."""
-    (first, _, d1), _ = evaluate(problem, nodes)
+    (first, _, d1), _, _ = evaluate(problem, nodes)
     lam = d1.stretch if problem.extensible else 1.0
     return problem.tau_first - lam * d1.tau_g
 
@@ -208,6 +246,9 @@ def constraint_values(problem: Problem, nodes):
     """Inextensibility Lam^2 - 1 at the discretisation's constraint points, and their
     weights / L (the weights make the augmented Lagrangian an integral)."""
     w, phi = nodes[:, :2], nodes[:, 2]
+    if problem.discretisation.stretch_at_constraints:
+        stretch = constraint_stretch(problem, w)
+        return stretch.lam_sq - 1.0, stretch.weight / problem.length
     points = problem.discretisation.constraint_samples(w, phi, problem.length)
     g = problem.discretisation.constraint_geometry(problem.surface, w, points)
     return stretch_squared(g, points.dw) - 1.0, points.weight / problem.length

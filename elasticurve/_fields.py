@@ -34,7 +34,7 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
     xyz = geometry.position
 
     evaluated = _energy.evaluate(problem, nodes)
-    (first, g_first, d_first), (_, g_second, d_second) = evaluated
+    (first, g_first, d_first), (_, g_second, d_second), _ = evaluated
     # The stretch where the discretisation measures it (and constrains it), at the nodes.
     points = disc.constraint_samples(nodes[:, :2], nodes[:, 2], problem.length)
     stretch_points = darboux(disc.constraint_geometry(surface, nodes[:, :2], points), points.dw).stretch

@@ -19,9 +19,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from . import _discretisation as disc_mod
 from . import _energy
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
+
+
+# Gauss-Newton projections of the spline retraction (`Objective._retract_at_constraints`).
+RETRACTION_ITERATIONS = 2
 
 
 class Objective(eqx.Module):
@@ -140,8 +145,11 @@ class Objective(eqx.Module):
         (three scalar Newton iterations against the averaged metric). The change is second
         order in the step, so Newton's quadratic convergence is kept. fd2 only.
         """
-        if self.problem.discretisation.bandwidth is None:
+        disc = self.problem.discretisation
+        if disc.bandwidth is None:
             return x + step
+        if isinstance(disc, disc_mod.Spline):
+            return self._retract_spline(x, step)
         n, c = self.problem.nodes, self.components
         target, d_target = jax.jvp(self.edge_stretch, (x,), (step,))
         target = target + d_target
@@ -175,6 +183,58 @@ class Objective(eqx.Module):
         _, rest = jax.lax.scan(march, (w0, metric_at(w0)), (edges, target))
         retracted = moved.at[1:, :2].set(rest).reshape(-1)
         return jnp.where(self.mask > 0, retracted, x + step)
+
+    def _retract_spline(self, x, step):
+        """x + step, moved so that Lam^2 where the spline's energy acts on it (the
+        constraint points of an inextensible rod, else the stretch samples of the energy)
+        equals its linearised prediction, in the least-squares sense.
+
+        The spline's stretch is not the control polygon's: each sample's stretch depends on
+        degree + 1 control points. So the correction d of the control points' (u, v), tether
+        fixed, is a Gauss-Newton projection: (J^T J + mu) d = J^T r, r = prediction -
+        Lam^2(x + step), J^T J banded like the Hessian (coloured products) and factorised in
+        O(N); mu (1e-10 of the largest diagonal) keeps the normal directions, which do not
+        change Lam to first order on a straight curve, from making it singular. r is
+        O(step^2), so the change is second order and Newton's quadratic convergence is kept.
+        """
+        problem = self.problem
+        n, c = problem.nodes, self.components
+        disc = problem.discretisation
+        free = jnp.ones((n, 2)).at[0].set(0.0)  # the tether's control point stays
+        at_constraints = self.constrained or disc.stretch_at_constraints
+
+        def stretch_sq(w):
+            if at_constraints:
+                return _energy.constraint_stretch(problem, w).lam_sq
+            return _energy.sample_stretch_squared(problem, w)
+
+        w_x = self.nodes(x)[:, :2]
+        moved = (x + step).reshape(n, c)
+        w_step = (moved[:, :2] - w_x) * free
+        lam_sq, d_lam_sq = jax.jvp(stretch_sq, (w_x,), (w_step,))
+        target = lam_sq + d_lam_sq
+        free_flat = free.reshape(-1)
+
+        def project(carry, _):
+            w_trial, ok = carry
+            lam_sq_trial, jvp = jax.linearize(stretch_sq, w_trial)
+            vjp = jax.linear_transpose(jvp, w_trial)
+
+            def normal(d):  # J^T J d on the free coordinates
+                return (vjp(jvp(d.reshape(n, 2) * free))[0] * free).reshape(-1)
+
+            _, matrix = banded_hessian(lambda d: (jnp.zeros(()), normal(d)), jnp.zeros(2 * n), free_flat,
+                                       disc.bandwidth, disc.bandwidth, 2)
+            matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_flat)
+            factor, ok_k = matrix.cholesky()
+            rhs = (vjp(target - lam_sq_trial)[0] * free).reshape(-1)
+            return (w_trial + factor.solve(rhs).reshape(n, 2) * free, ok & ok_k), None
+
+        (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,
+                                      length=RETRACTION_ITERATIONS)
+        retracted = moved.at[:, :2].set(w_new).reshape(-1)
+        good = ok & jnp.all(jnp.isfinite(retracted))
+        return jnp.where((self.mask > 0) & good, retracted, x + step)
 
     def multiplier_update(self, x, lam):
         """First-order update lam + rho c; the effective multiplier at convergence."""
