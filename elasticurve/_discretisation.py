@@ -309,7 +309,7 @@ class Spline:
     constraints_at_first_samples: bool = False  # Lam = 1 at the N-1 midpoints of the nodes
     # Where the stretch term is sampled: "constraints" (the N-1 midpoints, where an
     # inextensible rod has Lam = 1) or "gauss" (every quadrature point, which locks).
-    stretch_points: str = "constraints"
+    stretch_points: str = "gauss"
 
     @property
     def stretch_at_constraints(self) -> bool:
