@@ -190,12 +190,11 @@ class Objective(eqx.Module):
         equals its linearised prediction, in the least-squares sense.
 
         The spline's stretch is not the control polygon's: each sample's stretch depends on
-        degree + 1 control points. So the correction d of the control points' (u, v), tether
-        fixed, is a Gauss-Newton projection: (J^T J + mu) d = J^T r, r = prediction -
-        Lam^2(x + step), J^T J banded like the Hessian (coloured products) and factorised in
-        O(N); mu (1e-10 of the largest diagonal) keeps the normal directions, which do not
-        change Lam to first order on a straight curve, from making it singular. r is
-        O(step^2), so the change is second order and Newton's quadratic convergence is kept.
+        degree + 1 control points. So the control points but the tether's move by a
+        Gauss-Newton projection a: (J^T J) a = J^T r, r = prediction - Lam^2(x + step), J^T J
+        banded like the Hessian (coloured products) and factorised in O(N), twice
+        (RETRACTION_ITERATIONS). r is O(step^2), so the
+        change is second order and Newton's quadratic convergence is kept.
         """
         problem = self.problem
         n, c = problem.nodes, self.components
@@ -213,22 +212,40 @@ class Objective(eqx.Module):
         w_step = (moved[:, :2] - w_x) * free
         lam_sq, d_lam_sq = jax.jvp(stretch_sq, (w_x,), (w_step,))
         target = lam_sq + d_lam_sq
-        free_flat = free.reshape(-1)
+        # Where Lam = 1 is imposed (N - 1 points), each control point moves along the curve's
+        # unit tangent at its node, as fd2's nodes move along their edges: N - 1 unknowns for
+        # N - 1 conditions. The Gauss points of the stretch term outnumber the control points
+        # (3(N - 3) against N - 1), and tangential moves alone leave much of the residual;
+        # there both coordinates move, with a damping mu of 1e-10 of the largest diagonal
+        # for the normal directions, which change Lam only at second order.
+        k = 1 if at_constraints else 2
+        free_k = free[:, :k].reshape(-1)
 
         def project(carry, _):
             w_trial, ok = carry
-            lam_sq_trial, jvp = jax.linearize(stretch_sq, w_trial)
-            vjp = jax.linear_transpose(jvp, w_trial)
+            if at_constraints:
+                tangent, _ = disc.node_derivatives(w_trial, problem.length)
+                tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
 
-            def normal(d):  # J^T J d on the free coordinates
-                return (vjp(jvp(d.reshape(n, 2) * free))[0] * free).reshape(-1)
+                def move(a):
+                    return w_trial + (a * free_k)[:, None] * tangent
+            else:
+                def move(a):
+                    return w_trial + (a * free_k).reshape(n, 2)
 
-            _, matrix = banded_hessian(lambda d: (jnp.zeros(()), normal(d)), jnp.zeros(2 * n), free_flat,
-                                       disc.bandwidth, disc.bandwidth, 2)
-            matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_flat)
+            lam_sq_trial, jvp = jax.linearize(lambda a: stretch_sq(move(a)), jnp.zeros(n * k))
+            vjp = jax.linear_transpose(jvp, jnp.zeros(n * k))
+
+            def normal(a):  # J^T J a on the free unknowns
+                return vjp(jvp(a * free_k))[0] * free_k
+
+            _, matrix = banded_hessian(lambda a: (jnp.zeros(()), normal(a)), jnp.zeros(n * k), free_k,
+                                       disc.bandwidth, disc.bandwidth, k)
+            if not at_constraints:
+                matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_k)
             factor, ok_k = matrix.cholesky()
-            rhs = (vjp(target - lam_sq_trial)[0] * free).reshape(-1)
-            return (w_trial + factor.solve(rhs).reshape(n, 2) * free, ok & ok_k), None
+            a = factor.solve(vjp(target - lam_sq_trial)[0] * free_k) * free_k
+            return (move(a), ok & ok_k), None
 
         (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,
                                       length=RETRACTION_ITERATIONS)

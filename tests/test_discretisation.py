@@ -160,3 +160,61 @@ def test_spline_convergence_study_follows_one_branch_on_the_torus():
     assert max(energies) / min(energies) - 1 < 1e-3, energies
     order, _ = observed_order([16, 32, 64], energies[:3], energies[3])
     assert order < -3.5, energies
+
+
+# The spline retraction (Objective._retract_spline): the stretch it keeps is the spline's
+# own, at the points where the energy samples it (Gauss points) or, for an inextensible rod,
+# where Lam = 1 is imposed; not the control polygon's.
+def _spline_stretch_after_retraction(extensible, sizes):
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from elasticurve import _energy, _solve
+
+    scene = ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.2, tau=-0.3),
+                     ec.Rod(gamma=1e-4, nu=0.5, extensible=extensible), tether=(0.0, 0.0), heading=0.5)
+    options = _solve.make_options(16, "newton", "spline", scene=scene, linear_solver="banded")
+    objective = eqx.filter_jit(lambda: _solve._objective_of(scene, _solve.start_nodes(scene, options),
+                                                            options)[1])()
+    problem = objective.problem
+
+    def stretch_sq(y):
+        w = objective.nodes(y)[:, :2]
+        if extensible:
+            return _energy.sample_stretch_squared(problem, w)
+        return _energy.constraint_stretch(problem, w).lam_sq
+
+    @eqx.filter_jit
+    def trial(objective, x, step):
+        retracted = objective.retract(x, step)
+        value, slope = jax.jvp(stretch_sq, (x,), (step,))
+        return retracted, stretch_sq(retracted), value + slope, stretch_sq(x + step)
+
+    x = objective.tether_values
+    s = jnp.linspace(0.0, 1.0, 16)  # a smooth bend of the whole rod, tether fixed
+    direction = jnp.stack([-jnp.sin(2.0 * s), s**2, s], axis=1).reshape(-1) * objective.mask
+    return objective, x, [(size * direction,) + trial(objective, x, size * direction) for size in sizes]
+
+
+@pytest.mark.parametrize("extensible", [True, False])
+def test_spline_retraction_keeps_the_splines_own_stretch_with_a_second_order_change(extensible):
+    objective, x, trials = _spline_stretch_after_retraction(extensible, (2e-3, 1e-3))
+    changes = []
+    for step, retracted, stretch, predicted, straight in trials:
+        missed = float(np.linalg.norm(np.asarray(straight - predicted)))
+        left = float(np.linalg.norm(np.asarray(stretch - predicted)))
+        assert missed > 1e-6  # the straight step misses the prediction by O(step^2)
+        # Two Gauss-Newton projections: exact where Lam = 1 is imposed (N - 1 conditions on
+        # N - 1 tangential moves); in the least-squares sense at the 3(N - 3) Gauss points.
+        assert left < (0.2 if extensible else 1e-3) * missed
+        pinned = np.asarray(objective.mask) == 0.0
+        np.testing.assert_array_equal(np.asarray(retracted)[pinned], np.asarray(x)[pinned])
+        np.testing.assert_array_equal(np.asarray(retracted).reshape(16, 3)[:, 2],
+                                      np.asarray(x + step).reshape(16, 3)[:, 2])
+        changes.append(float(np.linalg.norm(np.asarray(retracted - (x + step)))))
+    if not extensible:
+        assert changes[0] / changes[1] == pytest.approx(4.0, rel=0.1)  # a second-order change
+    # At the Gauss points the damped least-squares projection also moves along directions
+    # the stretch barely sees, by amounts not of second order in this step (0.7x for half
+    # the step); Newton keeps the better of the straight and the retracted trial.
