@@ -218,3 +218,35 @@ def test_spline_retraction_keeps_the_splines_own_stretch_with_a_second_order_cha
     # At the Gauss points the damped least-squares projection also moves along directions
     # the stretch barely sees, by amounts not of second order in this step (0.7x for half
     # the step); Newton keeps the better of the straight and the retracted trial.
+
+
+def _saddle(gamma, extensible):
+    return ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.2, tau=-0.3),
+                    ec.Rod(gamma=gamma, nu=0.5, extensible=extensible), tether=(0.0, 0.0), heading=0.5)
+
+
+# Slow: compile-bound (three spline programs).
+@pytest.mark.slow
+def test_spline_stretch_at_the_constraint_points_removes_membrane_locking(monkeypatch):
+    # A stiff extensible rod (gamma = 1e-4) must approach the inextensible one. With the
+    # stretch at every Gauss point (3(N-3) samples for 2N-2 coordinates) it locks: 1e-2
+    # above at 32 nodes. At the N-1 points where an inextensible rod has Lam = 1 it does
+    # not (6e-8 at 32 nodes; that rule costs order at gamma = 0.1, see the Spline docstring).
+    monkeypatch.setitem(disc_mod.DISCRETISATIONS, "spline-reduced", disc_mod.Spline(stretch_points="constraints"))
+    limit = float(ec.solve(_saddle(1e-4, False), nodes=32, discretisation="spline").energy)
+    locked = float(ec.solve(_saddle(1e-4, True), nodes=32, discretisation="spline").energy)
+    reduced = float(ec.solve(_saddle(1e-4, True), nodes=32, discretisation="spline-reduced").energy)
+    assert (locked - limit) / limit > 1e-3
+    assert abs(reduced - limit) / limit < 1e-6
+
+
+# Slow: compile-bound (four spline programs).
+@pytest.mark.slow
+@pytest.mark.parametrize("extensible", [True, False])
+def test_stiff_spline_rods_converge_in_few_more_iterations(extensible):
+    # The retraction keeps the spline's own stretch: without it, 122 iterations at gamma = 1e-4
+    # against 9 at gamma = 1e-1 on this scene (issue 15).
+    soft = ec.solve(_saddle(1e-1, extensible), nodes=64, discretisation="spline")
+    stiff = ec.solve(_saddle(1e-4, extensible), nodes=64, discretisation="spline")
+    assert bool(soft.converged) and bool(stiff.converged), (soft.message, stiff.message)
+    assert int(stiff.iterations) <= 3 * int(soft.iterations), (int(stiff.iterations), int(soft.iterations))

@@ -77,7 +77,7 @@ def test_public_energy_equals_sum_of_parts_and_rejects_bad_arrays():
         ec.energy(scene, u, v, phi, discretisation="fem")
 
 
-@pytest.mark.parametrize("discretisation", ["fd2", "chebyshev"])
+@pytest.mark.parametrize("discretisation", ["fd2", "chebyshev", "spline"])
 @pytest.mark.parametrize("extensible", [True, False])
 def test_energy_gradient_matches_central_differences(discretisation, extensible):
     scene = saddle_scene(extensible=extensible)
