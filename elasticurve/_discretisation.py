@@ -300,6 +300,19 @@ class Spline:
     control points' averaged knots: equally spaced inside, closer at the two ends), where
     interpolation is well conditioned; init= values there become control points by a
     banded solve.
+
+    The stretch term is sampled at the Gauss points too (`stretch_points="gauss"`). Its
+    3(N-3) samples outnumber the 2N-2 free coordinates, so a stiff extensible rod locks
+    (membrane locking): on the saddle helix at gamma = 1e-4 the energy is 1e-2, 1.1e-4 and
+    1.5e-6 above the inextensible limit at 32, 64 and 128 nodes (fd2 at 64: 9.7e-4 below
+    it). `stretch_points="constraints"` samples it instead at the N-1 midpoints between
+    nodes, where an inextensible rod has Lam = 1: no locking (6e-8 at 32 nodes), but the
+    bending terms' Lam (in kbar/Lam^2 and taubar/Lam) then varies unpenalised between the
+    samples and the order at gamma = 0.1 drops to 1.5 (3.8e-6 at 64 nodes on the default
+    scene); a rule with one point per knot interval and two Gauss points in the end
+    intervals gave order 1.1. A consistent reduced stretch field (cubic interpolation of
+    the N-1 samples) would double the Hessian's bandwidth. Newton's retraction
+    (`Objective.retract`) keeps this stretch, the spline's own, where it is sampled.
     """
 
     name: str = "spline"
@@ -307,8 +320,10 @@ class Spline:
     degree: int = 3
     quadrature_points: int = 3  # per knot interval
     constraints_at_first_samples: bool = False  # Lam = 1 at the N-1 midpoints of the nodes
-    # Where the stretch term is sampled: "constraints" (the N-1 midpoints, where an
-    # inextensible rod has Lam = 1) or "gauss" (every quadrature point, which locks).
+    # Where the stretch term is sampled: "gauss" (every quadrature point: order 4, locks on
+    # stiff rods), "constraints" (the N-1 midpoints, where an inextensible rod has Lam = 1:
+    # no locking, order 1.5) or "mixed" (one point per interval, two Gauss points in the
+    # end intervals: order 1.1; kept for the measurement).
     stretch_points: str = "gauss"
 
     @property

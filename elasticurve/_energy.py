@@ -258,7 +258,7 @@ def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCR
     """E/Sigma (eq.23a) of the curve with node values u, v, phi (each shape (N,)).
 
     Differentiable with `jax.grad` in the node arrays and in every traced scene value.
-    `discretisation` must match the one the nodes came from ("fd2" or "chebyshev").
+    `discretisation` must match the one the nodes came from ("fd2", "spline" or "chebyshev").
     Returns NaN where the energy is undefined: the curve meets a singular point of the
     parametrisation (a sphere pole) or two neighbouring nodes coincide.
     """

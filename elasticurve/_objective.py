@@ -143,7 +143,8 @@ class Objective(eqx.Module):
         valley Lam = const. Marching from the tether, each new edge keeps the direction of
         the step's edge but the length that makes its stretch equal Lam + dLam[step]
         (three scalar Newton iterations against the averaged metric). The change is second
-        order in the step, so Newton's quadratic convergence is kept. fd2 only.
+        order in the step, so Newton's quadratic convergence is kept. This is fd2's; the spline
+        keeps its own stretch instead (`_retract_spline`).
         """
         disc = self.problem.discretisation
         if disc.bandwidth is None:
