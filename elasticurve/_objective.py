@@ -24,8 +24,7 @@ from . import _energy
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
 
-
-# Gauss-Newton projections of the spline retraction (`Objective._retract_at_constraints`).
+# Gauss-Newton projections of the spline retraction (`Objective._retract_spline`).
 RETRACTION_ITERATIONS = 2
 
 
