@@ -40,7 +40,7 @@ def node_fields(problem: _energy.Problem, nodes, multipliers, kappa_nodes, tau_n
     xyz = geometry.position
 
     evaluated = _energy.evaluate(problem, nodes)
-    (first, g_first, d_first), (_, g_second, d_second) = evaluated
+    (first, g_first, d_first), (_, g_second, d_second), _ = evaluated
     # The stretch where the discretisation measures it (and constrains it), at the nodes.
     if per_node_charts:  # fd2 constrains the stretch at its first samples
         stretch_points = d_first.stretch

@@ -20,8 +20,12 @@ import jax
 import jax.numpy as jnp
 
 from . import _atlas, _energy
+from . import _discretisation as disc_mod
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
+
+# Gauss-Newton projections of the spline retraction (`Objective._retract_spline`).
+RETRACTION_ITERATIONS = 2
 
 
 class Objective(eqx.Module):
@@ -91,9 +95,10 @@ class Objective(eqx.Module):
         must hold the tether (every solver keeps them so)."""
         value_and_grad = jax.value_and_grad(lambda y: self._value_of_nodes(self._node_array(y), lam))
         free = jnp.ones_like(self.mask)
-        bandwidth = self.problem.discretisation.bandwidth
-        if bandwidth is None:
+        disc = self.problem.discretisation
+        if not disc.banded:
             return dense_hessian(value_and_grad, x, free)
+        bandwidth = disc.bandwidth
         primal, banded = banded_hessian(value_and_grad, x, free, bandwidth,
                                         max(self.block_nodes, bandwidth), self.components)
         if self.linear_solver == "dense":
@@ -110,9 +115,10 @@ class Objective(eqx.Module):
         """A zero matrix of the type and shapes `value_grad_hessian` returns, made without
         tracing the energy (a loop carry's initial value)."""
         size = self.problem.nodes * self.components
-        bandwidth = self.problem.discretisation.bandwidth
-        if bandwidth is None or self.linear_solver == "dense":
+        disc = self.problem.discretisation
+        if not disc.banded or self.linear_solver == "dense":
             return Dense(jnp.zeros((size, size)))
+        bandwidth = disc.bandwidth
         block = max(self.block_nodes, bandwidth) * self.components
         blocks = -(-self.problem.nodes // max(self.block_nodes, bandwidth))
         return BlockTridiagonal(jnp.zeros((blocks, block, block)), jnp.zeros((blocks - 1, block, block)), size)
@@ -138,10 +144,14 @@ class Objective(eqx.Module):
         valley Lam = const. Marching from the tether, each new edge keeps the direction of
         the step's edge but the length that makes its stretch equal Lam + dLam[step]
         (three scalar Newton iterations against the averaged metric). The change is second
-        order in the step, so Newton's quadratic convergence is kept. fd2 only.
+        order in the step, so Newton's quadratic convergence is kept. This is fd2's; the spline
+        keeps its own stretch instead (`_retract_spline`).
         """
-        if self.problem.discretisation.bandwidth is None:
+        disc = self.problem.discretisation
+        if not disc.banded:  # collocation: every node moves every sample, nothing to march along
             return x + step
+        if isinstance(disc, disc_mod.Spline):
+            return self._retract_spline(x, step)
         n, c = self.problem.nodes, self.components
         target, d_target = jax.jvp(self.edge_stretch, (x,), (step,))
         target = target + d_target
@@ -177,6 +187,75 @@ class Objective(eqx.Module):
         if surface.atlas:  # edges are coordinate differences: only within one chart (issue 16)
             retracted = jnp.where(_atlas.single_chart(surface, w_new), retracted, x + step)
         return jnp.where(self.mask > 0, retracted, x + step)
+
+    def _retract_spline(self, x, step):
+        """x + step, moved so that Lam^2 where the spline's energy acts on it (the
+        constraint points of an inextensible rod, else the stretch samples of the energy)
+        equals its linearised prediction, in the least-squares sense.
+
+        The spline's stretch is not the control polygon's: each sample's stretch depends on
+        degree + 1 control points. So the control points but the tether's move by a
+        Gauss-Newton projection a: (J^T J) a = J^T r, r = prediction - Lam^2(x + step), J^T J
+        banded like the Hessian (coloured products) and factorised in O(N), twice
+        (RETRACTION_ITERATIONS). r is O(step^2), so the
+        change is second order and Newton's quadratic convergence is kept.
+        """
+        problem = self.problem
+        n, c = problem.nodes, self.components
+        disc = problem.discretisation
+        free = jnp.ones((n, 2)).at[0].set(0.0)  # the tether's control point stays
+        at_constraints = self.constrained or disc.stretch_at_constraints
+
+        def stretch_sq(w):
+            if at_constraints:
+                return _energy.constraint_stretch(problem, w).lam_sq
+            return _energy.sample_stretch_squared(problem, w)
+
+        w_x = self.nodes(x)[:, :2]
+        moved = (x + step).reshape(n, c)
+        w_step = (moved[:, :2] - w_x) * free
+        lam_sq, d_lam_sq = jax.jvp(stretch_sq, (w_x,), (w_step,))
+        target = lam_sq + d_lam_sq
+        # Where Lam = 1 is imposed (N - 1 points), each control point moves along the curve's
+        # unit tangent at its node, as fd2's nodes move along their edges: N - 1 unknowns for
+        # N - 1 conditions. The Gauss points of the stretch term outnumber the control points
+        # (3(N - 3) against N - 1), and tangential moves alone leave much of the residual;
+        # there both coordinates move, with a damping mu of 1e-10 of the largest diagonal
+        # for the normal directions, which change Lam only at second order.
+        k = 1 if at_constraints else 2
+        free_k = free[:, :k].reshape(-1)
+
+        def project(carry, _):
+            w_trial, ok = carry
+            if at_constraints:
+                tangent, _ = disc.node_derivatives(w_trial, problem.length)
+                tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
+
+                def move(a):
+                    return w_trial + (a * free_k)[:, None] * tangent
+            else:
+                def move(a):
+                    return w_trial + (a * free_k).reshape(n, 2)
+
+            lam_sq_trial, jvp = jax.linearize(lambda a: stretch_sq(move(a)), jnp.zeros(n * k))
+            vjp = jax.linear_transpose(jvp, jnp.zeros(n * k))
+
+            def normal(a):  # J^T J a on the free unknowns
+                return vjp(jvp(a * free_k))[0] * free_k
+
+            _, matrix = banded_hessian(lambda a: (jnp.zeros(()), normal(a)), jnp.zeros(n * k), free_k,
+                                       disc.bandwidth, disc.bandwidth, k)
+            if not at_constraints:
+                matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_k)
+            factor, ok_k = matrix.cholesky()
+            a = factor.solve(vjp(target - lam_sq_trial)[0] * free_k) * free_k
+            return (move(a), ok & ok_k), None
+
+        (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,
+                                      length=RETRACTION_ITERATIONS)
+        retracted = moved.at[:, :2].set(w_new).reshape(-1)
+        good = ok & jnp.all(jnp.isfinite(retracted))
+        return jnp.where((self.mask > 0) & good, retracted, x + step)
 
     def multiplier_update(self, x, lam):
         """First-order update lam + rho c; the effective multiplier at convergence."""
