@@ -125,7 +125,7 @@ def child(name, quick, out):
         for method in ("newton", "lbfgs"):
             options = _solve.make_options(64, method, "fd2", scene=scene)
             start_o, minimise_o, _ = _solve._stage_options(options)
-            problem, x0 = _solve.problem_and_start(scene, start_o)
+            problem, x0, _ = _solve.problem_and_start(scene, start_o)
             jaxpr = jax.make_jaxpr(lambda p, x, o=minimise_o: _solve.minimise(p, x, o))(problem, x0)
             sizes[method] = count_equations(jaxpr.jaxpr)
     with open(out, "w") as handle:
@@ -150,7 +150,7 @@ def count_refreshes(name, quick, out):
     for disc, nodes in grid(name, quick):
         options = _solve.make_options(nodes, "lbfgs", disc, scene=scene)
         start_o, minimise_o, _ = _solve._stage_options(options)
-        problem, x0 = jax.jit(_solve.problem_and_start, static_argnames="options")(scene, options=start_o)
+        problem, x0, _ = jax.jit(_solve.problem_and_start, static_argnames="options")(scene, options=start_o)
 
         def run(problem, x0, o=minimise_o):
             objective = _solve.objective_from(problem, x0, o)

@@ -316,7 +316,8 @@ def run_stages(scene: Scene, init, options: SolveOptions):
     {"time": seconds solving, "compile_time": seconds tracing and compiling})."""
     start_options, minimise_options, report_options = _stage_options(options)
     problem_options = start_options._replace(start="auto")  # the problem depends on nodes and the twist flag
-    from_start = np.asarray(init is None)  # numpy: no device computation per call
+    # An init is the caller's: its resolution never explains a failure (numpy: no device call).
+    given_start_resolved = np.asarray(False)
     # The start's output shape is known without tracing it: the minimisation and the
     # report are lowered from that placeholder, so with init= they are the same programs.
     x0_shape = jax.ShapeDtypeStruct((options.nodes, 3), jnp.float64) if init is None else init
@@ -334,15 +335,15 @@ def run_stages(scene: Scene, init, options: SolveOptions):
               ("minimise", minimise, {"options": minimise_options},
                lambda out: (problem_shape(out), x0_shape)),
               ("report", report, {"options": report_options},
-               lambda out, result: (problem_shape(out), x0_shape, from_start, result))]
+               lambda out, result: (problem_shape(out), given_start_resolved, result))]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     began = time.perf_counter()
     if init is None:
-        problem, x0 = programs[0](scene)
+        problem, x0, unresolved = programs[0](scene)
     else:
-        problem, x0 = programs[0](scene), init
+        problem, x0, unresolved = programs[0](scene), init, given_start_resolved
     result = programs[1](problem, x0)
-    raw = jax.block_until_ready(programs[2](problem, x0, from_start, result))
+    raw = jax.block_until_ready(programs[2](problem, unresolved, result))
     return raw, result, dict(time=time.perf_counter() - began, compile_time=trace_s + compile_s)
 
 
@@ -359,10 +360,12 @@ def start_nodes(scene: Scene, options: SolveOptions):
 
 
 def problem_and_start(scene: Scene, options: SolveOptions):
-    """Stage 1 of a solve without init: the problem and the starting nodes (N, 3), so the
-    reference curvatures are sampled once for both."""
+    """Stage 1 of a solve without init: the problem, the starting nodes (N, 3) (the
+    reference curvatures sampled once for both) and whether the nodes resolve that start
+    (`start_is_unresolved`, which then explains a failure)."""
     problem = problem_of(scene, options)
-    return problem, starting_nodes(scene, problem, options)
+    start = starting_nodes(scene, problem, options)
+    return problem, start, start_is_unresolved(problem, start, problem.tether)
 
 
 def objective_at(problem, x, options: SolveOptions):
@@ -394,10 +397,10 @@ def minimise(problem, x0, options: SolveOptions):
     return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
 
 
-def report(problem, x0, from_start, result, options: SolveOptions):
+def report(problem, start_unresolved, result, options: SolveOptions):
     """Stage 3: certificate, one status classification and the fields, as a dict of arrays.
-    `from_start` (a bool, traced) says x0 was the solver's own start, whose resolution
-    then explains a failure."""
+    `start_unresolved` (a bool, traced) says the solve began from the solver's own start
+    and the nodes did not resolve it (`problem_and_start`): that then explains a failure."""
     objective = objective_at(problem, result.x, options)  # x0 is not converted twice
     disc = problem.discretisation
     nodes_out = objective.nodes(result.x)
@@ -425,8 +428,7 @@ def report(problem, x0, from_start, result, options: SolveOptions):
     if problem.extensible:
         torn = jnp.max(c) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
         status = jnp.where(torn & (status != _status.NONFINITE) & (status != _status.DEGENERATE), _status.TORN, status)
-    unresolved = from_start & start_is_unresolved(problem, x0, problem.tether)
-    status = jnp.where((status != _status.CONVERGED) & unresolved, _status.UNRESOLVED_START, status)
+    status = jnp.where((status != _status.CONVERGED) & start_unresolved, _status.UNRESOLVED_START, status)
     converged = (status == _status.CONVERGED) & certified
     fields = blank_meaningless(fields, status)  # NaN, not 1e56, where the nodes mean nothing (issue 16)
     if options.fields is not None:
@@ -448,11 +450,11 @@ def report(problem, x0, from_start, result, options: SolveOptions):
 def traced_stages(scene: Scene, init, options: SolveOptions):
     """The stages of `run_stages` composed in one traced program: (raw dict, MinimiseResult)."""
     if init is None:
-        problem, x0 = problem_and_start(scene, options)
+        problem, x0, unresolved = problem_and_start(scene, options)
     else:
-        problem, x0 = problem_of(scene, options), init.reshape(options.nodes, -1)
+        problem, x0, unresolved = problem_of(scene, options), init.reshape(options.nodes, -1), jnp.asarray(False)
     result = minimise(problem, x0, options)
-    return report(problem, x0, jnp.asarray(init is None), result, options), result
+    return report(problem, unresolved, result, options), result
 
 
 def solve_raw(scene: Scene, init, options: SolveOptions):

@@ -46,11 +46,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _programs, _solvers, _status, _sweep_pool
+from . import _checks, _programs, _solvers, _sweep_pool
 from . import _discretisation as disc_mod
-from ._energy import ENERGY_PARTS, make_problem
+from ._energy import ENERGY_PARTS
 from ._scene import Scene
-from ._solve import check_solve_arguments, make_options, solve_raw, start_is_unresolved, starting_nodes
+from ._solve import check_solve_arguments, make_options, minimise, problem_and_start, report
 from ._sweep_grid import (
     MODES,
     batched_scene,
@@ -76,36 +76,37 @@ _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
 
 # --------------------------------------------------------------------------- the program
 
-def _solve_chunk(scenes, init, cold, fresh, states, options, steps):
+def _solve_chunk(scenes, init, cold, fresh, states, slot_unresolved, options, steps):
     """One call of the refill engine on B slots. Newton: slots where `fresh` (B,) take a new
     element, started from `init` (B, N, 3) or, where `cold`, from `ec.solve`'s own start
     (`_sweep_pool.sweep_start`); every slot then runs at most `steps` iterations from its
     explicit Newton state (`_sweep_pool.sweep_advance`), and the report is made of every
     slot (`_sweep_pool.sweep_finish`; the driver keeps the finished ones). Returns (report
-    dict with a leading axis B, the states, unresolved cold starts). L-BFGS (`states` None)
-    runs each element to completion through `solve_raw`."""
+    dict with a leading axis B, the states, whether each slot's element began from a start
+    its nodes do not resolve: `slot_unresolved` (B,) for slots going on). L-BFGS (`states`
+    None) runs each element to completion through `ec.solve`'s stages."""
     if options.method != "newton":
-        disc = disc_mod.get(options.discretisation)
 
         def one(scene, x0, use_start):
-            problem = make_problem(scene, options.nodes, disc, twist_eliminated=options.twist_eliminated)
-            start = starting_nodes(scene, problem, options)
-            out = solve_raw(scene, jnp.where(use_start, start, x0), options)
-            return out, use_start & start_is_unresolved(problem, start, scene.tether)
+            problem, start, unresolved = problem_and_start(scene, options)
+            result = minimise(problem, jnp.where(use_start, start, x0), options)
+            unresolved = use_start & unresolved
+            return report(problem, unresolved, result, options), unresolved
 
         raw, unresolved = jax.vmap(one)(scenes, init, cold)
         return raw, None, unresolved
-    started, unresolved = _sweep_pool.sweep_start(scenes, init, cold, options)
+    started, started_unresolved = _sweep_pool.sweep_start(scenes, init, cold, options)
     states = jax.tree_util.tree_map(
         lambda new, old: jnp.where(fresh.reshape(fresh.shape + (1,) * (new.ndim - 1)), new, old), started, states)
+    unresolved = jnp.where(fresh, started_unresolved, slot_unresolved)
     states, _ = _sweep_pool.sweep_advance(scenes, states, options, steps)
-    return _sweep_pool.sweep_finish(scenes, states, options), states, unresolved
+    return _sweep_pool.sweep_finish(scenes, states, unresolved, options), states, unresolved
 
 
 _solve_chunk_compiled = jax.jit(_solve_chunk, static_argnames=("options", "steps"))
 
 
-def _solve_sharded(scenes, init, cold, fresh, states, options, steps, mesh):
+def _solve_sharded(scenes, init, cold, fresh, states, slot_unresolved, options, steps, mesh):
     """`_solve_chunk` with the batch split over the devices of `mesh`. Each device runs
     its own vmapped loops on its share: it waits only for its own slowest element and
     needs no collective, where jit's automatic partitioning of the same program keeps one
@@ -115,9 +116,9 @@ def _solve_sharded(scenes, init, cold, fresh, states, options, steps, mesh):
     On CPU host devices the shards share the machine's cores, so the split saves little
     there (benchmarks/sweep.py); it pays on several accelerators."""
     spec = jax.sharding.PartitionSpec("sweep")
-    per_device = jax.shard_map(lambda a, b, c, d, e: _solve_chunk(a, b, c, d, e, options, steps), mesh=mesh,
+    per_device = jax.shard_map(lambda a, b, c, d, e, f: _solve_chunk(a, b, c, d, e, f, options, steps), mesh=mesh,
                                in_specs=spec, out_specs=spec, check_vma=False)
-    return per_device(scenes, init, cold, fresh, states)
+    return per_device(scenes, init, cold, fresh, states, slot_unresolved)
 
 
 _solve_sharded_compiled = jax.jit(_solve_sharded, static_argnames=("options", "steps", "mesh"))
@@ -173,13 +174,15 @@ def _devices(devices):
     return devices
 
 
-def _call(mesh, scenes, init, cold, fresh, states, options, steps):
+def _call(mesh, scenes, init, cold, fresh, states, unresolved, options, steps):
     """One call of the batched program, on one device or split over a mesh."""
     if mesh is None:
-        return _solve_chunk_compiled(scenes, init, cold, fresh, states, options=options, steps=steps)
+        return _solve_chunk_compiled(scenes, init, cold, fresh, states, unresolved, options=options, steps=steps)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sweep"))
-    scenes, init, cold, fresh, states = jax.device_put((scenes, init, cold, fresh, states), sharding)
-    return _solve_sharded_compiled(scenes, init, cold, fresh, states, options=options, steps=steps, mesh=mesh)
+    scenes, init, cold, fresh, states, unresolved = jax.device_put((scenes, init, cold, fresh, states, unresolved),
+                                                                   sharding)
+    return _solve_sharded_compiled(scenes, init, cold, fresh, states, unresolved, options=options, steps=steps,
+                                   mesh=mesh)
 
 
 def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode: str = "grid",
@@ -241,7 +244,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
     disc = check_solve_arguments(scene, nodes, solver, discretisation)
     method, budget = solver.name, solver.max_steps
     # The dense solver's threads hang (below) unless "auto" may pick the banded one instead.
-    auto_banded = solver.linear_solver == "auto" and disc.name == "fd2"
+    auto_banded = solver.linear_solver == "auto" and disc.banded
     _checks.one_of("mode", mode, MODES)
     fields = check_fields(fields)
     chunk_size = _checks.node_count("chunk_size", chunk_size, 1)
@@ -470,7 +473,8 @@ def _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh, pro
             scenes = jax.tree_util.tree_map(lambda leaf, ids=ids: leaf[ids], batched)
             slot_states = None if states is None else jax.tree_util.tree_map(lambda a, s=source: a[s], states)
             raw, new_states, new_unresolved = jax.device_get(
-                _call(mesh, scenes, x0[source], cold[source], fresh[source], slot_states, options, steps))
+                _call(mesh, scenes, x0[source], cold[source], fresh[source], slot_states, unresolved[source], options,
+                      steps))
             calls += 1
             its = np.asarray(raw["iterations"])
             ran = its - np.where(fresh[source], 0, done_before[source])
@@ -482,9 +486,6 @@ def _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh, pro
             finished = np.ones(chunk, bool) if states is None else np.asarray(new_states.done)
             if states is not None:
                 states = new_states
-            # As solve_raw does for its own start: a failure from an unresolved start says so.
-            raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved,
-                                     _status.UNRESOLVED_START, raw["status"])
             going, done = live[~finished[live]], live[finished[live]]
             fresh[live], done_before[going] = False, its[going]
             _store(out, raw, done, element[done], fields)

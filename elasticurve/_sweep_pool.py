@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _programs, _status
+from . import _programs
 from ._energy import ENERGY_PARTS
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 
@@ -97,19 +97,17 @@ def sweep_advance(scenes, states, options, steps):
     return jax.vmap(one)(scenes, states)
 
 
-def sweep_finish(scenes, states, options):
-    """`_solve.report` of finished states: solve_raw's dict with a leading axis B."""
+def sweep_finish(scenes, states, unresolved, options):
+    """`_solve.report` of finished states: solve_raw's dict with a leading axis B.
+    `unresolved` (B,): the slot's element began from a start its nodes do not resolve."""
     solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
 
-    def one(scene, state):
+    def one(scene, state, start_unresolved):
         problem = problem_of(scene, options)
         objective = objective_at(problem, _point(state), options)
-        result = solver.result(objective, state)
-        x = objective.nodes(result.x)
-        # The start's resolution is applied by the driver, which knows each element's start.
-        return report(problem, x, jnp.asarray(False), result, options)
+        return report(problem, start_unresolved, solver.result(objective, state), options)
 
-    return jax.vmap(one)(scenes, states)
+    return jax.vmap(one)(scenes, states, unresolved)
 
 
 # --------------------------------------------------------------------------- host side
@@ -143,7 +141,7 @@ def compile_programs(batched, nodes, options, steps, chunk):
         ("sweep_advance", sweep_advance, {"options": options, "steps": steps},
          lambda started: (scenes, _concrete(started[0]))),
         ("sweep_finish", sweep_finish, {"options": options},
-         lambda started, advanced: (scenes, _concrete(started[0]))),
+         lambda started, advanced: (scenes, _concrete(started[0]), cold)),
     ]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     return programs, trace_s, compile_s
@@ -190,12 +188,9 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
         count = ids.size
         pad = np.concatenate([np.arange(count), np.zeros(chunk - count, int)])
         padded_states = _take(states, pad)
-        raw = jax.device_get(finish_program(scenes_of(ids[pad]), padded_states))
+        raw = jax.device_get(finish_program(scenes_of(ids[pad]), padded_states, np.asarray(unresolved)[pad]))
         raw = {k: (np.asarray(v)[:count] if not isinstance(v, dict) else
                    {p: np.asarray(q)[:count] for p, q in v.items()}) for k, v in raw.items() if v is not None}
-        # As solve_raw does for its own start: a failure from an unresolved start says so.
-        raw["status"] = np.where((raw["status"] != _status.CONVERGED) & unresolved,
-                                 _status.UNRESOLVED_START, raw["status"])
         with lock:
             if not out:
                 out.update(allocate(n, raw, fields))

@@ -231,7 +231,7 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         start_options = _stage_options(options)[0]
         (start_program,), _, _ = _programs.compile_chain(
             [("start", problem_and_start, {"options": start_options}, lambda: (scene,))])
-        _, x0 = start_program(scene)  # solve's own first stage, shared with it
+        _, x0, _ = start_program(scene)  # solve's own first stage, shared with it
     else:
         x0 = init
     p0 = scene.tether

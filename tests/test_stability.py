@@ -198,3 +198,18 @@ def test_nan_derivative_surface_is_caught_at_the_tether():
     cone = ec.Surface(lambda u, v: jnp.stack([u, v, jnp.sqrt(u**2 + v**2)]))  # no derivative at the tip
     with pytest.raises(ValueError, match=r"non-finite derivatives at tether \(0.0, 0.0\)"):
         ec.Scene(cone, reference(), tether=(0.0, 0.0))
+
+
+@pytest.mark.parametrize("engine", ["solves", pytest.param("batched", marks=pytest.mark.slow)])
+def test_a_sweep_reports_an_unresolved_start_as_solve_does(engine):
+    # The report stage classifies the start's resolution itself (no status rewritten after
+    # it): a sweep element with the unresolved start above gets solve's status 8 and NaN.
+    scene = ec.Scene(surfaces.sphere(atlas=False), ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1, nu=0.5),
+                     tether=(1e-6, 0.0), heading=math.pi / 2)
+    result = ec.sweep(scene, {"heading": [math.pi / 2, 0.0]}, nodes=64, mode="zip", engine=engine, progress=False,
+                      warn=False)
+    with pytest.warns(RuntimeWarning):
+        sol = ec.solve(scene, nodes=64)
+    assert int(result.status[0]) == int(sol.status) == ec._status.UNRESOLVED_START
+    assert np.isnan(result.energy[0])
+    assert bool(result.converged[1]) and int(result.status[1]) == ec._status.CONVERGED
