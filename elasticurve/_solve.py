@@ -8,6 +8,7 @@ scene is traced, so a new value reuses the compiled program.
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 from typing import NamedTuple
@@ -297,6 +298,7 @@ def start_is_unresolved(problem, nodes, tether):
     return ~(jnp.max(jnp.abs(c0)) < 0.5)
 
 
+@functools.lru_cache(maxsize=512)
 def _stage_options(options: SolveOptions):
     """The options each stage depends on; the rest are set to fixed values so that a stage
     compiled for one solve serves every solve that differs only elsewhere (for example

@@ -13,6 +13,7 @@ keywords (`as_solver`), so the option lists live here, once.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 
@@ -50,7 +51,21 @@ def as_solver(solver, argument="solver", **keywords):
     if misplaced:
         raise ValueError(f"{misplaced} is not an option of {kind.__name__} ({argument}={solver!r}); "
                          f"its options: {sorted(k for k, f in KEYWORD_FIELDS.items() if f in _option_names(kind))}.")
-    return kind(**fields)
+    return _made(kind, fields)
+
+
+@functools.lru_cache(maxsize=512)
+def _cached(kind, items):
+    return kind(**dict(items))
+
+
+def _made(kind, fields: dict):
+    """kind(**fields), made once per distinct options: a solve then spends no time building
+    and checking equinox Modules (0.6 ms of Python per warm solve without this)."""
+    try:
+        return _cached(kind, tuple(sorted(fields.items())))
+    except TypeError:  # an unhashable value: let the constructor say what is wrong with it
+        return kind(**fields)
 
 
 def _option_names(kind) -> list:
@@ -60,7 +75,7 @@ def _option_names(kind) -> list:
 def replace(solver, **fields):
     """A copy of `solver` with some options changed (checked again)."""
     current = {name: getattr(solver, name) for name in _option_names(type(solver))}
-    return type(solver)(**(current | fields))
+    return _made(type(solver), current | fields)
 
 
 def run(solver, objective, x0, lam0, state=None):
