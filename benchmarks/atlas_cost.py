@@ -49,10 +49,9 @@ def sizes(atlas):
     def size(fn, *args):
         return count_equations(jax.make_jaxpr(fn)(*args).jaxpr)
 
-    return {"start": size(functools.partial(_solve.start_nodes, options=start_o), scene),
+    return {"start": size(functools.partial(_solve.problem_and_start, options=start_o), scene),
             "minimise": size(functools.partial(_solve.minimise, options=minimise_o), problem, x0),
-            "report": size(functools.partial(_solve.report, options=report_o), problem, x0, jnp.asarray(True),
-                           result),
+            "report": size(functools.partial(_solve.report, options=report_o), problem, jnp.asarray(True), result),
             "energy": size(objective.energy, objective.tether_values)}
 
 

@@ -169,12 +169,12 @@ def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools):
             return count_equations(jax.make_jaxpr(fn)(*args).jaxpr)
 
         pieces = {
-            "stage 1: start (three shots and their energies)":
-                size(functools.partial(_solve.start_nodes, options=start_o), scene),
+            "stage 1: problem and start (three shots, their energies, resolution)":
+                size(functools.partial(_solve.problem_and_start, options=start_o), scene),
             "stage 2: minimise (the Newton loop)":
                 size(functools.partial(_solve.minimise, options=minimise_o), problem, x0),
             "stage 3: report (certificate, status, fields)": size(functools.partial(_solve.report, options=report_o),
-                                                                  problem, x0, jnp.asarray(True), result),
+                                                                  problem, jnp.asarray(True), result),
             "  one Newton iteration": size(lambda st: newton.step(objective, st), state),
             "    energy, gradient and banded Hessian": size(lambda y: objective.value_grad_hessian(y, lam), x),
             "    line-search trial (merit of two trials)": size(lambda y: jax.vmap(lambda z: objective.merit(z, lam))(
