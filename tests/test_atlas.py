@@ -132,6 +132,7 @@ def test_an_ellipsoid_rod_over_the_pole():
     assert float(ec.energy(scene, u1, v1, sol.phi, chart=1)) == pytest.approx(float(sol.energy), rel=1e-12)
 
 
+@pytest.mark.slow  # 15 s of compiling (a revolution surface's own programs)
 def test_surfaces_of_revolution_and_the_sphere_agree():
     """revolution(R = 1) is the sphere in the same two charts: the same energy of the same
     nodes (autodiff geometry against the sphere's closed form); a pear shape's energy

@@ -57,6 +57,7 @@ def test_lbfgs_converges_on_the_ellipsoid_from_a_far_start():
     assert_same_minimum(lbfgs, newton)
 
 
+@pytest.mark.slow  # 21 s of compiling with an empty cache; L-BFGS keeps its cheaper tests in test_newton.py
 def test_lbfgs_converges_on_the_saddle_helix():
     # error_vs_time's slowest L-BFGS scene (hundreds to 20000 iterations with one factor).
     scene = saddle_helix_scene()
@@ -67,7 +68,11 @@ def test_lbfgs_converges_on_the_saddle_helix():
 
 
 def test_lbfgs_out_of_budget_says_so():
-    lbfgs = ec.solve(saddle_helix_scene(), nodes=32, method="lbfgs", max_iterations=3, warn=False)
+    # test_newton's inextensible cylinder at 24 nodes: its start and report stages are that
+    # test's (the budget is an option of the minimisation stage alone).
+    scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4),
+                     ec.Rod(gamma=0.1, extensible=False), tether=(0.0, 0.0), heading=1.0)
+    lbfgs = ec.solve(scene, nodes=24, solver="lbfgs", max_iterations=3, warn=False)
     assert int(lbfgs.status) == _status.MAX_ITERATIONS and not bool(lbfgs.converged)
     assert int(lbfgs.iterations) <= 3
 

@@ -15,7 +15,10 @@ def straight_rod(extensible=True, surface=None):
                     ec.Rod(gamma=0.1, nu=0.5, extensible=extensible), tether=(0.5, 0.0), heading=math.pi / 2)
 
 
-@pytest.mark.parametrize("extensible", [True, pytest.param(False, marks=pytest.mark.slow)])
+# Slow (20 s of compiling each): the default suite keeps the lean path's closed forms
+# (test_solve's straight rod on the helicoid axis, test_lean's field subsets).
+@pytest.mark.slow
+@pytest.mark.parametrize("extensible", [True, False])
 def test_eliminating_phi_for_straight_rods_matches_the_general_path(extensible):
     scene = straight_rod(extensible)
     lean = ec.solve(scene, nodes=48)

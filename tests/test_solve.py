@@ -78,9 +78,10 @@ ZERO_ENERGY = {
 }
 
 
-# The inextensible variants of the helicoid, catenoid and plane scenes run with --runslow
-# (compile-bound; the sphere and cylinder keep an inextensible analytic case in the default suite).
-SLOW_INEXTENSIBLE = {"helicoid helix at u0 = 1", "helicoid axis, straight rod", "catenoid neck", "plane circle"}
+# The inextensible variants of the helicoid, catenoid, plane and sphere scenes run with
+# --runslow (compile-bound; the cylinder keeps an inextensible analytic case in the default suite).
+SLOW_INEXTENSIBLE = {"helicoid helix at u0 = 1", "helicoid axis, straight rod", "catenoid neck", "plane circle",
+                     "sphere latitude"}
 
 
 @pytest.mark.parametrize("name, extensible", [

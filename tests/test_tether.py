@@ -350,7 +350,8 @@ def helicoid_scene(u0, rod=EXTENSIBLE):
     return ec.Scene(surfaces.helicoid(), HELIX, rod, tether=(u0, 0.0), heading=math.pi / 2)
 
 
-@pytest.mark.parametrize("rod", [EXTENSIBLE, INEXTENSIBLE], ids=["extensible", "inextensible"])
+@pytest.mark.parametrize("rod", [EXTENSIBLE, pytest.param(INEXTENSIBLE, marks=pytest.mark.slow)],
+                         ids=["extensible", "inextensible"])
 def test_helicoid_helix_reaches_the_compatible_tether(rod):
     """kbar = taubar = 0.5 on the helicoid is the coordinate helix u = 1 (E* = 0 there).
     From u0 = 0.95 (E* = 1.9e-9, on the branch that reaches it) the loop goes on until the
