@@ -57,6 +57,17 @@ def _block_indices(n, bandwidth, block_nodes, components):
     return table(0), table(g), k
 
 
+def colour_tangents(colours: int, nodes: int, components: int):
+    """The (colours * components, nodes * components) tangents of a coloured banded
+    derivative: tangent (c, a) is 1 on component a of every node congruent to c modulo
+    `colours`, so nodes that share a colour never meet within one band."""
+    tangents = np.zeros((colours, components, nodes, components))
+    for c in range(colours):
+        for a in range(components):
+            tangents[c, a, c::colours, a] = 1.0
+    return jnp.asarray(tangents.reshape(colours * components, nodes * components))
+
+
 def banded_hessian(value_and_grad_fn, x, mask, bandwidth, block_nodes, components):
     """((value, masked grad), block-tridiagonal masked Hessian) from
     components * (2*bandwidth+1) Hessian-vector products; x holds `components` unknowns
@@ -66,11 +77,7 @@ def banded_hessian(value_and_grad_fn, x, mask, bandwidth, block_nodes, component
     if block_nodes < bandwidth:
         raise ValueError(f"block_nodes must be >= bandwidth ({bandwidth}), got {block_nodes}.")
     colours = 2 * bandwidth + 1
-    tangents = np.zeros((colours, COMPONENTS, n, COMPONENTS))
-    for c in range(colours):
-        for comp in range(COMPONENTS):
-            tangents[c, comp, c::colours, comp] = 1.0
-    tangents = jnp.asarray(tangents.reshape(colours * COMPONENTS, n * COMPONENTS))
+    tangents = colour_tangents(colours, n, COMPONENTS)
     primal, hvp_fn = _linearised(value_and_grad_fn, x, mask)
     hvp = jax.vmap(hvp_fn)(tangents)
     hvp = hvp.reshape(colours, COMPONENTS, n, COMPONENTS)  # [colour, col comp, row node, row comp]

@@ -151,21 +151,17 @@ class Solution(eqx.Module):
         )
 
 
-def check_solve_arguments(scene, nodes, method, discretisation, linear_solver=None):
-    """The checks every entry point makes before anything is traced: the scene, the
-    solver's name or object, the discretisation and the node count."""
+def check_solve_arguments(scene, nodes, solver: Newton | LBFGS, discretisation):
+    """The checks every entry point makes before anything is traced, once its solver
+    object is made (`_solvers.from_arguments`, which checks the solver's options): the
+    scene, the discretisation and the node count. Returns the discretisation object."""
     _checks.require_x64()
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be an elasticurve Scene, got {type(scene).__name__}.")
-    if not isinstance(method, (Newton, LBFGS)):
-        _checks.one_of("method", method, _solvers.SOLVERS)
     disc = disc_mod.as_discretisation(discretisation)
-    if linear_solver is not None:
-        _checks.one_of("linear_solver", linear_solver, _checks.LINEAR_SOLVERS)
     _checks.node_count("nodes", nodes, disc.min_nodes)
     # Before compiling: a program that would not fit the machine is refused (issue 16).
-    dense_solver = linear_solver == "dense" or getattr(method, "linear_solver", None) == "dense"
-    _checks.program_fits(nodes, dense=not disc.banded or dense_solver)
+    _checks.program_fits(nodes, dense=not disc.banded or solver.linear_solver == "dense")
     return disc
 
 

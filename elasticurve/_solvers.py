@@ -56,14 +56,16 @@ def as_solver(solver, argument="solver", **keywords):
 
 @functools.lru_cache(maxsize=512)
 def _cached(kind, items):
-    return kind(**dict(items))
+    return kind(**{name: value for name, _, value in items})
 
 
 def _made(kind, fields: dict):
     """kind(**fields), made once per distinct options: a solve then spends no time building
-    and checking equinox Modules (0.6 ms of Python per warm solve without this)."""
+    and checking equinox Modules (0.6 ms of Python per warm solve without this). The key
+    holds each value's type, so precondition=1 is checked (and refused), never served the
+    object made for True."""
     try:
-        return _cached(kind, tuple(sorted(fields.items())))
+        return _cached(kind, tuple(sorted((name, type(value), value) for name, value in fields.items())))
     except TypeError:  # an unhashable value: let the constructor say what is wrong with it
         return kind(**fields)
 

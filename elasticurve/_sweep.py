@@ -59,7 +59,7 @@ from ._sweep_grid import (
     check_surfaces_and_tethers,
     resolve,
 )
-from ._sweep_result import SCALAR_FIELDS, SweepResult
+from ._sweep_result import SweepResult, allocate, store
 
 ENGINES = ("auto", "solves", "batched")
 # Elements per call and iterations per call, from benchmarks/sweep.py (25 x 40 cylinder
@@ -481,14 +481,14 @@ def _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh, pro
             executed += chunk * int(ran.max())
             useful += int(ran[live].sum())
             if out is None:
-                out = _allocate(raw, n, fields)
+                out = allocate(n, raw, fields)
             unresolved[:] = np.where(fresh, np.asarray(new_unresolved), unresolved)
             finished = np.ones(chunk, bool) if states is None else np.asarray(new_states.done)
             if states is not None:
                 states = new_states
             going, done = live[~finished[live]], live[finished[live]]
             fresh[live], done_before[going] = False, its[going]
-            _store(out, raw, done, element[done], fields)
+            store(out, raw, element[done], fields, slots=done)
             solved = np.stack([raw["u"], raw["v"], raw["phi"]], axis=-1)
             for slot in done:
                 last[lane_of_slot[slot]] = (solved[slot], bool(raw["converged"][slot]))
@@ -496,20 +496,3 @@ def _run(batched, n, shape, starts, options, steps, chunk, warm_start, mesh, pro
             bar.set_postfix_str(f"{int(np.sum(out['converged']))} converged", refresh=False)
             bar.update(done.size)
     return out, dict(calls=calls, efficiency=useful / executed if executed else 1.0)
-
-
-def _allocate(raw, n, fields):
-    out = {k: np.zeros((n,) + np.shape(raw[k])[1:], np.asarray(raw[k]).dtype)
-           for k in SCALAR_FIELDS + fields}
-    out["energy_parts"] = {k: np.zeros(n) for k in ENERGY_PARTS}
-    out["max_stretch"], out["min_stretch"] = np.zeros(n), np.zeros(n)
-    return out
-
-
-def _store(out, raw, slots, elements, fields):
-    for k in SCALAR_FIELDS + fields:
-        out[k][elements] = raw[k][slots]
-    for k in ENERGY_PARTS:
-        out["energy_parts"][k][elements] = raw["energy_parts"][k][slots]
-    out["max_stretch"][elements] = np.max(raw["stretch"][slots], axis=-1)
-    out["min_stretch"][elements] = np.min(raw["stretch"][slots], axis=-1)

@@ -44,8 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _programs
-from ._energy import ENERGY_PARTS
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
+from ._sweep_result import allocate, store
 
 DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py); L-BFGS: 1 cycle
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
@@ -169,7 +169,6 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
     queue = _Queue(n)
     lock = threading.Lock()
     totals = dict(calls=0, executed=0, useful=0)
-    errors = []
 
     def scenes_of(ids):
         return _take(batched, ids)
@@ -247,6 +246,17 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             states = jax.tree_util.tree_map(lambda *a: np.stack(a), *[b[1] for b in batch])
             finish_batch(ids, states, np.array([b[2] for b in batch]))
 
+    stop = threading.Event()  # set on an error or an interrupt: the other workers stop too
+    _run_workers(worker, workers, stop, "elasticurve-sweep")
+    return totals["calls"], totals["executed"], totals["useful"]
+
+
+def _run_workers(worker, count, stop, name):
+    """`worker()` on `count` threads until each returns. An error in one sets `stop` (the
+    workers check it between calls, so the others end too) and is raised here; an interrupt
+    of the calling thread sets it as well."""
+    errors = []
+
     def guarded():
         try:
             worker()
@@ -254,9 +264,7 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             errors.append(error)
             stop.set()
 
-    stop = threading.Event()  # set on an error or an interrupt: the other workers stop too
-    threads = [threading.Thread(target=guarded, name=f"elasticurve-sweep-{i}", daemon=True)
-               for i in range(workers)]
+    threads = [threading.Thread(target=guarded, name=f"{name}-{i}", daemon=True) for i in range(count)]
     for thread in threads:
         thread.start()
     try:
@@ -267,28 +275,8 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
         raise
     if errors:
         raise errors[0]
-    return totals["calls"], totals["executed"], totals["useful"]
 
 
-SCALAR_KEYS = ("energy", "converged", "status", "iterations", "grad_norm", "energy_error_estimate",
-               "min_eigenvalue", "constraint_violation", "h_residual", "k_residual")
-
-
-def allocate(n, raw, fields):
-    """Result arrays for n elements, shaped like the first finished batch `raw`."""
-    out = {k: np.zeros((n,) + raw[k].shape[1:], raw[k].dtype) for k in SCALAR_KEYS + tuple(fields)}
-    out["energy_parts"] = {k: np.zeros(n) for k in ENERGY_PARTS}
-    out["max_stretch"], out["min_stretch"] = np.zeros(n), np.zeros(n)
-    return out
-
-
-def store(out, raw, elements, fields):
-    for k in SCALAR_KEYS + tuple(fields):
-        out[k][elements] = raw[k]
-    for k in ENERGY_PARTS:
-        out["energy_parts"][k][elements] = raw["energy_parts"][k]
-    out["max_stretch"][elements] = np.max(raw["stretch"], axis=-1)
-    out["min_stretch"][elements] = np.min(raw["stretch"], axis=-1)
 
 
 # --------------------------------------------------------------------------- solve threads
@@ -308,7 +296,6 @@ def run_threads(batched, n, starts, options, workers, on_done, fields, out, lane
     from ._solve import run_stages, scene_is_straight
 
     lock = threading.Lock()
-    errors = []
     work = [[i] for i in range(n)] if lanes is None else [list(lane) for lane in lanes]
     queue = _Queue(len(work))
     compile_seconds = [0.0]
@@ -351,13 +338,6 @@ def run_threads(batched, n, starts, options, workers, on_done, fields, out, lane
                 return
             run_item(int(ids[0]))
 
-    def guarded():
-        try:
-            worker()
-        except BaseException as error:  # re-raised in the calling thread
-            errors.append(error)
-            stop.set()
-
     stop = threading.Event()
     # The first element here, before the threads start: it compiles (or loads) the
     # programs once, where every thread would otherwise compile them at the same time.
@@ -365,16 +345,5 @@ def run_threads(batched, n, starts, options, workers, on_done, fields, out, lane
     run_item(0, count=1)
     first_cpu = time.process_time()  # after the compilation the first element did, if any
     first_run = max(time.perf_counter() - began - compile_seconds[0], 0.0)  # on one core
-    threads = [threading.Thread(target=guarded, name=f"elasticurve-solve-{i}", daemon=True)
-               for i in range(workers)]
-    for thread in threads:
-        thread.start()
-    try:
-        for thread in threads:
-            thread.join()
-    except BaseException:
-        stop.set()
-        raise
-    if errors:
-        raise errors[0]
+    _run_workers(worker, workers, stop, "elasticurve-solve")
     return n, compile_seconds[0], time.process_time() - first_cpu + first_run

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _status
+from ._energy import ENERGY_PARTS
 from ._scene import Scene
 
 # Per-node outputs of solve_raw; everything else it returns is one number per element.
@@ -116,3 +117,22 @@ class SweepResult(eqx.Module):
                     f"{self.calls} solves on {self.workers} threads" if self.engine == "solves" else
                     f"{self.calls} calls of {self.chunk_size} slots, loop efficiency {self.efficiency:.0%}")
                 + f"\nstatus: {self.message}")
+
+
+def allocate(n, raw, fields):
+    """Result arrays for n elements (the scalars, `fields`, energy parts and stretch
+    range), shaped like the first finished batch `raw` (NumPy arrays with a leading axis)."""
+    out = {k: np.zeros((n,) + np.shape(raw[k])[1:], np.asarray(raw[k]).dtype) for k in SCALAR_FIELDS + tuple(fields)}
+    out["energy_parts"] = {k: np.zeros(n) for k in ENERGY_PARTS}
+    out["max_stretch"], out["min_stretch"] = np.zeros(n), np.zeros(n)
+    return out
+
+
+def store(out, raw, elements, fields, slots=slice(None)):
+    """Rows `slots` of a batch `raw` into the result arrays at `elements`."""
+    for k in SCALAR_FIELDS + tuple(fields):
+        out[k][elements] = raw[k][slots]
+    for k in ENERGY_PARTS:
+        out["energy_parts"][k][elements] = raw["energy_parts"][k][slots]
+    out["max_stretch"][elements] = np.max(raw["stretch"][slots], axis=-1)
+    out["min_stretch"][elements] = np.min(raw["stretch"][slots], axis=-1)

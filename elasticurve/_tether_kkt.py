@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._hessian import colour_tangents
 from ._linalg import BlockTridiagonal
 
 
@@ -38,11 +39,7 @@ def banded_jacobian(constraint, x, nodes: int, components: int, bandwidth: int):
     C (2 bw + 1) Jacobian-vector products (columns of one colour, node index modulo
     2 bw + 1, never meet in one constraint's window)."""
     colours = 2 * bandwidth + 1
-    tangents = np.zeros((colours, components, nodes, components))
-    for c in range(colours):
-        for a in range(components):
-            tangents[c, a, c::colours, a] = 1.0
-    tangents = jnp.asarray(tangents.reshape(colours * components, nodes * components))
+    tangents = colour_tangents(colours, nodes, components)
     _, jvp = jax.linearize(constraint, x)
     products = jax.vmap(jvp)(tangents).reshape(colours, components, -1)  # [colour, comp, constraint]
     m = products.shape[-1]
