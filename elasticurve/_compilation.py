@@ -1,11 +1,13 @@
 """Compiler settings that shorten JAX's compile times on CPU.
 
 XLA's CPU backend spends most of its compile time in its fusion emitters; turning them
-off (`--xla_cpu_use_fusion_emitters=false`) shortens first solves with unchanged results
-and run times (benchmarks/README.md, design choices; compile_time.py). XLA reads its flags when the
-backend starts, so this must run before the first JAX computation of the process; the
-library never does it on import. The CLI, the tests and the benchmarks call it; users
-can too, or set XLA_FLAGS themselves.
+off shortens first solves with unchanged results and run times (benchmarks/README.md,
+design choices; compile_time.py). Every program the library compiles asks for that
+through its own compile options (`jit`, `COMPILER_OPTIONS`): JAX's global configuration
+and the user's own programs are left as they are. `use_fast_compilation` extends the
+setting to the whole process through XLA_FLAGS (for a user's own jitted code); XLA reads
+its flags when the backend starts, so that must run before the first JAX computation of
+the process, and the library never does it on import.
 """
 
 from __future__ import annotations
@@ -18,16 +20,32 @@ FLAG = "--xla_cpu_use_fusion_emitters=false"
 _TESTED = ("0.8.", "0.9.", "0.10.")
 
 
+def _jaxlib_tested() -> bool:
+    try:
+        return importlib.metadata.version("jaxlib").startswith(_TESTED)
+    except importlib.metadata.PackageNotFoundError:
+        return False
+
+
+# Options of every program the library compiles (an unknown option is refused by XLA, so
+# only for jaxlib releases known to have it). It names a CPU setting; no other backend
+# reads it.
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False} if _jaxlib_tested() else {}
+
+
+def jit(fun, **jit_keywords):
+    """`jax.jit` with the library's compile options."""
+    import jax
+
+    return jax.jit(fun, compiler_options=dict(COMPILER_OPTIONS) or None, **jit_keywords)
+
+
 def use_fast_compilation() -> bool:
     """Add FLAG to XLA_FLAGS if it is safe and still in time; True when it is in effect."""
     flags = os.environ.get("XLA_FLAGS", "")
     if FLAG in flags:
         return True
-    try:
-        version = importlib.metadata.version("jaxlib")
-    except importlib.metadata.PackageNotFoundError:
-        return False
-    if not version.startswith(_TESTED) or _backend_started():
+    if not _jaxlib_tested() or _backend_started():
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
     return True

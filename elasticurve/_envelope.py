@@ -27,7 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _checks, _programs, _tether_kkt
+from . import _checks, _compilation, _programs, _tether_kkt
 from . import _discretisation as disc_mod
 from ._energy import make_problem
 from ._linalg import BlockTridiagonal
@@ -164,7 +164,7 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
 _equilibrium_energy.defvjp(_equilibrium_energy_fwd, _equilibrium_energy_bwd)
 
 
-@functools.partial(jax.jit, static_argnames=("options",))
+@functools.partial(_compilation.jit, static_argnames=("options",))
 def _surrogate_gradient(scene, x, lam, delta, options):
     return jax.grad(lambda sc: _surrogate(sc, x, lam, delta, options))(scene)
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import _atlas, _energy
+from . import _atlas, _compilation, _energy
 from ._curve_geometry import darboux
 
 
@@ -128,7 +128,7 @@ def _curve_fields(scene, nodes, discretisation, chart=0):
                        scene.reference.tau_at(s_nodes))
 
 
-_curve_fields_compiled = jax.jit(_curve_fields, static_argnames=("discretisation", "chart"))
+_curve_fields_compiled = _compilation.jit(_curve_fields, static_argnames=("discretisation", "chart"))
 
 
 # Fields that keep their values whatever the status: the reference and the sample positions.

@@ -24,7 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import jax
 
-from . import _program_store
+from . import _compilation, _program_store
 
 _COMPILED = {}  # key -> jax.stages.Compiled
 _OUTPUTS = {}  # key -> the program's output shapes (placeholders for the next stage)
@@ -77,7 +77,7 @@ def compile_chain(stages):
         path = _program_store.path_for(name, static, args, function)
         if path is not None:  # a program a later process can load instead of tracing it
             call = _program_store.load(path) or _program_store.store(path, call, args)
-        lowered = jax.jit(call).lower(*args)
+        lowered = _compilation.jit(call).lower(*args)
         pending[index] = (key, lowered)
         outputs.append(lowered.out_info)
         programs.append(None)

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _atlas, _checks, _programs, _solvers, _status
+from . import _atlas, _checks, _compilation, _programs, _solvers, _status
 from . import _discretisation as disc_mod
 from ._energy import CONVEX_STRETCH_SQ, constraint_values, make_problem, total_energy, twist_rate
 from ._fields import blank_meaningless, node_fields
@@ -461,4 +461,4 @@ def solve_raw(scene: Scene, init, options: SolveOptions):
     return traced_stages(scene, init, options)[0]
 
 
-_solve_compiled = jax.jit(solve_raw, static_argnames=("options",))
+_solve_compiled = _compilation.jit(solve_raw, static_argnames=("options",))

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks
+from . import _checks, _compilation
 
 # |X_u x X_v|^2 below this (relative to max(|X_u|, |X_v|)^4) counts as a singular point of the
 # parametrisation: the normal is undefined there.
@@ -669,4 +669,4 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
 
 
 # Module-level jit so that checks on many scenes with the same surface compile once.
-_geometry_at = jax.jit(lambda surface, u, v: surface.geometry(u, v))
+_geometry_at = _compilation.jit(lambda surface, u, v: surface.geometry(u, v))

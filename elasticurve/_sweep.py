@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _programs, _solvers, _sweep_pool
+from . import _checks, _compilation, _programs, _solvers, _sweep_pool
 from . import _discretisation as disc_mod
 from ._energy import ENERGY_PARTS
 from ._scene import Scene
@@ -103,7 +103,7 @@ def _solve_chunk(scenes, init, cold, fresh, states, slot_unresolved, options, st
     return _sweep_pool.sweep_finish(scenes, states, unresolved, options), states, unresolved
 
 
-_solve_chunk_compiled = jax.jit(_solve_chunk, static_argnames=("options", "steps"))
+_solve_chunk_compiled = _compilation.jit(_solve_chunk, static_argnames=("options", "steps"))
 
 
 def _solve_sharded(scenes, init, cold, fresh, states, slot_unresolved, options, steps, mesh):
@@ -121,7 +121,7 @@ def _solve_sharded(scenes, init, cold, fresh, states, slot_unresolved, options, 
     return per_device(scenes, init, cold, fresh, states, slot_unresolved)
 
 
-_solve_sharded_compiled = jax.jit(_solve_sharded, static_argnames=("options", "steps", "mesh"))
+_solve_sharded_compiled = _compilation.jit(_solve_sharded, static_argnames=("options", "steps", "mesh"))
 _PROGRAM_NAMES = ("_solve_chunk", "_solve_sharded")
 
 

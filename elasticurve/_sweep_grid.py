@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks
+from . import _checks, _compilation
 from . import surfaces as builtin_surfaces
 from ._sweep_result import NODE_FIELDS
 
@@ -235,7 +235,7 @@ def check_surfaces_and_tethers(scene, batched, flat):
                          f"parameters {values}.")
 
 
-@jax.jit
+@_compilation.jit
 def _tether_geometry(surfaces, tether):
     return jax.vmap(lambda surface, t: surface.geometry(t[0], t[1]))(surfaces, tether)
 
