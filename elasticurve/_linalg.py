@@ -93,21 +93,30 @@ class BlockTridiagonal(eqx.Module):
         return BlockTridiagonal(diag, lower, self.size)
 
     def cholesky(self):
-        def step(prev_l, blocks):
+        # The factor keeps the inverse of each diagonal block's Cholesky factor, so every
+        # later solve is matrix-vector products in a scan: a triangular solve per block and
+        # per use compiles to a LAPACK call wrapped in layout copies, several programs each
+        # (benchmarks/README.md, design choices).
+        eye = jnp.eye(self.diag.shape[1])
+
+        def inverse_factor(d):
+            l_k = jnp.linalg.cholesky(d)
+            return solve_triangular(l_k, eye, lower=True)
+
+        def step(prev_inv, blocks):
             d, b_lower = blocks
             # C = B L_prev^-T, so that B = C L_prev^T; Schur complement S = D - C C^T.
-            c = solve_triangular(prev_l, b_lower.T, lower=True).T
-            l_k = jnp.linalg.cholesky(d - c @ c.T)
-            return l_k, (l_k, c)
+            c = b_lower @ prev_inv.T
+            inv_k = inverse_factor(d - c @ c.T)
+            return inv_k, (inv_k, c)
 
-        l0 = jnp.linalg.cholesky(self.diag[0])
-        _, (ls, cs) = jax.lax.scan(step, l0, (self.diag[1:], self.lower))
-        ls = jnp.concatenate([l0[None], ls])
-        ok = jnp.all(jnp.isfinite(ls)) & jnp.all(jnp.isfinite(cs))
-        eye = jnp.broadcast_to(jnp.eye(ls.shape[1]), ls.shape)
-        ls = jnp.where(ok, ls, eye)
+        inv0 = inverse_factor(self.diag[0])
+        _, (invs, cs) = jax.lax.scan(step, inv0, (self.diag[1:], self.lower))
+        invs = jnp.concatenate([inv0[None], invs])
+        ok = jnp.all(jnp.isfinite(invs)) & jnp.all(jnp.isfinite(cs))
+        invs = jnp.where(ok, invs, jnp.broadcast_to(eye, invs.shape))
         cs = jnp.where(ok, cs, 0.0)
-        return BlockTridiagonalFactor(ls, cs, self.size), ok
+        return BlockTridiagonalFactor(invs, cs, self.size), ok
 
     def to_dense(self):
         k, b, _ = self.diag.shape
@@ -122,12 +131,15 @@ class BlockTridiagonal(eqx.Module):
 
 
 class BlockTridiagonalFactor(eqx.Module):
-    ls: jax.Array  # (K, b, b) lower Cholesky factors of the Schur complements
+    """L of A = L L^T, block lower bidiagonal: diagonal blocks L_k, held as their inverses,
+    and the blocks C_k below them."""
+
+    inverses: jax.Array  # (K, b, b) L_k^-1, L_k the Cholesky factor of the k-th Schur complement
     cs: jax.Array  # (K-1, b, b) off-diagonal factor blocks
     size: int = eqx.field(static=True)
 
     def _pad(self, r):
-        k, b, _ = self.ls.shape
+        k, b, _ = self.inverses.shape
         return jnp.concatenate([r, jnp.zeros(k * b - self.size, r.dtype)]).reshape(k, b)
 
     def solve_upper(self, z):
@@ -136,12 +148,12 @@ class BlockTridiagonalFactor(eqx.Module):
 
     def _backward(self, ys):
         def backward(x_next, blocks):
-            l_k, c_next, y_k = blocks
-            x_k = solve_triangular(l_k.T, y_k - c_next.T @ x_next, lower=False)
+            inv_k, c_next, y_k = blocks
+            x_k = inv_k.T @ (y_k - c_next.T @ x_next)
             return x_k, x_k
 
-        x_last = solve_triangular(self.ls[-1].T, ys[-1], lower=False)
-        _, xs = jax.lax.scan(backward, x_last, (self.ls[:-1], self.cs, ys[:-1]), reverse=True)
+        x_last = self.inverses[-1].T @ ys[-1]
+        _, xs = jax.lax.scan(backward, x_last, (self.inverses[:-1], self.cs, ys[:-1]), reverse=True)
         xs = jnp.concatenate([xs, x_last[None]])
         return xs.reshape(-1)[: self.size]
 
@@ -149,11 +161,11 @@ class BlockTridiagonalFactor(eqx.Module):
         rb = self._pad(r)
 
         def forward(y_prev, blocks):
-            l_k, c_k, r_k = blocks
-            y_k = solve_triangular(l_k, r_k - c_k @ y_prev, lower=True)
+            inv_k, c_k, r_k = blocks
+            y_k = inv_k @ (r_k - c_k @ y_prev)
             return y_k, y_k
 
-        y0 = solve_triangular(self.ls[0], rb[0], lower=True)
-        _, ys = jax.lax.scan(forward, y0, (self.ls[1:], self.cs, rb[1:]))
+        y0 = self.inverses[0] @ rb[0]
+        _, ys = jax.lax.scan(forward, y0, (self.inverses[1:], self.cs, rb[1:]))
         ys = jnp.concatenate([y0[None], ys])
         return self._backward(ys)

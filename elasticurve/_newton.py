@@ -78,6 +78,7 @@ def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIO
         y = factor.solve(scale * y) * mask
         return y / jnp.sqrt(jnp.sum(scale * y * y))
 
+    # `iterations` may be traced (the Newton step picks the count per iteration).
     y = jax.lax.fori_loop(0, iterations, body, start / jnp.sqrt(jnp.sum(scale * start**2)))
     return y, y @ hessian.matvec(y)
 
@@ -144,8 +145,7 @@ class NewtonState(NamedTuple):
     g: jax.Array
     decrement_sq: jax.Array
     pd: jax.Array
-    hessian: object
-    factor: object
+    min_eigenvalue: jax.Array  # of D^-1/2 H D^-1/2 at x, the certificate's (set on stopping)
     g_full: jax.Array  # gradient and Hessian at x with the tether free (for the outer loop)
     hessian_full: object
 
@@ -211,12 +211,22 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     out_of_budget = state.iteration >= max_iterations
     stop = converged | ~finite | out_of_budget | (state.failures >= MAX_FAILURES)
 
-    # The escape direction when H is indefinite (the certificate is computed once,
-    # after the loop, from the factor carried out of it).
+    # Multipliers move when the inner problem has converged but the constraint has not;
+    # the iteration after an update always takes a Newton step at the new multipliers,
+    # because a decrement below tolerance says the energy is settled, not the constraint.
+    update_multipliers = (objective.constrained & inner_converged & ~constraint_ok
+                          & ~state.just_updated)
+    converged = converged & ~state.just_updated
+    stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
+
+    # The leftmost direction: the escape when H is indefinite, and in the iteration that
+    # stops the certificate's smallest eigenvalue, with more inverse iterations. One
+    # inverse iteration in the program serves both (each copy is some 20 compiled kernels).
     direction, curvature = jax.lax.cond(
-        pd,
+        pd & ~stop,
         lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
-        lambda: leftmost_direction(factor, hessian, scale, mask, ESCAPE_ITERATIONS),
+        lambda: leftmost_direction(factor, hessian, scale, mask,
+                                   jnp.where(stop, INVERSE_ITERATIONS, ESCAPE_ITERATIONS)),
     )
     # Negative curvature: add the leftmost direction, pointing downhill. Its length is
     # a trust radius in the D-norm: first the length whose quadratic model would release
@@ -227,14 +237,6 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     model_size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_floor) / jnp.maximum(-curvature, 1e-300))
     size = jnp.where(state.escape_size > 0, state.escape_size, model_size)
     step = step + jnp.where(use_direction, size, 0.0) * direction
-
-    # Multipliers move when the inner problem has converged but the constraint has not;
-    # the iteration after an update always takes a Newton step at the new multipliers,
-    # because a decrement below tolerance says the energy is settled, not the constraint.
-    update_multipliers = (objective.constrained & inner_converged & ~constraint_ok
-                          & ~state.just_updated)
-    converged = converged & ~state.just_updated
-    stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
 
     slope = g @ step
     curvature_along = step @ hessian.matvec(step)
@@ -313,8 +315,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         g=g,
         decrement_sq=jnp.where(pd, decrement_sq, jnp.inf),
         pd=pd,
-        hessian=hessian,
-        factor=factor,
+        min_eigenvalue=jnp.where(stop, curvature, state.min_eigenvalue),
         g_full=g_full,
         hessian_full=hessian_full,
     )
@@ -328,21 +329,18 @@ def newton_init(objective, x0, lam0) -> NewtonState:
         just_updated=jnp.asarray(False), escape_size=jnp.asarray(0.0),
         done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
         g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), pd=jnp.asarray(False),
-        hessian=hessian,
-        factor=_identity_factor(hessian),
+        min_eigenvalue=jnp.asarray(0.0),
         g_full=jnp.zeros_like(x0),
         hessian_full=hessian,
     )
 
 
 def newton_result(objective, state: NewtonState) -> MinimiseResult:
-    """The finished solve: the smallest scaled eigenvalue at the final iterate (the
-    certificate, from the factor the last iteration computed)."""
-    _, min_eigenvalue = leftmost_direction(state.factor, state.hessian, scaling(state.hessian), objective.mask)
+    """The finished solve (the certificate's eigenvalue was found by the last iteration)."""
     return MinimiseResult(
         x=state.x, lam=state.lam, iterations=state.iteration, status=state.status,
         objective=state.f, grad=state.g, decrement_sq=state.decrement_sq,
-        min_eigenvalue=min_eigenvalue, positive_definite=state.pd,
+        min_eigenvalue=state.min_eigenvalue, positive_definite=state.pd,
         grad_full=state.g_full,
         hessian_full=state.hessian_full,
     )

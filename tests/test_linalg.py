@@ -153,7 +153,7 @@ def test_indefinite_block_matrix_is_reported(size, block):
     assert np.linalg.eigvalsh(m).min() < 0
     factor, ok = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), size).cholesky()
     assert not bool(ok)
-    assert bool(jnp.all(jnp.isfinite(factor.ls))) and bool(jnp.all(jnp.isfinite(factor.cs)))
+    assert bool(jnp.all(jnp.isfinite(factor.inverses))) and bool(jnp.all(jnp.isfinite(factor.cs)))
     assert bool(jnp.all(jnp.isfinite(factor.solve(jnp.ones(size)))))
 
 
