@@ -58,7 +58,8 @@ t0 = time.perf_counter()
 import elasticurve as ec
 import jax
 import jax.numpy as jnp
-ec.use_fast_compilation()
+if sys.argv[5] != "plain":  # "plain": a user's process that sets no XLA flag
+    ec.use_fast_compilation()
 jax.config.update("jax_enable_x64", True)
 cache = sys.argv[3]
 if cache:
@@ -105,14 +106,16 @@ print(json.dumps(out))
 """
 
 
-def child(source, scene, keywords, extras, cache=""):
+def child(source, scene, keywords, extras, cache="", plain=False):
     env = dict(os.environ)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    if plain:
+        env.pop("XLA_FLAGS", None)
     if source:
         env["PYTHONPATH"] = os.path.abspath(source)
     proc = subprocess.run([sys.executable, "-c", CHILD, SCENES[scene], json.dumps(keywords), cache,
-                           ",".join(extras)], capture_output=True, text=True, timeout=1200, env=env,
-                          cwd=tempfile.gettempdir())
+                           ",".join(extras), "plain" if plain else "flags"], capture_output=True, text=True,
+                          timeout=1200, env=env, cwd=tempfile.gettempdir())
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr[-3000:])
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -142,17 +145,17 @@ def program_sizes():
 
     jax.config.update("jax_enable_x64", True)
     import elasticurve as ec
-    from elasticurve import _newton, _solve
+    from elasticurve import _compilation, _newton, _solve
     from elasticurve._fields import node_fields
 
     rows = []
     for name in ("cylinder (built-in)", "user saddle"):
         scene = eval(SCENES[name], {"ec": ec, "jnp": jnp, "math": math})
-        rows += _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools)
+        rows += _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools, _compilation)
     return rows
 
 
-def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools):
+def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools, ec_compilation):
     if True:
         options = _solve.make_options(64, "newton", "fd2", scene=scene)
         start_o, minimise_o, report_o = _solve._stage_options(options)
@@ -180,14 +183,23 @@ def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools):
             "    line-search trial (merit of two trials)": size(lambda y: jax.vmap(lambda z: objective.merit(z, lam))(
                 jnp.stack([y, y])), x),
             "    retraction of a trial": size(lambda y: objective.retract(y, y), x),
-            "    escape direction (8 inverse iterations)": size(lambda h: _newton.leftmost_direction(
-                h.cholesky()[0], h, _newton.scaling(h), objective.mask, 8), hessian),
-            "  certificate after the loop": size(lambda st: _newton.newton_result(objective, st), state),
+            "    escape direction, and the certificate when it stops (inverse iteration)": size(
+                lambda h: _newton.leftmost_direction(h.cholesky()[0], h, _newton.scaling(h), objective.mask,
+                                                     _newton.INVERSE_ITERATIONS), hessian),
+            "  result after the loop": size(lambda st: _newton.newton_result(objective, st), state),
             "  fields": size(lambda y: node_fields(problem, objective.nodes(y), jnp.zeros(63),
                                                    scene.reference.kappa_at(s_nodes),
                                                    scene.reference.tau_at(s_nodes)), x),
             "one energy evaluation": size(lambda y: objective.energy(y), x),
         }
+        # What XLA makes of the three stages: its compiled kernels (fusions), each of which
+        # goes through XLA's code generation and LLVM on its own; their count drives XLA's time.
+        stage_args = [(functools.partial(_solve.problem_and_start, options=start_o), (scene,)),
+                      (functools.partial(_solve.minimise, options=minimise_o), (problem, x0)),
+                      (functools.partial(_solve.report, options=report_o), (problem, jnp.asarray(True), result))]
+        for label, (fn, args) in zip(("stage 1", "stage 2", "stage 3"), stage_args, strict=True):
+            compiled = ec_compilation.jit(fn).lower(*args).compile()
+            pieces[f"XLA kernels (fusions) of {label}"] = compiled.as_text().count(" fusion(")
         return [dict(scene=name, piece=piece, equations=n) for piece, n in pieces.items()]
 
 
@@ -197,6 +209,10 @@ def first_calls(source):
         label = scene + ("".join(f", {k}={v}" for k, v in keywords.items()))
         print(f"  {label} ...", flush=True)
         rows.append(dict(case=label, **child(source, scene, keywords, extras)))
+    if not source:  # the library's own compile options, with no XLA_FLAGS set by anyone
+        print("  cylinder (built-in), no use_fast_compilation ...", flush=True)
+        rows.append(dict(case="cylinder (built-in), a plain process (no use_fast_compilation, no XLA_FLAGS)",
+                         **child(source, "cylinder (built-in)", {}, (), plain=True)))
     with tempfile.TemporaryDirectory() as cache:
         filled = child(source, "cylinder (built-in)", {}, (), cache)
         again = child(source, "cylinder (built-in)", {}, (), cache)
@@ -233,7 +249,8 @@ def write(rows, sizes, suffix):
                      f"{fmt(r['warm_ms'], digits=2)} | {pair(r, 'estar')} | {pair(r, 'grad')} | {pair(r, 'sweep')} | "
                      f"{pair(r, 'tether')} | {r['status']} |")
     if sizes:
-        lines += ["", "# Program sizes (jaxpr equations, nested jaxprs included; 64 nodes, Newton, fd2)", "",
+        lines += ["", "# Program sizes (jaxpr equations, nested jaxprs included, and XLA's kernels; "
+                  "64 nodes, Newton, fd2)", "",
                   "| piece | " + " | ".join(sorted({s['scene'] for s in sizes})) + " |", "|---|---|---|"]
         for piece in dict.fromkeys(s["piece"] for s in sizes):
             values = {s["scene"]: s["equations"] for s in sizes if s["piece"] == piece}

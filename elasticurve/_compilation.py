@@ -34,10 +34,23 @@ COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False} if _jaxlib_tested() el
 
 
 def jit(fun, **jit_keywords):
-    """`jax.jit` with the library's compile options."""
+    """`jax.jit` with the library's compile options. JAX takes compile options only for a
+    program of its own, so a call from inside a caller's trace (a user's jit, vmap or grad)
+    becomes part of the caller's program, which the caller compiles as it chooses."""
+    import functools
+
     import jax
 
-    return jax.jit(fun, compiler_options=dict(COMPILER_OPTIONS) or None, **jit_keywords)
+    own = jax.jit(fun, compiler_options=dict(COMPILER_OPTIONS) or None, **jit_keywords)
+    nested = jax.jit(fun, **jit_keywords)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
+        return (nested if traced else own)(*args, **kwargs)
+
+    call.lower = own.lower
+    return call
 
 
 def use_fast_compilation() -> bool:
