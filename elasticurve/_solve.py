@@ -151,6 +151,10 @@ class Solution(eqx.Module):
         )
 
 
+# Solves of a rod on a surface with an atlas, re-charted between them (`minimise`).
+MAX_CHART_PASSES = 3
+
+
 def check_solve_arguments(scene, nodes, solver: Newton | LBFGS, discretisation):
     """The checks every entry point makes before anything is traced, once its solver
     object is made (`_solvers.from_arguments`, which checks the solver's options): the
@@ -389,10 +393,40 @@ def minimise(problem, x0, options: SolveOptions):
     """Stage 2: the minimisation from nodes x0 (N, 3), tether pinned; a MinimiseResult.
     One driver loop for every solver (`_solvers.run`); callers that pause and resume hold
     the solver's state themselves (the sweep's engines)."""
-    objective = objective_from(problem, x0, options)
     solver = options.solver
+
+    def solve_from(nodes, lam0):
+        objective = objective_from(problem, nodes, options)
+        return objective, solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
+
+    objective = objective_from(problem, x0, options)
     lam0 = jnp.zeros(objective.n_constraints)
-    return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
+    if not (problem.surface.atlas and _atlas.per_node(problem)):
+        return solve_from(x0, lam0)[1]
+    # With an atlas the solver's unknowns are coordinates in the charts chosen at the start
+    # and held while it runs. Where the minimum puts a node in another chart's territory,
+    # its energy is that of another discretisation than `ec.energy` of the result gives
+    # (0.7 % apart on a sphere rod at 32 nodes): solve again from the result, re-charted,
+    # until the charts hold (a pass from a converged curve takes a step or two).
+    surface = problem.surface
+
+    def charts(nodes):
+        return surface.decode(nodes[:, 0])[0]
+
+    def another_pass(carry):
+        nodes, lam, passes, iterations, _, _ = carry
+        pass_objective, result = solve_from(nodes, lam)
+        out = pass_objective.nodes(result.x)
+        moved = jnp.any(charts(out) != charts(_atlas.chart_values(problem, out)))
+        return (out, result.lam, passes + 1, iterations + result.iterations, result,
+                moved & (result.status == _status.CONVERGED))
+
+    shapes = jax.eval_shape(lambda: solver.result(objective, solver.init(objective, objective.tether_values, lam0)))
+    placeholder = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    carry = (jnp.asarray(x0, float).reshape(problem.nodes, -1), lam0, jnp.asarray(0), jnp.asarray(0), placeholder,
+             jnp.asarray(True))
+    carry = jax.lax.while_loop(lambda c: c[5] & (c[2] < MAX_CHART_PASSES), another_pass, carry)
+    return carry[4]._replace(iterations=carry[3])
 
 
 def report(problem, start_unresolved, result, options: SolveOptions):

@@ -244,3 +244,25 @@ def test_float32_is_refused_before_compiling():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={"JAX_ENABLE_X64": "0", "PATH": "/usr/bin:/bin"})
     assert "ERR" in out.stdout and "float64" in out.stdout, out.stdout + out.stderr
+
+
+def test_energy_is_that_of_the_returned_curve_when_nodes_change_chart():
+    """On a surface with an atlas the solver holds each node in the chart picked at the
+    start; a rod whose minimum moves nodes into the other polar chart is solved again,
+    re-charted, so the reported energy is `ec.energy` of the reported curve (before:
+    0.7 % apart at 32 nodes)."""
+    from elasticurve import _atlas, _solve
+
+    scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.2, tau=0.3, length=3.0), ec.Rod(gamma=0.1),
+                     tether=(0.3, 0.0), heading=2.5)
+    sol = ec.solve(scene, nodes=64)
+    assert bool(sol.converged), sol.message
+    # The case is one where charts do change: the start's nodes and the result's are
+    # charted differently.
+    options = _solve.make_options(64, "newton", "fd2", scene=scene)
+    problem = _solve.problem_of(scene, options)
+    start = _atlas.chart_values(problem, jnp.asarray(_solve.start_nodes(scene, options)))
+    final = _atlas.chart_values(problem, jnp.stack([sol.u, sol.v, sol.phi], axis=1))
+    decode = scene.surface.decode
+    assert bool(jnp.any(decode(start[:, 0])[0] != decode(final[:, 0])[0]))
+    assert float(ec.energy(scene, sol.u, sol.v, sol.phi)) == pytest.approx(float(sol.energy), rel=1e-12)
