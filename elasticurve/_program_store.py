@@ -5,12 +5,16 @@ but tracing and lowering a stage still cost about a second. `jax.export` seriali
 stage's lowered program; a later process that finds it deserialises it, lowers one call
 to it (cheap) and compiles it, which the persistent cache then serves.
 
-A stage is stored only when its key is the same in every process: every static part of
-its arguments (surface functions, curvature callables, discretisation, flags) must be
-named by elasticurve's own module-level objects, whose code the key covers through a
-digest of the package's source. Scenes with user functions (a lambda surface, a custom
-kbar(s)) are traced in each process instead: a user's function could change between
-processes under the same name. The store lives in `<jax_compilation_cache_dir>/
+A stage is stored only when its key is the same in every process that would trace the
+same program: every static part of its arguments (surface functions, curvature
+callables, discretisation, flags) must be described by what it computes. elasticurve's
+own module-level objects are named, and the key covers their code through a digest of the
+package's source. A user's function (a lambda surface, a custom kbar(s)) is described by
+its code (bytecode, constants, nested code), its defaults and every value it reads from
+its closure and globals, recursively through the functions it calls; numbers, strings,
+arrays and tuples of them by value, jax, numpy and math by name and version. A function
+that reads anything else (an object, a user module) has no such description: its scenes
+are traced in each process. The store lives in `<jax_compilation_cache_dir>/
 elasticurve-programs` and is used only while that directory is set.
 
 Shapes: programs take and return the flat leaves of their pytree arguments and results;
@@ -24,6 +28,7 @@ import hashlib
 import io
 import os
 import pickle
+import sys
 import warnings
 
 import jax
@@ -40,25 +45,69 @@ except ImportError:  # pragma: no cover - another equinox layout: such structure
 
 
 class _Pickler(pickle.Pickler):
+    """Pickles a result's tree structure with the functions it shares with the stage's
+    arguments (a user's surface function inside the problem a stage returns) as references
+    to them: a later process with arguments of the same key holds the same functions."""
+
+    def __init__(self, buffer, functions):
+        super().__init__(buffer)
+        self.functions = functions
+
     def persistent_id(self, obj):
-        return "equinox-missing" if obj is _EQX_MISSING and obj is not None else None
+        if obj is _EQX_MISSING and obj is not None:
+            return "equinox-missing"
+        for index, function in enumerate(self.functions):
+            if obj is function:
+                return ("argument-function", index)
+        return None
 
 
 class _Unpickler(pickle.Unpickler):
+    def __init__(self, buffer, functions):
+        super().__init__(buffer)
+        self.functions = functions
+
     def persistent_load(self, pid):
         if pid == "equinox-missing" and _EQX_MISSING is not None:
             return _EQX_MISSING
+        if isinstance(pid, tuple) and pid[0] == "argument-function" and pid[1] < len(self.functions):
+            return self.functions[pid[1]]
         raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
 
 
-def _dumps(obj) -> bytes:
+def _dumps(obj, functions=()) -> bytes:
     buffer = io.BytesIO()
-    _Pickler(buffer).dump(obj)
+    _Pickler(buffer, functions).dump(obj)
     return buffer.getvalue()
 
 
-def _loads(data: bytes):
-    return _Unpickler(io.BytesIO(data)).load()
+def _loads(data: bytes, functions=()):
+    return _Unpickler(io.BytesIO(data), functions).load()
+
+
+def _argument_functions(args) -> list:
+    """The functions in the static parts of args' tree structure, in a fixed order."""
+    found = []
+
+    def collect(obj):
+        if isinstance(obj, (tuple, list)):
+            for item in obj:
+                collect(item)
+        elif isinstance(obj, dict):
+            for key in sorted(obj):
+                collect(obj[key])
+        elif callable(obj) and not isinstance(obj, type):
+            found.append(obj)
+
+    def walk(treedef):
+        data = treedef.node_data()
+        if data is not None:
+            collect(data[1])
+        for child in treedef.children():
+            walk(child)
+
+    walk(jax.tree_util.tree_structure(args))
+    return found
 
 
 class _Unstable(Exception):
@@ -81,14 +130,96 @@ def _describe_static(obj) -> str:
     if isinstance(obj, dict):
         return "{" + ",".join(f"{k!r}:{_describe_static(v)}" for k, v in sorted(obj.items())) + "}"
     if callable(obj) and hasattr(obj, "__qualname__") and not isinstance(obj, type):
-        module = getattr(obj, "__module__", "") or ""
-        if "<" in obj.__qualname__ or not (module == _PACKAGE_NAME or module.startswith(_PACKAGE_NAME + ".")):
-            raise _Unstable(obj)
-        return f"{module}.{obj.__qualname__}"
+        return _describe_callable(obj, set())
     text = repr(obj)
     if " at 0x" in text:
         raise _Unstable(obj)
     return text
+
+
+def _describe_callable(obj, seen) -> str:
+    module = getattr(obj, "__module__", "") or ""
+    named = "<" not in getattr(obj, "__qualname__", "<")
+    if named and (module == _PACKAGE_NAME or module.startswith(_PACKAGE_NAME + ".")):
+        return f"{module}.{obj.__qualname__}"
+    return _describe_function(obj, seen)
+
+
+# Modules a user's function may read by name: their code is fixed by their version (and
+# elasticurve's by the source digest in the key).
+_NAMED_MODULES = ("jax", "jaxlib", "numpy", "math", "cmath", _PACKAGE_NAME)
+
+
+def _module_version(name: str) -> str:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return "builtin"
+
+
+def _describe_function(fn, seen) -> str:
+    """What a user's function computes, for the key: its code, defaults and the values it
+    reads (`_describe_value`); raises _Unstable for anything else."""
+    if isinstance(fn, functools.partial):
+        return (f"partial({_describe_value(fn.func, seen)},{_describe_value(fn.args, seen)},"
+                f"{_describe_value(fn.keywords, seen)})")
+    code = getattr(fn, "__code__", None)
+    if code is None:  # a builtin, a ufunc or a callable object
+        module = getattr(fn, "__module__", None) or ""
+        if module.split(".")[0] in _NAMED_MODULES + ("builtins",) and hasattr(fn, "__qualname__"):
+            return f"{module}.{fn.__qualname__}"
+        raise _Unstable(fn)
+    if id(fn) in seen:  # a function that calls itself
+        return "recursion"
+    seen = seen | {id(fn)}
+    parts = [_describe_code(code), _describe_value(fn.__defaults__, seen), _describe_value(fn.__kwdefaults__, seen)]
+    for name, cell in zip(code.co_freevars, fn.__closure__ or (), strict=True):
+        parts.append(f"{name}={_describe_value(cell.cell_contents, seen)}")
+    namespace = getattr(fn, "__globals__", {})
+    for name in sorted(_global_names(code)):
+        if name in namespace:  # else a builtin or an attribute name, both in the code already
+            parts.append(f"{name}={_describe_value(namespace[name], seen)}")
+    return "function(" + ";".join(parts) + ")"
+
+
+def _describe_code(code) -> str:
+    consts = ",".join(_describe_code(c) if hasattr(c, "co_code") else repr(c) for c in code.co_consts)
+    return f"code({hashlib.sha256(code.co_code).hexdigest()},{consts},{code.co_names},{code.co_varnames})"
+
+
+def _global_names(code) -> set:
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if hasattr(const, "co_code"):  # a nested function or comprehension
+            names |= _global_names(const)
+    return names
+
+
+def _describe_value(value, seen) -> str:
+    import numpy as np
+
+    if value is None or isinstance(value, (bool, int, float, complex, str, bytes)):
+        return repr(value)
+    if isinstance(value, (tuple, list)):
+        return type(value).__name__ + "(" + ",".join(_describe_value(v, seen) for v in value) + ")"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k!r}:{_describe_value(v, seen)}" for k, v in sorted(value.items())) + "}"
+    if isinstance(value, (np.ndarray, np.generic, jax.Array)):
+        try:
+            array = np.asarray(value)
+        except Exception as error:  # a tracer: a value known only inside a trace
+            raise _Unstable(value) from error
+        return f"array({array.dtype},{array.shape},{hashlib.sha256(array.tobytes()).hexdigest()})"
+    if type(value).__name__ == "module":
+        top = value.__name__.split(".")[0]
+        if top in _NAMED_MODULES:
+            return f"module({value.__name__},{_module_version(top)})"
+        raise _Unstable(value)
+    if callable(value) and not isinstance(value, type):
+        return _describe_callable(value, seen)
+    raise _Unstable(value)
 
 
 def _describe(treedef) -> str:
@@ -118,7 +249,8 @@ def path_for(name, static, args, function=None):
         return None
     avals = ",".join(f"{leaf.dtype}{tuple(leaf.shape)}{bool(getattr(leaf, 'weak_type', False))}"
                      for leaf in leaves)
-    key = "|".join([_source_digest(), jax.__version__, str(jax.config.jax_enable_x64), name, description, avals])
+    key = "|".join([_source_digest(), jax.__version__, sys.version, str(jax.config.jax_enable_x64), name,
+                    description, avals])
     return os.path.join(directory, f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.jaxexport")
 
 
@@ -126,13 +258,13 @@ def _call(exported, out_treedef, *args):
     return jax.tree_util.tree_unflatten(out_treedef, exported.call(*jax.tree_util.tree_leaves(args)))
 
 
-def load(path):
+def load(path, args):
     """A function of the stage's arguments that calls the stored program, or None."""
     if not os.path.exists(path):
         return None
     try:
         with open(path, "rb") as handle:
-            serialized, out_treedef = _loads(handle.read())
+            serialized, out_treedef = _loads(handle.read(), _argument_functions(args))
         exported = export.deserialize(bytearray(serialized))
     except Exception as error:  # a stale or foreign file: rebuild it
         warnings.warn(f"ignoring unreadable stored program {path}: {error}", RuntimeWarning, stacklevel=3)
@@ -154,9 +286,10 @@ def store(path, function, args):
     shapes = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype) for leaf in leaves]
     exported = export.export(jax.jit(flat))(*shapes)
     out_treedef = out_structure[-1]
+    functions = _argument_functions(args)
     try:
-        data = _dumps((exported.serialize(), out_treedef))
-        storable = _loads(data)[1] == out_treedef
+        data = _dumps((exported.serialize(), out_treedef), functions)
+        storable = _loads(data, functions)[1] == out_treedef
     except Exception:  # a result structure that does not survive pickling: keep it in memory
         storable = False
     if storable:

@@ -76,7 +76,7 @@ def compile_chain(stages):
         call = functools.partial(function, **static)
         path = _program_store.path_for(name, static, args, function)
         if path is not None:  # a program a later process can load instead of tracing it
-            call = _program_store.load(path) or _program_store.store(path, call, args)
+            call = _program_store.load(path, args) or _program_store.store(path, call, args)
         lowered = _compilation.jit(call).lower(*args)
         pending[index] = (key, lowered)
         outputs.append(lowered.out_info)

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import jax.numpy as jnp
+import pytest
 
 import elasticurve as ec
 from elasticurve import _program_store
@@ -13,42 +14,68 @@ CHILD = r"""
 import json, sys
 import jax
 jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
 import elasticurve as ec
 ec.enable_cache(sys.argv[1])
-scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1), heading=1.0)
+surface = eval(sys.argv[2])
+scene = ec.Scene(surface, ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1), heading=1.0)
 sol = ec.solve(scene, nodes=24)
 print(json.dumps(dict(energy=float(sol.energy), u=[float(x) for x in sol.u], status=int(sol.status))))
 """
+# A built-in surface, and a user's own function (the unit cylinder again, as a lambda).
+SURFACES = ["ec.surfaces.cylinder()", "ec.Surface(lambda u, v: jnp.stack([jnp.cos(v), jnp.sin(v), u]))"]
 
 
-def _solve_in_new_process(cache):
-    out = subprocess.run([sys.executable, "-c", CHILD, str(cache)], capture_output=True, text=True, timeout=300)
+def _solve_in_new_process(cache, surface):
+    out = subprocess.run([sys.executable, "-c", CHILD, str(cache), surface], capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_a_later_process_loads_the_stored_programs_and_gets_the_same_solution(tmp_path):
-    first = _solve_in_new_process(tmp_path)
+@pytest.mark.parametrize("surface", SURFACES, ids=["built-in", "user function"])
+def test_a_later_process_loads_the_stored_programs_and_gets_the_same_solution(tmp_path, surface):
+    first = _solve_in_new_process(tmp_path, surface)
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "elasticurve-programs").glob("*.jaxexport"))
     assert stored == ["minimise", "report", "start"]
     modified = {p: p.stat().st_mtime_ns for p in (tmp_path / "elasticurve-programs").glob("*.jaxexport")}
-    second = _solve_in_new_process(tmp_path)
+    second = _solve_in_new_process(tmp_path, surface)
     assert second == first and first["status"] == 0
     # The second process loaded the programs: it wrote none anew.
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "elasticurve-programs").glob("*.jaxexport")} == modified
 
 
-def test_user_functions_are_never_stored():
+def test_user_functions_are_stored_by_what_they_compute():
+    """A user's function keys its stages by its code and every value it reads; one that
+    reads an object the key cannot describe is never stored."""
     import jax
 
     assert jax.config.jax_compilation_cache_dir  # conftest enables the cache
     builtin = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1))
-    custom = builtin.replace(surface=ec.Surface(lambda u, v: jnp.stack([jnp.cos(v), jnp.sin(v), u])))
-    curve = builtin.replace(reference=ec.ReferenceCurve(kappa=lambda s: 0.7 + 0.0 * s, tau=0.4))
-    assert _program_store.path_for("start", {}, (builtin,)) is not None
-    assert _program_store.path_for("start", {}, (custom,)) is None
-    assert _program_store.path_for("start", {}, (curve,)) is None
-    assert _program_store.path_for("start", {}, (builtin,), lambda scene: scene) is None  # a lambda stage
+
+    def path(surface_fn=None, kappa=None):
+        scene = builtin if surface_fn is None else builtin.replace(surface=ec.Surface(surface_fn))
+        if kappa is not None:
+            scene = scene.replace(reference=ec.ReferenceCurve(kappa=kappa, tau=0.4))
+        return _program_store.path_for("start", {}, (scene,))
+
+    def saddle(c):
+        return lambda u, v: jnp.stack([u, v, c * (u**2 - v**2)])  # c read from the closure
+
+    assert path() is not None
+    lam = path(lambda u, v: jnp.stack([u, v, 0.5 * (u**2 - v**2)]))
+    assert lam is not None
+    assert path(lambda u, v: jnp.stack([u, v, 0.5 * (u**2 - v**2)])) == lam  # the same code, a new object
+    assert path(lambda u, v: jnp.stack([u, v, 0.6 * (u**2 - v**2)])) != lam  # another constant
+    assert path(saddle(0.5)) == path(saddle(0.5)) != path(saddle(0.6))  # another closure value
+    assert path(kappa=lambda s: 0.7 + 0.0 * s) != path(kappa=lambda s: 0.8 + 0.0 * s)
+
+    class Holder:
+        c = 0.5
+
+    assert path(lambda u, v: jnp.stack([u, v, Holder.c * u])) is None  # an object: not described
+    assert _program_store.path_for("start", {}, (builtin,), lambda scene: scene) != _program_store.path_for(
+        "start", {}, (builtin,), lambda scene: 2.0 * scene)
 
 
 def test_two_stages_of_one_name_never_share_a_program():
