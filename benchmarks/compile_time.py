@@ -218,6 +218,11 @@ def first_calls(source):
         again = child(source, "cylinder (built-in)", {}, (), cache)
     rows.append(dict(case="cylinder (built-in), persistent cache: first process", **filled))
     rows.append(dict(case="cylinder (built-in), persistent cache: second process", **again))
+    with tempfile.TemporaryDirectory() as cache:  # a user's function: stored by what it computes
+        filled = child(source, "user saddle", {}, (), cache)
+        again = child(source, "user saddle", {}, (), cache)
+    rows.append(dict(case="user saddle, persistent cache: first process", **filled))
+    rows.append(dict(case="user saddle, persistent cache: second process", **again))
     return rows
 
 
