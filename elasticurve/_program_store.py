@@ -142,6 +142,9 @@ def _describe_callable(obj, seen) -> str:
     named = "<" not in getattr(obj, "__qualname__", "<")
     if named and (module == _PACKAGE_NAME or module.startswith(_PACKAGE_NAME + ".")):
         return f"{module}.{obj.__qualname__}"
+    top = module.split(".")[0]
+    if named and top in _NAMED_MODULES:  # jnp.sin, np.hypot, math.cos: fixed by the version
+        return f"{module}.{obj.__qualname__}@{_module_version(top)}"
     return _describe_function(obj, seen)
 
 

@@ -69,6 +69,8 @@ def test_user_functions_are_stored_by_what_they_compute():
     assert path(lambda u, v: jnp.stack([u, v, 0.6 * (u**2 - v**2)])) != lam  # another constant
     assert path(saddle(0.5)) == path(saddle(0.5)) != path(saddle(0.6))  # another closure value
     assert path(kappa=lambda s: 0.7 + 0.0 * s) != path(kappa=lambda s: 0.8 + 0.0 * s)
+    stack, cos = jnp.stack, jnp.cos  # library functions read by name (their code is their version's)
+    assert path(lambda u, v: stack([cos(v), jnp.sin(v), u])) is not None
 
     class Holder:
         c = 0.5
