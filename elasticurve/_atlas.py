@@ -40,9 +40,11 @@ def per_node(problem) -> bool:
 def chart_values(problem, values, source_chart=0):
     """Node values (N, 3) (u encoded, or plain in chart `source_chart` when that is > 0)
     re-charted by the problem's rule (fd2: `Surface.best_charts` per node over its stencil,
-    node 0 the primary chart, where the tether is pinned; the other discretisations: the
-    primary chart for the whole curve, as without an atlas). Periodic coordinates are
-    unwrapped along each run of nodes in one chart. Identity for surfaces without charts."""
+    node 0 in the chart it is given in, where the tether is pinned; the other
+    discretisations: the whole curve in node 0's chart). Node 0 keeps its periodic
+    coordinates as given (a solve pins the tether's own values there, e.g. v0 = 4 on the
+    sphere, not 4 - 2 pi) and periodic coordinates are unwrapped from it along each run of
+    nodes in one chart. Identity for surfaces without charts."""
     surface = problem.surface
     if not surface.atlas:
         return values
@@ -50,21 +52,39 @@ def chart_values(problem, values, source_chart=0):
     if source_chart:
         u = surface.encode(source_chart, u)
     xyz = jax.lax.stop_gradient(surface.positions(u, v))
+    k0 = jax.lax.stop_gradient(surface.decode(u[0])[0])
     if per_node(problem):
         # A node's chart must serve its whole stencil (i-1, i, i+1): each node takes the worst
         # quality over its stencil.
         q = surface.chart_qualities(xyz)
         q_prev = jnp.concatenate([q[:, :1], q[:, :-1]], axis=1)
         q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
-        k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(0)
+        k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(k0)
     else:
-        k = jnp.zeros(u.shape, jnp.int32)
+        k = jnp.full(u.shape, k0, jnp.int32)
     k = jax.lax.stop_gradient(k)
     # Through the inverse even within one chart: canonical coordinates (a polar angle u < 0
     # is the point across the pole, where chart 0's own normal would point inwards).
     cu, cv = surface.to_chart(k, u, v, keep=False)
+    # Node 0 back to its own periodic values (the inverse's canonical range is (-pi, pi]
+    # for an azimuth; the tether may be given, or wrapped by the tether loop, in [0, 2 pi)).
+    cu0, cv0 = _nearest_period(surface, k[:1], cu[:1], cv[:1], u[:1], v[:1])
+    cu, cv = cu.at[0].set(cu0[0]), cv.at[0].set(cv0[0])
     cu, cv = _unwrap_runs(surface, k, cu, cv)
     return values.at[:, 0].set(cu).at[:, 1].set(cv)
+
+
+def _nearest_period(surface, k, u, v, near_u, near_v):
+    """Encoded points (u, v) of charts k with their periodic coordinates shifted by whole
+    periods of their chart to lie nearest to (near_u, near_v) (encoded, same charts)."""
+    periods = [surface._chart(j)[3] for j in range(surface.chart_count)]
+    local_u, local_near_u = surface.decode(u)[1], surface.decode(near_u)[1]
+    out = []
+    for axis, (value, near) in enumerate(((local_u, local_near_u), (v, near_v))):
+        per_chart = [value if p[axis] is None else value + p[axis] * jnp.round((near - value) / p[axis])
+                     for p in periods]
+        out.append(surface._select(k, per_chart))
+    return surface.encode(k, out[0]), out[1]
 
 
 def _unwrap_runs(surface, k, u, v):

@@ -80,6 +80,17 @@ def test_curves_away_from_the_poles_see_only_the_primary_chart():
     assert np.isfinite(float(ec.energy(scene, u_pole, np.zeros(9), np.zeros(9))))
 
 
+def test_a_tether_azimuth_past_pi_is_kept_as_given():
+    """The inverse maps give azimuths in (-pi, pi]; a tether at v0 = 4 (or wrapped into
+    [0, 2 pi) by the tether loop) must keep its own value at the pinned node, else the edge
+    to node 1 spans 2 pi in v (the start was unresolved, status 8, before)."""
+    scene = issue_scene(heading=0.3).replace(tether=(1.0, 4.0))
+    sol = ec.solve(scene, nodes=NODES)
+    assert bool(sol.converged), sol.message
+    assert float(sol.energy) == pytest.approx(great_circle_energy(0.5, 0.1), rel=1e-9)
+    assert float(sol.v[0]) == 4.0 and abs(float(sol.v[1]) - 4.0) < 0.1
+
+
 def test_a_circle_of_polar_radius_005_round_the_pole():
     t = 0.05
     length = 2.0 * math.pi * math.sin(t)
