@@ -222,3 +222,45 @@ def recharted_state(surface, state):
 
     w_new, dw_new = jax.jvp(move, (w,), (dw,))
     return jnp.concatenate([w_new, dw_new])
+
+
+def _plain_in_chart(surface, target, p, periods):
+    """Plain (decoded) coordinates of tether p (encoded) in chart `target` (a Python int),
+    canonical and with periodic coordinates wrapped into [0, period)."""
+    cu, cv = surface.to_chart(jnp.full(jnp.shape(p[..., 0]), target, jnp.int32), p[..., 0], p[..., 1], keep=False)
+    plain = [surface.decode(cu)[1], cv]
+    for axis, period in enumerate(periods):
+        if period is not None:
+            plain[axis] = plain[axis] - period * jnp.floor(plain[axis] / period)
+    return jnp.stack(plain, axis=-1)
+
+
+def _outer_in_primary(surface, p, gradient, hessian, valley):
+    """The tether loop's end point p (encoded, in the chart it was held in) and its outer
+    gradient, Hessian and valley direction in the surface's own chart where that chart is
+    regular at p (not `degenerate`, so the point is a valid `Scene` tether), else in the
+    held chart. With q the reported coordinates and p = f(q) the transition map:
+    dE*/dq = J^T g, d2E*/dq2 = J^T H J + sum_i g_i d2f_i/dq2 (exact, also away from a
+    critical point), a tangent vector d -> J^-1 d. Returns (chart, q plain, gradient,
+    Hessian, valley direction)."""
+    held = surface.decode(p[0])[0]
+    q0 = _plain_in_chart(surface, 0, p, surface.period)
+    degenerate = surface.geometry(q0[0], q0[1]).degenerate
+    chart = jnp.where(degenerate, held, 0)
+    q = jnp.where(degenerate, p, q0)  # encoded in `chart` (chart 0's encoding is plain)
+
+    def to_held(qq):
+        u, v = surface.to_chart(held[None], qq[0][None], qq[1][None])
+        return jnp.concatenate([u, v])
+
+    jac = jax.jacfwd(to_held)(q)
+    curvature = jax.hessian(to_held)(q)  # (2, 2, 2): d2 p_i / dq dq
+    g = jac.T @ gradient
+    h = jac.T @ hessian @ jac + jnp.einsum("i,ijk->jk", gradient, curvature)
+    d = jnp.linalg.solve(jac, valley)
+    d = d * jnp.where(d[jnp.argmax(jnp.abs(d))] < 0, -1.0, 1.0)
+    return chart, jnp.stack([surface.decode(q[0])[1], q[1]]), g, 0.5 * (h + h.T), d
+
+
+outer_in_primary = jax.jit(_outer_in_primary)
+path_in_primary = jax.jit(lambda surface, p: _plain_in_chart(surface, 0, p, surface.period))

@@ -76,6 +76,26 @@ def _box(scene, box, margin):
             tuple(zip(lo, hi, strict=True)))
 
 
+def _chart_boxes(scene, margin):
+    """(lo, hi, periods) tables (charts, 2) for a tether that moves between the surface's
+    charts: each chart's own domain inset by `margin` (a guard: the loop re-charts the
+    tether long before it nears a chart's edge), periodic axes unbounded."""
+    surface = scene.surface
+    lo, hi, periods = [], [], []
+    for j in range(surface.chart_count):
+        domain = surface.domain if j == 0 else surface.charts[j - 1].domain
+        period = surface._chart(j)[3]
+        row_lo, row_hi = [], []
+        for (d_lo, d_hi), p in zip(domain, period, strict=True):
+            bounded = p is None
+            row_lo.append(d_lo + margin if bounded and math.isfinite(d_lo) else -math.inf)
+            row_hi.append(d_hi - margin if bounded and math.isfinite(d_hi) else math.inf)
+        lo.append(row_lo)
+        hi.append(row_hi)
+        periods.append([0.0 if p is None else p for p in period])
+    return jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(periods, dtype=float)
+
+
 def optimize_tether(scene, nodes: int = 64, solver="newton", *,
                     discretisation=disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
@@ -135,6 +155,15 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
     if not _checks.is_concrete(scene.tether):
         raise ValueError("optimize_tether needs a concrete scene (it checks the box in Python).")
     lo, hi, periods, box_used = _box(scene, box, float(margin))
+    # On a surface with an atlas the tether moves between charts (fd2 nodes do; the other
+    # discretisations keep the whole curve in the tether's chart) unless a box in the
+    # surface's own coordinates is given.
+    atlas = scene.surface.atlas and box is None and options.discretisation.name == "fd2"
+    if atlas:
+        lo, hi, periods = _chart_boxes(scene, float(margin))
+        box_used = None
+    else:
+        lo, hi, periods = lo[None], hi[None], periods[None]
     init = check_initial_nodes(init, nodes)
     if headings is None:
         batch = jnp.asarray(scene.heading, dtype=float)[None]
@@ -145,12 +174,12 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         if batch.shape[0] < 1:
             raise ValueError("headings must hold at least one heading.")
     settings = OuterSettings(options, int(max_steps), float(outer_rtol), float(valley_rtol), float(radius),
-                             float(max_radius), follow_branch)
+                             float(max_radius), follow_branch, atlas)
     start = time.perf_counter()
     states = jax.block_until_ready(_optimize_many(scene, batch, init, lo, hi, periods, settings))
     elapsed = time.perf_counter() - start
     result = _result(scene, states, batch, box_used, elapsed, method, discretisation, float(valley_rtol),
-                     periods, multi=headings is not None)
+                     periods, multi=headings is not None, atlas=atlas)
     if warn and not bool(result.converged):
         warnings.warn(f"elasticurve.optimize_tether: {result.message}", RuntimeWarning, stacklevel=2)
     return result

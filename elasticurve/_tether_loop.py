@@ -13,7 +13,20 @@ K headings run one after another. The outer tolerance is relative to E* and floo
 inner solve's energy accuracy; a nearly singular outer Hessian at the end is a valley of
 minima (status 5, its direction returned) rather than something to creep along.
 
-Shapes: tether p (2,); nodes (N, 3) with columns u, v, phi; path arrays (steps, ...).
+On a surface with an atlas (fd2, no user box) the tether is held in whichever chart is
+good for it, by the rule the nodes use (`Surface.best_charts`): every trial point is
+re-charted before its inner solve, so the inner solve, the envelope gradient, the outer
+Hessian, dx*/dp and the next trust-region step are all in the chart of the accepted
+tether, and the loop walks over a pole of the surface's own chart. Nothing is carried from
+one accepted point to the next but the point, the inner nodes and the trust radius (a
+length on the surface): the outer model is exact at each accepted point, so no outer
+quantity needs transforming between charts inside the loop (the result is reported in the
+surface's own chart, `_tether_result`). The box is then each chart's domain inset by the
+margin, a guard only (the tether is re-charted long before it nears a chart's edge).
+Internally a tether in chart k carries u + k * `Surface.chart_offset`, as nodes do.
+
+Shapes: tether p (2,); nodes (N, 3) with columns u, v, phi; path arrays (steps, ...);
+box tables lo, hi, periods (charts, 2).
 """
 
 from __future__ import annotations
@@ -74,6 +87,7 @@ class OuterSettings(NamedTuple):
     radius: float  # initial trust radius, in units of the rod's reference length
     max_radius: float
     follow_branch: bool = True  # reject trials whose inner solution jumped to another branch
+    atlas: bool = False  # the tether moves between the surface's charts (fd2 on an atlas, no box)
 
 
 class _Loop(NamedTuple):
@@ -89,6 +103,8 @@ class _Loop(NamedTuple):
     hessian: jax.Array
     tangent: jax.Array  # (3N, 2) dx*/dp
     raw: dict  # inner solution at the accepted tether
+    nodes: jax.Array  # (N, 3) its nodes as the inner solver holds them (charts encoded), for warm starts
+    planned: jax.Array  # (2,) the step to `trial`, in the accepted tether's chart
     path_tether: jax.Array  # (max_steps, 2) every trial
     path_energy: jax.Array
     path_accepted: jax.Array
@@ -99,31 +115,68 @@ class _Loop(NamedTuple):
     valley: jax.Array  # (2,) valley direction (unit in the surface metric), zero if none
 
 
-def _inner(scene, p, start, options):
+def _inner(scene, p, start, options, atlas=False):
     """One inner solve at tether p from nodes `start` (N, 3), through `solve`'s compiled
     stages, and the outer model there (corrected E*, dE*/dp, d2E*/dp2, dx*/dp, floor,
-    noise) from one more compiled program."""
+    noise) from one more compiled program. Returns (raw, nodes, *model): `nodes` are the
+    inner solver's own (N, 3) (with `atlas`, each in its chart, encoded: the coordinates
+    dx*/dp is in); p may be in any chart (encoded)."""
     sc = eqx.tree_at(lambda s: s.tether, scene, p)
     raw, result, _ = run_stages(sc, start, options)
-    x = raw_nodes(raw).reshape(-1)
+    nodes = result.x.reshape(options.nodes, 3) if atlas else raw_nodes(raw)
+    x = nodes.reshape(-1)
     # The multipliers Newton minimised the augmented Lagrangian with, from its state.
     args = (sc, x, result.lam, result.objective, result.grad_full, result.hessian_full)
     (model,), _, _ = _programs.compile_chain([("tether_model", _tether_model, {"options": options}, lambda: args)])
-    return (raw,) + tuple(model(*args))
+    return (raw, nodes) + tuple(model(*args))
 
 
-def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) -> _Loop:
+def _chart_of(surface, p):
+    """The chart index of tether p (encoded u)."""
+    return surface.decode(p[0])[0]
+
+
+def _wrap_in_chart(surface, p, periods):
+    """`wrap` of p's plain coordinates in its chart (the chart index stays encoded)."""
+    k, u = surface.decode(p[0])
+    plain = wrap(jnp.stack([u, p[1]]), periods)
+    return jnp.stack([surface.encode(k, plain[0]), plain[1]])
+
+
+def rechart(surface, p, periods):
+    """Tether p (encoded) in the chart the nodes' rule gives its point
+    (`Surface.best_charts`), wrapped into [0, period) there; unchanged if it is in that
+    chart already. periods: (charts, 2) table, 0 for a non-periodic coordinate."""
+    k = _chart_of(surface, p)
+    target = jax.lax.stop_gradient(surface.best_charts(surface.position(p[0], p[1])[None])[0])
+    cu, cv = surface.to_chart(target[None], p[0][None], p[1][None], keep=False)
+    moved = _wrap_in_chart(surface, jnp.concatenate([cu, cv]), periods[target])
+    return jnp.where(target == k, p, moved)
+
+
+def _box_of(surface, lo, hi, periods, k):
+    """The box (lo, hi) of chart k in encoded coordinates and its periods, from (charts, 2)
+    tables."""
+    shift = jnp.stack([surface.encode(k, 0.0), jnp.asarray(0.0)]) if surface.atlas else 0.0
+    return lo[k] + shift, hi[k] + shift, periods[k]
+
+
+def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings: OuterSettings) -> _Loop:
     """The outer loop's step after the inner solve at `st.trial`: acceptance, trust radius,
-    convergence test and the next trial with its warm start (one compiled program)."""
+    convergence test and the next trial with its warm start (one compiled program).
+    lo_table, hi_table, period_table: (charts, 2) box of each chart (one row without an
+    atlas)."""
     length = scene.reference.length
     n = settings.inner.nodes
+    surface = scene.surface
 
     def metric_at(p):
         g = scene.surface.geometry(p[0], p[1])
         return jnp.array([[g.a_uu, g.a_uv], [g.a_uv, g.a_vv]])
 
-    def model_step(p, g, h, radius, noise, reach):
-        active = _active(p, g, lo, hi)
+    def model_step(p, g, h, radius, noise, reach, lo, hi):
+        # With an atlas the box is a chart's domain, a guard and no face of the problem.
+        active = jnp.zeros((2,), bool) if settings.atlas else _active(p, g, lo, hi)
         gf, hf, mf = _restrict(g, h, metric_at(p), ~active)
         s = trust_region_step(gf, hf, mf, radius, noise)
         s = jnp.where(active, 0.0, s)
@@ -134,6 +187,7 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
         slope_at_face = g @ s + face * (s @ h @ s)
         length_at_face = face * jnp.sqrt(s @ metric_at(p) @ s)
         to_face = reach & (face > 1.0) & (slope_at_face < 0) & (length_at_face <= settings.max_radius * length)
+        to_face = to_face & (not settings.atlas)
         s = s * jnp.where(to_face, face, 1.0)
         # A step that crosses a face is projected onto the box (the coordinate that meets
         # it stops there, the other goes on), not shortened along its ray.
@@ -142,21 +196,28 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
         return s, predicted, active, gf, hf
 
     first = st.step == 0
-    raw, energy, gradient, hessian, tangent, floor, noise = inner
+    raw, nodes, energy, gradient, hessian, tangent, floor, noise = inner
     finite = jnp.isfinite(energy) & jnp.all(jnp.isfinite(gradient))
     ok = (raw["status"] == inner_status.CONVERGED) & finite
     hessian = jnp.where(ok, hessian, jnp.nan)
     # Acceptance: the first solve if it converged; later ones by the trust-region ratio.
-    s_taken = st.trial - st.tether
-    safe_periods = jnp.where(periods > 0, periods, 1.0)
-    s_taken = jnp.where(periods > 0, s_taken - periods * jnp.round(s_taken / safe_periods), s_taken)
+    s_taken = st.planned  # in the accepted tether's chart (the trial may be held in another)
     # The branch is carried continuously: the trial's inner solution must lie within
     # BRANCH_RATIO of the predicted change dx*/dp s from the warm start (a step along a
     # smooth branch misses it by O(|s|^2); the measured misses are in benchmarks/README.md,
     # tether.py). A jump to another branch of inner minima is rejected like a failed solve.
     pinned = tether_mask(n, 3) == 0
     change = jnp.max(jnp.abs(st.tangent @ s_taken))
-    miss = jnp.max(jnp.where(pinned, 0.0, jnp.abs(raw_nodes(raw).reshape(-1) - st.trial_init.reshape(-1))))
+    if settings.atlas:
+        # Compare in the warm start's charts (its nodes' and the tangent's), the solution's
+        # nodes carried there and shifted by whole periods next to it.
+        start = st.trial_init
+        mu, mv = surface.to_chart(surface.decode(start[:, 0])[0], nodes[:, 0], nodes[:, 1], start[:, 0],
+                                  start[:, 1], keep=False)
+        nodes_there = jnp.stack([mu, mv, nodes[:, 2]], axis=1)
+    else:
+        nodes_there = nodes
+    miss = jnp.max(jnp.where(pinned, 0.0, jnp.abs(nodes_there.reshape(-1) - st.trial_init.reshape(-1))))
     continuous = first | (miss <= BRANCH_RATIO * change + BRANCH_FLOOR) | (not settings.follow_branch)
     ok = ok & continuous
     predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
@@ -176,14 +237,15 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
     def pick(new, old):
         return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
 
-    tether, e_acc, g_acc, h_acc, t_acc, raw_acc, noise_acc = pick(
-        (st.trial, energy, gradient, hessian, tangent, raw, noise),
-        (st.tether, st.energy, st.gradient, st.hessian, st.tangent, st.raw, st.noise))
+    tether, e_acc, g_acc, h_acc, t_acc, raw_acc, nodes_acc, noise_acc = pick(
+        (st.trial, energy, gradient, hessian, tangent, raw, nodes, noise),
+        (st.tether, st.energy, st.gradient, st.hessian, st.tangent, st.raw, st.nodes, st.noise))
+    lo, hi, periods = _box_of(surface, lo_table, hi_table, period_table, _chart_of(surface, tether))
 
     # Convergence at the accepted point: Newton decrement on the free coordinates, against
     # a tolerance relative to E* itself, floored at the inner solve's own energy accuracy
     # rtol (|E*| + floor) (below it the decrement is the inner error, not the outer one).
-    s, _, active, gf, hf = model_step(tether, g_acc, h_acc, radius, noise_acc, grow)
+    s, _, active, gf, hf = model_step(tether, g_acc, h_acc, radius, noise_acc, grow, lo, hi)
     decrement = newton_decrement(gf, hf, noise_acc)
     accuracy = jnp.where(accept, settings.inner.rtol * (jnp.abs(energy) + floor), st.accuracy)
     converged = decrement <= settings.outer_rtol * jnp.abs(e_acc) + accuracy
@@ -205,13 +267,20 @@ def _advance(scene, lo, hi, periods, st: _Loop, inner, settings: OuterSettings) 
 
     # Next trial: the model's step, wrapped; warm start predicted by dx*/dp.
     trial = jnp.clip(tether + s, lo, hi)
-    wrapped = wrap(trial, periods)
-    start = raw_nodes(raw_acc) + (t_acc @ s).reshape(n, 3)
-    start = start.at[:, :2].add(wrapped - trial)
+    planned = trial - tether
+    start = nodes_acc + (t_acc @ planned).reshape(n, 3)
+    if settings.atlas:
+        # Held in the chart its point needs (the step was taken in the accepted one's);
+        # node 0 is the tether, the other nodes keep their charts (the solve re-charts them).
+        wrapped = rechart(surface, _wrap_in_chart(surface, trial, periods), period_table)
+        start = start.at[0, :2].set(wrapped)
+    else:
+        wrapped = wrap(trial, periods)
+        start = start.at[:, :2].add(wrapped - trial)
     state = _Loop(
         step=st.step + 1, done=done, status=status, radius=radius, trial=wrapped,
         trial_init=start, tether=tether, energy=e_acc, gradient=g_acc, hessian=h_acc,
-        tangent=t_acc, raw=raw_acc,
+        tangent=t_acc, raw=raw_acc, nodes=nodes_acc, planned=planned,
         path_tether=st.path_tether.at[st.step].set(st.trial),
         path_energy=st.path_energy.at[st.step].set(energy),
         path_accepted=st.path_accepted.at[st.step].set(accept),
@@ -235,8 +304,11 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
     else:
         x0 = init
     p0 = scene.tether
+    if settings.atlas:  # a tether next to a pole of the surface's own chart starts in another
+        p0 = rechart(scene.surface, p0, periods)
+        x0 = jnp.asarray(x0).at[0, :2].set(p0)
     nan2 = jnp.full((2,), jnp.nan)
-    inner = _inner(scene, p0, x0, options)
+    inner = _inner(scene, p0, x0, options, settings.atlas)
     raw0 = jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype)
                                   if jnp.issubdtype(a.dtype, jnp.floating) else jnp.zeros(a.shape, a.dtype),
                                   inner[0])
@@ -244,7 +316,8 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         step=jnp.asarray(0), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
         radius=jnp.asarray(settings.radius) * scene.reference.length, trial=p0, trial_init=x0,
         tether=p0, energy=jnp.asarray(jnp.nan), gradient=nan2, hessian=jnp.full((2, 2), jnp.nan),
-        tangent=jnp.zeros((3 * options.nodes, 2)), raw=raw0,
+        tangent=jnp.zeros((3 * options.nodes, 2)), raw=raw0, nodes=jnp.full((options.nodes, 3), jnp.nan),
+        planned=jnp.zeros((2,)),
         path_tether=jnp.full((settings.max_steps, 2), jnp.nan),
         path_energy=jnp.full((settings.max_steps,), jnp.nan),
         path_accepted=jnp.zeros((settings.max_steps,), bool),
@@ -260,7 +333,7 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         state = advance(*args)
         if bool(state.done):
             return state
-        inner = _inner(scene, state.trial, state.trial_init, options)
+        inner = _inner(scene, state.trial, state.trial_init, options, settings.atlas)
 
 
 def _optimize_many(scene, headings, init, lo, hi, periods, settings):

@@ -1,17 +1,24 @@
 """Results of the tether loop: `TetherResult` and `TetherPath`, built from the loop's final
 states, and the count of distinct minima of a multi-start.
+
+On a surface with an atlas the loop holds the tether in whichever chart suits it; the
+result reports it (and the gradient, Hessian, valley direction and path) in the surface's
+own chart wherever that chart is regular, so users see familiar coordinates, and says
+which chart otherwise (`TetherResult.chart`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _atlas
 from . import _status as inner_status
 from ._solve import Solution
 from ._tether_loop import CONVERGED, MINIMA, START_FAILED, VALLEY
@@ -23,6 +30,30 @@ from ._tether_loop import CONVERGED, MINIMA, START_FAILED, VALLEY
 MINIMA_DISTANCE = 1e-3
 MINIMA_RTOL = 1e-6
 
+
+class _Reported(NamedTuple):
+    """The fields of the loop's final states `_result` reads, in the reported charts."""
+
+    step: jax.Array
+    status: jax.Array
+    energy: jax.Array
+    tether: jax.Array
+    gradient: jax.Array
+    hessian: jax.Array
+    decrement: jax.Array
+    active: jax.Array
+    valley: jax.Array
+    accuracy: jax.Array
+    raw: dict
+    path_tether: jax.Array
+    path_energy: jax.Array
+    path_accepted: jax.Array
+    chart: jax.Array
+    held_chart: jax.Array
+
+    @classmethod
+    def of(cls, fields):
+        return cls(**{name: fields[name] for name in cls._fields})
 
 
 class TetherPath(eqx.Module):
@@ -54,6 +85,14 @@ class TetherResult(eqx.Module):
     (a symmetry orbit that is a coordinate line, e.g. the helicoid's v); `minimum_index`
     (K,) labels each start's minimum (-1 for a start that did not converge). A single
     start has n_distinct_minima 1 if it converged, else 0.
+
+    On a surface with an atlas (fd2, box=None) the loop moves the tether between charts
+    (over the poles of the surface's own chart); `box` is then None (the whole surface).
+    `chart` is the chart that `tether`, `gradient`, `hessian` and `valley_direction` are
+    expressed in: 0, the surface's own, wherever it is regular at the tether (so
+    `scene.replace(tether=result.tether)` is valid), else the chart the loop held the
+    tether in (`held_chart`; coordinates plain, e.g. `surface.chart_coordinates(u, v,
+    chart=0, source=1)` maps them). `path.tether` is always in the surface's own chart.
     """
 
     energy: jax.Array
@@ -67,8 +106,10 @@ class TetherResult(eqx.Module):
     decrement: jax.Array
     on_boundary: jax.Array
     valley_direction: jax.Array
-    box: tuple = eqx.field(static=True)
+    box: tuple | None = eqx.field(static=True)
     time: float
+    chart: jax.Array | int = 0
+    held_chart: jax.Array | int = 0
     n_distinct_minima: int = 0
     minimum_index: np.ndarray | None = None
     headings: jax.Array | None = None
@@ -84,8 +125,12 @@ class TetherResult(eqx.Module):
         return inner_status.describe(self.status, inner_status.OUTER)
 
     def summary(self) -> str:
+        chart = int(np.asarray(self.chart).reshape(-1)[0])
+        held = int(np.asarray(self.held_chart).reshape(-1)[0])
+        where = "" if chart == 0 else f" in chart {chart}"
         lines = [f"E*/Sigma = {float(self.energy):.12e} at tether (u0, v0) = "
-                 f"({float(self.tether[0]):.9f}, {float(self.tether[1]):.9f})",
+                 f"({float(self.tether[0]):.9f}, {float(self.tether[1]):.9f}){where}"
+                 + ("" if held == chart else f" (held in chart {held} by the loop)"),
                  f"dE*/d(u0, v0) = ({float(self.gradient[0]):.2e}, {float(self.gradient[1]):.2e}), "
                  f"{self.inner_solves} inner solves, {self.time:.2f} s",
                  f"status: {self.message}"]
@@ -101,28 +146,40 @@ class TetherResult(eqx.Module):
 
 
 def _distinct_minima(scene, states, valley_rtol, periods):
-    """(count, labels): the distinct minima among the starts (see `TetherResult`)."""
+    """(count, labels): the distinct minima among the starts (see `TetherResult`); the
+    states' tethers and valley directions in the charts of `states.chart` (periods: the
+    (charts, 2) table)."""
+    surface = scene.surface
     status = np.asarray(states.status)
     energy = np.asarray(states.energy)
     accuracy = np.asarray(states.accuracy)
+    charts = np.asarray(states.chart)
     tether = np.asarray(states.tether)
+    if surface.atlas:
+        tether = np.stack([np.asarray(surface.encode(charts, tether[:, 0])), tether[:, 1]], axis=1)
+    encoded = tether
     valley = np.asarray(states.valley)
-    periods = np.asarray(periods)
-    position = np.asarray(scene.surface.positions(tether[:, 0], tether[:, 1]))
+    position = np.asarray(surface.positions(encoded[:, 0], encoded[:, 1]))
     length = float(scene.reference.length)
 
     def off_valley(i, j):
         # Distance of tether j from the line through tether i along i's valley direction,
         # in the metric at i (coordinate differences wrapped on periodic axes).
-        delta = tether[j] - tether[i]
+        periods = np.asarray(periods_table)[min(int(charts[i]), len(periods_table) - 1)]
+        other = encoded[j]
+        if charts[j] != charts[i]:
+            other = np.asarray(jnp.concatenate(surface.to_chart(jnp.asarray([int(charts[i])]), other[:1], other[1:],
+                                                                encoded[i, :1], encoded[i, 1:])))
+        delta = other - encoded[i]
         safe = np.where(periods > 0, periods, 1.0)
         delta = np.where(periods > 0, delta - safe * np.round(delta / safe), delta)
-        g = scene.surface.geometry(jnp.asarray(tether[i, 0]), jnp.asarray(tether[i, 1]))
+        g = surface.geometry(jnp.asarray(encoded[i, 0]), jnp.asarray(encoded[i, 1]))
         metric = np.array([[float(g.a_uu), float(g.a_uv)], [float(g.a_uv), float(g.a_vv)]])
         d = valley[i]
         across = delta - (delta @ metric @ d) * d
         return math.sqrt(max(float(across @ metric @ across), 0.0))
 
+    periods_table = np.asarray(periods)
     labels = np.full(status.shape, -1)
     representatives = []
     for i in np.flatnonzero(np.isin(status, MINIMA)):
@@ -141,7 +198,29 @@ def _distinct_minima(scene, states, valley_rtol, periods):
     return len(representatives), labels
 
 
-def _result(scene, states, headings, box, elapsed, method, discretisation, valley_rtol, periods, multi):
+def _in_primary(scene, states, atlas):
+    """The loop's final states with tether, gradient, Hessian, valley direction and path in
+    the surface's own chart where it is regular (`_atlas._outer_in_primary`), and the
+    fields `chart` and `held_chart` added (a dict of the states' fields)."""
+    fields = states._asdict()
+    count = np.asarray(states.status).shape[0]
+    zeros = np.zeros((count,), np.int32)
+    if not atlas:
+        return fields | dict(chart=zeros, held_chart=zeros)
+    surface = scene.surface
+    out = [_atlas.outer_in_primary(surface, states.tether[i], states.gradient[i], states.hessian[i],
+                                   states.valley[i]) for i in range(count)]
+    chart, tether, gradient, hessian, valley = (jnp.stack(parts) for parts in zip(*out, strict=True))
+    held = surface.decode(states.tether[:, 0])[0]
+    path = _atlas.path_in_primary(surface, states.path_tether)
+    return fields | dict(chart=chart, held_chart=held, tether=tether, gradient=gradient, hessian=hessian,
+                         valley=valley, path_tether=path)
+
+
+def _result(scene, states, headings, box, elapsed, method, discretisation, valley_rtol, periods, multi,
+            atlas=False):
+    states = _Reported.of(_in_primary(scene, states, atlas))
+
     def build(st, i=None):
         take = (lambda a: a) if i is None else (lambda a: a[i])
         st = jax.tree_util.tree_map(take, st)
@@ -152,8 +231,8 @@ def _result(scene, states, headings, box, elapsed, method, discretisation, valle
         return TetherResult(energy=st.energy, tether=st.tether, solution=solution, path=path,
                             inner_solves=count, status=st.status, gradient=st.gradient,
                             hessian=st.hessian, decrement=st.decrement, on_boundary=st.active,
-                            valley_direction=st.valley, box=box, time=elapsed,
-                            n_distinct_minima=int(int(st.status) in MINIMA))
+                            valley_direction=st.valley, box=box, time=elapsed, chart=st.chart,
+                            held_chart=st.held_chart, n_distinct_minima=int(int(st.status) in MINIMA))
 
     energies = np.asarray(states.energy)
     usable = np.where(np.isfinite(energies) & (np.asarray(states.status) != START_FAILED), energies, np.inf)
@@ -169,7 +248,8 @@ def _result(scene, states, headings, box, elapsed, method, discretisation, valle
                           inner_solves=np.asarray(states.step), status=states.status,
                           gradient=states.gradient, hessian=states.hessian, decrement=states.decrement,
                           on_boundary=states.active, valley_direction=states.valley, box=box, time=elapsed,
-                          n_distinct_minima=count, minimum_index=labels)
+                          chart=states.chart, held_chart=states.held_chart, n_distinct_minima=count,
+                          minimum_index=labels)
     fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
     return TetherResult(**(fields | dict(inner_solves=total, headings=headings, starts=starts,
                                          n_distinct_minima=count, minimum_index=labels)))
