@@ -264,3 +264,66 @@ def _outer_in_primary(surface, p, gradient, hessian, valley):
 
 outer_in_primary = jax.jit(_outer_in_primary)
 path_in_primary = jax.jit(lambda surface, p: _plain_in_chart(surface, 0, p, surface.period))
+
+
+def edge_stretch(surface, w, length):
+    """fd2's stretch of every edge (N-1,) with each edge in the chart of its second node
+    and its first node carried there, the metric averaged over its ends (as
+    `fd2_samples`)."""
+    n = w.shape[0]
+    ds = length / (n - 1)
+    _, prv = neighbours(surface, w)
+    both = jnp.concatenate([prv, w[1:]])
+    a_uu, a_uv, a_vv = (0.5 * (a[: n - 1] + a[n - 1:]) for a in surface.first_form(both[:, 0], both[:, 1]))
+    du, dv = (w[1:, 0] - prv[:, 0]) / ds, (w[1:, 1] - prv[:, 1]) / ds
+    return jnp.sqrt(a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2)
+
+
+def retract(objective, x, step):
+    """`Objective.retract` (fd2) on a surface with charts: x + step with every edge's
+    stretch set to its linearised prediction, marching from the tether, each edge in the
+    chart of its second node (the retracted first node carried into it by the transition
+    map, as fd2 evaluates the edge), so that a curve across charts keeps Newton's steps
+    long where stretching is stiff."""
+    problem = objective.problem
+    surface, n, c = problem.surface, problem.nodes, objective.components
+    ds = problem.length / (n - 1)
+
+    def stretch(y):
+        return edge_stretch(surface, objective.nodes(y)[:, :2], problem.length)
+
+    target, d_target = jax.jvp(stretch, (x,), (step,))
+    target = target + d_target
+    moved = (x + step).reshape(n, c)
+    w_new = moved[:, :2]
+    _, prv = neighbours(surface, w_new)
+    edges = w_new[1:] - prv  # edge i in the chart of node i + 1
+    k = surface.decode(w_new[:, 0])[0]
+
+    def metric_at(w):
+        a_uu, a_uv, a_vv = surface.first_form(w[0], w[1])
+        return jnp.array([[a_uu, a_uv], [a_uv, a_vv]])
+
+    def march(w_i, inputs):
+        edge, want, k_next, anchor = inputs
+        cu, cv = surface.to_chart(k_next[None], w_i[:1], w_i[1:], anchor[:1], anchor[1:])
+        start = jnp.concatenate([cu, cv])
+        a_i = metric_at(start)
+        direction = edge / jnp.maximum(jnp.sqrt(edge @ edge), 1e-300)
+
+        def newton(_, sigma):
+            a_next = metric_at(start + sigma * direction)
+            quad = direction @ (0.5 * (a_i + a_next)) @ direction
+            return sigma - (sigma * jnp.sqrt(quad) / ds - want) * ds / jnp.sqrt(quad)
+
+        sigma = jax.lax.fori_loop(0, 3, newton, jnp.sqrt(edge @ edge))
+        sigma = jnp.where(jnp.isfinite(sigma) & (sigma > 0), sigma, jnp.sqrt(edge @ edge))
+        w_next = start + sigma * direction
+        return w_next, w_next
+
+    _, rest = jax.lax.scan(march, w_new[0], (edges, target, k[1:], w_new[1:]))
+    # A node whose chart index the march would change (a step of a whole chart offset) is
+    # no retraction: keep the plain step there.
+    rest = jnp.where((surface.decode(rest[:, 0])[0] == k[1:])[:, None], rest, w_new[1:])
+    retracted = moved.at[1:, :2].set(rest).reshape(-1)
+    return jnp.where(objective.mask > 0, retracted, x + step)

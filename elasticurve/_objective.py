@@ -152,6 +152,8 @@ class Objective(eqx.Module):
             return x + step
         if isinstance(disc, disc_mod.Spline):
             return self._retract_spline(x, step)
+        if self.problem.surface.atlas:  # each edge in its second node's chart, as fd2 evaluates it (issue 16)
+            return _atlas.retract(self, x, step)
         n, c = self.problem.nodes, self.components
         target, d_target = jax.jvp(self.edge_stretch, (x,), (step,))
         target = target + d_target
@@ -184,8 +186,6 @@ class Objective(eqx.Module):
         w0 = w_new[0]
         _, rest = jax.lax.scan(march, (w0, metric_at(w0)), (edges, target))
         retracted = moved.at[1:, :2].set(rest).reshape(-1)
-        if surface.atlas:  # edges are coordinate differences: only within one chart (issue 16)
-            retracted = jnp.where(_atlas.single_chart(surface, w_new), retracted, x + step)
         return jnp.where(self.mask > 0, retracted, x + step)
 
     def _retract_spline(self, x, step):

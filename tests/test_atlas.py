@@ -43,7 +43,11 @@ def test_the_issue_rod_heading_over_the_pole_is_the_great_circle(over_the_pole):
     assert xyz[0, 0] > 0 > xyz[-1, 0] and np.max(xyz[:, 2]) > math.cos(0.02)
     # A great circle: every point lies on a plane through the centre (the heading is free,
     # and every great circle through the tether has this energy).
-    assert np.linalg.svd(xyz, compute_uv=False)[-1] < 1e-6  # fd2: O(ds^2) off the plane
+    # fd2 off the plane: its stencils are evaluated in the charts of their nodes, so the
+    # discrete energy is not exactly invariant under the rotations about the tether and its
+    # minimiser is a great circle to O(ds^2) = 1e-3 only (measured 6.2e-6 here, 3.9e-7
+    # before the atlas retraction, which ends on another member of the family).
+    assert np.linalg.svd(xyz, compute_uv=False)[-1] < 2e-5
     assert np.all(np.isfinite(np.asarray(sol.u))) and np.all(np.isfinite(np.asarray(sol.stretch)))
 
 
@@ -61,8 +65,10 @@ def test_energy_and_fields_do_not_depend_on_the_chart(over_the_pole):
     f0 = ec.curve_fields(scene, sol.u, sol.v, sol.phi)
     f1 = ec.curve_fields(scene, u1, v1, sol.phi, chart=1)
     for name in ("xyz", "stretch", "k_g", "k_n", "tau_g", "axial_stress", "u", "v", "phi"):
-        np.testing.assert_allclose(np.asarray(f1[name]), np.asarray(f0[name]), rtol=1e-12, atol=1e-12,
-                                   err_msg=name)
+        # k_g is a second difference over ds^2 = 1e-3 of coordinates carried through the
+        # transition maps (rounding 1e-15): 3.3e-12 apart on this geodesic (k_g ~ 1e-12).
+        np.testing.assert_allclose(np.asarray(f1[name]), np.asarray(f0[name]), rtol=1e-12,
+                                   atol=1e-11 if name == "k_g" else 1e-12, err_msg=name)
     np.testing.assert_allclose(np.asarray(f0["stretch"]), np.asarray(sol.stretch), rtol=1e-12)
 
 
@@ -210,3 +216,23 @@ def test_a_sweep_over_headings_crosses_the_pole_as_solve_does():
         sol = ec.solve(scene.replace(heading=heading), nodes=NODES)
         assert float(result.energy[i]) == pytest.approx(float(sol.energy), rel=1e-12)
         np.testing.assert_allclose(np.asarray(result.fields["u"][i]), np.asarray(sol.u), atol=1e-9)
+
+
+def _pear_radius(c, e):
+    return 1.0 + e * c**2 + 0.1 * e * c**3
+
+
+@pytest.mark.slow  # a revolution surface's own programs (30-60 s of compiling)
+def test_a_pear_rod_over_the_pole_converges():
+    """The issue's rod on a pear shape, heading over the pole: its nodes span both charts,
+    and Newton's retraction now marches each edge in its second node's chart (it was off
+    across charts, so the stiff stretch made the line search crawl: the iteration limit,
+    200, at E = 5.2750e-4; 247 iterations with a budget of 1000). Converged, and the
+    energy of the solution re-charted by the rule is the solve's."""
+    pear = surfaces.revolution(_pear_radius, {"e": 0.3})
+    scene = issue_scene(surface=pear)
+    sol = ec.solve(scene, nodes=32)
+    assert bool(sol.converged), sol.message
+    assert int(sol.iterations) <= 80
+    assert float(sol.energy) == pytest.approx(5.2432607590582e-4, rel=1e-9)  # the 1000-iteration solve's
+    assert float(ec.energy(scene, sol.u, sol.v, sol.phi)) == pytest.approx(float(sol.energy), rel=1e-12)

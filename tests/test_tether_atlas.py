@@ -136,7 +136,8 @@ def test_the_tether_crosses_the_pole_to_the_minimum(over_the_pole):
     # Reported in the surface's own chart (regular there), v0 on the -y side.
     assert int(result.chart) == 0 and int(result.held_chart) == 0 and result.box is None
     assert float(result.tether[0]) == pytest.approx(u_min, abs=1e-4)
-    assert float(result.tether[1]) == pytest.approx(1.5 * math.pi, abs=1e-9)
+    # v0 by the mirror symmetry; E* is flat to 1e-20 over the 1e-8 the loop leaves in it.
+    assert float(result.tether[1]) == pytest.approx(1.5 * math.pi, abs=1e-6)
     assert float(result.energy) == pytest.approx(e_min, rel=1e-9)
     assert float(result.energy) < 0.1 * float(result.path.energy[0])
     assert np.max(np.abs(np.asarray(result.gradient))) < 1e-9 * float(result.path.energy[0])
@@ -262,3 +263,33 @@ def test_the_reported_chart_transform_is_exact():
     jac = np.asarray(jax.jacfwd(to_held)(jnp.asarray(q)))
     first_order = jac.T @ np.asarray(h1) @ jac
     assert np.max(np.abs(first_order - np.asarray(h0))) > 1e3 * np.max(np.abs(np.asarray(h - h0)))
+
+
+def test_a_tether_on_the_pole_is_reported_in_the_chart_it_is_held_in():
+    """The surface's own chart is singular on its pole: a tether there keeps the held
+    chart's coordinates (and says so); next to the pole it is reported in the own chart."""
+    from elasticurve import _atlas
+
+    surface = ellipsoid()
+    g, h, d = jnp.array([1e-3, -2e-3]), jnp.array([[2.0, 0.1], [0.1, 1.0]]), jnp.array([0.0, 1.0])
+    on_pole = jnp.array([float(surface.encode(1, math.pi / 2)), math.pi / 2])
+    chart, q, g_q, h_q, d_q = _atlas.outer_in_primary(surface, on_pole, g, h, d)
+    assert int(chart) == 1
+    np.testing.assert_allclose(q, [math.pi / 2, math.pi / 2], atol=1e-15)
+    np.testing.assert_allclose(g_q, g, atol=1e-15)
+    np.testing.assert_allclose(h_q, h, atol=1e-15)
+    np.testing.assert_allclose(d_q, d, atol=1e-15)
+    near = jnp.array([float(surface.encode(1, math.pi / 2)), math.pi / 2 - 1e-3])
+    chart, q, *_ = _atlas.outer_in_primary(surface, near, g, h, d)
+    assert int(chart) == 0 and 0 < float(q[0]) < 2e-3 and float(q[1]) == pytest.approx(math.pi / 2)
+
+
+def test_multi_start_over_the_pole_counts_the_mirror_minima(over_the_pole):
+    """Heading pi points the rod over the pole to -y: its branch's minimum is the mirror
+    image (tether at v0 = pi / 2); two distinct minima of equal energy."""
+    result = ec.optimize_tether(scene(), N, headings=(0.0, math.pi), warn=False)
+    assert np.all(np.asarray(result.starts.status) == _tether.CONVERGED)
+    np.testing.assert_allclose(np.asarray(result.starts.energy), float(over_the_pole.energy), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(result.starts.tether[0]), np.asarray(over_the_pole.tether), atol=1e-9)
+    assert float(result.starts.tether[1, 1]) == pytest.approx(math.pi / 2, abs=1e-6)
+    assert result.n_distinct_minima == 2
