@@ -17,8 +17,17 @@ number of distinct minima it found), and E*(u0) along the inner solves' branches
 descent from u0 = 0.6 reaches the compatible helix at u0 = 1.
 Writes benchmarks/results/tether.csv, tether.md, tether_branches.csv and tether_paths.png.
 
+With --atlas (issue 16), only the tether over a pole: the built-in `surfaces.ellipsoid(1,
+1.2, 0.8)` with its two polar charts, a rod kbar = 0.4, L = 1 tethered at (0.3, pi/2)
+pointing away from the z-pole (E* is least with the rod centred on that pole, the tether
+on the far side of it): the gradient loop with the atlas, the same loop on the single
+chart (`atlas=False`), and Nelder-Mead on E* in the surface's own coordinates (with the
+atlas, so that every evaluation is defined); writes tether_atlas.csv and tether_atlas.md.
+(A round sphere has no such scene: every rotation is a symmetry, so E* is constant.)
+
     python benchmarks/tether.py                # full size (64 nodes)
     python benchmarks/tether.py --nodes 32     # reduced size for development
+    python benchmarks/tether.py --atlas        # the tether over a pole only
 """
 
 from __future__ import annotations
@@ -164,7 +173,11 @@ def main():
                         help="only rerun the helicoid branches (tether_branches.csv) and rewrite tether.md")
     parser.add_argument("--markdown", action="store_true",
                         help="only rewrite tether.md from this node count's tether.csv and tether_branches.csv")
+    parser.add_argument("--atlas", action="store_true", help="only the tether over a pole (tether_atlas.md)")
     args = parser.parse_args()
+    if args.atlas:
+        run_atlas(args.nodes)
+        return
     if args.markdown or args.branches:
         rows, branches = read_results(args.nodes)
         if args.branches:
@@ -429,6 +442,73 @@ def write_paths(paths, nodes):
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(RESULTS / f"tether_paths{suffix}.png", dpi=120)
+
+
+def over_the_pole_scene(atlas=True):
+    return ec.Scene(surfaces.ellipsoid(1.0, 1.2, 0.8, atlas=atlas), ec.ReferenceCurve(kappa=0.4, length=1.0),
+                    EXTENSIBLE, tether=(0.3, math.pi / 2), heading=0.0)
+
+
+def run_atlas(nodes):
+    """The tether over a pole: the loop with and without the atlas, and Nelder-Mead."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for label, atlas in (("gradient loop, two charts", True), ("gradient loop, single chart (atlas=False)", False)):
+        scene = over_the_pole_scene(atlas)
+        start = time.perf_counter()
+        ec.optimize_tether(scene, nodes, warn=False)
+        first = time.perf_counter() - start
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            result = ec.optimize_tether(scene, nodes, warn=False)
+            times.append(time.perf_counter() - start)
+        print(label, result.summary(), flush=True)
+        path = np.asarray(result.path.tether)
+        accepted = np.asarray(result.path.accepted)
+        y = 1.2 * np.sin(path[accepted, 0]) * np.sin(path[accepted, 1])  # y of the accepted tethers
+        # Trials next to the surface's own pole: the quality rule holds them in the x-polar chart.
+        quality = np.asarray(scene.surface.chart_quality(0, jnp.asarray(path[:, 0]), jnp.asarray(path[:, 1])))
+        rows.append(dict(method=label, energy=float(result.energy), u0=float(result.tether[0]),
+                         v0=float(result.tether[1]), inner_solves=result.inner_solves,
+                         accepted=int(accepted.sum()), trials_in_x_chart=int(np.sum(quality < 0.5)) if atlas else 0,
+                         crossed_pole=bool(y[0] > 0 and y[-1] < -0.1), first_call_s=first,
+                         warm_s=float(np.median(times)),
+                         status=int(result.status), message=result.message.split(":")[0]))
+    scene = over_the_pole_scene(True)
+    box = ((1e-3, math.pi - 1e-3), (0.0, 2 * math.pi))
+    out, evaluations, nm_time = run_nelder_mead(scene, nodes, box, None)
+    energies = np.asarray(evaluations.energies)
+    k = int(np.argmin(np.where(np.isfinite(energies), energies, np.inf)))
+    target = rows[0]["energy"] * (1 + 1e-9)
+    reached = np.flatnonzero(np.minimum.accumulate(np.where(np.isfinite(energies), energies, np.inf)) <= target)
+    rows.append(dict(method="Nelder-Mead on E*(u0, v0), own chart, two-chart inner solves",
+                     energy=float(energies[k]), u0=float(evaluations.points[k][0]), v0=float(evaluations.points[k][1]),
+                     inner_solves=len(energies), accepted=0, trials_in_x_chart=0,
+                     crossed_pole=bool(1.2 * math.sin(evaluations.points[k][0]) * math.sin(evaluations.points[k][1]) < -0.1),
+                     first_call_s=math.nan,
+                     warm_s=nm_time, status=-1,
+                     message=f"{out.message}; reached the loop's E* (1e-9) after "
+                             f"{int(reached[0]) + 1 if reached.size else 'never'} solves"))
+    suffix = "" if nodes == 64 else f"_n{nodes}"
+    with open(RESULTS / f"tether_atlas{suffix}.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = [f"The tether over a pole (issue 16), {nodes} nodes: `surfaces.ellipsoid(1, 1.2, 0.8)`, kbar = 0.4, "
+             "L = 1, gamma 0.1, nu 0.5, tether (0.3, pi/2) with the rod pointing away from the z-pole; E* is "
+             "least with the rod centred on that pole (tether on the -y side). fd2, Newton inner solves. "
+             "Wall times: first call (tracing and compiling included, persistent cache as found) and the "
+             "median of 3 warm calls; other sessions were compiling on the machine at the time, so timings "
+             "may be a little high.", "",
+             "| method | E*/Sigma | (u0, v0) | inner solves (accepted) | trials held in the x-polar chart | "
+             "ended across the pole (y0 < -0.1) | first call [s] | warm [s] | status |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['energy']:.10e} | ({r['u0']:.6f}, {r['v0']:.6f}) | {r['inner_solves']} "
+                     f"({r['accepted']}) | {r['trials_in_x_chart']} | {'yes' if r['crossed_pole'] else 'no'} | "
+                     f"{r['first_call_s']:.2f} | {r['warm_s']:.2f} | {r['message']} |")
+    (RESULTS / f"tether_atlas{suffix}.md").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
