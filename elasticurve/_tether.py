@@ -115,6 +115,10 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
             `jax.vmap`; the result is the lowest, `result.starts` holds all K.
         box: ((u_min, u_max), (v_min, v_max)), None for an axis (or the whole box) means
             the surface's own domain, inset by `margin`; periodic axes are then unbounded.
+            On a surface with an atlas (fd2), box=None frees the tether over the whole
+            surface: it is held in whichever chart suits its point (over the poles of the
+            surface's own chart) and reported in the surface's own chart where that is
+            regular (`TetherResult.chart`); a box keeps it in the surface's own chart.
         max_steps: budget of inner solves per start (the first included).
         outer_rtol: stop when the outer Newton decrement g^T H^-1 g / 2 on the free
             coordinates, the predicted energy still to gain, is below
