@@ -485,7 +485,8 @@ def run_atlas(nodes):
     rows.append(dict(method="Nelder-Mead on E*(u0, v0), own chart, two-chart inner solves",
                      energy=float(energies[k]), u0=float(evaluations.points[k][0]), v0=float(evaluations.points[k][1]),
                      inner_solves=len(energies), accepted=0, trials_in_x_chart=0,
-                     crossed_pole=bool(1.2 * math.sin(evaluations.points[k][0]) * math.sin(evaluations.points[k][1]) < -0.1),
+                     crossed_pole=bool(1.2 * math.sin(evaluations.points[k][0])
+                                       * math.sin(evaluations.points[k][1]) < -0.1),
                      first_call_s=math.nan,
                      warm_s=nm_time, status=-1,
                      message=f"{out.message}; reached the loop's E* (1e-9) after "

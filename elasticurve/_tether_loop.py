@@ -131,6 +131,13 @@ def _inner(scene, p, start, options, atlas=False):
     return (raw, nodes) + tuple(model(*args))
 
 
+def _charted(surface, settings) -> bool:
+    """The inner nodes carry their charts (fd2 on an atlas, with or without a box): warm
+    starts and the branch test then work in the inner solver's own coordinates, those of
+    dx*/dp (static)."""
+    return surface.atlas and settings.inner.discretisation.name == "fd2"
+
+
 def _chart_of(surface, p):
     """The chart index of tether p (encoded u)."""
     return surface.decode(p[0])[0]
@@ -169,6 +176,7 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     length = scene.reference.length
     n = settings.inner.nodes
     surface = scene.surface
+    charted = _charted(surface, settings)
 
     def metric_at(p):
         g = scene.surface.geometry(p[0], p[1])
@@ -208,7 +216,7 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     # tether.py). A jump to another branch of inner minima is rejected like a failed solve.
     pinned = tether_mask(n, 3) == 0
     change = jnp.max(jnp.abs(st.tangent @ s_taken))
-    if settings.atlas:
+    if charted:
         # Compare in the warm start's charts (its nodes' and the tangent's), the solution's
         # nodes carried there and shifted by whole periods next to it.
         start = st.trial_init
@@ -269,10 +277,12 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     trial = jnp.clip(tether + s, lo, hi)
     planned = trial - tether
     start = nodes_acc + (t_acc @ planned).reshape(n, 3)
-    if settings.atlas:
+    if charted:
         # Held in the chart its point needs (the step was taken in the accepted one's);
         # node 0 is the tether, the other nodes keep their charts (the solve re-charts them).
-        wrapped = rechart(surface, _wrap_in_chart(surface, trial, periods), period_table)
+        wrapped = _wrap_in_chart(surface, trial, periods)
+        if settings.atlas:
+            wrapped = rechart(surface, wrapped, period_table)
         start = start.at[0, :2].set(wrapped)
     else:
         wrapped = wrap(trial, periods)
@@ -308,7 +318,7 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         p0 = rechart(scene.surface, p0, periods)
         x0 = jnp.asarray(x0).at[0, :2].set(p0)
     nan2 = jnp.full((2,), jnp.nan)
-    inner = _inner(scene, p0, x0, options, settings.atlas)
+    inner = _inner(scene, p0, x0, options, _charted(scene.surface, settings))
     raw0 = jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype)
                                   if jnp.issubdtype(a.dtype, jnp.floating) else jnp.zeros(a.shape, a.dtype),
                                   inner[0])
@@ -333,7 +343,7 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         state = advance(*args)
         if bool(state.done):
             return state
-        inner = _inner(scene, state.trial, state.trial_init, options, settings.atlas)
+        inner = _inner(scene, state.trial, state.trial_init, options, _charted(scene.surface, settings))
 
 
 def _optimize_many(scene, headings, init, lo, hi, periods, settings):

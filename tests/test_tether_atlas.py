@@ -293,3 +293,17 @@ def test_multi_start_over_the_pole_counts_the_mirror_minima(over_the_pole):
     np.testing.assert_allclose(np.asarray(result.starts.tether[0]), np.asarray(over_the_pole.tether), atol=1e-9)
     assert float(result.starts.tether[1, 1]) == pytest.approx(math.pi / 2, abs=1e-6)
     assert result.n_distinct_minima == 2
+
+
+def test_a_box_keeps_the_tether_in_the_own_chart():
+    """A box is in the surface's own coordinates: the tether stays in that chart and in the
+    box, and with the minimum outside it the loop stops on a face (status 1), the inner
+    nodes in their own charts all along."""
+    box = ((0.2, 1.0), (1.0, 2.0))
+    result = ec.optimize_tether(scene(), N, box=box, warn=False)
+    assert int(result.status) == _tether.BOUNDARY and not bool(result.converged)
+    assert result.box == box and int(result.held_chart) == 0 and int(result.chart) == 0
+    assert bool(np.any(np.asarray(result.on_boundary)))
+    path = np.asarray(result.path.tether)
+    assert np.all((path[:, 0] >= 0.2) & (path[:, 0] <= 1.0) & (path[:, 1] >= 1.0) & (path[:, 1] <= 2.0))
+    assert float(result.energy) < float(result.path.energy[0])
