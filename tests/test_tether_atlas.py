@@ -194,34 +194,23 @@ ACROSS_THE_POLE = [(math.pi / 2, math.pi / 2 - 0.08), (math.pi / 2, math.pi / 2)
                    (math.pi / 2 + 0.05, math.pi / 2 + 0.1)]
 
 
+def _model(q, chart=1):
+    """E*, dE*/dp and d2E*/dp2 at tether q (chart `chart`) as the loop computes them."""
+    options = _solve.entry_options(scene(), N, "newton", None, "fd2", {})
+    sc, nodes = _at(q, chart)
+    raw, _, energy, gradient, hessian, *_ = _tether_loop._inner(sc, sc.tether, nodes, options, atlas=True)
+    assert int(raw["status"]) == 0
+    return float(energy), np.asarray(gradient), np.asarray(hessian)
+
+
 @pytest.mark.parametrize("p", ACROSS_THE_POLE, ids=["next-to", "on", "across"])
 def test_outer_derivatives_across_the_pole_match_finite_differences(p):
     """In the chart the loop holds the tether in there: the outer model's dE*/dp and
-    d2E*/dp2 (`_tether_model`, as the loop computes them) and the public envelope gradient
-    agree with central differences of E* (`ec.equilibrium_energy` values) and of the
-    model's gradient."""
-    import jax
-
-    options = _solve.entry_options(scene(), N, "newton", None, "fd2", {})
+    d2E*/dp2 (`_tether_model`, as the loop computes them) agree with central differences
+    of E* (each a converged inner solve from the geodesic start at that tether, corrected
+    as `ec.equilibrium_energy` corrects it) and of the model's gradient."""
     h = 1e-3
-
-    def model(q):
-        sc, nodes = _at(q, 1)
-        raw, _, energy, gradient, hessian, *_ = _tether_loop._inner(sc, sc.tether, nodes, options, atlas=True)
-        assert int(raw["status"]) == 0
-        return float(energy), np.asarray(gradient), np.asarray(hessian)
-
-    def energy(q):
-        sc, _ = _at(q, 1)
-        e, aux = ec.equilibrium_energy(sc, N, has_aux=True)
-        assert int(aux["status"]) == 0
-        return float(e)
-
-    e0, g0, h0 = model(p)
-    assert e0 == pytest.approx(energy(p), rel=1e-12)
-    sc, _ = _at(p, 1)
-    public = np.asarray(jax.grad(lambda s: ec.equilibrium_energy(s, N))(sc).tether)
-    np.testing.assert_allclose(public, g0, rtol=1e-9, atol=1e-12 * np.max(np.abs(g0)))
+    e0, g0, h0 = _model(p)
     scale = np.max(np.abs(g0))
     assert scale > 1e-4  # a landscape with a slope here (the rod is off-centre)
     for i in range(2):
@@ -230,10 +219,24 @@ def test_outer_derivatives_across_the_pole_match_finite_differences(p):
             q[i] = t
             return q
 
-        fd = central_difference(lambda t, i=i: energy(along(t)), p[i], h)
+        fd = central_difference(lambda t, i=i: _model(along(t))[0], p[i], h)
         assert abs(g0[i] - fd) <= 1e-6 * scale, (i, g0[i], fd)
-        column = central_difference(lambda t, i=i: model(along(t))[1], p[i], h)
+        column = central_difference(lambda t, i=i: _model(along(t))[1], p[i], h)
         np.testing.assert_allclose(h0[:, i], column, atol=1e-5 * np.max(np.abs(h0)), err_msg=f"column {i}")
+
+
+@pytest.mark.slow  # two more programs: E*'s correction and its reverse-mode gradient
+@pytest.mark.parametrize("p", ACROSS_THE_POLE, ids=["next-to", "on", "across"])
+def test_the_public_envelope_gradient_in_the_held_chart(p):
+    """`ec.equilibrium_energy` with a tether in the x-polar chart (u encoded, as the loop
+    holds it): its value and `jax.grad` are the loop's outer model's."""
+    import jax
+
+    e0, g0, _ = _model(p)
+    sc, _ = _at(p, 1)
+    energy, grad = jax.value_and_grad(lambda s: ec.equilibrium_energy(s, N))(sc)
+    assert float(energy) == pytest.approx(e0, rel=1e-12)
+    np.testing.assert_allclose(np.asarray(grad.tether), g0, rtol=1e-9, atol=1e-12 * np.max(np.abs(g0)))
 
 
 def test_the_reported_chart_transform_is_exact():
