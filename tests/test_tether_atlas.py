@@ -135,10 +135,10 @@ def test_the_tether_crosses_the_pole_to_the_minimum(over_the_pole):
     u_min, e_min = brent_minimum()
     # Reported in the surface's own chart (regular there), v0 on the -y side.
     assert int(result.chart) == 0 and int(result.held_chart) == 0 and result.box is None
-    assert float(result.tether[0]) == pytest.approx(u_min, abs=1e-4)
+    assert float(result.tether[0]) == pytest.approx(u_min, abs=1e-6)  # measured 2.9e-9 apart
     # v0 by the mirror symmetry; E* is flat to 1e-20 over the 1e-8 the loop leaves in it.
     assert float(result.tether[1]) == pytest.approx(1.5 * math.pi, abs=1e-6)
-    assert float(result.energy) == pytest.approx(e_min, rel=1e-9)
+    assert float(result.energy) == pytest.approx(e_min, rel=1e-12)  # measured 7e-16
     assert float(result.energy) < 0.1 * float(result.path.energy[0])
     assert np.max(np.abs(np.asarray(result.gradient))) < 1e-9 * float(result.path.energy[0])
     # Its path crossed the pole: accepted tethers on both sides of it (y = b sin u sin v),
