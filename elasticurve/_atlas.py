@@ -40,9 +40,11 @@ def per_node(problem) -> bool:
 def chart_values(problem, values, source_chart=0):
     """Node values (N, 3) (u encoded, or plain in chart `source_chart` when that is > 0)
     re-charted by the problem's rule (fd2: `Surface.best_charts` per node over its stencil,
-    node 0 the primary chart, where the tether is pinned; the other discretisations: the
-    primary chart for the whole curve, as without an atlas). Periodic coordinates are
-    unwrapped along each run of nodes in one chart. Identity for surfaces without charts."""
+    node 0 in the chart it is given in, where the tether is pinned; the other
+    discretisations: the whole curve in node 0's chart). Node 0 keeps its periodic
+    coordinates as given (a solve pins the tether's own values there, e.g. v0 = 4 on the
+    sphere, not 4 - 2 pi) and periodic coordinates are unwrapped from it along each run of
+    nodes in one chart. Identity for surfaces without charts."""
     surface = problem.surface
     if not surface.atlas:
         return values
@@ -50,21 +52,39 @@ def chart_values(problem, values, source_chart=0):
     if source_chart:
         u = surface.encode(source_chart, u)
     xyz = jax.lax.stop_gradient(surface.positions(u, v))
+    k0 = jax.lax.stop_gradient(surface.decode(u[0])[0])
     if per_node(problem):
         # A node's chart must serve its whole stencil (i-1, i, i+1): each node takes the worst
         # quality over its stencil.
         q = surface.chart_qualities(xyz)
         q_prev = jnp.concatenate([q[:, :1], q[:, :-1]], axis=1)
         q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
-        k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(0)
+        k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(k0)
     else:
-        k = jnp.zeros(u.shape, jnp.int32)
+        k = jnp.full(u.shape, k0, jnp.int32)
     k = jax.lax.stop_gradient(k)
     # Through the inverse even within one chart: canonical coordinates (a polar angle u < 0
     # is the point across the pole, where chart 0's own normal would point inwards).
     cu, cv = surface.to_chart(k, u, v, keep=False)
+    # Node 0 back to its own periodic values (the inverse's canonical range is (-pi, pi]
+    # for an azimuth; the tether may be given, or wrapped by the tether loop, in [0, 2 pi)).
+    cu0, cv0 = _nearest_period(surface, k[:1], cu[:1], cv[:1], u[:1], v[:1])
+    cu, cv = cu.at[0].set(cu0[0]), cv.at[0].set(cv0[0])
     cu, cv = _unwrap_runs(surface, k, cu, cv)
     return values.at[:, 0].set(cu).at[:, 1].set(cv)
+
+
+def _nearest_period(surface, k, u, v, near_u, near_v):
+    """Encoded points (u, v) of charts k with their periodic coordinates shifted by whole
+    periods of their chart to lie nearest to (near_u, near_v) (encoded, same charts)."""
+    periods = [surface._chart(j)[3] for j in range(surface.chart_count)]
+    local_u, local_near_u = surface.decode(u)[1], surface.decode(near_u)[1]
+    out = []
+    for axis, (value, near) in enumerate(((local_u, local_near_u), (v, near_v))):
+        per_chart = [value if p[axis] is None else value + p[axis] * jnp.round((near - value) / p[axis])
+                     for p in periods]
+        out.append(surface._select(k, per_chart))
+    return surface.encode(k, out[0]), out[1]
 
 
 def _unwrap_runs(surface, k, u, v):
@@ -202,3 +222,108 @@ def recharted_state(surface, state):
 
     w_new, dw_new = jax.jvp(move, (w,), (dw,))
     return jnp.concatenate([w_new, dw_new])
+
+
+def _plain_in_chart(surface, target, p, periods):
+    """Plain (decoded) coordinates of tether p (encoded) in chart `target` (a Python int),
+    canonical and with periodic coordinates wrapped into [0, period)."""
+    cu, cv = surface.to_chart(jnp.full(jnp.shape(p[..., 0]), target, jnp.int32), p[..., 0], p[..., 1], keep=False)
+    plain = [surface.decode(cu)[1], cv]
+    for axis, period in enumerate(periods):
+        if period is not None:
+            plain[axis] = plain[axis] - period * jnp.floor(plain[axis] / period)
+    return jnp.stack(plain, axis=-1)
+
+
+def _outer_in_primary(surface, p, gradient, hessian, valley):
+    """The tether loop's end point p (encoded, in the chart it was held in) and its outer
+    gradient, Hessian and valley direction in the surface's own chart where that chart is
+    regular at p (not `degenerate`, so the point is a valid `Scene` tether), else in the
+    held chart. With q the reported coordinates and p = f(q) the transition map:
+    dE*/dq = J^T g, d2E*/dq2 = J^T H J + sum_i g_i d2f_i/dq2 (exact, also away from a
+    critical point), a tangent vector d -> J^-1 d. Returns (chart, q plain, gradient,
+    Hessian, valley direction)."""
+    held = surface.decode(p[0])[0]
+    q0 = _plain_in_chart(surface, 0, p, surface.period)
+    degenerate = surface.geometry(q0[0], q0[1]).degenerate
+    chart = jnp.where(degenerate, held, 0)
+    q = jnp.where(degenerate, p, q0)  # encoded in `chart` (chart 0's encoding is plain)
+
+    def to_held(qq):
+        u, v = surface.to_chart(held[None], qq[0][None], qq[1][None])
+        return jnp.concatenate([u, v])
+
+    jac = jax.jacfwd(to_held)(q)
+    curvature = jax.hessian(to_held)(q)  # (2, 2, 2): d2 p_i / dq dq
+    g = jac.T @ gradient
+    h = jac.T @ hessian @ jac + jnp.einsum("i,ijk->jk", gradient, curvature)
+    d = jnp.linalg.solve(jac, valley)
+    d = d * jnp.where(d[jnp.argmax(jnp.abs(d))] < 0, -1.0, 1.0)
+    return chart, jnp.stack([surface.decode(q[0])[1], q[1]]), g, 0.5 * (h + h.T), d
+
+
+outer_in_primary = jax.jit(_outer_in_primary)
+path_in_primary = jax.jit(lambda surface, p: _plain_in_chart(surface, 0, p, surface.period))
+
+
+def edge_stretch(surface, w, length):
+    """fd2's stretch of every edge (N-1,) with each edge in the chart of its second node
+    and its first node carried there, the metric averaged over its ends (as
+    `fd2_samples`)."""
+    n = w.shape[0]
+    ds = length / (n - 1)
+    _, prv = neighbours(surface, w)
+    both = jnp.concatenate([prv, w[1:]])
+    a_uu, a_uv, a_vv = (0.5 * (a[: n - 1] + a[n - 1:]) for a in surface.first_form(both[:, 0], both[:, 1]))
+    du, dv = (w[1:, 0] - prv[:, 0]) / ds, (w[1:, 1] - prv[:, 1]) / ds
+    return jnp.sqrt(a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2)
+
+
+def retract(objective, x, step):
+    """`Objective.retract` (fd2) on a surface with charts: x + step with every edge's
+    stretch set to its linearised prediction, marching from the tether, each edge in the
+    chart of its second node (the retracted first node carried into it by the transition
+    map, as fd2 evaluates the edge), so that a curve across charts keeps Newton's steps
+    long where stretching is stiff."""
+    problem = objective.problem
+    surface, n, c = problem.surface, problem.nodes, objective.components
+    ds = problem.length / (n - 1)
+
+    def stretch(y):
+        return edge_stretch(surface, objective.nodes(y)[:, :2], problem.length)
+
+    target, d_target = jax.jvp(stretch, (x,), (step,))
+    target = target + d_target
+    moved = (x + step).reshape(n, c)
+    w_new = moved[:, :2]
+    _, prv = neighbours(surface, w_new)
+    edges = w_new[1:] - prv  # edge i in the chart of node i + 1
+    k = surface.decode(w_new[:, 0])[0]
+
+    def metric_at(w):
+        a_uu, a_uv, a_vv = surface.first_form(w[0], w[1])
+        return jnp.array([[a_uu, a_uv], [a_uv, a_vv]])
+
+    def march(w_i, inputs):
+        edge, want, k_next, anchor = inputs
+        cu, cv = surface.to_chart(k_next[None], w_i[:1], w_i[1:], anchor[:1], anchor[1:])
+        start = jnp.concatenate([cu, cv])
+        a_i = metric_at(start)
+        direction = edge / jnp.maximum(jnp.sqrt(edge @ edge), 1e-300)
+
+        def newton(_, sigma):
+            a_next = metric_at(start + sigma * direction)
+            quad = direction @ (0.5 * (a_i + a_next)) @ direction
+            return sigma - (sigma * jnp.sqrt(quad) / ds - want) * ds / jnp.sqrt(quad)
+
+        sigma = jax.lax.fori_loop(0, 3, newton, jnp.sqrt(edge @ edge))
+        sigma = jnp.where(jnp.isfinite(sigma) & (sigma > 0), sigma, jnp.sqrt(edge @ edge))
+        w_next = start + sigma * direction
+        return w_next, w_next
+
+    _, rest = jax.lax.scan(march, w_new[0], (edges, target, k[1:], w_new[1:]))
+    # A node whose chart index the march would change (a step of a whole chart offset) is
+    # no retraction: keep the plain step there.
+    rest = jnp.where((surface.decode(rest[:, 0])[0] == k[1:])[:, None], rest, w_new[1:])
+    retracted = moved.at[1:, :2].set(rest).reshape(-1)
+    return jnp.where(objective.mask > 0, retracted, x + step)
