@@ -27,7 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _checks, _compilation, _programs, _tether_kkt
+from . import _checks, _programs, _tether_kkt
 from . import _discretisation as disc_mod
 from ._energy import make_problem
 from ._linalg import BlockTridiagonal
@@ -156,7 +156,14 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
     # lam and Delta (see the module docstring); one compiled program per scene structure.
     scene, init, x, lam, delta = residuals
     energy_cotangent, _ = cotangents
-    gradient = _surrogate_gradient(scene, x, lam, delta, options)
+    args = (scene, x, lam, delta)
+    if all(_checks.is_concrete(leaf) for leaf in jax.tree_util.tree_leaves(args)):
+        # A stage program of its own: kept, and stored for later processes, like the solve's.
+        (program,), _, _ = _programs.compile_chain(
+            [("envelope_gradient", _surrogate_gradient, {"options": options}, lambda: args)])
+        gradient = program(*args)
+    else:  # under the caller's trace: part of the caller's program
+        gradient = _surrogate_gradient(*args, options=options)
     gradient = jax.tree_util.tree_map(lambda g: g * energy_cotangent, gradient)
     return gradient, (None if init is None else jnp.zeros_like(init))
 
@@ -164,7 +171,6 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
 _equilibrium_energy.defvjp(_equilibrium_energy_fwd, _equilibrium_energy_bwd)
 
 
-@functools.partial(_compilation.jit, static_argnames=("options",))
 def _surrogate_gradient(scene, x, lam, delta, options):
     return jax.grad(lambda sc: _surrogate(sc, x, lam, delta, options))(scene)
 
