@@ -24,8 +24,15 @@ from . import _discretisation as disc_mod
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
 
-# Gauss-Newton projections of the spline retraction (`Objective._retract_spline`).
+# Gauss-Newton projections of the spline retraction (`Objective._retract_spline`): two where
+# the stretch is sampled at the Gauss points (one left the stiff saddle rod at 28 iterations
+# against 12), one where Lam = 1 is imposed (a square system: one pass took the same
+# iterations on every stiff rod of benchmarks/spline_cost.py); the damping of the moves at
+# the Gauss points, relative to the largest diagonal of J^T J (1e-6 and more cost
+# iterations on the stiff rods).
 RETRACTION_ITERATIONS = 2
+RETRACTION_ITERATIONS_AT_CONSTRAINTS = 1
+RETRACTION_DAMPING = 1e-10
 
 
 class Objective(eqx.Module):
@@ -194,12 +201,18 @@ class Objective(eqx.Module):
         equals its linearised prediction, in the least-squares sense.
 
         The spline's stretch is not the control polygon's: each sample's stretch depends on
-        degree + 1 control points. So the control points but the tether's move by a
-        Gauss-Newton projection a: (J^T J) a = J^T r, r = prediction - Lam^2(x + step), J^T J
-        banded like the Hessian (coloured products) and factorised in O(N), twice
-        (RETRACTION_ITERATIONS). r is O(step^2), so the
-        change is second order and Newton's quadratic convergence is kept.
+        degree + 1 control points. So the control points but the tether's move by
+        Gauss-Newton projections a: (J^T J) a = J^T r, r = prediction - Lam^2(x + step),
+        RETRACTION_ITERATIONS of them (RETRACTION_ITERATIONS_AT_CONSTRAINTS where Lam = 1 is
+        imposed). J^T J is banded like the Hessian and assembled from
+        each point's gradient of Lam^2 in (w, w') (`_spline_hessian.stretch_rows`: no
+        Hessian-vector products), factorised in O(N). r is O(step^2), so the change is
+        second order and Newton's quadratic convergence is kept.
         """
+        import numpy as np
+
+        from . import _spline_hessian
+
         problem = self.problem
         n, c = problem.nodes, self.components
         disc = problem.discretisation
@@ -220,39 +233,33 @@ class Objective(eqx.Module):
         # unit tangent at its node, as fd2's nodes move along their edges: N - 1 unknowns for
         # N - 1 conditions. The Gauss points of the stretch term outnumber the control points
         # (3(N - 3) against N - 1), and tangential moves alone leave much of the residual;
-        # there both coordinates move, with a damping mu of 1e-10 of the largest diagonal
+        # there both coordinates move, with a damping mu (RETRACTION_DAMPING) of the largest diagonal
         # for the normal directions, which change Lam only at second order.
         k = 1 if at_constraints else 2
-        free_k = free[:, :k].reshape(-1)
+        free_k = free[:, :k]
 
         def project(carry, _):
             w_trial, ok = carry
+            values, rows, first = _spline_hessian.stretch_rows(problem, w_trial, at_constraints)
             if at_constraints:
                 tangent, _ = disc.node_derivatives(w_trial, problem.length)
                 tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
-
-                def move(a):
-                    return w_trial + (a * free_k)[:, None] * tangent
+                index = first[:, None] + np.arange(_spline_hessian.SUPPORT)[None, :]
+                rows = jnp.sum(rows * tangent[index], axis=2, keepdims=True)
             else:
-                def move(a):
-                    return w_trial + (a * free_k).reshape(n, 2)
-
-            lam_sq_trial, jvp = jax.linearize(lambda a: stretch_sq(move(a)), jnp.zeros(n * k))
-            vjp = jax.linear_transpose(jvp, jnp.zeros(n * k))
-
-            def normal(a):  # J^T J a on the free unknowns
-                return vjp(jvp(a * free_k))[0] * free_k
-
-            _, matrix = banded_hessian(lambda a: (jnp.zeros(()), normal(a)), jnp.zeros(n * k), free_k,
-                                       disc.bandwidth, disc.bandwidth, k)
+                tangent = None
+            matrix = _spline_hessian.normal_matrix(rows, first, n, k).pinned(free_k.reshape(-1))
             if not at_constraints:
-                matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_k)
+                matrix = matrix.add_diagonal(RETRACTION_DAMPING * jnp.max(matrix.diagonal()) * free_k.reshape(-1))
             factor, ok_k = matrix.cholesky()
-            a = factor.solve(vjp(target - lam_sq_trial)[0] * free_k) * free_k
-            return (move(a), ok & ok_k), None
+            rhs = _spline_hessian.transpose_rows(rows, first, target - values, n) * free_k
+            a = factor.solve(rhs.reshape(-1)).reshape(n, k) * free_k
+            w_next = w_trial + (a * tangent if at_constraints else a)
+            return (w_next, ok & ok_k), None
 
         (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,
-                                      length=RETRACTION_ITERATIONS)
+                                      length=RETRACTION_ITERATIONS_AT_CONSTRAINTS if at_constraints
+                                      else RETRACTION_ITERATIONS)
         retracted = moved.at[:, :2].set(w_new).reshape(-1)
         good = ok & jnp.all(jnp.isfinite(retracted))
         return jnp.where((self.mask > 0) & good, retracted, x + step)

@@ -1,0 +1,226 @@
+"""What the spline's cost is made of, and what each change of issue 15 buys.
+
+Writes benchmarks/results/spline_cost.md and spline_cost.csv. Two tables:
+
+* pieces: one Newton iteration's parts at a converged point, each its own compiled
+  program (median of 30 calls): value and gradient, the derivatives (value, gradient and
+  banded Hessian) by the coloured products of `_hessian.banded_hessian` and by the spline's
+  point Hessians (`_spline_hessian.derivatives`), the damped factorisation, one retraction
+  of a trial step with one and two Gauss-Newton passes, and the line search's vmapped pair
+  of merit evaluations; fd2's for comparison.
+* solves: whole solves (the compiled program `ec.solve` runs, median of warm calls, as
+  error_vs_time.py times them) of the default scene, the saddle helix and the stiff rods
+  of stability.py, for fd2 and spline variants: the Hessian by coloured products or by
+  point Hessians, one or two retraction passes or none, three or two Gauss points.
+
+The point Hessians need a hook in `Objective.derivatives` (the lead's file); this script
+installs it for the variants that say "point Hessian" (`use_point_hessian`), so those rows
+measure the proposed code, not the library as merged.
+
+Run:  python benchmarks/spline_cost.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import statistics
+import time
+
+import elasticurve as ec
+
+ec.use_fast_compilation()
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+from elasticurve import _newton, _objective, _solve, _spline_hessian, surfaces  # noqa: E402
+from elasticurve import _discretisation as disc_mod  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+_COLOURED = _objective.Objective.derivatives
+
+
+def _point_derivatives(self, x, lam):
+    if isinstance(self.problem.discretisation, disc_mod.Spline):
+        return _spline_hessian.derivatives(self, x, lam)
+    return _COLOURED(self, x, lam)
+
+
+def use_point_hessian(on):
+    """The proposed hook: `Objective.derivatives` hands a spline to `_spline_hessian`."""
+    _objective.Objective.derivatives = _point_derivatives if on else _COLOURED
+
+
+def cylinder(gamma=0.1, extensible=True):
+    return ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4),
+                    ec.Rod(gamma=gamma, nu=0.5, extensible=extensible), tether=(0.0, 0.0),
+                    heading=math.atan2(0.7, 0.4))
+
+
+def saddle(gamma=0.1, extensible=True):
+    return ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.2, tau=-0.3),
+                    ec.Rod(gamma=gamma, nu=0.5, extensible=extensible), tether=(0.0, 0.0), heading=0.5)
+
+
+# (label, discretisation, point Hessian, retraction passes (0: no retraction))
+VARIANTS = [
+    ("fd2", "fd2", False, 1),
+    ("spline, coloured Hessian, 2 passes", disc_mod.Spline(), False, 2),
+    ("spline, coloured Hessian, 1 pass", disc_mod.Spline(), False, 1),
+    ("spline, point Hessian, 2 passes", disc_mod.Spline(), True, 2),
+    ("spline, point Hessian, 1 pass", disc_mod.Spline(), True, 1),
+    ("spline, point Hessian, no retraction", disc_mod.Spline(), True, 0),
+    ("spline 2 Gauss points, point Hessian, 1 pass", disc_mod.Spline(quadrature_points=2), True, 1),
+]
+
+
+def configure(point_hessian, passes):
+    jax.clear_caches()  # the variants differ in code read at trace time
+    use_point_hessian(point_hessian)
+    _newton.RETRACT = passes > 0
+    _objective.RETRACTION_ITERATIONS = max(passes, 1)
+
+
+def median_ms(fn, *args, repeats=30, budget=5.0):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+        if sum(times) > budget:
+            break
+    return 1e3 * statistics.median(times)
+
+
+def timed_solve(scene, nodes, disc, repeats):
+    options = _solve.make_options(nodes, "newton", disc, scene=scene)
+    compiled = _solve._solve_compiled.lower(scene, None, options=options).compile()
+    raw = jax.block_until_ready(compiled(scene, None))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        raw = jax.block_until_ready(compiled(scene, None))
+        times.append(time.perf_counter() - start)
+        if sum(times) > 10.0:
+            break
+    return raw, 1e3 * statistics.median(times)
+
+
+def pieces(scene_name, scene, nodes, disc):
+    """One iteration's parts at the converged point of `scene`."""
+    configure(False, 2)
+    options = _solve.make_options(nodes, "newton", disc, scene=scene, linear_solver="banded")
+    raw, _ = timed_solve(scene, nodes, disc, 1)
+    problem = _solve.problem_of(scene, options)
+    nodes_out = jnp.stack([raw["u"], raw["v"], raw["phi"]], axis=1)
+    objective = _solve.objective_from(problem, nodes_out, options)
+    x = objective.tether_values
+    lam = jnp.zeros(objective.n_constraints)
+    (_, g), hessian = eqx.filter_jit(lambda o, x: o.derivatives(x, lam))(objective, x)
+    hessian = hessian.pinned(objective.mask)
+    factor, _, _ = _newton.damped_factor(hessian, _newton.scaling(hessian))
+    step = -factor.solve(g * objective.mask)
+    row = dict(table="pieces", scene=scene_name, nodes=nodes, variant=getattr(disc, "name", disc))
+    row["value and gradient"] = median_ms(
+        eqx.filter_jit(lambda o, x: jax.value_and_grad(lambda y: o.value(y, lam))(x)), objective, x)
+    row["derivatives, coloured"] = median_ms(eqx.filter_jit(lambda o, x: o.derivatives(x, lam)), objective, x)
+    if isinstance(disc, disc_mod.Spline):
+        row["derivatives, point Hessians"] = median_ms(
+            eqx.filter_jit(lambda o, x: _spline_hessian.derivatives(o, x, lam)), objective, x)
+        row["jaxpr eqns, coloured"] = len(jax.make_jaxpr(lambda x: objective.derivatives(x, lam))(x).eqns)
+        row["jaxpr eqns, point Hessians"] = len(
+            jax.make_jaxpr(lambda x: _spline_hessian.derivatives(objective, x, lam))(x).eqns)
+    row["damped factor"] = median_ms(
+        eqx.filter_jit(lambda h: _newton.damped_factor(h, _newton.scaling(h))[0]), hessian)
+    for passes in (1, 2) if isinstance(disc, disc_mod.Spline) else (1,):
+        configure(False, passes)
+        row[f"retraction, {passes} pass{'es' if passes > 1 else ''}"] = median_ms(
+            eqx.filter_jit(lambda o, x, s: o.retract(x, s)), objective, x, step)
+    row["merit pair"] = median_ms(
+        eqx.filter_jit(lambda o, y: jax.vmap(lambda z: o.merit(z, lam))(y)), objective, jnp.stack([x, x + step]))
+    print(row, flush=True)
+    return row
+
+
+def solves(quick):
+    rows = []
+    references = {}
+    cases = [("cylinder helix 0.7/0.4", cylinder(), 64), ("saddle helix -1.2/-0.3", saddle(), 64)]
+    if not quick:
+        cases += [("cylinder helix 0.7/0.4", cylinder(), 1024)]
+        for name, make in (("cylinder", cylinder), ("saddle", saddle)):
+            for extensible in (True, False):
+                cases.append((f"{name} gamma=0.0001 {'ext' if extensible else 'inext'}",
+                              make(1e-4, extensible), 64))
+    for name, scene, nodes in cases:
+        if name not in references and "gamma" not in name:
+            references[name] = float(ec.solve(scene, nodes=48, discretisation="chebyshev").energy)
+        for label, disc, point_hessian, passes in VARIANTS:
+            if nodes > 64 and label.startswith("spline 2") or (quick and "2 passes" in label):
+                continue
+            configure(point_hessian, passes)
+            raw, warm = timed_solve(scene, nodes, disc, 3 if nodes > 64 else 7)
+            reference = references.get(name)
+            row = dict(table="solves", scene=name, nodes=nodes, variant=label, iterations=int(raw["iterations"]),
+                       status=int(raw["status"]), warm_ms=warm, energy=float(raw["energy"]),
+                       relative_error=abs(float(raw["energy"]) / reference - 1) if reference else float("nan"),
+                       min_eigenvalue=float(raw["min_eigenvalue"]))
+            rows.append(row)
+            print(row, flush=True)
+    configure(False, 2)
+    return rows
+
+
+def write(piece_rows, solve_rows):
+    os.makedirs(RESULTS, exist_ok=True)
+    keys = list(dict.fromkeys(k for r in piece_rows + solve_rows for k in r))
+    with open(os.path.join(RESULTS, "spline_cost.csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(piece_rows + solve_rows)
+    columns = [k for k in dict.fromkeys(k for r in piece_rows for k in r) if k not in ("table",)]
+    lines = ["## One iteration's pieces (ms; jaxpr equation counts)", "",
+             "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in piece_rows:
+        lines.append("| " + " | ".join(_cell(r.get(k)) for k in columns) + " |")
+    lines += ["", "## Whole solves (warm ms: median of the compiled program's calls)", "",
+              "| scene | N | variant | iterations | status | warm (ms) | x fd2 | relative error | min eigenvalue |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in solve_rows:
+        fd2 = next(s for s in solve_rows if (s["scene"], s["nodes"], s["variant"]) == (r["scene"], r["nodes"], "fd2"))
+        lines.append(f"| {r['scene']} | {r['nodes']} | {r['variant']} | {r['iterations']} | {r['status']} "
+                     f"| {r['warm_ms']:.2f} | {r['warm_ms'] / fd2['warm_ms']:.2f} | {_cell(r['relative_error'])} "
+                     f"| {r['min_eigenvalue']:.1e} |")
+    with open(os.path.join(RESULTS, "spline_cost.md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+
+
+def _cell(value):
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return "-" if value != value else (f"{value:.1e}" if abs(value) < 1e-2 else f"{value:.3f}")
+    return str(value)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    piece_rows = []
+    for nodes in (64,) if args.quick else (64, 1024):
+        for name, scene in (("cylinder helix 0.7/0.4", cylinder()), ("saddle helix -1.2/-0.3", saddle())):
+            for disc in ("fd2", disc_mod.Spline()):
+                piece_rows.append(pieces(name, scene, nodes, disc))
+    write(piece_rows, solves(args.quick))
+
+
+if __name__ == "__main__":
+    main()
