@@ -250,3 +250,40 @@ def test_stiff_spline_rods_converge_in_few_more_iterations(extensible):
     stiff = ec.solve(_saddle(1e-4, extensible), nodes=64, discretisation="spline")
     assert bool(soft.converged) and bool(stiff.converged), (soft.message, stiff.message)
     assert int(stiff.iterations) <= 3 * int(soft.iterations), (int(stiff.iterations), int(soft.iterations))
+
+
+# The spline's point Hessians (`_spline_hessian.derivatives`): the chain rule through the
+# basis rows must give the coloured products' value, gradient and banded Hessian, for every
+# set of sample points the energy uses (Gauss points; the constraint points of an
+# inextensible rod or of the reduced stretch rule) and with phi eliminated.
+# Two cases in the default suite: the inextensible one has both point sets, the other has phi
+# eliminated (two unknowns per control point); the rest are compile-bound, behind slow.
+@pytest.mark.parametrize("case", [pytest.param("extensible", marks=pytest.mark.slow), "inextensible",
+                                  "phi eliminated", pytest.param("reduced stretch", marks=pytest.mark.slow)])
+def test_spline_point_hessians_equal_the_coloured_products(case):
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from elasticurve import _solve, _spline_hessian
+
+    kappa = 0.0 if case == "phi eliminated" else -1.2
+    scene = ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=kappa, tau=-0.3),
+                     ec.Rod(gamma=0.1, nu=0.5, extensible=case != "inextensible"), tether=(0.0, 0.0),
+                     heading=0.5)
+    disc = disc_mod.Spline(stretch_points="constraints") if case == "reduced stretch" else "spline"
+    options = _solve.make_options(16, "newton", disc, scene=scene, linear_solver="banded")
+    objective = eqx.filter_jit(lambda: _solve._objective_of(scene, _solve.start_nodes(scene, options),
+                                                            options)[1])()
+    size = objective.tether_values.shape[0]
+    x = objective.tether_values + 0.02 * jnp.sin(0.7 * jnp.arange(size, dtype=float))  # off the start
+    lam = 0.3 * jnp.cos(jnp.arange(objective.n_constraints, dtype=float))
+    (f1, g1), h1 = eqx.filter_jit(lambda o, x, lam: o.derivatives(x, lam))(objective, x, lam)
+    (f2, g2), h2 = eqx.filter_jit(_spline_hessian.derivatives)(objective, x, lam)
+    assert objective.components == (2 if case == "phi eliminated" else 3)
+    assert float(f2) == pytest.approx(float(f1), rel=1e-13)
+    np.testing.assert_allclose(g2, g1, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(g1))))
+    assert type(h2) is type(h1) and h2.diag.shape == h1.diag.shape
+    d1, d2 = np.asarray(h1.to_dense()), np.asarray(h2.to_dense())
+    np.testing.assert_allclose(d2, d1, rtol=0, atol=1e-13 * np.max(np.abs(d1)))
+    assert np.max(np.abs(d1)) > 0 and np.count_nonzero(np.abs(d1) > 1e-9 * np.max(np.abs(d1))) > 10 * size
