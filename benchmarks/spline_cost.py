@@ -18,6 +18,8 @@ installs it for the variants that say "point Hessian" (`use_point_hessian`), so 
 measure the proposed code, not the library as merged.
 
 Run:  python benchmarks/spline_cost.py [--quick]
+      python benchmarks/spline_cost.py --source DIR --suffix before   (DIR's elasticurve:
+      the variants it has, written to spline_cost_before.{md,csv})
 """
 
 from __future__ import annotations
@@ -27,7 +29,11 @@ import csv
 import math
 import os
 import statistics
+import sys
 import time
+
+if "--source" in sys.argv:  # measure another checkout's library (before it must be imported)
+    sys.path.insert(0, os.path.abspath(sys.argv[sys.argv.index("--source") + 1]))
 
 import elasticurve as ec
 
@@ -39,8 +45,13 @@ import jax.numpy as jnp  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from elasticurve import _newton, _objective, _solve, _spline_hessian, surfaces  # noqa: E402
 from elasticurve import _discretisation as disc_mod  # noqa: E402
+from elasticurve import _newton, _objective, _solve, surfaces  # noqa: E402
+
+try:
+    from elasticurve import _spline_hessian  # noqa: E402
+except ImportError:  # a checkout before the point Hessians (--source)
+    _spline_hessian = None
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 _COLOURED = _objective.Objective.derivatives
@@ -68,23 +79,31 @@ def saddle(gamma=0.1, extensible=True):
                     ec.Rod(gamma=gamma, nu=0.5, extensible=extensible), tether=(0.0, 0.0), heading=0.5)
 
 
-# (label, discretisation, point Hessian, retraction passes (0: no retraction))
+# Retraction passes (at the Gauss points, where Lam = 1 is imposed); None: no retraction.
+LIBRARY_PASSES = (getattr(_objective, "RETRACTION_ITERATIONS", 2),
+                  getattr(_objective, "RETRACTION_ITERATIONS_AT_CONSTRAINTS", 2))
+# (label, discretisation, point Hessian, retraction passes)
 VARIANTS = [
-    ("fd2", "fd2", False, 1),
-    ("spline, coloured Hessian, 2 passes", disc_mod.Spline(), False, 2),
-    ("spline, coloured Hessian, 1 pass", disc_mod.Spline(), False, 1),
-    ("spline, point Hessian, 2 passes", disc_mod.Spline(), True, 2),
-    ("spline, point Hessian, 1 pass", disc_mod.Spline(), True, 1),
-    ("spline, point Hessian, no retraction", disc_mod.Spline(), True, 0),
-    ("spline 2 Gauss points, point Hessian, 1 pass", disc_mod.Spline(quadrature_points=2), True, 1),
+    ("fd2", "fd2", False, LIBRARY_PASSES),
+    ("spline, coloured Hessian", disc_mod.Spline(), False, LIBRARY_PASSES),
+    ("spline, point Hessian", disc_mod.Spline(), True, LIBRARY_PASSES),
+    ("spline, point Hessian, 1 pass everywhere", disc_mod.Spline(), True, (1, 1)),
+    ("spline, point Hessian, 2 passes everywhere", disc_mod.Spline(), True, (2, 2)),
+    ("spline, point Hessian, no retraction", disc_mod.Spline(), True, None),
+    ("spline 2 Gauss points, point Hessian", disc_mod.Spline(quadrature_points=2), True, LIBRARY_PASSES),
 ]
+if _spline_hessian is None:
+    VARIANTS = [("fd2", "fd2", False, LIBRARY_PASSES), ("spline, as at --source", disc_mod.Spline(), False,
+                                                          LIBRARY_PASSES)]
 
 
 def configure(point_hessian, passes):
     jax.clear_caches()  # the variants differ in code read at trace time
     use_point_hessian(point_hessian)
-    _newton.RETRACT = passes > 0
-    _objective.RETRACTION_ITERATIONS = max(passes, 1)
+    _newton.RETRACT = passes is not None
+    gauss, constraints = passes or LIBRARY_PASSES
+    _objective.RETRACTION_ITERATIONS = gauss
+    _objective.RETRACTION_ITERATIONS_AT_CONSTRAINTS = constraints
 
 
 def median_ms(fn, *args, repeats=30, budget=5.0):
@@ -115,7 +134,7 @@ def timed_solve(scene, nodes, disc, repeats):
 
 def pieces(scene_name, scene, nodes, disc):
     """One iteration's parts at the converged point of `scene`."""
-    configure(False, 2)
+    configure(False, LIBRARY_PASSES)
     options = _solve.make_options(nodes, "newton", disc, scene=scene, linear_solver="banded")
     raw, _ = timed_solve(scene, nodes, disc, 1)
     problem = _solve.problem_of(scene, options)
@@ -131,7 +150,7 @@ def pieces(scene_name, scene, nodes, disc):
     row["value and gradient"] = median_ms(
         eqx.filter_jit(lambda o, x: jax.value_and_grad(lambda y: o.value(y, lam))(x)), objective, x)
     row["derivatives, coloured"] = median_ms(eqx.filter_jit(lambda o, x: o.derivatives(x, lam)), objective, x)
-    if isinstance(disc, disc_mod.Spline):
+    if isinstance(disc, disc_mod.Spline) and _spline_hessian is not None:
         row["derivatives, point Hessians"] = median_ms(
             eqx.filter_jit(lambda o, x: _spline_hessian.derivatives(o, x, lam)), objective, x)
         row["jaxpr eqns, coloured"] = len(jax.make_jaxpr(lambda x: objective.derivatives(x, lam))(x).eqns)
@@ -140,7 +159,7 @@ def pieces(scene_name, scene, nodes, disc):
     row["damped factor"] = median_ms(
         eqx.filter_jit(lambda h: _newton.damped_factor(h, _newton.scaling(h))[0]), hessian)
     for passes in (1, 2) if isinstance(disc, disc_mod.Spline) else (1,):
-        configure(False, passes)
+        configure(False, (passes, passes))
         row[f"retraction, {passes} pass{'es' if passes > 1 else ''}"] = median_ms(
             eqx.filter_jit(lambda o, x, s: o.retract(x, s)), objective, x, step)
     row["merit pair"] = median_ms(
@@ -163,7 +182,7 @@ def solves(quick):
         if name not in references and "gamma" not in name:
             references[name] = float(ec.solve(scene, nodes=48, discretisation="chebyshev").energy)
         for label, disc, point_hessian, passes in VARIANTS:
-            if nodes > 64 and label.startswith("spline 2") or (quick and "2 passes" in label):
+            if nodes > 64 and label.startswith("spline 2") or (quick and "everywhere" in label):
                 continue
             configure(point_hessian, passes)
             raw, warm = timed_solve(scene, nodes, disc, 3 if nodes > 64 else 7)
@@ -174,19 +193,21 @@ def solves(quick):
                        min_eigenvalue=float(raw["min_eigenvalue"]))
             rows.append(row)
             print(row, flush=True)
-    configure(False, 2)
+    configure(False, LIBRARY_PASSES)
     return rows
 
 
-def write(piece_rows, solve_rows):
+def write(piece_rows, solve_rows, stem):
     os.makedirs(RESULTS, exist_ok=True)
     keys = list(dict.fromkeys(k for r in piece_rows + solve_rows for k in r))
-    with open(os.path.join(RESULTS, "spline_cost.csv"), "w", newline="") as handle:
+    with open(os.path.join(RESULTS, f"{stem}.csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=keys)
         writer.writeheader()
         writer.writerows(piece_rows + solve_rows)
     columns = [k for k in dict.fromkeys(k for r in piece_rows for k in r) if k not in ("table",)]
-    lines = ["## One iteration's pieces (ms; jaxpr equation counts)", "",
+    library = os.path.dirname(os.path.abspath(ec.__file__))
+    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}",
+             "", "## One iteration's pieces (ms; jaxpr equation counts)", "",
              "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in piece_rows:
         lines.append("| " + " | ".join(_cell(r.get(k)) for k in columns) + " |")
@@ -198,7 +219,7 @@ def write(piece_rows, solve_rows):
         lines.append(f"| {r['scene']} | {r['nodes']} | {r['variant']} | {r['iterations']} | {r['status']} "
                      f"| {r['warm_ms']:.2f} | {r['warm_ms'] / fd2['warm_ms']:.2f} | {_cell(r['relative_error'])} "
                      f"| {r['min_eigenvalue']:.1e} |")
-    with open(os.path.join(RESULTS, "spline_cost.md"), "w") as handle:
+    with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
 
 
@@ -213,13 +234,15 @@ def _cell(value):
 def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--source", help="a checkout whose elasticurve/ to measure (see the module docstring)")
+    parser.add_argument("--suffix", default="", help="output name suffix, e.g. before")
     args = parser.parse_args(argv)
     piece_rows = []
     for nodes in (64,) if args.quick else (64, 1024):
         for name, scene in (("cylinder helix 0.7/0.4", cylinder()), ("saddle helix -1.2/-0.3", saddle())):
             for disc in ("fd2", disc_mod.Spline()):
                 piece_rows.append(pieces(name, scene, nodes, disc))
-    write(piece_rows, solves(args.quick))
+    write(piece_rows, solves(args.quick), "spline_cost" + (f"_{args.suffix}" if args.suffix else ""))
 
 
 if __name__ == "__main__":

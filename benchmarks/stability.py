@@ -6,7 +6,9 @@ residual, stretch range and whether anything is NaN. Checks the targets: every r
 converges; iterations at gamma = 1e-4 at most 3x those at gamma = 1e-1; no NaN; the
 inextensible stretch within 1e-8 of 1.
 
-Run:  python benchmarks/stability.py [--quick]
+Run:  python benchmarks/stability.py [--quick] [--discretisation spline --name stability_spline]
+      [--point-hessian]   (the spline's point Hessians through the proposed hook in
+      Objective.derivatives, as benchmarks/spline_cost.py installs it)
 """
 
 from __future__ import annotations
@@ -110,7 +112,13 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--discretisation", default=None, help="default: the library's default")
     parser.add_argument("--name", default="stability", help="output file name stem in results/")
+    parser.add_argument("--point-hessian", action="store_true",
+                        help="spline: derivatives from point Hessians (installs the hook spline_cost.py proposes)")
     args = parser.parse_args(argv)
+    if args.point_hessian:
+        import spline_cost
+
+        spline_cost.use_point_hessian(True)
     os.makedirs(RESULTS, exist_ok=True)
     rows = []
     disc = args.discretisation
@@ -134,10 +142,10 @@ def main(argv=None):
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows, args.name, disc)
+    write_markdown(rows, args.name, disc, args.point_hessian)
 
 
-def write_markdown(rows, name="stability", discretisation=None):
+def write_markdown(rows, name="stability", discretisation=None, point_hessian=False):
     lines = ["| scene | N | converged | iterations | time (ms) | energy | grad norm | H/K residual | stretch range |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -162,7 +170,8 @@ def write_markdown(rows, name="stability", discretisation=None):
     inext = [r for r in rows if r["inextensible"]]
     worst = max(max(abs(r["stretch_min"] - 1), abs(r["stretch_max"] - 1)) for r in inext)
     targets.append(f"- inextensible rows: largest |stretch - 1| = {worst:.1e} (target <= 1e-8)")
-    header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}", ""]
+    header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}"
+              + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else ""), ""]
     with open(os.path.join(RESULTS, f"{name}.md"), "w") as handle:
         handle.write("\n".join(header + lines + targets) + "\n")
     print("\n".join(targets))
