@@ -133,7 +133,17 @@ def main(argv=None):
             # The documented remedy: solve coarse, resample, solve fine (README).
             options = {} if disc is None else {"discretisation": disc}
             coarse = ec.solve(scene, nodes=COARSE_NODES, warn=False, **options)
-            retry = measure(scene, nodes, init=ec.resample(coarse, nodes, **options), discretisation=disc)
+            start = ec.resample(coarse, nodes, **options)
+            if np.all(np.isfinite(start)):
+                retry = measure(scene, nodes, init=start, discretisation=disc)
+            else:  # nothing to start from: the row says so instead of passing NaN as init
+                nan = float("nan")
+                retry = dict(converged=False, status=int(coarse.status),
+                             message=f"no coarse-to-fine start: the {COARSE_NODES}-node solve ended with "
+                                     f"non-finite nodes ({coarse.message})",
+                             iterations=int(coarse.iterations), time_ms=nan, energy=nan, grad_norm=nan,
+                             energy_error_estimate=nan, hk_residual=nan, stretch_min=nan, stretch_max=nan,
+                             any_nan=True, inextensible=not scene.rod.extensible)
             rows.append(dict(group=group, scene=f"{label}, coarse-to-fine from {COARSE_NODES} nodes",
                              nodes=nodes) | retry)
             print(f"  coarse-to-fine from {COARSE_NODES}: conv={retry['converged']} it={retry['iterations']} "

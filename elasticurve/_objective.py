@@ -26,13 +26,10 @@ from ._linalg import BlockTridiagonal, Dense
 
 # Gauss-Newton projections of the spline retraction (`Objective._retract_spline`): two where
 # the stretch is sampled at the Gauss points (one left the stiff saddle rod at 28 iterations
-# against 12), one where Lam = 1 is imposed (a square system: one pass took the same
-# iterations on every stiff rod of benchmarks/spline_cost.py); the damping of the moves at
-# the Gauss points, relative to the largest diagonal of J^T J (1e-6 and more cost
-# iterations on the stiff rods).
+# against 9), one where Lam = 1 is imposed (a square system: one pass took the same
+# iterations on every stiff rod); benchmarks/README.md, spline_cost.py.
 RETRACTION_ITERATIONS = 2
 RETRACTION_ITERATIONS_AT_CONSTRAINTS = 1
-RETRACTION_DAMPING = 1e-10
 
 
 class Objective(eqx.Module):
@@ -201,13 +198,14 @@ class Objective(eqx.Module):
         equals its linearised prediction, in the least-squares sense.
 
         The spline's stretch is not the control polygon's: each sample's stretch depends on
-        degree + 1 control points. So the control points but the tether's move by
-        Gauss-Newton projections a: (J^T J) a = J^T r, r = prediction - Lam^2(x + step),
-        RETRACTION_ITERATIONS of them (RETRACTION_ITERATIONS_AT_CONSTRAINTS where Lam = 1 is
-        imposed). J^T J is banded like the Hessian and assembled from
-        each point's gradient of Lam^2 in (w, w') (`_spline_hessian.stretch_rows`: no
-        Hessian-vector products), factorised in O(N). r is O(step^2), so the change is
-        second order and Newton's quadratic convergence is kept.
+        degree + 1 control points. So the control points but the tether's move along the
+        curve's tangent at their nodes by Gauss-Newton projections a: (J^T J) a = J^T r,
+        r = prediction - Lam^2(x + step), RETRACTION_ITERATIONS of them
+        (RETRACTION_ITERATIONS_AT_CONSTRAINTS where Lam = 1 is imposed). J^T J is banded
+        (half-bandwidth 3) and assembled from each point's gradient of Lam^2 in (w, w')
+        (`_spline_hessian.stretch_rows`: no Hessian-vector products), factorised in O(N).
+        r is O(step^2), so the change is second order and Newton's quadratic convergence is
+        kept.
         """
         import numpy as np
 
@@ -229,32 +227,27 @@ class Objective(eqx.Module):
         w_step = (moved[:, :2] - w_x) * free
         lam_sq, d_lam_sq = jax.jvp(stretch_sq, (w_x,), (w_step,))
         target = lam_sq + d_lam_sq
-        # Where Lam = 1 is imposed (N - 1 points), each control point moves along the curve's
-        # unit tangent at its node, as fd2's nodes move along their edges: N - 1 unknowns for
-        # N - 1 conditions. The Gauss points of the stretch term outnumber the control points
-        # (3(N - 3) against N - 1), and tangential moves alone leave much of the residual;
-        # there both coordinates move, with a damping mu (RETRACTION_DAMPING) of the largest diagonal
-        # for the normal directions, which change Lam only at second order.
-        k = 1 if at_constraints else 2
+        # Each control point moves along the curve's unit tangent at its node, as fd2's nodes
+        # move along their edges: N - 1 unknowns, for the N - 1 points where Lam = 1 is
+        # imposed, in the least-squares sense for the 3(N - 3) Gauss points. Moving both
+        # coordinates there (normal moves damped by 1e-10 of the largest diagonal, as this
+        # retraction first did) took more Newton iterations on every rod measured: 4 against
+        # 3 on the default scene, 12 against 9 on the stiff saddle rod.
+        k = 1
         free_k = free[:, :k]
 
         def project(carry, _):
             w_trial, ok = carry
             values, rows, first = _spline_hessian.stretch_rows(problem, w_trial, at_constraints)
-            if at_constraints:
-                tangent, _ = disc.node_derivatives(w_trial, problem.length)
-                tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
-                index = first[:, None] + np.arange(_spline_hessian.SUPPORT)[None, :]
-                rows = jnp.sum(rows * tangent[index], axis=2, keepdims=True)
-            else:
-                tangent = None
+            tangent, _ = disc.node_derivatives(w_trial, problem.length)
+            tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
+            index = first[:, None] + np.arange(_spline_hessian.SUPPORT)[None, :]
+            rows = jnp.sum(rows * tangent[index], axis=2, keepdims=True)  # J along the tangents
             matrix = _spline_hessian.normal_matrix(rows, first, n, k).pinned(free_k.reshape(-1))
-            if not at_constraints:
-                matrix = matrix.add_diagonal(RETRACTION_DAMPING * jnp.max(matrix.diagonal()) * free_k.reshape(-1))
             factor, ok_k = matrix.cholesky()
             rhs = _spline_hessian.transpose_rows(rows, first, target - values, n) * free_k
             a = factor.solve(rhs.reshape(-1)).reshape(n, k) * free_k
-            w_next = w_trial + (a * tangent if at_constraints else a)
+            w_next = w_trial + a * tangent
             return (w_next, ok & ok_k), None
 
         (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,

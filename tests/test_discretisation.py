@@ -262,7 +262,6 @@ def test_stiff_spline_rods_converge_in_few_more_iterations(extensible):
                                   "phi eliminated", pytest.param("reduced stretch", marks=pytest.mark.slow)])
 def test_spline_point_hessians_equal_the_coloured_products(case):
     import equinox as eqx
-    import jax
     import jax.numpy as jnp
 
     from elasticurve import _solve, _spline_hessian
