@@ -82,28 +82,31 @@ def saddle(gamma=0.1, extensible=True):
 # Retraction passes (at the Gauss points, where Lam = 1 is imposed); None: no retraction.
 LIBRARY_PASSES = (getattr(_objective, "RETRACTION_ITERATIONS", 2),
                   getattr(_objective, "RETRACTION_ITERATIONS_AT_CONSTRAINTS", 2))
-# (label, discretisation, point Hessian, retraction passes)
+# (label, discretisation, point Hessian, retraction passes, moves at the Gauss points)
+LIBRARY_MOVES = getattr(_objective, "RETRACTION_MOVES", "both")
 VARIANTS = [
-    ("fd2", "fd2", False, LIBRARY_PASSES),
-    ("spline, coloured Hessian", disc_mod.Spline(), False, LIBRARY_PASSES),
-    ("spline, point Hessian", disc_mod.Spline(), True, LIBRARY_PASSES),
-    ("spline, point Hessian, 1 pass everywhere", disc_mod.Spline(), True, (1, 1)),
-    ("spline, point Hessian, 2 passes everywhere", disc_mod.Spline(), True, (2, 2)),
-    ("spline, point Hessian, no retraction", disc_mod.Spline(), True, None),
-    ("spline 2 Gauss points, point Hessian", disc_mod.Spline(quadrature_points=2), True, LIBRARY_PASSES),
+    ("fd2", "fd2", False, LIBRARY_PASSES, LIBRARY_MOVES),
+    ("spline, coloured Hessian", disc_mod.Spline(), False, LIBRARY_PASSES, "both"),
+    ("spline, point Hessian", disc_mod.Spline(), True, LIBRARY_PASSES, "both"),
+    ("spline, point Hessian, 1 pass everywhere", disc_mod.Spline(), True, (1, 1), "both"),
+    ("spline, point Hessian, tangential retraction", disc_mod.Spline(), True, LIBRARY_PASSES, "tangent"),
+    ("spline, point Hessian, tangential, 1 pass everywhere", disc_mod.Spline(), True, (1, 1), "tangent"),
+    ("spline, point Hessian, no retraction", disc_mod.Spline(), True, None, "both"),
+    ("spline 2 Gauss points, point Hessian", disc_mod.Spline(quadrature_points=2), True, LIBRARY_PASSES, "both"),
 ]
 if _spline_hessian is None:
-    VARIANTS = [("fd2", "fd2", False, LIBRARY_PASSES), ("spline, as at --source", disc_mod.Spline(), False,
-                                                          LIBRARY_PASSES)]
+    VARIANTS = [("fd2", "fd2", False, LIBRARY_PASSES, "both"),
+                ("spline, as at --source", disc_mod.Spline(), False, LIBRARY_PASSES, "both")]
 
 
-def configure(point_hessian, passes):
+def configure(point_hessian, passes, moves="both"):
     jax.clear_caches()  # the variants differ in code read at trace time
     use_point_hessian(point_hessian)
     _newton.RETRACT = passes is not None
     gauss, constraints = passes or LIBRARY_PASSES
     _objective.RETRACTION_ITERATIONS = gauss
     _objective.RETRACTION_ITERATIONS_AT_CONSTRAINTS = constraints
+    _objective.RETRACTION_MOVES = moves
 
 
 def median_ms(fn, *args, repeats=30, budget=5.0):
@@ -158,10 +161,12 @@ def pieces(scene_name, scene, nodes, disc):
             jax.make_jaxpr(lambda x: _spline_hessian.derivatives(objective, x, lam))(x).eqns)
     row["damped factor"] = median_ms(
         eqx.filter_jit(lambda h: _newton.damped_factor(h, _newton.scaling(h))[0]), hessian)
-    for passes in (1, 2) if isinstance(disc, disc_mod.Spline) else (1,):
-        configure(False, (passes, passes))
-        row[f"retraction, {passes} pass{'es' if passes > 1 else ''}"] = median_ms(
-            eqx.filter_jit(lambda o, x, s: o.retract(x, s)), objective, x, step)
+    for passes, moves in ((1, "both"), (2, "both"), (2, "tangent")) if isinstance(disc, disc_mod.Spline) \
+            else ((1, "both"),):
+        configure(False, (passes, passes), moves)
+        label = f"retraction, {passes} pass{'es' if passes > 1 else ''}"
+        label += ", tangential" if moves == "tangent" else ""
+        row[label] = median_ms(eqx.filter_jit(lambda o, x, s: o.retract(x, s)), objective, x, step)
     row["merit pair"] = median_ms(
         eqx.filter_jit(lambda o, y: jax.vmap(lambda z: o.merit(z, lam))(y)), objective, jnp.stack([x, x + step]))
     print(row, flush=True)
@@ -181,10 +186,10 @@ def solves(quick):
     for name, scene, nodes in cases:
         if name not in references and "gamma" not in name:
             references[name] = float(ec.solve(scene, nodes=48, discretisation="chebyshev").energy)
-        for label, disc, point_hessian, passes in VARIANTS:
+        for label, disc, point_hessian, passes, moves in VARIANTS:
             if nodes > 64 and label.startswith("spline 2") or (quick and "everywhere" in label):
                 continue
-            configure(point_hessian, passes)
+            configure(point_hessian, passes, moves)
             raw, warm = timed_solve(scene, nodes, disc, 3 if nodes > 64 else 7)
             reference = references.get(name)
             row = dict(table="solves", scene=name, nodes=nodes, variant=label, iterations=int(raw["iterations"]),

@@ -315,6 +315,9 @@ class Spline:
     intervals gave order 1.1. A consistent reduced stretch field (cubic interpolation of
     the N-1 samples) would double the Hessian's bandwidth. Newton's retraction
     (`Objective.retract`) keeps this stretch, the spline's own, where it is sampled.
+    Every term is a density of the spline's values at one sample point, so the exact banded
+    Hessian also follows from 8 point Hessians chained through the basis rows
+    (`_spline_hessian.derivatives`: 0.2-0.6x the time of the 21 coloured products).
     """
 
     name: str = "spline"

@@ -30,6 +30,13 @@ from ._linalg import BlockTridiagonal, Dense
 # iterations on every stiff rod); benchmarks/README.md, spline_cost.py.
 RETRACTION_ITERATIONS = 2
 RETRACTION_ITERATIONS_AT_CONSTRAINTS = 1
+# How the control points move at the Gauss points: "both" coordinates (the normal moves
+# damped by 1e-10 of the largest diagonal of J^T J) or along the "tangent" only. Tangential
+# moves take fewer Newton iterations (3 against 4 on the default scene, 8 against 10 on the
+# saddle helix, 9 against 12 on the stiff saddle rod) but send the torus convergence study
+# of issue 15 onto two branches and tear cylinder kbar=10 taubar=10 from the default start
+# (benchmarks/README.md, spline_cost.py). Where Lam = 1 is imposed the moves are tangential.
+RETRACTION_MOVES = "both"
 
 
 class Objective(eqx.Module):
@@ -198,8 +205,9 @@ class Objective(eqx.Module):
         equals its linearised prediction, in the least-squares sense.
 
         The spline's stretch is not the control polygon's: each sample's stretch depends on
-        degree + 1 control points. So the control points but the tether's move along the
-        curve's tangent at their nodes by Gauss-Newton projections a: (J^T J) a = J^T r,
+        degree + 1 control points. So the control points but the tether's move (along the
+        curve's tangent at their nodes, or see RETRACTION_MOVES) by Gauss-Newton projections
+        a: (J^T J) a = J^T r,
         r = prediction - Lam^2(x + step), RETRACTION_ITERATIONS of them
         (RETRACTION_ITERATIONS_AT_CONSTRAINTS where Lam = 1 is imposed). J^T J is banded
         (half-bandwidth 3) and assembled from each point's gradient of Lam^2 in (w, w')
@@ -227,27 +235,31 @@ class Objective(eqx.Module):
         w_step = (moved[:, :2] - w_x) * free
         lam_sq, d_lam_sq = jax.jvp(stretch_sq, (w_x,), (w_step,))
         target = lam_sq + d_lam_sq
-        # Each control point moves along the curve's unit tangent at its node, as fd2's nodes
-        # move along their edges: N - 1 unknowns, for the N - 1 points where Lam = 1 is
-        # imposed, in the least-squares sense for the 3(N - 3) Gauss points. Moving both
-        # coordinates there (normal moves damped by 1e-10 of the largest diagonal, as this
-        # retraction first did) took more Newton iterations on every rod measured: 4 against
-        # 3 on the default scene, 12 against 9 on the stiff saddle rod.
-        k = 1
+        # Where Lam = 1 is imposed (N - 1 points), each control point moves along the curve's
+        # unit tangent at its node, as fd2's nodes move along their edges: N - 1 unknowns for
+        # N - 1 conditions. At the 3(N - 3) Gauss points of the stretch term the moves are
+        # RETRACTION_MOVES: tangential (least squares), or both coordinates with a damping
+        # of 1e-10 of the largest diagonal for the normal directions, which change Lam only
+        # at second order.
+        tangential = at_constraints or RETRACTION_MOVES == "tangent"
+        k = 1 if tangential else 2
         free_k = free[:, :k]
 
         def project(carry, _):
             w_trial, ok = carry
             values, rows, first = _spline_hessian.stretch_rows(problem, w_trial, at_constraints)
-            tangent, _ = disc.node_derivatives(w_trial, problem.length)
-            tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
-            index = first[:, None] + np.arange(_spline_hessian.SUPPORT)[None, :]
-            rows = jnp.sum(rows * tangent[index], axis=2, keepdims=True)  # J along the tangents
+            if tangential:
+                tangent, _ = disc.node_derivatives(w_trial, problem.length)
+                tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
+                index = first[:, None] + np.arange(_spline_hessian.SUPPORT)[None, :]
+                rows = jnp.sum(rows * tangent[index], axis=2, keepdims=True)  # J along the tangents
             matrix = _spline_hessian.normal_matrix(rows, first, n, k).pinned(free_k.reshape(-1))
+            if not tangential:
+                matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_k.reshape(-1))
             factor, ok_k = matrix.cholesky()
             rhs = _spline_hessian.transpose_rows(rows, first, target - values, n) * free_k
             a = factor.solve(rhs.reshape(-1)).reshape(n, k) * free_k
-            w_next = w_trial + a * tangent
+            w_next = w_trial + (a * tangent if tangential else a)
             return (w_next, ok & ok_k), None
 
         (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,

@@ -197,26 +197,32 @@ def _spline_stretch_after_retraction(extensible, sizes):
     return objective, x, [(size * direction,) + trial(objective, x, size * direction) for size in sizes]
 
 
-@pytest.mark.parametrize("extensible", [True, False])
-def test_spline_retraction_keeps_the_splines_own_stretch_with_a_second_order_change(extensible):
+@pytest.mark.parametrize(("extensible", "moves"), [(True, "both"), (True, "tangent"), (False, "both")])
+def test_spline_retraction_keeps_the_splines_own_stretch_with_a_second_order_change(extensible, moves, monkeypatch):
+    from elasticurve import _objective
+
+    monkeypatch.setattr(_objective, "RETRACTION_MOVES", moves)  # read when the retraction is traced
     objective, x, trials = _spline_stretch_after_retraction(extensible, (2e-3, 1e-3))
     changes = []
     for step, retracted, stretch, predicted, straight in trials:
         missed = float(np.linalg.norm(np.asarray(straight - predicted)))
         left = float(np.linalg.norm(np.asarray(stretch - predicted)))
         assert missed > 1e-6  # the straight step misses the prediction by O(step^2)
-        # Tangential Gauss-Newton projections: exact where Lam = 1 is imposed (N - 1
-        # conditions on N - 1 moves); at the 3(N - 3) Gauss points in the least-squares
-        # sense, which leaves 2.4 % of the miss here.
-        assert left < (0.05 if extensible else 1e-3) * missed
+        # Gauss-Newton projections: exact where Lam = 1 is imposed (N - 1 conditions on
+        # N - 1 tangential moves); in the least-squares sense at the 3(N - 3) Gauss points,
+        # which leaves 2.4 % of the miss here with tangential moves.
+        assert left < ((0.2 if moves == "both" else 0.05) if extensible else 1e-3) * missed
         pinned = np.asarray(objective.mask) == 0.0
         np.testing.assert_array_equal(np.asarray(retracted)[pinned], np.asarray(x)[pinned])
         np.testing.assert_array_equal(np.asarray(retracted).reshape(16, 3)[:, 2],
                                       np.asarray(x + step).reshape(16, 3)[:, 2])
         changes.append(float(np.linalg.norm(np.asarray(retracted - (x + step)))))
-    # A second-order change in both cases (the damped moves of both coordinates this
-    # retraction first made at the Gauss points were not: 0.7x for half the step).
-    assert changes[0] / changes[1] == pytest.approx(4.0, rel=0.1)
+    if not extensible or moves == "tangent":
+        assert changes[0] / changes[1] == pytest.approx(4.0, rel=0.1)  # a second-order change
+    # With moves of both coordinates at the Gauss points the damped least-squares projection
+    # also moves along directions the stretch barely sees, by amounts not of second order in
+    # this step (0.7x for half the step); Newton keeps the better of the straight and the
+    # retracted trial.
 
 
 def _saddle(gamma, extensible):
