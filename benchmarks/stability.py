@@ -114,7 +114,13 @@ def main(argv=None):
     parser.add_argument("--name", default="stability", help="output file name stem in results/")
     parser.add_argument("--point-hessian", action="store_true",
                         help="spline: derivatives from point Hessians (installs the hook spline_cost.py proposes)")
+    parser.add_argument("--retraction-moves", choices=("both", "tangent"), default=None,
+                        help="spline: how the retraction moves the control points at the Gauss points")
     args = parser.parse_args(argv)
+    if args.retraction_moves:
+        from elasticurve import _objective
+
+        _objective.RETRACTION_MOVES = args.retraction_moves
     if args.point_hessian:
         import spline_cost
 
@@ -152,10 +158,10 @@ def main(argv=None):
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows, args.name, disc, args.point_hessian)
+    write_markdown(rows, args.name, disc, args.point_hessian, args.retraction_moves)
 
 
-def write_markdown(rows, name="stability", discretisation=None, point_hessian=False):
+def write_markdown(rows, name="stability", discretisation=None, point_hessian=False, moves=None):
     lines = ["| scene | N | converged | iterations | time (ms) | energy | grad norm | H/K residual | stretch range |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -181,7 +187,8 @@ def write_markdown(rows, name="stability", discretisation=None, point_hessian=Fa
     worst = max(max(abs(r["stretch_min"] - 1), abs(r["stretch_max"] - 1)) for r in inext)
     targets.append(f"- inextensible rows: largest |stretch - 1| = {worst:.1e} (target <= 1e-8)")
     header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}"
-              + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else ""), ""]
+              + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else "")
+              + (f"; retraction moves {moves}" if moves else ""), ""]
     with open(os.path.join(RESULTS, f"{name}.md"), "w") as handle:
         handle.write("\n".join(header + lines + targets) + "\n")
     print("\n".join(targets))
