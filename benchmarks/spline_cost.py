@@ -6,12 +6,15 @@ Writes benchmarks/results/spline_cost.md and spline_cost.csv. Two tables:
   program (median of 30 calls): value and gradient, the derivatives (value, gradient and
   banded Hessian) by the coloured products of `_hessian.banded_hessian` and by the spline's
   point Hessians (`_spline_hessian.derivatives`), the damped factorisation, one retraction
-  of a trial step with one and two Gauss-Newton passes, and the line search's vmapped pair
+  of a trial step with one and two Gauss-Newton passes (moves of both coordinates, or
+  tangential ones, at the Gauss points), and the line search's vmapped pair
   of merit evaluations; fd2's for comparison.
 * solves: whole solves (the compiled program `ec.solve` runs, median of warm calls, as
   error_vs_time.py times them) of the default scene, the saddle helix and the stiff rods
   of stability.py, for fd2 and spline variants: the Hessian by coloured products or by
-  point Hessians, one or two retraction passes or none, three or two Gauss points.
+  point Hessians, one or two retraction passes or none, moves of both coordinates or
+  tangential ones at the Gauss points (`_objective.RETRACTION_MOVES`), three or two Gauss
+  points.
 
 The point Hessians need a hook in `Objective.derivatives` (the lead's file); this script
 installs it for the variants that say "point Hessian" (`use_point_hessian`), so those rows
