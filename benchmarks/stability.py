@@ -6,7 +6,9 @@ residual, stretch range and whether anything is NaN. Checks the targets: every r
 converges; iterations at gamma = 1e-4 at most 3x those at gamma = 1e-1; no NaN; the
 inextensible stretch within 1e-8 of 1.
 
-Run:  python benchmarks/stability.py [--quick]
+Run:  python benchmarks/stability.py [--quick] [--discretisation spline --name stability_spline]
+      [--point-hessian]   (the spline's point Hessians through the proposed hook in
+      Objective.derivatives, as benchmarks/spline_cost.py installs it)
 """
 
 from __future__ import annotations
@@ -110,7 +112,19 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--discretisation", default=None, help="default: the library's default")
     parser.add_argument("--name", default="stability", help="output file name stem in results/")
+    parser.add_argument("--point-hessian", action="store_true",
+                        help="spline: derivatives from point Hessians (installs the hook spline_cost.py proposes)")
+    parser.add_argument("--retraction-moves", choices=("both", "tangent"), default=None,
+                        help="spline: how the retraction moves the control points at the Gauss points")
     args = parser.parse_args(argv)
+    if args.retraction_moves:
+        from elasticurve import _objective
+
+        _objective.RETRACTION_MOVES = args.retraction_moves
+    if args.point_hessian:
+        import spline_cost
+
+        spline_cost.use_point_hessian(True)
     os.makedirs(RESULTS, exist_ok=True)
     rows = []
     disc = args.discretisation
@@ -125,7 +139,17 @@ def main(argv=None):
             # The documented remedy: solve coarse, resample, solve fine (README).
             options = {} if disc is None else {"discretisation": disc}
             coarse = ec.solve(scene, nodes=COARSE_NODES, warn=False, **options)
-            retry = measure(scene, nodes, init=ec.resample(coarse, nodes, **options), discretisation=disc)
+            start = ec.resample(coarse, nodes, **options)
+            if np.all(np.isfinite(start)):
+                retry = measure(scene, nodes, init=start, discretisation=disc)
+            else:  # nothing to start from: the row says so instead of passing NaN as init
+                nan = float("nan")
+                retry = dict(converged=False, status=int(coarse.status),
+                             message=f"no coarse-to-fine start: the {COARSE_NODES}-node solve ended with "
+                                     f"non-finite nodes ({coarse.message})",
+                             iterations=int(coarse.iterations), time_ms=nan, energy=nan, grad_norm=nan,
+                             energy_error_estimate=nan, hk_residual=nan, stretch_min=nan, stretch_max=nan,
+                             any_nan=True, inextensible=not scene.rod.extensible)
             rows.append(dict(group=group, scene=f"{label}, coarse-to-fine from {COARSE_NODES} nodes",
                              nodes=nodes) | retry)
             print(f"  coarse-to-fine from {COARSE_NODES}: conv={retry['converged']} it={retry['iterations']} "
@@ -134,10 +158,10 @@ def main(argv=None):
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows, args.name, disc)
+    write_markdown(rows, args.name, disc, args.point_hessian, args.retraction_moves)
 
 
-def write_markdown(rows, name="stability", discretisation=None):
+def write_markdown(rows, name="stability", discretisation=None, point_hessian=False, moves=None):
     lines = ["| scene | N | converged | iterations | time (ms) | energy | grad norm | H/K residual | stretch range |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -162,7 +186,9 @@ def write_markdown(rows, name="stability", discretisation=None):
     inext = [r for r in rows if r["inextensible"]]
     worst = max(max(abs(r["stretch_min"] - 1), abs(r["stretch_max"] - 1)) for r in inext)
     targets.append(f"- inextensible rows: largest |stretch - 1| = {worst:.1e} (target <= 1e-8)")
-    header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}", ""]
+    header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}"
+              + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else "")
+              + (f"; retraction moves {moves}" if moves else ""), ""]
     with open(os.path.join(RESULTS, f"{name}.md"), "w") as handle:
         handle.write("\n".join(header + lines + targets) + "\n")
     print("\n".join(targets))

@@ -24,8 +24,19 @@ from . import _discretisation as disc_mod
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
 
-# Gauss-Newton projections of the spline retraction (`Objective._retract_spline`).
+# Gauss-Newton projections of the spline retraction (`Objective._retract_spline`): two where
+# the stretch is sampled at the Gauss points (one left the stiff saddle rod at 28 iterations
+# against 9), one where Lam = 1 is imposed (a square system: one pass took the same
+# iterations on every stiff rod); benchmarks/README.md, spline_cost.py.
 RETRACTION_ITERATIONS = 2
+RETRACTION_ITERATIONS_AT_CONSTRAINTS = 1
+# How the control points move at the Gauss points: "both" coordinates (the normal moves
+# damped by 1e-10 of the largest diagonal of J^T J) or along the "tangent" only. Tangential
+# moves take fewer Newton iterations (3 against 4 on the default scene, 8 against 10 on the
+# saddle helix, 9 against 12 on the stiff saddle rod) but send the torus convergence study
+# of issue 15 onto two branches and tear cylinder kbar=10 taubar=10 from the default start
+# (benchmarks/README.md, spline_cost.py). Where Lam = 1 is imposed the moves are tangential.
+RETRACTION_MOVES = "both"
 
 
 class Objective(eqx.Module):
@@ -194,12 +205,20 @@ class Objective(eqx.Module):
         equals its linearised prediction, in the least-squares sense.
 
         The spline's stretch is not the control polygon's: each sample's stretch depends on
-        degree + 1 control points. So the control points but the tether's move by a
-        Gauss-Newton projection a: (J^T J) a = J^T r, r = prediction - Lam^2(x + step), J^T J
-        banded like the Hessian (coloured products) and factorised in O(N), twice
-        (RETRACTION_ITERATIONS). r is O(step^2), so the
-        change is second order and Newton's quadratic convergence is kept.
+        degree + 1 control points. So the control points but the tether's move (along the
+        curve's tangent at their nodes, or see RETRACTION_MOVES) by Gauss-Newton projections
+        a: (J^T J) a = J^T r,
+        r = prediction - Lam^2(x + step), RETRACTION_ITERATIONS of them
+        (RETRACTION_ITERATIONS_AT_CONSTRAINTS where Lam = 1 is imposed). J^T J is banded
+        (half-bandwidth 3) and assembled from each point's gradient of Lam^2 in (w, w')
+        (`_spline_hessian.stretch_rows`: no Hessian-vector products), factorised in O(N).
+        r is O(step^2), so the change is second order and Newton's quadratic convergence is
+        kept.
         """
+        import numpy as np
+
+        from . import _spline_hessian
+
         problem = self.problem
         n, c = problem.nodes, self.components
         disc = problem.discretisation
@@ -218,41 +237,34 @@ class Objective(eqx.Module):
         target = lam_sq + d_lam_sq
         # Where Lam = 1 is imposed (N - 1 points), each control point moves along the curve's
         # unit tangent at its node, as fd2's nodes move along their edges: N - 1 unknowns for
-        # N - 1 conditions. The Gauss points of the stretch term outnumber the control points
-        # (3(N - 3) against N - 1), and tangential moves alone leave much of the residual;
-        # there both coordinates move, with a damping mu of 1e-10 of the largest diagonal
-        # for the normal directions, which change Lam only at second order.
-        k = 1 if at_constraints else 2
-        free_k = free[:, :k].reshape(-1)
+        # N - 1 conditions. At the 3(N - 3) Gauss points of the stretch term the moves are
+        # RETRACTION_MOVES: tangential (least squares), or both coordinates with a damping
+        # of 1e-10 of the largest diagonal for the normal directions, which change Lam only
+        # at second order.
+        tangential = at_constraints or RETRACTION_MOVES == "tangent"
+        k = 1 if tangential else 2
+        free_k = free[:, :k]
 
         def project(carry, _):
             w_trial, ok = carry
-            if at_constraints:
+            values, rows, first = _spline_hessian.stretch_rows(problem, w_trial, at_constraints)
+            if tangential:
                 tangent, _ = disc.node_derivatives(w_trial, problem.length)
                 tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
-
-                def move(a):
-                    return w_trial + (a * free_k)[:, None] * tangent
-            else:
-                def move(a):
-                    return w_trial + (a * free_k).reshape(n, 2)
-
-            lam_sq_trial, jvp = jax.linearize(lambda a: stretch_sq(move(a)), jnp.zeros(n * k))
-            vjp = jax.linear_transpose(jvp, jnp.zeros(n * k))
-
-            def normal(a):  # J^T J a on the free unknowns
-                return vjp(jvp(a * free_k))[0] * free_k
-
-            _, matrix = banded_hessian(lambda a: (jnp.zeros(()), normal(a)), jnp.zeros(n * k), free_k,
-                                       disc.bandwidth, disc.bandwidth, k)
-            if not at_constraints:
-                matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_k)
+                index = first[:, None] + np.arange(_spline_hessian.SUPPORT)[None, :]
+                rows = jnp.sum(rows * tangent[index], axis=2, keepdims=True)  # J along the tangents
+            matrix = _spline_hessian.normal_matrix(rows, first, n, k).pinned(free_k.reshape(-1))
+            if not tangential:
+                matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_k.reshape(-1))
             factor, ok_k = matrix.cholesky()
-            a = factor.solve(vjp(target - lam_sq_trial)[0] * free_k) * free_k
-            return (move(a), ok & ok_k), None
+            rhs = _spline_hessian.transpose_rows(rows, first, target - values, n) * free_k
+            a = factor.solve(rhs.reshape(-1)).reshape(n, k) * free_k
+            w_next = w_trial + (a * tangent if tangential else a)
+            return (w_next, ok & ok_k), None
 
         (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,
-                                      length=RETRACTION_ITERATIONS)
+                                      length=RETRACTION_ITERATIONS_AT_CONSTRAINTS if at_constraints
+                                      else RETRACTION_ITERATIONS)
         retracted = moved.at[:, :2].set(w_new).reshape(-1)
         good = ok & jnp.all(jnp.isfinite(retracted))
         return jnp.where((self.mask > 0) & good, retracted, x + step)
