@@ -158,7 +158,9 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
     energy_cotangent, _ = cotangents
     args = (scene, x, lam, delta)
     if all(_checks.is_concrete(leaf) for leaf in jax.tree_util.tree_leaves(args)):
-        # A stage program of its own: kept, and stored for later processes, like the solve's.
+        # A stage program of its own: kept, and stored for later processes, like the solve's
+        # (keyed and called on arrays: residuals may arrive as plain typed scalars).
+        args = jax.tree_util.tree_map(jnp.asarray, args)
         (program,), _, _ = _programs.compile_chain(
             [("envelope_gradient", _surrogate_gradient, {"options": options}, lambda: args)])
         gradient = program(*args)

@@ -19,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _atlas, _energy
+from . import _atlas, _energy, _spline_hessian
 from . import _discretisation as disc_mod
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
@@ -104,9 +104,14 @@ class Objective(eqx.Module):
         of the gradient: coloured Hessian-vector products when the discretisation is banded
         (kept banded, or densified for a dense solve), else 3N products. x's pinned entries
         must hold the tether (every solver keeps them so)."""
+        disc = self.problem.discretisation
+        if isinstance(disc, disc_mod.Spline):
+            # Each spline term depends on the curve's values at one sample point: the Hessian
+            # is B^T (point Hessians) B, 8 products of the point density instead of 21
+            # coloured products of the energy (benchmarks/README.md, spline_cost.py).
+            return _spline_hessian.derivatives(self, x, lam)
         value_and_grad = jax.value_and_grad(lambda y: self._value_of_nodes(self._node_array(y), lam))
         free = jnp.ones_like(self.mask)
-        disc = self.problem.discretisation
         if not disc.banded:
             return dense_hessian(value_and_grad, x, free)
         bandwidth = disc.bandwidth
