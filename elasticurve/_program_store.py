@@ -14,7 +14,9 @@ its code (bytecode, constants, nested code), its defaults and every value it rea
 its closure and globals, recursively through the functions it calls; numbers, strings,
 arrays and tuples of them by value, jax, numpy and math by name and version. A function
 that reads anything else (an object, a user module) has no such description: its scenes
-are traced in each process. The store lives in `<jax_compilation_cache_dir>/
+are traced in each process. The key covers elasticurve's source as it is on disk, not
+values patched into its modules at run time (an experiment that sets a module constant
+must use a cache directory of its own). The store lives in `<jax_compilation_cache_dir>/
 elasticurve-programs` and is used only while that directory is set.
 
 Shapes: programs take and return the flat leaves of their pytree arguments and results;
