@@ -27,7 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _atlas, _checks
+from . import _atlas, _checks, _compilation
 from . import _discretisation as disc_mod
 from ._curve_geometry import darboux
 from ._scene import Scene
@@ -280,6 +280,16 @@ def energy(scene: Scene, u, v, phi, discretisation: str = disc_mod.DEFAULT_DISCR
     if not (u.shape == v.shape == phi.shape):
         raise ValueError(f"u, v and phi must have the same shape, got {u.shape}, {v.shape}, {phi.shape}.")
     _checks.node_count("number of nodes", u.shape[0], disc.min_nodes)
+    return _energy_compiled(scene, u, v, phi, discretisation=discretisation, chart=chart)
+
+
+def _energy_of_values(scene: Scene, u, v, phi, discretisation: str, chart: int):
+    disc = disc_mod.get(discretisation)
     problem = make_problem(scene, u.shape[0], disc)
     values = _atlas.chart_values(problem, jnp.stack([u, v, phi], axis=1), chart)
     return total_energy(problem, disc.unknowns_from_values(values, problem.length))
+
+
+# One compiled program per scene structure and node count: run op by op, a first call on
+# the sphere took 7.8 s and every later one 1.3 s.
+_energy_compiled = _compilation.jit(_energy_of_values, static_argnames=("discretisation", "chart"))

@@ -251,18 +251,19 @@ def test_energy_is_that_of_the_returned_curve_when_nodes_change_chart():
     start; a rod whose minimum moves nodes into the other polar chart is solved again,
     re-charted, so the reported energy is `ec.energy` of the reported curve (before:
     0.7 % apart at 32 nodes)."""
-    from elasticurve import _atlas, _solve
+    from elasticurve import _atlas, _programs, _solve
 
     scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.2, tau=0.3, length=3.0), ec.Rod(gamma=0.1),
                      tether=(0.3, 0.0), heading=2.5)
     sol = ec.solve(scene, nodes=64)
     assert bool(sol.converged), sol.message
     # The case is one where charts do change: the start's nodes and the result's are
-    # charted differently.
-    options = _solve.make_options(64, "newton", "fd2", scene=scene)
-    problem = _solve.problem_of(scene, options)
-    start = _atlas.chart_values(problem, jnp.asarray(_solve.start_nodes(scene, options)))
-    final = _atlas.chart_values(problem, jnp.stack([sol.u, sol.v, sol.phi], axis=1))
+    # charted differently (the start from the solve's own compiled first stage).
+    options = _solve.entry_options(scene, 64, "newton", None, "fd2", {})
+    start_stage = ("start", _solve.problem_and_start, {"options": _solve._stage_options(options)[0]}, lambda: (scene,))
+    (first_stage,), _, _ = _programs.compile_chain([start_stage])
+    problem, start, _ = first_stage(scene)
+    final = jax.jit(_atlas.chart_values)(problem, jnp.stack([sol.u, sol.v, sol.phi], axis=1))  # one program
     decode = scene.surface.decode
     assert bool(jnp.any(decode(start[:, 0])[0] != decode(final[:, 0])[0]))
     assert float(ec.energy(scene, sol.u, sol.v, sol.phi)) == pytest.approx(float(sol.energy), rel=1e-12)
