@@ -27,7 +27,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._curve_geometry import darboux
+from . import _edge_march
+from ._curve_geometry import darboux, squared_length
 from ._discretisation import Samples
 from ._surface import midpoint_geometry, slice_geometry
 
@@ -111,12 +112,6 @@ def _unwrap_runs(surface, k, u, v):
     return jnp.concatenate([u[:1], u_rest]), jnp.concatenate([v[:1], v_rest])
 
 
-def single_chart(surface, w):
-    """True (traced) when every node of w (N, 2) is in one chart."""
-    k = surface.decode(w[:, 0])[0]
-    return jnp.all(k == k[0])
-
-
 def neighbours(surface, w):
     """(next, prev): next[i] = w[i+1] in the chart of node i, prev[i] = w[i] in the chart
     of node i+1 (both (N-1, 2), encoded)."""
@@ -176,8 +171,7 @@ def evaluate(problem, nodes):
 def constraint_values(problem, nodes):
     """Lam^2 - 1 at fd2's edge midpoints (its constraint points) and their weights / L."""
     (first, g), _ = fd2_samples(problem, nodes)
-    du, dv = first.dw[:, 0], first.dw[:, 1]
-    c = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2 - 1.0
+    c = squared_length(g.a_uu, g.a_uv, g.a_vv, first.dw[:, 0], first.dw[:, 1]) - 1.0
     return c, first.weight / problem.length
 
 
@@ -276,7 +270,7 @@ def edge_stretch(surface, w, length):
     both = jnp.concatenate([prv, w[1:]])
     a_uu, a_uv, a_vv = (0.5 * (a[: n - 1] + a[n - 1:]) for a in surface.first_form(both[:, 0], both[:, 1]))
     du, dv = (w[1:, 0] - prv[:, 0]) / ds, (w[1:, 1] - prv[:, 1]) / ds
-    return jnp.sqrt(a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2)
+    return jnp.sqrt(squared_length(a_uu, a_uv, a_vv, du, dv))
 
 
 def retract(objective, x, step):
@@ -300,25 +294,11 @@ def retract(objective, x, step):
     edges = w_new[1:] - prv  # edge i in the chart of node i + 1
     k = surface.decode(w_new[:, 0])[0]
 
-    def metric_at(w):
-        a_uu, a_uv, a_vv = surface.first_form(w[0], w[1])
-        return jnp.array([[a_uu, a_uv], [a_uv, a_vv]])
-
     def march(w_i, inputs):
         edge, want, k_next, anchor = inputs
         cu, cv = surface.to_chart(k_next[None], w_i[:1], w_i[1:], anchor[:1], anchor[1:])
         start = jnp.concatenate([cu, cv])
-        a_i = metric_at(start)
-        direction = edge / jnp.maximum(jnp.sqrt(edge @ edge), 1e-300)
-
-        def newton(_, sigma):
-            a_next = metric_at(start + sigma * direction)
-            quad = direction @ (0.5 * (a_i + a_next)) @ direction
-            return sigma - (sigma * jnp.sqrt(quad) / ds - want) * ds / jnp.sqrt(quad)
-
-        sigma = jax.lax.fori_loop(0, 3, newton, jnp.sqrt(edge @ edge))
-        sigma = jnp.where(jnp.isfinite(sigma) & (sigma > 0), sigma, jnp.sqrt(edge @ edge))
-        w_next = start + sigma * direction
+        w_next = _edge_march.next_node(surface, start, _edge_march.metric_at(surface, start), edge, want, ds)
         return w_next, w_next
 
     _, rest = jax.lax.scan(march, w_new[0], (edges, target, k[1:], w_new[1:]))

@@ -53,13 +53,18 @@ def conormal(g: SurfaceGeometry, du, dv):
     return -aw_v / g.area_element, aw_u / g.area_element
 
 
+def squared_length(a_uu, a_uv, a_vv, du, dv):
+    """a(w', w') = a_uu du^2 + 2 a_uv du dv + a_vv dv^2: Lam^2 of a coordinate derivative."""
+    return a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2
+
+
 def darboux(g: SurfaceGeometry, dw, ddw=None, umbilic: bool = False) -> Darboux:
     """Stretch, k_N, k_N2, tau_g and (when ddw is given) k_g at each point.
 
     `umbilic` (static) declares b = H a everywhere (sphere, plane): then every direction
     has k_N = k_N2 = H and tau_g = 0, which are taken as such instead of computed."""
     du, dv = dw[..., 0], dw[..., 1]
-    stretch_sq = g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
+    stretch_sq = squared_length(g.a_uu, g.a_uv, g.a_vv, du, dv)
     safe = stretch_sq > _TINY_STRETCH_SQ
     stretch_sq = jnp.where(safe, stretch_sq, 1.0)  # double-where: no NaN in value or gradient
     stretch = jnp.sqrt(stretch_sq)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from . import _atlas, _checks, _compilation
 from . import _discretisation as disc_mod
-from ._curve_geometry import darboux
+from ._curve_geometry import darboux, squared_length
 from ._scene import Scene
 from ._surface import Surface
 
@@ -152,8 +152,7 @@ def sample_stretch_squared(problem: Problem, w):
     """Lam^2 at the first samples of the energy, from the coordinates w (N, 2) alone."""
     first, _ = problem.discretisation.samples(w, jnp.zeros(w.shape[0]), problem.length)
     a_uu, a_uv, a_vv = problem.surface.first_form(first.w[:, 0], first.w[:, 1])
-    du, dv = first.dw[..., 0], first.dw[..., 1]
-    return a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2
+    return squared_length(a_uu, a_uv, a_vv, first.dw[..., 0], first.dw[..., 1])
 
 
 def constraint_stretch(problem: Problem, w):
@@ -161,8 +160,7 @@ def constraint_stretch(problem: Problem, w):
     coordinates w (N, 2) alone and the metric alone (the stretch needs no curvature of X)."""
     points = problem.discretisation.constraint_samples(w, None, problem.length)
     a_uu, a_uv, a_vv = problem.surface.first_form(points.w[:, 0], points.w[:, 1])
-    du, dv = points.dw[..., 0], points.dw[..., 1]
-    return StretchSamples(a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2, points.weight)
+    return StretchSamples(squared_length(a_uu, a_uv, a_vv, points.dw[..., 0], points.dw[..., 1]), points.weight)
 
 
 def densities(problem: Problem, evaluated):
@@ -207,8 +205,7 @@ def _energy_of(problem: Problem, evaluated):
 
 def stretch_squared(g, dw):
     """Lam^2 = a(w', w') from the first fundamental form and coordinate derivatives."""
-    du, dv = dw[..., 0], dw[..., 1]
-    return g.a_uu * du**2 + 2.0 * g.a_uv * du * dv + g.a_vv * dv**2
+    return squared_length(g.a_uu, g.a_uv, g.a_vv, dw[..., 0], dw[..., 1])
 
 
 def energy_and_constraint(problem: Problem, nodes):

@@ -19,8 +19,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _atlas, _energy, _spline_hessian
+from . import _atlas, _edge_march, _energy, _spline_hessian
 from . import _discretisation as disc_mod
+from ._curve_geometry import squared_length
 from ._hessian import banded_hessian, dense_hessian
 from ._linalg import BlockTridiagonal, Dense
 
@@ -85,7 +86,11 @@ class Objective(eqx.Module):
         if not self.constrained:
             return _energy.total_energy(self.problem, nodes)
         value, c, weight = _energy.energy_and_constraint(self.problem, nodes)
-        return value + jnp.sum(weight * (lam * c + 0.5 * self.rho * c**2))
+        return value + self.constraint_term(c, weight, lam)
+
+    def constraint_term(self, c, weight, lam):
+        """The augmented Lagrangian's part sum w (lam c + rho c^2 / 2) of constraint values c."""
+        return jnp.sum(weight * (lam * c + 0.5 * self.rho * c**2))
 
     def merit(self, x, lam):
         """The value, or +inf where some element is stretched past the convex range of
@@ -149,7 +154,7 @@ class Objective(eqx.Module):
         du, dv = (w[1:, 0] - w[:-1, 0]), (w[1:, 1] - w[:-1, 1])
         ds = self.problem.length / (self.problem.nodes - 1)
         du, dv = du / ds, dv / ds
-        return jnp.sqrt(a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2)
+        return jnp.sqrt(squared_length(a_uu, a_uv, a_vv, du, dv))
 
     def retract(self, x, step):
         """x + step, with every edge's stretch set to its linearised prediction.
@@ -179,28 +184,14 @@ class Objective(eqx.Module):
         ds = self.problem.length / (n - 1)
         surface = self.problem.surface
 
-        def metric_at(w):
-            a_uu, a_uv, a_vv = surface.first_form(w[0], w[1])  # the metric alone: no X_ab
-            return jnp.array([[a_uu, a_uv], [a_uv, a_vv]])
-
         def march(carry, inputs):
             w_i, a_i = carry
             edge, want = inputs
-            direction = edge / jnp.maximum(jnp.sqrt(edge @ edge), 1e-300)
-
-            def newton(_, sigma):
-                a_next = metric_at(w_i + sigma * direction)
-                quad = direction @ (0.5 * (a_i + a_next)) @ direction
-                stretch = sigma * jnp.sqrt(quad) / ds
-                return sigma - (stretch - want) * ds / jnp.sqrt(quad)
-
-            sigma = jax.lax.fori_loop(0, 3, newton, jnp.sqrt(edge @ edge))
-            sigma = jnp.where(jnp.isfinite(sigma) & (sigma > 0), sigma, jnp.sqrt(edge @ edge))
-            w_next = w_i + sigma * direction
-            return (w_next, metric_at(w_next)), w_next
+            w_next = _edge_march.next_node(surface, w_i, a_i, edge, want, ds)
+            return (w_next, _edge_march.metric_at(surface, w_next)), w_next
 
         w0 = w_new[0]
-        _, rest = jax.lax.scan(march, (w0, metric_at(w0)), (edges, target))
+        _, rest = jax.lax.scan(march, (w0, _edge_march.metric_at(surface, w0)), (edges, target))
         retracted = moved.at[1:, :2].set(rest).reshape(-1)
         return jnp.where(self.mask > 0, retracted, x + step)
 

@@ -395,14 +395,13 @@ def minimise(problem, x0, options: SolveOptions):
     the solver's state themselves (the sweep's engines)."""
     solver = options.solver
 
-    def solve_from(nodes, lam0):
-        objective = objective_from(problem, nodes, options)
-        return objective, solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
+    def solve_with(objective, lam0):
+        return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
 
     objective = objective_from(problem, x0, options)
     lam0 = jnp.zeros(objective.n_constraints)
     if not (problem.surface.atlas and _atlas.per_node(problem)):
-        return solve_from(x0, lam0)[1]
+        return solve_with(objective, lam0)
     # With an atlas the solver's unknowns are coordinates in the charts chosen at the start
     # and held while it runs. Where the minimum puts a node in another chart's territory,
     # its energy is that of another discretisation than `ec.energy` of the result gives
@@ -415,7 +414,8 @@ def minimise(problem, x0, options: SolveOptions):
 
     def another_pass(carry):
         nodes, lam, passes, iterations, _, _ = carry
-        pass_objective, result = solve_from(nodes, lam)
+        pass_objective = objective_from(problem, nodes, options)
+        result = solve_with(pass_objective, lam)
         out = pass_objective.nodes(result.x)
         moved = jnp.any(charts(out) != charts(_atlas.chart_values(problem, out)))
         return (out, result.lam, passes + 1, iterations + result.iterations, result,

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _energy
-from ._curve_geometry import darboux
+from ._curve_geometry import darboux, squared_length
 from ._discretisation import Samples
 from ._linalg import BlockTridiagonal, Dense
 
@@ -152,8 +152,7 @@ def _value_of_samples(objective, z, zc, lam, gauss, constraint):
         wc_w = zc[:, 0, :]
         wc_dw = zc[:, 1, :] / length
         a_uu, a_uv, a_vv = problem.surface.first_form(wc_w[:, 0], wc_w[:, 1])
-        lam_sq_c = (a_uu * wc_dw[:, 0] ** 2 + 2.0 * a_uv * wc_dw[:, 0] * wc_dw[:, 1]
-                    + a_vv * wc_dw[:, 1] ** 2)
+        lam_sq_c = squared_length(a_uu, a_uv, a_vv, wc_dw[:, 0], wc_dw[:, 1])
         weight_c = length * jnp.asarray(wc)
     if disc.stretch_at_constraints:
         stretch = _energy.StretchSamples(lam_sq_c, weight_c)
@@ -163,7 +162,7 @@ def _value_of_samples(objective, z, zc, lam, gauss, constraint):
     value = _energy._energy_of(problem, evaluated)
     if objective.constrained:
         c = lam_sq_c - 1.0
-        value = value + jnp.sum(weight_c / length * (lam * c + 0.5 * objective.rho * c**2))
+        value = value + objective.constraint_term(c, weight_c / length, lam)
     return value
 
 
@@ -228,7 +227,7 @@ def stretch_rows(problem, w, at_constraints):
     def lam_sq(z):  # pointwise in z: the gradient of its sum is every point's own
         a_uu, a_uv, a_vv = problem.surface.first_form(z[:, 0, 0], z[:, 0, 1])
         du, dv = z[:, 1, 0] / length, z[:, 1, 1] / length
-        return a_uu * du**2 + 2.0 * a_uv * du * dv + a_vv * dv**2
+        return squared_length(a_uu, a_uv, a_vv, du, dv)
 
     values, pullback = jax.vjp(lam_sq, _samples(rows, first, w, 2))
     point_grad = pullback(jnp.ones_like(values))[0]  # (M, 2 orders, 2 components)
