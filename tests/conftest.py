@@ -32,3 +32,27 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+# Test files that compile the same programs as an earlier file run after it on the same
+# worker, so they load those programs from the store instead of compiling them a second
+# time in parallel on the other worker: {later file: earlier file}.
+SHARED_PROGRAMS = {
+    # notebook 02's tether over the pole is this file's scene (built-in ellipsoid, 32 nodes)
+    "tests/test_tether_atlas.py": "tests/test_notebooks.py",
+}
+
+
+@pytest.hookimpl(optionalhook=True)  # a hook of pytest-xdist (the test extra installs it)
+def pytest_xdist_make_scheduler(config, log):
+    """`--dist loadfile` with the files of SHARED_PROGRAMS grouped into one work unit."""
+    if config.getoption("dist", None) != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class SharedProgramsScheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid):
+            scope = super()._split_scope(nodeid)
+            return SHARED_PROGRAMS.get(scope, scope)
+
+    return SharedProgramsScheduling(config, log)

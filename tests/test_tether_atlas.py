@@ -10,7 +10,11 @@ centred on that pole: the tether at a polar angle of about 0.42 on the -y side. 
 on the +y side with the rod pointing away from the pole, the tether has to cross the pole,
 where the surface's own chart is singular.
 
-Every test uses 32 nodes and the same scene structure (one set of compiled programs).
+Every test uses the built-in `surfaces.ellipsoid`, 32 nodes and the same scene structure:
+one set of compiled programs, which notebook 02 compiles too (tests/conftest.py runs this
+file after the notebooks, on the same worker). The ellipsoid is also written here in
+closed form in both of its charts, an independent check of the built-in's geometry by
+autodiff.
 """
 
 import math
@@ -79,8 +83,8 @@ def _inverse_x(x, y, z, a, b, c):
 
 
 def ellipsoid(a=AXES[0], b=AXES[1], c=AXES[2], atlas=True):
-    """`surfaces.ellipsoid(a, b, c)` with closed-form geometry in both of its charts
-    (module-level functions, so every call gives the same static structure: one compile)."""
+    """`surfaces.ellipsoid(a, b, c)` with closed-form geometry in both of its charts (a
+    reference for the built-in's autodiff geometry)."""
     charts = ()
     if atlas:
         charts = (ec.Chart(_position_x, _inverse_x, domain=((0.0, math.pi), None), period=(None, 2 * math.pi),
@@ -92,7 +96,8 @@ def ellipsoid(a=AXES[0], b=AXES[1], c=AXES[2], atlas=True):
 
 def scene(surface=None, tether=(0.3, math.pi / 2), heading=0.0):
     """The rod pointing away from the z-pole along +y (heading 0: along e_u)."""
-    return ec.Scene(ellipsoid() if surface is None else surface, ec.ReferenceCurve(kappa=0.4, length=1.0),
+    surface = surfaces.ellipsoid(*AXES) if surface is None else surface
+    return ec.Scene(surface, ec.ReferenceCurve(kappa=0.4, length=1.0),
                     ec.Rod(gamma=0.1, nu=0.5), tether=tether, heading=heading)
 
 
@@ -158,7 +163,7 @@ def test_the_tether_crosses_the_pole_to_the_minimum(over_the_pole):
 def test_the_single_chart_stops_on_the_box_at_the_pole():
     """Without the atlas the same loop is stuck on the face u0 = margin next to the pole:
     status 1, not a minimum."""
-    result = ec.optimize_tether(scene(surface=ellipsoid(atlas=False)), N, warn=False)
+    result = ec.optimize_tether(scene(surface=surfaces.ellipsoid(*AXES, atlas=False)), N, warn=False)
     assert int(result.status) == _tether.BOUNDARY and not bool(result.converged)
     assert float(result.tether[0]) == pytest.approx(1e-3)
 
@@ -273,7 +278,7 @@ def test_a_tether_on_the_pole_is_reported_in_the_chart_it_is_held_in():
     chart's coordinates (and says so); next to the pole it is reported in the own chart."""
     from elasticurve import _atlas
 
-    surface = ellipsoid()
+    surface = scene().surface
     g, h, d = jnp.array([1e-3, -2e-3]), jnp.array([[2.0, 0.1], [0.1, 1.0]]), jnp.array([0.0, 1.0])
     on_pole = jnp.array([float(surface.encode(1, math.pi / 2)), math.pi / 2])
     chart, q, g_q, h_q, d_q = _atlas.outer_in_primary(surface, on_pole, g, h, d)
