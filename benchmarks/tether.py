@@ -10,7 +10,9 @@ tolerances):
   evaluation one inner solve, warm-started from the solution nearest the new point.
 
 Reported per scene: final energy, inner solves, wall time (compile excluded, stated
-apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy.
+apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy;
+also the gradient loop with `fresh_check=True` (one more inner solve at its minimum from
+the scene's own start: whether the minimum lies on the branch a fresh solve reaches).
 For the helicoid scenes started at u0 = 0.6, also an 8-heading multi-start (with the
 number of distinct minima it found), and E*(u0) along the inner solves' branches
 (continuation in u0, and fresh solves from the geodesic start), which shows why no
@@ -193,6 +195,11 @@ def main():
         print(f"== {name} ({note})", flush=True)
         result, grad_time, compile_time = run_gradient(scene, args.nodes, box, init)
         print(result.summary(), flush=True)
+        # The same loop with a fresh check at its minimum (one more inner solve there from
+        # the scene's own start; taken, and the loop goes on, where it lands lower).
+        checked = ec.optimize_tether(scene, args.nodes, box=box, init=init, max_steps=60, warn=False,
+                                     fresh_check=True)
+        print("fresh check:", checked.summary(), flush=True)
         nm, evaluations, nm_time = run_nelder_mead(scene, args.nodes, box, init)
         energies = np.asarray(evaluations.energies)
         best_so_far = np.minimum.accumulate(np.where(np.isfinite(energies), energies, np.inf))
@@ -221,6 +228,9 @@ def main():
             nm_solves_to_match=nm_to_match, solve_ratio=len(energies) / result.inner_solves,
             energy_ratio=float(result.energy) / float(energies[k]) if energies[k] != 0 else math.nan,
             gradient_valley_du=float(result.valley_direction[0]), gradient_valley_dv=float(result.valley_direction[1]),
+            checked_energy=float(checked.energy), checked_u0=float(checked.tether[0]),
+            checked_inner_solves=checked.inner_solves, checked_fresh_energy=float(checked.fresh_energy),
+            checked_switches=int(checked.branch_switches), checked_status=int(checked.status),
             multi_energy=float(multi.energy) if multi else math.nan,
             multi_u0=float(multi.tether[0]) if multi else math.nan,
             multi_inner_solves=multi.inner_solves if multi else 0,
@@ -405,6 +415,15 @@ def write_markdown(rows, nodes, branches):
         lines.append(f"| | Nelder-Mead | {r['nm_energy']:.10e} | ({r['nm_u0']:.5f}, {r['nm_v0']:.5f}) | "
                      f"{r['nm_inner_solves']} (matched gradient E after {r['nm_solves_to_match']}; "
                      f"{r['solve_ratio']:.2f}x the gradient's) | {r['nm_time_s']:.2f} | |")
+        if "checked_energy" in r:
+            fresh = r["checked_fresh_energy"]
+            verdict = ("no minimum to check" if not math.isfinite(fresh) else
+                       "the same branch" if abs(fresh - r["checked_energy"]) <= 1e-8 * abs(r["checked_energy"]) + 1e-30
+                       else f"loop's branch lower by {fresh - r['checked_energy']:.3e}" if fresh > r["checked_energy"]
+                       else "fresh lower")
+            lines.append(f"| | gradient, fresh check | {r['checked_energy']:.10e} | ({r['checked_u0']:.5f}, .) | "
+                         f"{r['checked_inner_solves']} | | fresh solve at the minimum: E* {fresh:.4e} ({verdict}); "
+                         f"{r['checked_switches']} branch switches |")
         if r["multi_inner_solves"]:
             lines.append(f"| | gradient, 8 headings | {r['multi_energy']:.10e} | ({r['multi_u0']:.5f}, .) | "
                          f"{r['multi_inner_solves']} | {r['multi_time_s']:.2f} | {r['multi_distinct_minima']} "

@@ -100,7 +100,7 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
                     discretisation=disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
                     radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3, follow_branch: bool = True,
-                    warn: bool = True, method=None, **solver_options) -> TetherResult:
+                    fresh_check: bool = False, warn: bool = True, method=None, **solver_options) -> TetherResult:
     """Minimise the equilibrium energy E*(u0, v0) over the tether point.
 
     A trust-region Newton loop on (u0, v0) with the exact outer gradient (envelope
@@ -138,6 +138,12 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         follow_branch: that test on (the default); False accepts a trial on another branch
             when the ratio test does (the loop then minimises a patchwork of branches, as
             Nelder-Mead does, and may land lower or higher than its start's branch would).
+        fresh_check: at an interior minimum, one more inner solve there from the scene's
+            own start (the geodesic along the heading, or `init` moved by the tether's
+            displacement), as `ec.solve` at that tether would begin; when it lands lower
+            than the continued branch by more than the outer tolerance, the loop takes it
+            (`branch_switches`) and goes on from it. `fresh_energy` reports the fresh
+            solve's E* at the final tether either way (counted in `inner_solves`).
         warn: warn when the result is not an interior minimum.
 
     Where E* has no minimum inside the box (the tether is pushed onto a face and the
@@ -156,6 +162,8 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         raise ValueError(f"margin must be non-negative, got {margin!r}.")
     if not isinstance(follow_branch, bool):
         raise ValueError(f"follow_branch must be True or False, got {follow_branch!r}.")
+    if not isinstance(fresh_check, bool):
+        raise ValueError(f"fresh_check must be True or False, got {fresh_check!r}.")
     if not _checks.is_concrete(scene.tether):
         raise ValueError("optimize_tether needs a concrete scene (it checks the box in Python).")
     lo, hi, periods, box_used = _box(scene, box, float(margin))
@@ -163,6 +171,9 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
     # discretisations keep the whole curve in the tether's chart) unless a box in the
     # surface's own coordinates is given.
     atlas = scene.surface.atlas and box is None and options.discretisation.name == "fd2"
+    if atlas and fresh_check:
+        raise ValueError("fresh_check needs a box on a surface with an atlas (fd2): the scene's heading is "
+                         "an angle in the surface's own chart, which the loop leaves without one.")
     if atlas:
         lo, hi, periods = _chart_boxes(scene, float(margin))
         box_used = None
@@ -178,7 +189,7 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         if batch.shape[0] < 1:
             raise ValueError("headings must hold at least one heading.")
     settings = OuterSettings(options, int(max_steps), float(outer_rtol), float(valley_rtol), float(radius),
-                             float(max_radius), follow_branch, atlas)
+                             float(max_radius), follow_branch, atlas, fresh_check)
     start = time.perf_counter()
     states = jax.block_until_ready(_optimize_many(scene, batch, init, lo, hi, periods, settings))
     elapsed = time.perf_counter() - start

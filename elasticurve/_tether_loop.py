@@ -88,6 +88,7 @@ class OuterSettings(NamedTuple):
     max_radius: float
     follow_branch: bool = True  # reject trials whose inner solution jumped to another branch
     atlas: bool = False  # the tether moves between the surface's charts (fd2 on an atlas, no box)
+    fresh_check: bool = False  # at a minimum, one more inner solve from the scene's own start there
 
 
 class _Loop(NamedTuple):
@@ -113,6 +114,12 @@ class _Loop(NamedTuple):
     noise: jax.Array  # rounding level of the outer Hessian at the accepted point
     accuracy: jax.Array  # the inner solve's energy accuracy at the accepted point
     valley: jax.Array  # (2,) valley direction (unit in the surface metric), zero if none
+    checking: jax.Array  # bool: the solve at `trial` is a fresh check at the accepted tether
+    checked: jax.Array  # bool: the last solve was one
+    fresh_here: jax.Array  # bool: the accepted solution came from the scene's own start
+    fresh_energy: jax.Array  # E* of the fresh solve at the accepted tether, NaN if none
+    switches: jax.Array  # fresh checks that found a lower branch, taken
+    path_fresh: jax.Array  # (max_steps,) bool: the solve started from the scene's own start
 
 
 def _inner(scene, p, start, options, atlas=False):
@@ -226,17 +233,23 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     else:
         nodes_there = nodes
     miss = jnp.max(jnp.where(pinned, 0.0, jnp.abs(nodes_there.reshape(-1) - st.trial_init.reshape(-1))))
-    continuous = first | (miss <= BRANCH_RATIO * change + BRANCH_FLOOR) | (not settings.follow_branch)
+    # A fresh check (a solve at the accepted tether from the scene's own start, not a warm
+    # start) is another branch by design; it is taken when lower than the accepted solution
+    # by more than the outer tolerance, and the loop goes on from it as from a first solve.
+    checking = st.checking
+    continuous = first | checking | (miss <= BRANCH_RATIO * change + BRANCH_FLOOR) | (not settings.follow_branch)
     ok = ok & continuous
+    switch = checking & ok & (energy < st.energy - (settings.outer_rtol * jnp.abs(st.energy) + st.accuracy))
+    restart = first | switch
     predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
     actual = st.energy - energy
     rounding = ROUNDING * (jnp.abs(st.energy) + floor)
     ratio = actual / jnp.where(jnp.abs(predicted) > 0, predicted, 1.0)
     tiny = (jnp.abs(predicted) <= rounding) & (actual >= -rounding)
-    accept = ok & (first | (ratio > ACCEPT_RATIO) | tiny)
+    accept = ok & (restart | ~checking & ((ratio > ACCEPT_RATIO) | tiny))
     step_norm = jnp.sqrt(s_taken @ metric_at(st.tether) @ s_taken)
-    grow = ok & ~first & (ratio > GROW_RATIO) & (step_norm >= 0.99 * st.radius)
-    radius = jnp.where(first, st.radius,
+    grow = ok & ~restart & ~checking & (ratio > GROW_RATIO) & (step_norm >= 0.99 * st.radius)
+    radius = jnp.where(restart | checking, st.radius,
                        jnp.where(~ok | (ratio < SHRINK_RATIO) & ~tiny, SHRINK_RATIO * step_norm,
                                  jnp.where(grow, jnp.minimum(EXPAND * jnp.maximum(st.radius, step_norm),
                                                              settings.max_radius * length),
@@ -272,6 +285,10 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
          radius <= 1e-12 * length, st.step + 1 >= settings.max_steps],
         [START_FAILED, BOUNDARY, VALLEY, CONVERGED, STALLED, MAX_STEPS], MAX_STEPS)
     done = (first & ~ok) | stop | (radius <= 1e-12 * length) | (st.step + 1 >= settings.max_steps)
+    # A fresh check that found nothing lower ends the loop where it was, with its status.
+    kept = checking & ~switch
+    status = jnp.where(kept, st.status, status)
+    done = done | kept
 
     # Next trial: the model's step, wrapped; warm start predicted by dx*/dp.
     trial = jnp.clip(tether + s, lo, hi)
@@ -296,6 +313,12 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
         path_accepted=st.path_accepted.at[st.step].set(accept),
         decrement=decrement, active=active, noise=noise_acc, accuracy=accuracy,
         valley=jnp.where(valley, direction, 0.0),
+        checking=jnp.asarray(False), checked=checking,
+        fresh_here=jnp.where(accept, restart, st.fresh_here),
+        fresh_energy=jnp.where(checking, energy, jnp.where(accept, jnp.where(restart, energy, jnp.nan),
+                                                           st.fresh_energy)),
+        switches=st.switches + switch.astype(st.switches.dtype),
+        path_fresh=st.path_fresh.at[st.step].set(first | checking),
     )
     # Strong dtypes throughout (a select over Python ints is weakly typed), so the state it
     # returns has the structure it was given and the next call reuses this program.
@@ -313,6 +336,14 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         _, x0, _ = start_program(scene)  # solve's own first stage, shared with it
     else:
         x0 = init
+
+    def fresh(p):
+        # The scene's own start at tether p: solve's first stage on the moved scene (the
+        # geodesic along the heading), or a given init moved by p - p0 (no atlas here).
+        if init is None:
+            return start_program(eqx.tree_at(lambda s: s.tether, scene, p))[1]
+        return jnp.asarray(init).at[:, :2].add(p - scene.tether)
+
     p0 = scene.tether
     if settings.atlas:  # a tether next to a pole of the surface's own chart starts in another
         p0 = rechart(scene.surface, p0, periods)
@@ -332,7 +363,9 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         path_energy=jnp.full((settings.max_steps,), jnp.nan),
         path_accepted=jnp.zeros((settings.max_steps,), bool),
         decrement=jnp.asarray(jnp.inf), active=jnp.zeros((2,), bool), noise=jnp.asarray(0.0),
-        accuracy=jnp.asarray(0.0), valley=jnp.zeros((2,)),
+        accuracy=jnp.asarray(0.0), valley=jnp.zeros((2,)), checking=jnp.asarray(False),
+        checked=jnp.asarray(False), fresh_here=jnp.asarray(False), fresh_energy=jnp.asarray(jnp.nan),
+        switches=jnp.asarray(0), path_fresh=jnp.zeros((settings.max_steps,), bool),
     )
     # Strong dtypes, as the compiled step returns them, so its second call reuses its program.
     state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
@@ -342,7 +375,12 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
             [("tether_advance", _advance, {"settings": settings}, lambda: args)])  # noqa: B023 (called at once)
         state = advance(*args)
         if bool(state.done):
-            return state
+            if not (settings.fresh_check and int(state.status) in MINIMA and not bool(state.fresh_here)
+                    and not bool(state.checked) and int(state.step) < settings.max_steps):
+                return state
+            # A fresh check at the claimed minimum: the scene's own start moved there.
+            state = state._replace(done=jnp.asarray(False), checking=jnp.asarray(True), trial=state.tether,
+                                   trial_init=fresh(state.tether), planned=jnp.zeros((2,)))
         inner = _inner(scene, state.trial, state.trial_init, options, _charted(scene.surface, settings))
 
 

@@ -50,6 +50,9 @@ class _Reported(NamedTuple):
     path_accepted: jax.Array
     chart: jax.Array
     held_chart: jax.Array
+    fresh_energy: jax.Array
+    switches: jax.Array
+    path_fresh: jax.Array
 
     @classmethod
     def of(cls, fields):
@@ -58,12 +61,15 @@ class _Reported(NamedTuple):
 
 class TetherPath(eqx.Module):
     """Every inner solve of the outer loop, in order: trial tether (steps, 2), its energy
-    (steps,), and whether the trust region accepted it. Accepted rows are the path of the
-    tether; batched results are padded with NaN past each start's own count."""
+    (steps,), whether the trust region accepted it, and whether it started from the scene's
+    own start (`fresh`: the first solve and each fresh check; the others are warm starts
+    from the accepted solution). Accepted rows are the path of the tether; batched results
+    are padded with NaN (False) past each start's own count."""
 
     tether: jax.Array
     energy: jax.Array
     accepted: jax.Array
+    fresh: jax.Array | None = None
 
 
 class TetherResult(eqx.Module):
@@ -93,6 +99,14 @@ class TetherResult(eqx.Module):
     `scene.replace(tether=result.tether)` is valid), else the chart the loop held the
     tether in (`held_chart`; coordinates plain, e.g. `surface.chart_coordinates(u, v,
     chart=0, source=1)` maps them). `path.tether` is always in the surface's own chart.
+
+    Which branch of inner minima: each inner solve after the first is warm-started from
+    the accepted one, so the loop follows one branch continuously. `fresh_energy` is E* of
+    an inner solve at the final tether from the scene's own start (what `ec.solve` there
+    gives): the first solve's, if the loop never left it, or the fresh check's
+    (`fresh_check=True`); NaN if neither. fresh_energy == energy: the minimum lies on the
+    branch a fresh solve reaches there; energy < fresh_energy: on a lower branch that only
+    continuation reaches. `branch_switches` counts fresh checks that were lower and taken.
     """
 
     energy: jax.Array
@@ -112,6 +126,8 @@ class TetherResult(eqx.Module):
     held_chart: jax.Array | int = 0
     n_distinct_minima: int = 0
     minimum_index: np.ndarray | None = None
+    fresh_energy: jax.Array | float = math.nan
+    branch_switches: jax.Array | int = 0
     headings: jax.Array | None = None
     starts: "TetherResult | None" = None
 
@@ -137,6 +153,14 @@ class TetherResult(eqx.Module):
         if int(np.asarray(self.status).reshape(-1)[0]) == VALLEY:
             lines.append(f"valley direction (du, dv) = ({float(self.valley_direction[0]):.6f}, "
                          f"{float(self.valley_direction[1]):.6f})")
+        fresh = np.asarray(self.fresh_energy).reshape(-1)[0]
+        if np.isfinite(fresh):
+            gap = float(fresh) - float(self.energy)
+            same = abs(gap) <= 1e-8 * abs(float(self.energy)) + 1e-30
+            switches = int(np.asarray(self.branch_switches).reshape(-1)[0])
+            lines.append(f"fresh solve at the tether (from the scene's own start): E*/Sigma = {float(fresh):.6e}, "
+                         + ("the same branch" if same else f"{gap:+.3e} against the loop's branch")
+                         + (f"; {switches} branch switch(es)" if switches else ""))
         if self.starts is not None:
             lines.append("starts (heading: E*, status): " + ", ".join(
                 f"{float(h):.3f}: {float(e):.6e} ({int(c)})"
@@ -227,12 +251,14 @@ def _result(scene, states, headings, box, elapsed, method, discretisation, valle
         count = int(st.step)
         raw = st.raw
         solution = Solution(**raw, time=elapsed, compile_time=0.0, method=method, discretisation=discretisation)
-        path = TetherPath(st.path_tether[:count], st.path_energy[:count], st.path_accepted[:count])
+        path = TetherPath(st.path_tether[:count], st.path_energy[:count], st.path_accepted[:count],
+                          st.path_fresh[:count])
         return TetherResult(energy=st.energy, tether=st.tether, solution=solution, path=path,
                             inner_solves=count, status=st.status, gradient=st.gradient,
                             hessian=st.hessian, decrement=st.decrement, on_boundary=st.active,
                             valley_direction=st.valley, box=box, time=elapsed, chart=st.chart,
-                            held_chart=st.held_chart, n_distinct_minima=int(int(st.status) in MINIMA))
+                            held_chart=st.held_chart, n_distinct_minima=int(int(st.status) in MINIMA),
+                            fresh_energy=st.fresh_energy, branch_switches=int(st.switches))
 
     energies = np.asarray(states.energy)
     usable = np.where(np.isfinite(energies) & (np.asarray(states.status) != START_FAILED), energies, np.inf)
@@ -244,12 +270,14 @@ def _result(scene, states, headings, box, elapsed, method, discretisation, valle
     total = int(np.sum(np.asarray(states.step)))
     solutions = Solution(**states.raw, time=elapsed, compile_time=0.0, method=method, discretisation=discretisation)
     starts = TetherResult(energy=states.energy, tether=states.tether, solution=solutions,
-                          path=TetherPath(states.path_tether, states.path_energy, states.path_accepted),
+                          path=TetherPath(states.path_tether, states.path_energy, states.path_accepted,
+                                          states.path_fresh),
                           inner_solves=np.asarray(states.step), status=states.status,
                           gradient=states.gradient, hessian=states.hessian, decrement=states.decrement,
                           on_boundary=states.active, valley_direction=states.valley, box=box, time=elapsed,
                           chart=states.chart, held_chart=states.held_chart, n_distinct_minima=count,
-                          minimum_index=labels)
+                          minimum_index=labels, fresh_energy=states.fresh_energy,
+                          branch_switches=np.asarray(states.switches))
     fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
     return TetherResult(**(fields | dict(inner_solves=total, headings=headings, starts=starts,
                                          n_distinct_minima=count, minimum_index=labels)))
