@@ -100,7 +100,7 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
                     discretisation=disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
                     radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3, follow_branch: bool = True,
-                    fresh_check: bool = False, warn: bool = True, method=None, **solver_options) -> TetherResult:
+                    fresh_check: bool = False, probes: int = 0, warn: bool = True, method=None, **solver_options) -> TetherResult:
     """Minimise the equilibrium energy E*(u0, v0) over the tether point.
 
     A trust-region Newton loop on (u0, v0) with the exact outer gradient (envelope
@@ -144,6 +144,13 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
             than the continued branch by more than the outer tolerance, the loop takes it
             (`branch_switches`) and goes on from it. `fresh_energy` reports the fresh
             solve's E* at the final tether either way (counted in `inner_solves`).
+        probes: at an interior minimum, also fresh solves at this many tethers spaced
+            along the rod's equilibrium there (its nodes at arc length j / probes of the
+            rod, j = 1..probes, moved into the box): where the rod's own shape runs through
+            a better place to tether it. The lowest of the fresh solves, if lower than the
+            minimum by more than the outer tolerance, is taken (`branch_switches`) and the
+            loop goes on from it; each is an inner solve (`path.fresh`). Not where E* is
+            already below the outer tolerance (E* >= 0).
         warn: warn when the result is not an interior minimum.
 
     Where E* has no minimum inside the box (the tether is pushed onto a face and the
@@ -164,6 +171,8 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         raise ValueError(f"follow_branch must be True or False, got {follow_branch!r}.")
     if not isinstance(fresh_check, bool):
         raise ValueError(f"fresh_check must be True or False, got {fresh_check!r}.")
+    if isinstance(probes, bool) or not isinstance(probes, (int, np.integer)) or not 0 <= probes < nodes:
+        raise ValueError(f"probes must be an integer in [0, nodes), got {probes!r}.")
     if not _checks.is_concrete(scene.tether):
         raise ValueError("optimize_tether needs a concrete scene (it checks the box in Python).")
     lo, hi, periods, box_used = _box(scene, box, float(margin))
@@ -171,8 +180,8 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
     # discretisations keep the whole curve in the tether's chart) unless a box in the
     # surface's own coordinates is given.
     atlas = scene.surface.atlas and box is None and options.discretisation.name == "fd2"
-    if atlas and fresh_check:
-        raise ValueError("fresh_check needs a box on a surface with an atlas (fd2): the scene's heading is "
+    if atlas and (fresh_check or probes):
+        raise ValueError("fresh_check and probes need a box on a surface with an atlas (fd2): the scene's heading is "
                          "an angle in the surface's own chart, which the loop leaves without one.")
     if atlas:
         lo, hi, periods = _chart_boxes(scene, float(margin))
@@ -189,7 +198,7 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         if batch.shape[0] < 1:
             raise ValueError("headings must hold at least one heading.")
     settings = OuterSettings(options, int(max_steps), float(outer_rtol), float(valley_rtol), float(radius),
-                             float(max_radius), follow_branch, atlas, fresh_check)
+                             float(max_radius), follow_branch, atlas, fresh_check, int(probes))
     start = time.perf_counter()
     states = jax.block_until_ready(_optimize_many(scene, batch, init, lo, hi, periods, settings))
     elapsed = time.perf_counter() - start

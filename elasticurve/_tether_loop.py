@@ -9,6 +9,12 @@ more than BRANCH_RATIO of it has jumped to another branch of inner minima and is
 rejected: the loop follows one branch continuously); the acceptance and the next trial
 are one small compiled program (`_advance`, with the two-dimensional subproblem of
 `_trust_region`).
+At a claimed minimum the loop can also solve afresh, from the scene's own start
+(`fresh_check`: at the tether itself; `probes`: at tethers along the rod's equilibrium
+there): a continued branch need not be the one a fresh solve reaches, and the lowest E*
+of the landscape may lie on a branch that no descent from the start's branch meets (the
+helicoid helix from u0 = 0.6: benchmarks/results/tether.md). The lowest fresh solve, if
+lower by more than the outer tolerance, is taken as a new start and the loop goes on.
 K headings run one after another. The outer tolerance is relative to E* and floored at the
 inner solve's energy accuracy; a nearly singular outer Hessian at the end is a valley of
 minima (status 5, its direction returned) rather than something to creep along.
@@ -31,11 +37,13 @@ box tables lo, hi, periods (charts, 2).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _programs
 from . import _status as inner_status
@@ -89,6 +97,7 @@ class OuterSettings(NamedTuple):
     follow_branch: bool = True  # reject trials whose inner solution jumped to another branch
     atlas: bool = False  # the tether moves between the surface's charts (fd2 on an atlas, no box)
     fresh_check: bool = False  # at a minimum, one more inner solve from the scene's own start there
+    probes: int = 0  # at a minimum, fresh solves at this many tethers along the rod's equilibrium
 
 
 class _Loop(NamedTuple):
@@ -114,8 +123,8 @@ class _Loop(NamedTuple):
     noise: jax.Array  # rounding level of the outer Hessian at the accepted point
     accuracy: jax.Array  # the inner solve's energy accuracy at the accepted point
     valley: jax.Array  # (2,) valley direction (unit in the surface metric), zero if none
-    checking: jax.Array  # bool: the solve at `trial` is a fresh check at the accepted tether
-    checked: jax.Array  # bool: the last solve was one
+    checking: jax.Array  # the solve at `trial` is fresh: 0 no (a model step), 1 a candidate, 2 record only
+    checked: jax.Array  # bool: the last solve was fresh (a check or probe)
     fresh_here: jax.Array  # bool: the accepted solution came from the scene's own start
     fresh_energy: jax.Array  # E* of the fresh solve at the accepted tether, NaN if none
     switches: jax.Array  # fresh checks that found a lower branch, taken
@@ -236,10 +245,10 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     # A fresh check (a solve at the accepted tether from the scene's own start, not a warm
     # start) is another branch by design; it is taken when lower than the accepted solution
     # by more than the outer tolerance, and the loop goes on from it as from a first solve.
-    checking = st.checking
+    checking = st.checking > 0
     continuous = first | checking | (miss <= BRANCH_RATIO * change + BRANCH_FLOOR) | (not settings.follow_branch)
     ok = ok & continuous
-    switch = checking & ok & (energy < st.energy - (settings.outer_rtol * jnp.abs(st.energy) + st.accuracy))
+    switch = (st.checking == 1) & ok & (energy < st.energy - (settings.outer_rtol * jnp.abs(st.energy) + st.accuracy))
     restart = first | switch
     predicted = -(st.gradient @ s_taken + 0.5 * s_taken @ st.hessian @ s_taken)
     actual = st.energy - energy
@@ -313,9 +322,9 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
         path_accepted=st.path_accepted.at[st.step].set(accept),
         decrement=decrement, active=active, noise=noise_acc, accuracy=accuracy,
         valley=jnp.where(valley, direction, 0.0),
-        checking=jnp.asarray(False), checked=checking,
+        checking=jnp.zeros_like(st.checking), checked=checking,
         fresh_here=jnp.where(accept, restart, st.fresh_here),
-        fresh_energy=jnp.where(checking, energy, jnp.where(accept, jnp.where(restart, energy, jnp.nan),
+        fresh_energy=jnp.where(checking & jnp.all(st.trial == st.tether), energy, jnp.where(accept, jnp.where(restart, energy, jnp.nan),
                                                            st.fresh_energy)),
         switches=st.switches + switch.astype(st.switches.dtype),
         path_fresh=st.path_fresh.at[st.step].set(first | checking),
@@ -363,25 +372,65 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         path_energy=jnp.full((settings.max_steps,), jnp.nan),
         path_accepted=jnp.zeros((settings.max_steps,), bool),
         decrement=jnp.asarray(jnp.inf), active=jnp.zeros((2,), bool), noise=jnp.asarray(0.0),
-        accuracy=jnp.asarray(0.0), valley=jnp.zeros((2,)), checking=jnp.asarray(False),
+        accuracy=jnp.asarray(0.0), valley=jnp.zeros((2,)), checking=jnp.asarray(0),
         checked=jnp.asarray(False), fresh_here=jnp.asarray(False), fresh_energy=jnp.asarray(jnp.nan),
         switches=jnp.asarray(0), path_fresh=jnp.zeros((settings.max_steps,), bool),
     )
     # Strong dtypes, as the compiled step returns them, so its second call reuses its program.
     state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
-    while True:
+    charted = _charted(scene.surface, settings)
+
+    def advance(state, inner):
         args = (scene, lo, hi, periods, state, inner)
-        (advance,), _, _ = _programs.compile_chain(
-            [("tether_advance", _advance, {"settings": settings}, lambda: args)])  # noqa: B023 (called at once)
-        state = advance(*args)
+        (program,), _, _ = _programs.compile_chain(
+            [("tether_advance", _advance, {"settings": settings}, lambda: args)])
+        return program(*args)
+
+    def fresh_round(state):
+        """At a claimed minimum: fresh solves (from the scene's own start) at the tether
+        itself (fresh_check, unless the accepted solution is fresh already) and at
+        `probes` tethers along the rod's equilibrium there (its nodes at arc length j /
+        probes, j = 1..probes, moved into the box). Every solve is recorded; the lowest is
+        offered last as a candidate, taken if lower than the minimum by more than the outer
+        tolerance (E* >= 0, so none is sought below that tolerance)."""
+        p = state.tether
+        candidates = [p] if settings.fresh_check and not bool(state.fresh_here) else []
+        u, v = np.asarray(state.raw["u"]), np.asarray(state.raw["v"])
+        for j in range(1, settings.probes + 1):
+            k = round(j * (options.nodes - 1) / settings.probes)
+            q = wrap(jnp.clip(jnp.stack([jnp.asarray(u[k]), jnp.asarray(v[k])]), lo[0], hi[0]), periods[0])
+            if not bool(jnp.all(q == p)):
+                candidates.append(q)
+        candidates = candidates[:settings.max_steps - int(state.step)]
+        solved = [(q, x, _inner(scene, q, x, options, charted)) for q in candidates for x in [fresh(q)]]
+        energies = [float(out[2]) if int(out[0]["status"]) == inner_status.CONVERGED else math.inf
+                    for _, _, out in solved]
+        best = int(np.argmin(energies))
+        for code, (q, x, out) in [(2, c) for i, c in enumerate(solved) if i != best] + [(1, solved[best])]:
+            state = state._replace(done=jnp.asarray(False), checking=jnp.asarray(code), trial=q, trial_init=x,
+                                   planned=jnp.zeros((2,)))
+            state = advance(state, out)
+        return state
+
+    def can_probe(state):
+        fresh_work = settings.probes > 0 or (settings.fresh_check and not bool(state.fresh_here))
+        energy, accuracy = float(state.energy), float(state.accuracy)
+        return (fresh_work and int(state.status) in MINIMA and int(state.step) < settings.max_steps
+                and energy * (1 - settings.outer_rtol) > accuracy)
+
+    state = advance(state, inner)
+    while True:
         if bool(state.done):
-            if not (settings.fresh_check and int(state.status) in MINIMA and not bool(state.fresh_here)
-                    and not bool(state.checked) and int(state.step) < settings.max_steps):
+            if not can_probe(state):
                 return state
-            # A fresh check at the claimed minimum: the scene's own start moved there.
-            state = state._replace(done=jnp.asarray(False), checking=jnp.asarray(True), trial=state.tether,
-                                   trial_init=fresh(state.tether), planned=jnp.zeros((2,)))
-        inner = _inner(scene, state.trial, state.trial_init, options, _charted(scene.surface, settings))
+            before = int(state.switches)
+            state = fresh_round(state)
+            if int(state.switches) == before:
+                return state  # nothing lower: the minimum stands, with its status
+            if bool(state.done):
+                continue  # taken and converged at once: a fresh round around it
+        inner = _inner(scene, state.trial, state.trial_init, options, charted)
+        state = advance(state, inner)
 
 
 def _optimize_many(scene, headings, init, lo, hi, periods, settings):

@@ -106,7 +106,8 @@ class TetherResult(eqx.Module):
     gives): the first solve's, if the loop never left it, or the fresh check's
     (`fresh_check=True`); NaN if neither. fresh_energy == energy: the minimum lies on the
     branch a fresh solve reaches there; energy < fresh_energy: on a lower branch that only
-    continuation reaches. `branch_switches` counts fresh checks that were lower and taken.
+    continuation reaches. `branch_switches` counts fresh solves (checks, and `probes`
+    along the rod) that were lower and taken; `path.fresh` marks every fresh solve.
     """
 
     energy: jax.Array
@@ -154,13 +155,14 @@ class TetherResult(eqx.Module):
             lines.append(f"valley direction (du, dv) = ({float(self.valley_direction[0]):.6f}, "
                          f"{float(self.valley_direction[1]):.6f})")
         fresh = np.asarray(self.fresh_energy).reshape(-1)[0]
+        switches = int(np.asarray(self.branch_switches).reshape(-1)[0])
         if np.isfinite(fresh):
             gap = float(fresh) - float(self.energy)
             same = abs(gap) <= 1e-8 * abs(float(self.energy)) + 1e-30
-            switches = int(np.asarray(self.branch_switches).reshape(-1)[0])
             lines.append(f"fresh solve at the tether (from the scene's own start): E*/Sigma = {float(fresh):.6e}, "
-                         + ("the same branch" if same else f"{gap:+.3e} against the loop's branch")
-                         + (f"; {switches} branch switch(es)" if switches else ""))
+                         + ("the same branch" if same else f"{gap:+.3e} against the loop's branch"))
+        if switches:
+            lines.append(f"{switches} branch switch(es) to a lower fresh solve (at a minimum or along its rod)")
         if self.starts is not None:
             lines.append("starts (heading: E*, status): " + ", ".join(
                 f"{float(h):.3f}: {float(e):.6e} ({int(c)})"

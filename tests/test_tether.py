@@ -417,6 +417,43 @@ def test_helicoid_from_far_ends_on_its_branch_and_counts_minima(helicoid_multi_s
     assert "2 distinct minima" in result.summary()
 
 
+def test_fresh_solves_along_the_rod_reach_the_compatible_tether():
+    """From u0 = 0.6 the loop ends at its branch's minimum, 1.005e-9 at u0 = 0.737 (the
+    test above). The fresh check there (one solve from the scene's own geodesic start)
+    lands on the same branch: no switch. Of 8 fresh solves at tethers along the rod's
+    equilibrium there (its nodes at s = 1/8 .. 1; the rod runs from u = 0.737 to 1.04),
+    the one at u = 0.995 lands on the compatible helix's branch, E* = 2.8e-11: taken, and
+    the loop descends to u0 = 1 (measured: 3.2e-19, 17 solves; at 64 nodes 7.6e-20 in 17,
+    Nelder-Mead 210 to 1.2e-10)."""
+    result = ec.optimize_tether(helicoid_scene(0.6), N, box=((0.2, 2.0), None), max_steps=30, warn=False,
+                                fresh_check=True, probes=8)
+    assert bool(result.converged) and int(result.status) == _tether.VALLEY
+    assert float(result.energy) <= 1e-12 and abs(float(result.tether[0]) - 1.0) <= 1e-3
+    assert result.branch_switches == 1 and result.inner_solves <= 17
+    fresh = np.asarray(result.path.fresh)
+    energy = np.asarray(result.path.energy)
+    accepted = np.asarray(result.path.accepted)
+    assert fresh[0] and fresh.sum() == 1 + 1 + 8  # the first solve, the check, the probes
+    # The check: at the minimum's tether, the same branch (E* to 1e-9), not taken.
+    check = int(np.flatnonzero(fresh)[1])
+    np.testing.assert_allclose(np.asarray(result.path.tether)[check], np.asarray(result.path.tether)[check - 1])
+    assert energy[check] == pytest.approx(energy[check - 1], rel=1e-9) and not accepted[check]
+    assert energy[check] == pytest.approx(1.005e-9, rel=1e-2)
+    # The probes: 7 recorded, the lowest offered last and taken (lower than the minimum).
+    probes = np.flatnonzero(fresh)[2:]
+    assert not np.any(accepted[probes[:-1]]) and accepted[probes[-1]]
+    assert energy[probes[-1]] == np.min(energy[probes]) < 0.1 * energy[check]
+    assert "1 branch switch" in result.summary()
+
+
+def test_fresh_arguments_are_checked():
+    scene = helicoid_scene(0.6)
+    for kwargs, name in ((dict(fresh_check=1), "fresh_check"), (dict(probes=-1), "probes"),
+                         (dict(probes=True), "probes"), (dict(probes=N), "probes")):
+        with pytest.raises(ValueError, match=name):
+            ec.optimize_tether(scene, N, **kwargs)
+
+
 def _ellipsoid(u, v):
     return jnp.stack([1.5 * jnp.sin(u) * jnp.cos(v), jnp.sin(u) * jnp.sin(v), 0.7 * jnp.cos(u)])
 

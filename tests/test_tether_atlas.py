@@ -310,3 +310,11 @@ def test_a_box_keeps_the_tether_in_the_own_chart():
     path = np.asarray(result.path.tether)
     assert np.all((path[:, 0] >= 0.2) & (path[:, 0] <= 1.0) & (path[:, 1] >= 1.0) & (path[:, 1] <= 2.0))
     assert float(result.energy) < float(result.path.energy[0])
+
+
+def test_fresh_solves_need_a_box_on_an_atlas():
+    """The scene's heading is an angle in the surface's own chart, which the loop leaves:
+    fresh solves (from the scene's own start) are refused there, before any compile."""
+    for kwargs in (dict(fresh_check=True), dict(probes=4)):
+        with pytest.raises(ValueError, match="need a box"):
+            ec.optimize_tether(scene(), N, **kwargs)
