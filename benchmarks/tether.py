@@ -11,8 +11,10 @@ tolerances):
 
 Reported per scene: final energy, inner solves, wall time (compile excluded, stated
 apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy;
-also the gradient loop with `fresh_check=True` (one more inner solve at its minimum from
-the scene's own start: whether the minimum lies on the branch a fresh solve reaches).
+also the gradient loop with `fresh_check=True, probes=8` (at each minimum, fresh inner
+solves from the scene's own start at the tether, whether the minimum lies on the branch
+a fresh solve reaches, and at 8 tethers along the rod; the lowest taken where it lands
+lower), and for the helicoid scenes from u0 = 0.6 the solves and E* by probes = 2..16.
 For the helicoid scenes started at u0 = 0.6, also an 8-heading multi-start (with the
 number of distinct minima it found), and E*(u0) along the inner solves' branches
 (continuation in u0, and fresh solves from the geodesic start), which shows why no
@@ -60,6 +62,7 @@ from elasticurve._objective import tether_mask  # noqa: E402
 from elasticurve._solve import make_options, run_stages, solve_raw  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
+PROBES = 8  # fresh solves along the rod at each minimum, in the fresh-solve runs
 INEXTENSIBLE = ec.Rod(gamma=0.1, nu=0.0, extensible=False)  # the paper's helicoid runs
 EXTENSIBLE = ec.Rod(gamma=0.1, nu=0.5)  # the paper's hyperbolic-paraboloid runs
 
@@ -195,11 +198,19 @@ def main():
         print(f"== {name} ({note})", flush=True)
         result, grad_time, compile_time = run_gradient(scene, args.nodes, box, init)
         print(result.summary(), flush=True)
-        # The same loop with a fresh check at its minimum (one more inner solve there from
-        # the scene's own start; taken, and the loop goes on, where it lands lower).
+        # The same loop with fresh solves at each minimum (from the scene's own start, at the
+        # tether and at PROBES tethers along the rod; the lowest taken where it lands lower).
         checked = ec.optimize_tether(scene, args.nodes, box=box, init=init, max_steps=60, warn=False,
-                                     fresh_check=True)
-        print("fresh check:", checked.summary(), flush=True)
+                                     fresh_check=True, probes=PROBES)
+        print("fresh solves:", checked.summary(), flush=True)
+        sweep = ""
+        if "from u0=0.6" in name or "optimum u0=1" in name:
+            sweep = "; ".join(
+                f"probes {k}: {r.inner_solves} solves, E* {float(r.energy):.2e} at u0 = {float(r.tether[0]):.4f}"
+                for k in (2, 4, 6, 8, 12, 16)
+                for r in [ec.optimize_tether(scene, args.nodes, box=box, init=init, max_steps=60, warn=False,
+                                             probes=k)])
+            print(sweep, flush=True)
         nm, evaluations, nm_time = run_nelder_mead(scene, args.nodes, box, init)
         energies = np.asarray(evaluations.energies)
         best_so_far = np.minimum.accumulate(np.where(np.isfinite(energies), energies, np.inf))
@@ -231,6 +242,7 @@ def main():
             checked_energy=float(checked.energy), checked_u0=float(checked.tether[0]),
             checked_inner_solves=checked.inner_solves, checked_fresh_energy=float(checked.fresh_energy),
             checked_switches=int(checked.branch_switches), checked_status=int(checked.status),
+            checked_message=checked.message.split(":")[0], probe_sweep=sweep,
             multi_energy=float(multi.energy) if multi else math.nan,
             multi_u0=float(multi.tether[0]) if multi else math.nan,
             multi_inner_solves=multi.inner_solves if multi else 0,
@@ -417,17 +429,23 @@ def write_markdown(rows, nodes, branches):
                      f"{r['solve_ratio']:.2f}x the gradient's) | {r['nm_time_s']:.2f} | |")
         if "checked_energy" in r:
             fresh = r["checked_fresh_energy"]
-            verdict = ("no minimum to check" if not math.isfinite(fresh) else
-                       "the same branch" if abs(fresh - r["checked_energy"]) <= 1e-8 * abs(r["checked_energy"]) + 1e-30
+            verdict = ("the same branch" if abs(fresh - r["checked_energy"]) <= 1e-8 * abs(r["checked_energy"]) + 1e-30
                        else f"loop's branch lower by {fresh - r['checked_energy']:.3e}" if fresh > r["checked_energy"]
                        else "fresh lower")
-            lines.append(f"| | gradient, fresh check | {r['checked_energy']:.10e} | ({r['checked_u0']:.5f}, .) | "
-                         f"{r['checked_inner_solves']} | | fresh solve at the minimum: E* {fresh:.4e} ({verdict}); "
-                         f"{r['checked_switches']} branch switches |")
+            lines.append(f"| | gradient, fresh check + {PROBES} probes | {r['checked_energy']:.10e} | "
+                         f"({r['checked_u0']:.5f}, .) | {r['checked_inner_solves']} "
+                         f"({r['nm_inner_solves'] / r['checked_inner_solves']:.2f}x fewer than Nelder-Mead) | | "
+                         f"{r['checked_message']}; {r['checked_switches']} branch switches; fresh solve at the "
+                         f"final tether: " + (f"E* {fresh:.4e} ({verdict})" if math.isfinite(fresh) else
+                                               "none (E* below the outer tolerance, or no minimum)") + " |")
         if r["multi_inner_solves"]:
             lines.append(f"| | gradient, 8 headings | {r['multi_energy']:.10e} | ({r['multi_u0']:.5f}, .) | "
                          f"{r['multi_inner_solves']} | {r['multi_time_s']:.2f} | {r['multi_distinct_minima']} "
                          f"distinct minima: {r['multi_minima']} |")
+    sweeps = [f"* {r['scene']}: {r['probe_sweep']}." for r in rows if r.get("probe_sweep")]
+    if sweeps:
+        lines += ["", "Fresh solves along the rod at each minimum (`probes=k`, no fresh check at the tether), "
+                  "by k:", ""] + sweeps
     starts = [f"* {r['scene']}, 8 headings: {r['multi_starts']}." for r in rows if r["multi_inner_solves"]]
     if starts:
         lines += ["", "Multi-starts, per start:", ""] + starts
