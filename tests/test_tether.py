@@ -65,16 +65,20 @@ def hyperbolic_paraboloid(c=1.0):
                       closed_form=_paraboloid_geometry)
 
 
-def value_and_grad_program():
-    """E* and its gradient with respect to the whole scene, one compiled program per
-    surface and rod type."""
-    return jax.jit(jax.value_and_grad(lambda scene: ec.equilibrium_energy(scene, N, has_aux=True),
-                                      has_aux=True))
+def value_and_grad_program(jit=True):
+    """E* and its gradient with respect to the whole scene: under `jit` one compiled
+    program per surface and rod type (the traced path of `equilibrium_energy`); without,
+    its concrete path: `solve`'s compiled stages (shared with every solve of the scene
+    structure, the loop's too) and two small envelope programs."""
+    f = jax.value_and_grad(lambda scene: ec.equilibrium_energy(scene, N, has_aux=True), has_aux=True)
+    return jax.jit(f) if jit else f
 
 
 @pytest.fixture(scope="module")
 def energy_and_grad():
-    return value_and_grad_program()
+    """The catenoid's (inextensible): the concrete path, whose stages the catenoid loops
+    below share (the sphere's test keeps the traced one)."""
+    return value_and_grad_program(jit=False)
 
 
 def central_difference(f, x, h):
@@ -116,7 +120,7 @@ def test_gradient_matches_finite_differences_of_tight_solves(energy_and_grad):
         h = 1e-3 * max(abs(x), 0.1)
 
         def f(value, name=name, getter=getter):
-            return float(energy_and_grad(_set(scene, name, getter, value))[0][0])
+            return float(ec.equilibrium_energy(_set(scene, name, getter, value), N))
 
         reference = central_difference(f, x, h)
         got = float(getter(grad))
