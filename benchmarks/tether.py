@@ -414,7 +414,8 @@ def read_results(nodes):
 def write_markdown(rows, nodes, branches):
     suffix = "" if nodes == 64 else f"_n{nodes}"
     lines = [f"Tether optimisation, {nodes} nodes (fd2, Newton inner solves, rtol 1e-12). Wall times exclude "
-             "compilation; the machine was shared.", "",
+             "compilation; the machine was shared (other sessions were compiling on it: timings may be a little high); "
+             "the fresh-solve runs' times are left out (their first call compiles their step).", "",
              "| scene | method | E*/Sigma | (u0, v0) | inner solves | wall time [s] | status |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
