@@ -450,6 +450,23 @@ def test_fresh_solves_along_the_rod_reach_the_compatible_tether():
     assert "1 branch switch" in result.summary()
 
 
+# Slow: the inextensible helicoid's programs (compile-bound, as its parametrised case above).
+@pytest.mark.slow
+def test_fresh_solves_along_the_rod_reach_the_compatible_tether_inextensible():
+    """The inextensible rod from u0 = 0.6: the default loop ends at 1.013e-9, u0 = 0.737;
+    the fresh check and 8 probes take it to u0 = 1 (measured: 1.7e-26, 18 solves, one
+    branch switch; at 64 nodes with the benchmark's helix start 8.9e-20 in 19, against
+    Nelder-Mead's 112 to 1.2e-10)."""
+    scene = helicoid_scene(0.6, INEXTENSIBLE)
+    plain = ec.optimize_tether(scene, N, box=((0.2, 2.0), None), max_steps=30, warn=False)
+    assert bool(plain.converged) and float(plain.energy) > 5e-10 and abs(float(plain.tether[0]) - 0.737) < 1e-2
+    result = ec.optimize_tether(scene, N, box=((0.2, 2.0), None), max_steps=30, warn=False, fresh_check=True,
+                                probes=8)
+    assert bool(result.converged) and result.branch_switches == 1
+    assert float(result.energy) <= 1e-12 and abs(float(result.tether[0]) - 1.0) <= 1e-3
+    assert result.inner_solves <= 18 and int(np.sum(np.asarray(result.path.fresh))) == 1 + 1 + 8
+
+
 def test_fresh_arguments_are_checked():
     scene = helicoid_scene(0.6)
     for kwargs, name in ((dict(fresh_check=1), "fresh_check"), (dict(probes=-1), "probes"),
