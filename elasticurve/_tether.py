@@ -100,7 +100,8 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
                     discretisation=disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
                     radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3, follow_branch: bool = True,
-                    fresh_check: bool = False, probes: int = 0, warn: bool = True, method=None, **solver_options) -> TetherResult:
+                    fresh_check: bool = False, probes: int = 0, warn: bool = True, method=None,
+                    **solver_options) -> TetherResult:
     """Minimise the equilibrium energy E*(u0, v0) over the tether point.
 
     A trust-region Newton loop on (u0, v0) with the exact outer gradient (envelope

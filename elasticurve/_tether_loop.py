@@ -324,8 +324,9 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
         valley=jnp.where(valley, direction, 0.0),
         checking=jnp.zeros_like(st.checking), checked=checking,
         fresh_here=jnp.where(accept, restart, st.fresh_here),
-        fresh_energy=jnp.where(checking & jnp.all(st.trial == st.tether), energy, jnp.where(accept, jnp.where(restart, energy, jnp.nan),
-                                                           st.fresh_energy)),
+        # E* of a fresh solve at the accepted tether: a check there, or a fresh solve taken.
+        fresh_energy=jnp.where(checking & jnp.all(st.trial == st.tether), energy,
+                               jnp.where(accept, jnp.where(restart, energy, jnp.nan), st.fresh_energy)),
         switches=st.switches + switch.astype(st.switches.dtype),
         path_fresh=st.path_fresh.at[st.step].set(first | checking),
     )
@@ -402,6 +403,8 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
             if not bool(jnp.all(q == p)):
                 candidates.append(q)
         candidates = candidates[:settings.max_steps - int(state.step)]
+        if not candidates:
+            return state
         solved = [(q, x, _inner(scene, q, x, options, charted)) for q in candidates for x in [fresh(q)]]
         energies = [float(out[2]) if int(out[0]["status"]) == inner_status.CONVERGED else math.inf
                     for _, _, out in solved]
