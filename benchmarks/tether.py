@@ -10,7 +10,11 @@ tolerances):
   evaluation one inner solve, warm-started from the solution nearest the new point.
 
 Reported per scene: final energy, inner solves, wall time (compile excluded, stated
-apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy.
+apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy;
+also the gradient loop with `fresh_check=True, probes=8` (at each minimum, fresh inner
+solves from the scene's own start at the tether, whether the minimum lies on the branch
+a fresh solve reaches, and at 8 tethers along the rod; the lowest taken where it lands
+lower), and for the helicoid scenes from u0 = 0.6 the solves and E* by probes = 2..16.
 For the helicoid scenes started at u0 = 0.6, also an 8-heading multi-start (with the
 number of distinct minima it found), and E*(u0) along the inner solves' branches
 (continuation in u0, and fresh solves from the geodesic start), which shows why no
@@ -58,6 +62,7 @@ from elasticurve._objective import tether_mask  # noqa: E402
 from elasticurve._solve import make_options, run_stages, solve_raw  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
+PROBES = 8  # fresh solves along the rod at each minimum, in the fresh-solve runs
 INEXTENSIBLE = ec.Rod(gamma=0.1, nu=0.0, extensible=False)  # the paper's helicoid runs
 EXTENSIBLE = ec.Rod(gamma=0.1, nu=0.5)  # the paper's hyperbolic-paraboloid runs
 
@@ -193,6 +198,19 @@ def main():
         print(f"== {name} ({note})", flush=True)
         result, grad_time, compile_time = run_gradient(scene, args.nodes, box, init)
         print(result.summary(), flush=True)
+        # The same loop with fresh solves at each minimum (from the scene's own start, at the
+        # tether and at PROBES tethers along the rod; the lowest taken where it lands lower).
+        checked = ec.optimize_tether(scene, args.nodes, box=box, init=init, max_steps=60, warn=False,
+                                     fresh_check=True, probes=PROBES)
+        print("fresh solves:", checked.summary(), flush=True)
+        sweep = ""
+        if "from u0=0.6" in name or "optimum u0=1" in name:
+            sweep = "; ".join(
+                f"probes {k}: {r.inner_solves} solves, E* {float(r.energy):.2e} at u0 = {float(r.tether[0]):.4f}"
+                for k in (2, 4, 6, 8, 12, 16)
+                for r in [ec.optimize_tether(scene, args.nodes, box=box, init=init, max_steps=60, warn=False,
+                                             probes=k)])
+            print(sweep, flush=True)
         nm, evaluations, nm_time = run_nelder_mead(scene, args.nodes, box, init)
         energies = np.asarray(evaluations.energies)
         best_so_far = np.minimum.accumulate(np.where(np.isfinite(energies), energies, np.inf))
@@ -221,6 +239,10 @@ def main():
             nm_solves_to_match=nm_to_match, solve_ratio=len(energies) / result.inner_solves,
             energy_ratio=float(result.energy) / float(energies[k]) if energies[k] != 0 else math.nan,
             gradient_valley_du=float(result.valley_direction[0]), gradient_valley_dv=float(result.valley_direction[1]),
+            checked_energy=float(checked.energy), checked_u0=float(checked.tether[0]),
+            checked_inner_solves=checked.inner_solves, checked_fresh_energy=float(checked.fresh_energy),
+            checked_switches=int(checked.branch_switches), checked_status=int(checked.status),
+            checked_message=checked.message.split(":")[0], probe_sweep=sweep,
             multi_energy=float(multi.energy) if multi else math.nan,
             multi_u0=float(multi.tether[0]) if multi else math.nan,
             multi_inner_solves=multi.inner_solves if multi else 0,
@@ -392,7 +414,8 @@ def read_results(nodes):
 def write_markdown(rows, nodes, branches):
     suffix = "" if nodes == 64 else f"_n{nodes}"
     lines = [f"Tether optimisation, {nodes} nodes (fd2, Newton inner solves, rtol 1e-12). Wall times exclude "
-             "compilation; the machine was shared.", "",
+             "compilation; the machine was shared (other sessions were compiling on it: timings may be a little high); "
+             "the fresh-solve runs' times are left out (their first call compiles their step).", "",
              "| scene | method | E*/Sigma | (u0, v0) | inner solves | wall time [s] | status |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -405,10 +428,25 @@ def write_markdown(rows, nodes, branches):
         lines.append(f"| | Nelder-Mead | {r['nm_energy']:.10e} | ({r['nm_u0']:.5f}, {r['nm_v0']:.5f}) | "
                      f"{r['nm_inner_solves']} (matched gradient E after {r['nm_solves_to_match']}; "
                      f"{r['solve_ratio']:.2f}x the gradient's) | {r['nm_time_s']:.2f} | |")
+        if "checked_energy" in r:
+            fresh = r["checked_fresh_energy"]
+            verdict = ("the same branch" if abs(fresh - r["checked_energy"]) <= 1e-8 * abs(r["checked_energy"]) + 1e-30
+                       else f"loop's branch lower by {fresh - r['checked_energy']:.3e}" if fresh > r["checked_energy"]
+                       else "fresh lower")
+            lines.append(f"| | gradient, fresh check + {PROBES} probes | {r['checked_energy']:.10e} | "
+                         f"({r['checked_u0']:.5f}, .) | {r['checked_inner_solves']} "
+                         f"({r['nm_inner_solves'] / r['checked_inner_solves']:.2f}x fewer than Nelder-Mead) | | "
+                         f"{r['checked_message']}; {r['checked_switches']} branch switches; fresh solve at the "
+                         f"final tether: " + (f"E* {fresh:.4e} ({verdict})" if math.isfinite(fresh) else
+                                               "none (E* below the outer tolerance, or no minimum)") + " |")
         if r["multi_inner_solves"]:
             lines.append(f"| | gradient, 8 headings | {r['multi_energy']:.10e} | ({r['multi_u0']:.5f}, .) | "
                          f"{r['multi_inner_solves']} | {r['multi_time_s']:.2f} | {r['multi_distinct_minima']} "
                          f"distinct minima: {r['multi_minima']} |")
+    sweeps = [f"* {r['scene']}: {r['probe_sweep']}." for r in rows if r.get("probe_sweep")]
+    if sweeps:
+        lines += ["", "Fresh solves along the rod at each minimum (`probes=k`, no fresh check at the tether), "
+                  "by k:", ""] + sweeps
     starts = [f"* {r['scene']}, 8 headings: {r['multi_starts']}." for r in rows if r["multi_inner_solves"]]
     if starts:
         lines += ["", "Multi-starts, per start:", ""] + starts

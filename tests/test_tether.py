@@ -65,16 +65,20 @@ def hyperbolic_paraboloid(c=1.0):
                       closed_form=_paraboloid_geometry)
 
 
-def value_and_grad_program():
-    """E* and its gradient with respect to the whole scene, one compiled program per
-    surface and rod type."""
-    return jax.jit(jax.value_and_grad(lambda scene: ec.equilibrium_energy(scene, N, has_aux=True),
-                                      has_aux=True))
+def value_and_grad_program(jit=True):
+    """E* and its gradient with respect to the whole scene: under `jit` one compiled
+    program per surface and rod type (the traced path of `equilibrium_energy`); without,
+    its concrete path: `solve`'s compiled stages (shared with every solve of the scene
+    structure, the loop's too) and two small envelope programs."""
+    f = jax.value_and_grad(lambda scene: ec.equilibrium_energy(scene, N, has_aux=True), has_aux=True)
+    return jax.jit(f) if jit else f
 
 
 @pytest.fixture(scope="module")
 def energy_and_grad():
-    return value_and_grad_program()
+    """The catenoid's (inextensible): the concrete path, whose stages the catenoid loops
+    below share (the sphere's test keeps the traced one)."""
+    return value_and_grad_program(jit=False)
 
 
 def central_difference(f, x, h):
@@ -116,7 +120,7 @@ def test_gradient_matches_finite_differences_of_tight_solves(energy_and_grad):
         h = 1e-3 * max(abs(x), 0.1)
 
         def f(value, name=name, getter=getter):
-            return float(energy_and_grad(_set(scene, name, getter, value))[0][0])
+            return float(ec.equilibrium_energy(_set(scene, name, getter, value), N))
 
         reference = central_difference(f, x, h)
         got = float(getter(grad))
@@ -415,6 +419,60 @@ def test_helicoid_from_far_ends_on_its_branch_and_counts_minima(helicoid_multi_s
     assert np.all(np.asarray(starts.hessian)[:, 0, 0] > 0)
     assert np.all(np.abs(np.asarray(starts.gradient)[:, 0]) <= 1e-4 * np.sqrt(energies))
     assert "2 distinct minima" in result.summary()
+
+
+def test_fresh_solves_along_the_rod_reach_the_compatible_tether():
+    """From u0 = 0.6 the loop ends at its branch's minimum, 1.005e-9 at u0 = 0.737 (the
+    test above). The fresh check there (one solve from the scene's own geodesic start)
+    lands on the same branch: no switch. Of 8 fresh solves at tethers along the rod's
+    equilibrium there (its nodes at s = 1/8 .. 1; the rod runs from u = 0.737 to 1.04),
+    the one at u = 0.995 lands on the compatible helix's branch, E* = 2.8e-11: taken, and
+    the loop descends to u0 = 1 (measured: 3.2e-19, 17 solves; at 64 nodes 7.6e-20 in 17,
+    Nelder-Mead 210 to 1.2e-10)."""
+    result = ec.optimize_tether(helicoid_scene(0.6), N, box=((0.2, 2.0), None), max_steps=30, warn=False,
+                                fresh_check=True, probes=8)
+    assert bool(result.converged) and int(result.status) == _tether.VALLEY
+    assert float(result.energy) <= 1e-12 and abs(float(result.tether[0]) - 1.0) <= 1e-3
+    assert result.branch_switches == 1 and result.inner_solves <= 17
+    fresh = np.asarray(result.path.fresh)
+    energy = np.asarray(result.path.energy)
+    accepted = np.asarray(result.path.accepted)
+    assert fresh[0] and fresh.sum() == 1 + 1 + 8  # the first solve, the check, the probes
+    # The check: at the minimum's tether, the same branch (E* to 1e-9), not taken.
+    check = int(np.flatnonzero(fresh)[1])
+    np.testing.assert_allclose(np.asarray(result.path.tether)[check], np.asarray(result.path.tether)[check - 1])
+    assert energy[check] == pytest.approx(energy[check - 1], rel=1e-9) and not accepted[check]
+    assert energy[check] == pytest.approx(1.005e-9, rel=1e-2)
+    # The probes: 7 recorded, the lowest offered last and taken (lower than the minimum).
+    probes = np.flatnonzero(fresh)[2:]
+    assert not np.any(accepted[probes[:-1]]) and accepted[probes[-1]]
+    assert energy[probes[-1]] == np.min(energy[probes]) < 0.1 * energy[check]
+    assert "1 branch switch" in result.summary()
+
+
+# Slow: the inextensible helicoid's programs (compile-bound, as its parametrised case above).
+@pytest.mark.slow
+def test_fresh_solves_along_the_rod_reach_the_compatible_tether_inextensible():
+    """The inextensible rod from u0 = 0.6: the default loop ends at 1.013e-9, u0 = 0.737;
+    the fresh check and 8 probes take it to u0 = 1 (measured: 1.7e-26, 18 solves, one
+    branch switch; at 64 nodes with the benchmark's helix start 8.9e-20 in 19, against
+    Nelder-Mead's 112 to 1.2e-10)."""
+    scene = helicoid_scene(0.6, INEXTENSIBLE)
+    plain = ec.optimize_tether(scene, N, box=((0.2, 2.0), None), max_steps=30, warn=False)
+    assert bool(plain.converged) and float(plain.energy) > 5e-10 and abs(float(plain.tether[0]) - 0.737) < 1e-2
+    result = ec.optimize_tether(scene, N, box=((0.2, 2.0), None), max_steps=30, warn=False, fresh_check=True,
+                                probes=8)
+    assert bool(result.converged) and result.branch_switches == 1
+    assert float(result.energy) <= 1e-12 and abs(float(result.tether[0]) - 1.0) <= 1e-3
+    assert result.inner_solves <= 18 and int(np.sum(np.asarray(result.path.fresh))) == 1 + 1 + 8
+
+
+def test_fresh_arguments_are_checked():
+    scene = helicoid_scene(0.6)
+    for kwargs, name in ((dict(fresh_check=1), "fresh_check"), (dict(probes=-1), "probes"),
+                         (dict(probes=True), "probes"), (dict(probes=N), "probes")):
+        with pytest.raises(ValueError, match=name):
+            ec.optimize_tether(scene, N, **kwargs)
 
 
 def _ellipsoid(u, v):
