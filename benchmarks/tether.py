@@ -4,14 +4,17 @@ For each of the paper's optimised scenes, minimise E*(u0, v0) twice from the sam
 inside the same box, with the same inner solver (`solve_raw`, Newton, same node count and
 tolerances):
 
-* gradient: `ec.optimize_tether` (trust-region Newton on the exact envelope gradient and
-  implicit Hessian, inner solves warm-started by dx*/dp);
+* gradient: `ec.optimize_tether` with its defaults (trust-region Newton on the exact
+  envelope gradient and implicit Hessian, inner solves warm-started by dx*/dp; fresh
+  solves at a minimum only where E* is below the energy floor, the rod nearly
+  stress-free);
 * Nelder-Mead: `scipy.optimize.minimize(method="Nelder-Mead", bounds=box)`, each
   evaluation one inner solve, warm-started from the solution nearest the new point.
 
 Reported per scene: final energy, inner solves, wall time (compile excluded, stated
 apart), and how many Nelder-Mead solves it took to first reach the gradient loop's energy;
-also the gradient loop with `fresh_check=True, probes=8` (at each minimum, fresh inner
+also the gradient loop without fresh solves (`fresh_check=False, probes=0`) and with
+`fresh_check=True, probes=8` at every minimum (fresh inner
 solves from the scene's own start at the tether, whether the minimum lies on the branch
 a fresh solve reaches, and at 8 tethers along the rod; the lowest taken where it lands
 lower), and for the helicoid scenes from u0 = 0.6 the solves and E* by probes = 2..16.
@@ -203,6 +206,9 @@ def main():
         checked = ec.optimize_tether(scene, args.nodes, box=box, init=init, max_steps=60, warn=False,
                                      fresh_check=True, probes=PROBES)
         print("fresh solves:", checked.summary(), flush=True)
+        plain = ec.optimize_tether(scene, args.nodes, box=box, init=init, max_steps=60, warn=False,
+                                   fresh_check=False, probes=0)
+        print("no fresh solves:", plain.summary(), flush=True)
         sweep = ""
         if "from u0=0.6" in name or "optimum u0=1" in name:
             sweep = "; ".join(
@@ -239,6 +245,8 @@ def main():
             nm_solves_to_match=nm_to_match, solve_ratio=len(energies) / result.inner_solves,
             energy_ratio=float(result.energy) / float(energies[k]) if energies[k] != 0 else math.nan,
             gradient_valley_du=float(result.valley_direction[0]), gradient_valley_dv=float(result.valley_direction[1]),
+            plain_energy=float(plain.energy), plain_u0=float(plain.tether[0]),
+            plain_inner_solves=plain.inner_solves, plain_message=plain.message.split(":")[0],
             checked_energy=float(checked.energy), checked_u0=float(checked.tether[0]),
             checked_inner_solves=checked.inner_solves, checked_fresh_energy=float(checked.fresh_energy),
             checked_switches=int(checked.branch_switches), checked_status=int(checked.status),
@@ -428,12 +436,15 @@ def write_markdown(rows, nodes, branches):
         lines.append(f"| | Nelder-Mead | {r['nm_energy']:.10e} | ({r['nm_u0']:.5f}, {r['nm_v0']:.5f}) | "
                      f"{r['nm_inner_solves']} (matched gradient E after {r['nm_solves_to_match']}; "
                      f"{r['solve_ratio']:.2f}x the gradient's) | {r['nm_time_s']:.2f} | |")
+        if "plain_energy" in r:
+            lines.append(f"| | gradient, no fresh solves | {r['plain_energy']:.10e} | ({r['plain_u0']:.5f}, .) | "
+                         f"{r['plain_inner_solves']} | | {r['plain_message']} |")
         if "checked_energy" in r:
             fresh = r["checked_fresh_energy"]
             verdict = ("the same branch" if abs(fresh - r["checked_energy"]) <= 1e-8 * abs(r["checked_energy"]) + 1e-30
                        else f"loop's branch lower by {fresh - r['checked_energy']:.3e}" if fresh > r["checked_energy"]
                        else "fresh lower")
-            lines.append(f"| | gradient, fresh check + {PROBES} probes | {r['checked_energy']:.10e} | "
+            lines.append(f"| | gradient, fresh check + {PROBES} probes at every minimum | {r['checked_energy']:.10e} | "
                          f"({r['checked_u0']:.5f}, .) | {r['checked_inner_solves']} "
                          f"({r['nm_inner_solves'] / r['checked_inner_solves']:.2f}x fewer than Nelder-Mead) | | "
                          f"{r['checked_message']}; {r['checked_switches']} branch switches; fresh solve at the "

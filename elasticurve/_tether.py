@@ -33,6 +33,11 @@ from ._tether_loop import (  # noqa: F401 (the status codes are part of this mod
 )
 from ._tether_result import TetherPath, TetherResult, _result  # noqa: F401
 
+# Fresh solves along the rod at a nearly stress-free minimum by default: on the helicoid
+# helix from u0 = 0.6, 6 to 16 probes all reach the compatible tether, 2 and 4 do not
+# (benchmarks/results/tether.md).
+AUTO_PROBES = 8
+
 
 def message(code) -> str:
     return inner_status.message(code, inner_status.OUTER)
@@ -100,7 +105,7 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
                     discretisation=disc_mod.DEFAULT_DISCRETISATION, init=None, headings=None,
                     box=None, max_steps: int = 30, outer_rtol: float = 1e-10, valley_rtol: float = 0.1,
                     radius: float = 0.5, max_radius: float = 1.0, margin: float = 1e-3, follow_branch: bool = True,
-                    fresh_check: bool = False, probes: int = 0, warn: bool = True, method=None,
+                    fresh_check: bool | None = None, probes: int | None = None, warn: bool = True, method=None,
                     **solver_options) -> TetherResult:
     """Minimise the equilibrium energy E*(u0, v0) over the tether point.
 
@@ -139,6 +144,11 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         follow_branch: that test on (the default); False accepts a trial on another branch
             when the ratio test does (the loop then minimises a patchwork of branches, as
             Nelder-Mead does, and may land lower or higher than its start's branch would).
+        fresh_check, probes: both None (default): True and AUTO_PROBES at minima where the
+            rod is nearly stress-free (E* below `rtol`'s energy floor, 1e-4 of the bending
+            energy of a unit curvature mismatch), where a lower branch may lie within
+            reach of the rod's own shape; off at other minima and on a surface with an
+            atlas without a box. Given explicitly, at every interior minimum:
         fresh_check: at an interior minimum, one more inner solve there from the scene's
             own start (the geodesic along the heading, or `init` moved by the tether's
             displacement), as `ec.solve` at that tether would begin; when it lands lower
@@ -170,10 +180,11 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         raise ValueError(f"margin must be non-negative, got {margin!r}.")
     if not isinstance(follow_branch, bool):
         raise ValueError(f"follow_branch must be True or False, got {follow_branch!r}.")
-    if not isinstance(fresh_check, bool):
-        raise ValueError(f"fresh_check must be True or False, got {fresh_check!r}.")
-    if isinstance(probes, bool) or not isinstance(probes, (int, np.integer)) or not 0 <= probes < nodes:
-        raise ValueError(f"probes must be an integer in [0, nodes), got {probes!r}.")
+    if not (fresh_check is None or isinstance(fresh_check, bool)):
+        raise ValueError(f"fresh_check must be True, False or None, got {fresh_check!r}.")
+    if probes is not None and (isinstance(probes, bool) or not isinstance(probes, (int, np.integer))
+                               or not 0 <= probes < nodes):
+        raise ValueError(f"probes must be None or an integer in [0, nodes), got {probes!r}.")
     if not _checks.is_concrete(scene.tether):
         raise ValueError("optimize_tether needs a concrete scene (it checks the box in Python).")
     lo, hi, periods, box_used = _box(scene, box, float(margin))
@@ -181,6 +192,10 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
     # discretisations keep the whole curve in the tether's chart) unless a box in the
     # surface's own coordinates is given.
     atlas = scene.surface.atlas and box is None and options.discretisation.name == "fd2"
+    only_stress_free = fresh_check is None and probes is None
+    if only_stress_free:
+        fresh_check, probes = (False, 0) if atlas else (True, min(AUTO_PROBES, nodes - 1))
+    fresh_check, probes = bool(fresh_check), int(probes or 0)
     if atlas and (fresh_check or probes):
         raise ValueError("fresh_check and probes need a box on a surface with an atlas (fd2): the scene's heading is "
                          "an angle in the surface's own chart, which the loop leaves without one.")
@@ -199,7 +214,7 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         if batch.shape[0] < 1:
             raise ValueError("headings must hold at least one heading.")
     settings = OuterSettings(options, int(max_steps), float(outer_rtol), float(valley_rtol), float(radius),
-                             float(max_radius), follow_branch, atlas, fresh_check, int(probes))
+                             float(max_radius), follow_branch, atlas, fresh_check, probes, only_stress_free)
     start = time.perf_counter()
     states = jax.block_until_ready(_optimize_many(scene, batch, init, lo, hi, periods, settings))
     elapsed = time.perf_counter() - start

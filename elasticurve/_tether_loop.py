@@ -98,6 +98,7 @@ class OuterSettings(NamedTuple):
     atlas: bool = False  # the tether moves between the surface's charts (fd2 on an atlas, no box)
     fresh_check: bool = False  # at a minimum, one more inner solve from the scene's own start there
     probes: int = 0  # at a minimum, fresh solves at this many tethers along the rod's equilibrium
+    only_stress_free: bool = False  # those fresh solves only where E* is below the energy floor
 
 
 class _Loop(NamedTuple):
@@ -418,8 +419,12 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
     def can_probe(state):
         fresh_work = settings.probes > 0 or (settings.fresh_check and not bool(state.fresh_here))
         energy, accuracy = float(state.energy), float(state.accuracy)
+        # accuracy = rtol (|E*| + floor), floor = 1e-4 of the energy scale (`Problem.energy_floor`):
+        # below it the rod is nearly stress-free, where branches of inner minima come close.
+        nearly_stress_free = energy <= accuracy / settings.inner.rtol - abs(energy)
         return (fresh_work and int(state.status) in MINIMA and int(state.step) < settings.max_steps
-                and energy * (1 - settings.outer_rtol) > accuracy)
+                and energy * (1 - settings.outer_rtol) > accuracy
+                and (nearly_stress_free or not settings.only_stress_free))
 
     state = advance(state, inner)
     while True:

@@ -395,9 +395,10 @@ def test_follow_branch_false_accepts_the_jump():
 
 @pytest.fixture(scope="module")
 def helicoid_multi_start():
+    # Without fresh solves: the branches' own minima (by default their E* below the energy
+    # floor would start fresh solves along the rod, the test after the next).
     return ec.optimize_tether(helicoid_scene(0.6), N, headings=(math.pi / 2, 0.0, math.pi / 4),
-                              box=((0.2, 2.0), None),
-                              max_steps=30, warn=False)
+                              box=((0.2, 2.0), None), max_steps=30, warn=False, fresh_check=False, probes=0)
 
 
 def test_helicoid_from_far_ends_on_its_branch_and_counts_minima(helicoid_multi_start):
@@ -422,15 +423,15 @@ def test_helicoid_from_far_ends_on_its_branch_and_counts_minima(helicoid_multi_s
 
 
 def test_fresh_solves_along_the_rod_reach_the_compatible_tether():
-    """From u0 = 0.6 the loop ends at its branch's minimum, 1.005e-9 at u0 = 0.737 (the
-    test above). The fresh check there (one solve from the scene's own geodesic start)
+    """From u0 = 0.6 the loop's continued branch has its minimum at 1.005e-9, u0 = 0.737
+    (the test above): below the energy floor (1e-4 of 0.1^2 / 3 x 1), nearly stress-free,
+    so by default the loop solves afresh there. The fresh check there (one solve from the scene's own geodesic start)
     lands on the same branch: no switch. Of 8 fresh solves at tethers along the rod's
     equilibrium there (its nodes at s = 1/8 .. 1; the rod runs from u = 0.737 to 1.04),
     the one at u = 0.995 lands on the compatible helix's branch, E* = 2.8e-11: taken, and
     the loop descends to u0 = 1 (measured: 3.2e-19, 17 solves; at 64 nodes 7.6e-20 in 17,
     Nelder-Mead 210 to 1.2e-10)."""
-    result = ec.optimize_tether(helicoid_scene(0.6), N, box=((0.2, 2.0), None), max_steps=30, warn=False,
-                                fresh_check=True, probes=8)
+    result = ec.optimize_tether(helicoid_scene(0.6), N, box=((0.2, 2.0), None), max_steps=30, warn=False)
     assert bool(result.converged) and int(result.status) == _tether.VALLEY
     assert float(result.energy) <= 1e-12 and abs(float(result.tether[0]) - 1.0) <= 1e-3
     assert result.branch_switches == 1 and result.inner_solves <= 17
@@ -458,7 +459,8 @@ def test_fresh_solves_along_the_rod_reach_the_compatible_tether_inextensible():
     branch switch; at 64 nodes with the benchmark's helix start 8.9e-20 in 19, against
     Nelder-Mead's 112 to 1.2e-10)."""
     scene = helicoid_scene(0.6, INEXTENSIBLE)
-    plain = ec.optimize_tether(scene, N, box=((0.2, 2.0), None), max_steps=30, warn=False)
+    plain = ec.optimize_tether(scene, N, box=((0.2, 2.0), None), max_steps=30, warn=False, fresh_check=False,
+                               probes=0)
     assert bool(plain.converged) and float(plain.energy) > 5e-10 and abs(float(plain.tether[0]) - 0.737) < 1e-2
     result = ec.optimize_tether(scene, N, box=((0.2, 2.0), None), max_steps=30, warn=False, fresh_check=True,
                                 probes=8)
@@ -492,7 +494,9 @@ def test_ellipsoid_valley_is_reported_with_its_direction():
     # radius 0.1: from the default 0.5 the first steps land further along the valley, at
     # another local minimum along it (2.89e-10 at (0.638, -0.851), soft curvature 4.5e-9 > 0,
     # 14 solves; measured), which this test of the valley's floor is not about.
-    result = ec.optimize_tether(scene, N, max_steps=30, warn=False, radius=0.1)
+    # No fresh solves (by default 9 more at this nearly stress-free minimum, which land on
+    # the same branch: benchmarks/results/tether.md): this test is about the valley stop.
+    result = ec.optimize_tether(scene, N, max_steps=30, warn=False, radius=0.1, fresh_check=False, probes=0)
     assert int(result.status) == _tether.VALLEY and bool(result.converged)
     assert float(result.energy) <= 1.1 * 5.998e-11 and float(result.energy) < 2e-6 * float(result.path.energy[0])
     assert result.inner_solves <= 16
