@@ -32,7 +32,10 @@ def _imported(stderr):
 
 def test_cli_runs_default_scene(tmp_path):
     out = tmp_path / "scene.png"
-    result = subprocess.run([sys.executable, "-m", "elasticurve", "--output", str(out), "--cache-dir", ""],
+    # With the suite's cache (the default directory, or ELASTICURVE_CACHE_DIR): the child
+    # loads the default scene's programs if test_solve.py compiled them first, else stores
+    # them for it, instead of compiling them a second time.
+    result = subprocess.run([sys.executable, "-m", "elasticurve", "--output", str(out)],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "elasticurve default scene" in result.stdout
