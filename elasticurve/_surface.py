@@ -307,7 +307,7 @@ class Surface(eqx.Module):
                 return c.matrix_fn(**params) @ self.position_fn(u, v, **params)
 
             def inverse(x, y, z, **params):
-                back = c.matrix_fn(**params).T if c.rotation else jnp.linalg.inv(c.matrix_fn(**params))
+                back = c.matrix_fn(**params).T if c.rotation else _inverse_3x3(c.matrix_fn(**params))
                 xyz = jnp.einsum("ij,...j->...i", back, jnp.stack([x, y, z], axis=-1))
                 return self.inverse_fn(xyz[..., 0], xyz[..., 1], xyz[..., 2], **params)
 
@@ -327,7 +327,7 @@ class Surface(eqx.Module):
         """A_k (or A_k^-1) per point, (..., 3, 3), chart 0 the identity."""
         mats = [jnp.eye(3)] + [c.matrix_fn(**self.params) for c in self.charts]
         if inverse:  # a rotation's inverse is its transpose
-            mats = [mats[0]] + [m.T if c.rotation else jnp.linalg.inv(m)
+            mats = [mats[0]] + [m.T if c.rotation else _inverse_3x3(m)
                                 for m, c in zip(mats[1:], self.charts, strict=True)]
         return jnp.take(jnp.stack(mats), k, axis=0)
 
@@ -565,6 +565,14 @@ class Surface(eqx.Module):
         """True when (u, v) lies inside the declared open domain (Python floats)."""
         (u_lo, u_hi), (v_lo, v_hi) = self.domain
         return u_lo < u < u_hi and v_lo < v < v_hi
+
+
+def _inverse_3x3(m):
+    """The inverse of a 3 x 3 matrix by its adjugate: elementwise arithmetic that XLA fuses
+    into the caller's kernel (jnp.linalg.inv is an LU factorisation, several kernels at
+    every use; a chart's map is well conditioned, so the adjugate loses nothing)."""
+    cofactor = jnp.cross(m[[1, 2, 0], :], m[[2, 0, 1], :])  # row i: m[i+1] x m[i+2]
+    return cofactor.T / jnp.dot(m[0], cofactor[0])
 
 
 def _normalise_domain(domain):
