@@ -12,11 +12,65 @@ Cholesky factorisation is a `lax.scan` over blocks, O(N) in time and memory.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import solve_triangular
+
+# Set while the sweep pool traces its vmapped programs (`batched_slots`).
+_ELEMENTWISE = contextvars.ContextVar("elasticurve_batched_slots", default=False)
+
+
+@contextlib.contextmanager
+def batched_slots():
+    """Trace for many solver slots under `vmap` (the sweep pool), where XLA's CPU runtime
+    pays per kernel launch, once for the whole batch, and a loop runs until its slowest
+    slot is done. Block-tridiagonal factorisations, solves and products then write the
+    small blocks' algebra as elementwise products and sums (`_small_*`) instead of LAPACK
+    calls and dot products (a batch of 6 x 6 LAPACK calls or dots runs one matrix at a
+    time, with layout copies around each; the elementwise form fuses over the batch), and
+    Newton tries several shifts and step lengths per loop trip (`_newton`). Single solves
+    keep the default. Per thread: a context variable."""
+    token = _ELEMENTWISE.set(True)
+    try:
+        yield
+    finally:
+        _ELEMENTWISE.reset(token)
+
+
+def in_batched_slots() -> bool:
+    """Whether the code being traced runs inside `batched_slots`."""
+    return _ELEMENTWISE.get()
+
+
+def _small_matmul(a, b):
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def _small_matvec(a, x):
+    return jnp.sum(a * x[..., None, :], axis=-1)
+
+
+def _small_inverse_factor(d):
+    """L^-1 of the Cholesky factor L of one small block (NaN where d is not positive
+    definite, as LAPACK's), by right-looking elimination and forward substitution."""
+    size = d.shape[-1]
+    rows = jnp.arange(size)
+    columns = []
+    for j in range(size):
+        column = jnp.where(rows >= j, d[..., :, j] / jnp.sqrt(d[..., j, j])[..., None], 0.0)
+        columns.append(column)
+        d = d - column[..., :, None] * column[..., None, :]
+    lower = jnp.stack(columns, axis=-1)
+    inverse = jnp.zeros_like(lower)  # rows filled in order; rows not yet filled are zero
+    for i in range(size):
+        row = (jnp.eye(size)[i] - jnp.sum(lower[..., i, :, None] * inverse, axis=-2)) / lower[..., i, i, None]
+        inverse = inverse.at[..., i, :].set(row)
+    return inverse
 
 
 class Dense(eqx.Module):
@@ -79,6 +133,11 @@ class BlockTridiagonal(eqx.Module):
 
     def matvec(self, x):
         xb = self._pad(x)
+        if _ELEMENTWISE.get():
+            y = _small_matvec(self.diag, xb)
+            y = y.at[1:].add(_small_matvec(self.lower, xb[:-1]))
+            y = y.at[:-1].add(_small_matvec(jnp.swapaxes(self.lower, 1, 2), xb[1:]))
+            return self._unpad(y)
         y = jnp.einsum("kij,kj->ki", self.diag, xb)
         y = y.at[1:].add(jnp.einsum("kij,kj->ki", self.lower, xb[:-1]))
         y = y.at[:-1].add(jnp.einsum("kji,kj->ki", self.lower, xb[1:]))
@@ -98,16 +157,20 @@ class BlockTridiagonal(eqx.Module):
         # per use compiles to a LAPACK call wrapped in layout copies, several programs each
         # (benchmarks/README.md, design choices).
         eye = jnp.eye(self.diag.shape[1])
+        elementwise = _ELEMENTWISE.get()
+        matmul = _small_matmul if elementwise else jnp.matmul
 
         def inverse_factor(d):
+            if elementwise:
+                return _small_inverse_factor(d)
             l_k = jnp.linalg.cholesky(d)
             return solve_triangular(l_k, eye, lower=True)
 
         def step(prev_inv, blocks):
             d, b_lower = blocks
             # C = B L_prev^-T, so that B = C L_prev^T; Schur complement S = D - C C^T.
-            c = b_lower @ prev_inv.T
-            inv_k = inverse_factor(d - c @ c.T)
+            c = matmul(b_lower, prev_inv.T)
+            inv_k = inverse_factor(d - matmul(c, c.T))
             return inv_k, (inv_k, c)
 
         inv0 = inverse_factor(self.diag[0])
@@ -147,25 +210,28 @@ class BlockTridiagonalFactor(eqx.Module):
         return self._backward(self._pad(z))
 
     def _backward(self, ys):
+        matvec = _small_matvec if _ELEMENTWISE.get() else jnp.matmul
+
         def backward(x_next, blocks):
             inv_k, c_next, y_k = blocks
-            x_k = inv_k.T @ (y_k - c_next.T @ x_next)
+            x_k = matvec(inv_k.T, y_k - matvec(c_next.T, x_next))
             return x_k, x_k
 
-        x_last = self.inverses[-1].T @ ys[-1]
+        x_last = matvec(self.inverses[-1].T, ys[-1])
         _, xs = jax.lax.scan(backward, x_last, (self.inverses[:-1], self.cs, ys[:-1]), reverse=True)
         xs = jnp.concatenate([xs, x_last[None]])
         return xs.reshape(-1)[: self.size]
 
     def solve(self, r):
         rb = self._pad(r)
+        matvec = _small_matvec if _ELEMENTWISE.get() else jnp.matmul
 
         def forward(y_prev, blocks):
             inv_k, c_k, r_k = blocks
-            y_k = inv_k @ (r_k - c_k @ y_prev)
+            y_k = matvec(inv_k, r_k - matvec(c_k, y_prev))
             return y_k, y_k
 
-        y0 = self.inverses[0] @ rb[0]
+        y0 = matvec(self.inverses[0], rb[0])
         _, ys = jax.lax.scan(forward, y0, (self.inverses[1:], self.cs, rb[1:]))
         ys = jnp.concatenate([y0[None], ys])
         return self._backward(ys)

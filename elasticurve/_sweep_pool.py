@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _programs
+from . import _linalg, _programs
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 from ._sweep_result import allocate, store
 
@@ -82,6 +82,11 @@ def _point(state):
 
 def sweep_advance(scenes, states, options, steps):
     """At most `steps` solver steps of every slot; (states, steps evaluated per slot)."""
+    with _linalg.batched_slots():  # see there: fewer kernels per slot-iteration
+        return _advance(scenes, states, options, steps)
+
+
+def _advance(scenes, states, options, steps):
     solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
 
     def one(scene, state):
