@@ -27,14 +27,14 @@ _ELEMENTWISE = contextvars.ContextVar("elasticurve_batched_slots", default=False
 
 @contextlib.contextmanager
 def batched_slots():
-    """Trace for many solver slots under `vmap` (the sweep pool), where XLA's CPU runtime
-    pays per kernel launch, once for the whole batch, and a loop runs until its slowest
-    slot is done. Block-tridiagonal factorisations, solves and products then write the
-    small blocks' algebra as elementwise products and sums (`_small_*`) instead of LAPACK
-    calls and dot products (a batch of 6 x 6 LAPACK calls or dots runs one matrix at a
-    time, with layout copies around each; the elementwise form fuses over the batch), and
-    Newton tries several shifts and step lengths per loop trip (`_newton`). Single solves
-    keep the default. Per thread: a context variable."""
+    """Trace for many solver slots under `vmap` (the sweep pool's advance program).
+    Block-tridiagonal factorisations, solves and products then write the small blocks'
+    algebra as elementwise products and sums (`_small_*`) instead of LAPACK calls and dot
+    products: XLA's CPU runtime runs a batch of 6 x 6 LAPACK calls or dots one matrix at a
+    time, with layout copies around each, where the elementwise form fuses over the batch
+    (0.61 -> 0.50 ms per slot-iteration at 16 slots, benchmarks/sweep.py's grid). The two
+    agree to rounding. Single solves keep LAPACK. Per thread: a context variable, read
+    while tracing."""
     token = _ELEMENTWISE.set(True)
     try:
         yield

@@ -10,7 +10,7 @@ options, so any later sweep of the same scene reuses them.
 Engines (`engine=`), every one on explicit solver states (`_newton`'s and `_lbfgs`'s
 init/step/result), none continuing a solve through `solve_raw`:
 
-  solves   (the default on one device) `ec.solve`'s own three compiled stage programs
+  solves   (the default on one device below POOL_ELEMENTS) `ec.solve`'s own three compiled stage programs
            (`_solve.run_stages`) on one worker thread per core, one element at a time per
            thread from a shared queue (`_sweep_pool.run_threads`). It compiles nothing a
            solve of the same structure has not compiled (and a later solve compiles
@@ -18,7 +18,8 @@ init/step/result), none continuing a solve through `solve_raw`:
            its specialised program too), and a slow element holds one thread only.
            Warm starts run lanes along a snake through the grid, one lane per thread at
            a time.
-  batched  the state pool (`_sweep_pool.run_pool`, one device): B slots per worker
+  batched  (the default for Newton sweeps of POOL_ELEMENTS or more) the state pool
+           (`_sweep_pool.run_pool`, one device): B slots per worker
            thread of explicit Newton states (or L-BFGS states, a step being a cycle),
            advanced `pass_iterations` steps per call of one vmapped program, finished
            slots refilled. With warm starts or several devices, the refill engine below.
@@ -69,6 +70,12 @@ ENGINES = ("auto", "solves", "batched")
 # on that grid and keeps one element that runs to the budget from holding its chunk.
 DEFAULT_CHUNK = 16
 DEFAULT_PASS_ITERATIONS = 20
+# engine="auto" on one device: Newton sweeps of at least this many elements (cold starts) run
+# the state pool, the others ec.solve's programs on threads. The pool's CPU time per element
+# is about 0.75x a solve's (benchmarks/sweep.py), but its three programs are its own: a first
+# compilation of some seconds (nothing with the persistent cache filled), which a sweep of a
+# few hundred elements does not win back.
+POOL_ELEMENTS = 500
 _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
                    "/jax/core/compile/jaxpr_to_mlir_module_duration",
                    "/jax/core/compile/backend_compile_duration")
@@ -215,9 +222,10 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
             completion. The solves engine runs every element to its end in one go.
         workers: threads of the solves engine or of the state pool (each with its own
             chunk_size slots): "auto" is one per core; 1 keeps to the calling thread.
-        engine: "auto" ("solves" on the default device alone, else "batched"), "solves" (ec.solve's
-            programs on worker threads) or "batched" (vmapped explicit solver states;
-            see the module docstring).
+        engine: "auto" (on the default device alone: "batched" for Newton sweeps of at least
+            POOL_ELEMENTS = 500 elements without warm starts, else "solves"; on several
+            devices "batched"), "solves" (ec.solve's programs on worker threads) or
+            "batched" (vmapped explicit solver states; see the module docstring).
         client: a `dask.distributed.Client`: the elements run on its workers in zipped
             chunks of `client_chunk` elements (default: about four chunks per worker
             thread), each worker sweeping its chunk locally (see `_sweep_dask`).
@@ -256,8 +264,12 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
     _checks.one_of("engine", engine, ENGINES)
     # ec.solve's programs run on the default device.
     on_default = devices == [jax.local_devices()[0]]
+    names, shape, echo, flat = resolve(scene, params, mode)
+    n = int(np.prod(shape, dtype=int))
     if engine == "auto":
-        engine = "solves" if on_default else "batched"
+        # The pool costs less per element but compiles programs of its own (see POOL_ELEMENTS).
+        pool = method == "newton" and not warm_start and n >= POOL_ELEMENTS
+        engine = "batched" if pool or not on_default else "solves"
     if engine == "solves" and not on_default:
         raise ValueError("engine='solves' runs on the default device; pass devices=jax.devices()[:1] or "
                          "engine='batched'.")
@@ -271,8 +283,6 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
     # scene, the batched engines run the general program, whatever the values (solve,
     # and so the solves engine, specialises kbar = 0 scenes).
     options = make_options(nodes, solver, disc, start=start)
-    names, shape, echo, flat = resolve(scene, params, mode)
-    n = int(np.prod(shape, dtype=int))
     batched = batched_scene(scene, flat, n)
     check_surfaces_and_tethers(scene, batched, flat)
     starts = check_init(init, shape, nodes)
