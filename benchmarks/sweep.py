@@ -10,9 +10,11 @@ statuses are compared with the Python loop over ec.solve:
   lax.map        one program, elements one after another (jax.lax.map over solve_raw)
   scan warm      one program, jax.lax.scan along a snake through the grid, each element
                  starting from the previous solution
-  solves xW      ec.sweep's default engine ("solves"): W worker threads (default one per core),
-                 each solving one element at a time with ec.solve's own compiled stage
-                 programs, elements taken from one queue
+  default        ec.sweep with engine="auto": here (1000 elements, Newton) the state pool,
+                 batched 16/4 x2
+  solves xW      ec.sweep(engine="solves"), the default below 500 elements: W worker threads
+                 (default one per core), each solving one element at a time with ec.solve's
+                 own compiled stage programs, elements taken from one queue
   batched B/K xW ec.sweep(engine="batched"), the state pool: W worker threads, each with B
                  slots of explicit Newton states advanced K iterations per call, finished
                  slots refilled; "to completion": K = the budget, one thread
@@ -83,6 +85,7 @@ CORES = len(os.sched_getaffinity(0))
 LOAD_START = os.getloadavg()[0]
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 ROD = dict(gamma=0.1, nu=0.5)
+DEFAULT = "default (batched 16/4 x2)"  # engine="auto" on the 1000-element grid
 
 
 def template():
@@ -206,7 +209,7 @@ def run_sweep(kappas, taus, nodes, order=None, **kwargs):
     useful = int(np.sum(result.iterations))
     executed = int(round(useful / result.efficiency)) if result.efficiency > 0 else useful
     # The sweep's own CPU time while solving (all threads, compilation excluded).
-    pooled = kwargs.get("engine") == "batched" and not kwargs.get("warm_start", False) and result.devices == 1
+    pooled = result.engine == "batched" and not kwargs.get("warm_start", False) and result.devices == 1
     # The pool's CPU time excludes compilation; the other engines' include it: scale it.
     cpu = result.cpu_time if pooled or result.compilations == 0 else \
         result.cpu_time * result.time / max(result.time + result.compile_time, 1e-9)
@@ -383,11 +386,12 @@ def main():
     record("loop", run_loop(kappas, taus, args.nodes))
     record("lax.map", run_lax_map(kappas, taus, args.nodes))
     record("scan warm", run_scan_warm(kappas, taus, args.nodes))
-    record("solves x2 (default)", run_sweep(kappas, taus, args.nodes))
-    record("solves x1", run_sweep(kappas, taus, args.nodes, workers=1))
+    record(DEFAULT, run_sweep(kappas, taus, args.nodes))
+    record("solves x2", run_sweep(kappas, taus, args.nodes, engine="solves"))
+    record("solves x1", run_sweep(kappas, taus, args.nodes, workers=1, engine="solves"))
     batched = dict(engine="batched")
-    record("batched 16/4 x2", run_sweep(kappas, taus, args.nodes, **batched))
     record("batched 16/4 x1", run_sweep(kappas, taus, args.nodes, workers=1, **batched))
+    record("batched 8/2 x2", run_sweep(kappas, taus, args.nodes, chunk_size=8, pass_iterations=2, **batched))
     record("batched 16/2 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=2, **batched))
     record("batched 32/4 x2", run_sweep(kappas, taus, args.nodes, chunk_size=32, **batched))
     record("vmap 16 to completion x1", run_sweep(kappas, taus, args.nodes, pass_iterations=None, workers=1,
@@ -458,8 +462,8 @@ def write_markdown(rows, args, kappas, taus, grid_rows, first_rows):
                      f"{r['speedup_vs_loop_cpu']:.2f} | {r['iterations']} | {r['slot_iterations']} | "
                      f"{r['efficiency']:.2f} | {r['energy_differs']} ({r['lower_energy']}) | "
                      f"{r['status_differs']} | {r['converged']} |")
-    lines += ["", "The default sweep (solves) and the batched engine against a loop of ec.solve over the same "
-              "scenes, other grids:", "",
+    lines += ["", "The solves engine (the default below 500 elements) and the batched engine (the state pool) "
+              "against a loop of ec.solve over the same scenes, other grids:", "",
               "| grid | engine | elements | loop wall s | loop cpu s | sweep wall s | sweep cpu s | cores busy | "
               "x loop (wall) | x loop (cpu) | iterations (max) | efficiency | energy differs | status differs | "
               "converged |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -488,7 +492,7 @@ def figures(runs, kappas, taus, args):
 
     from elasticurve import plot
 
-    result = runs["solves x2 (default)"]["result"]
+    result = runs[DEFAULT]["result"]
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
     for ax, color in zip(axes, ("energy", "max_stretch", "status"), strict=True):
         plot.phase_diagram(result, x="tau", y="kappa", color=color, ax=ax)

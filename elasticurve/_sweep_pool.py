@@ -29,8 +29,17 @@ for every slot (Newton's escape direction, its line search); branching on the wh
 instead (run the escape only when some slot needs it) saved 4 % of CPU time on the
 benchmark grid (5.96 against 6.23 s), as one slot of 16 almost always needs it (22 % of
 the loop's iterations are indefinite, 90 % of first iterations), so it is not done.
+The advance program is traced under `_linalg.batched_slots`: the block-tridiagonal
+Cholesky, solves and products of every slot's Hessian are elementwise products and sums
+fused over the slots instead of one small LAPACK call or dot per slot (0.61 -> 0.50 ms per
+slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). What a
+slot-iteration still costs (benchmarks/sweep.py, 16 slots): the Hessian's 15 coloured
+products about half (0.23-0.26 ms, a few large XLA fusions that are compute-bound: a
+batched Hessian costs 0.7x a single one per slot), the shift search, line search and
+escape the rest, each run until the batch's slowest slot is done (16 copies of one element
+cost 0.31-0.36 ms per slot-iteration, 16 different elements 0.40-0.50).
 `workers` threads each drive their own pool through the same programs. All arrays
-between calls are NumPy arrays on the host.
+between calls are NumPy arrays on the host (the Python side is under 0.1 ms per element).
 """
 
 from __future__ import annotations
