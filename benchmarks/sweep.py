@@ -10,8 +10,8 @@ statuses are compared with the Python loop over ec.solve:
   lax.map        one program, elements one after another (jax.lax.map over solve_raw)
   scan warm      one program, jax.lax.scan along a snake through the grid, each element
                  starting from the previous solution
-  default        ec.sweep with engine="auto": here (1000 elements, Newton) the state pool,
-                 batched 16/4 x2
+  default        ec.sweep with engine="auto": here (1000 elements, Newton, persistent cache on)
+                 the state pool, batched 16/2 x2
   solves xW      ec.sweep(engine="solves"), the default below 500 elements: W worker threads
                  (default one per core), each solving one element at a time with ec.solve's
                  own compiled stage programs, elements taken from one queue
@@ -85,7 +85,7 @@ CORES = len(os.sched_getaffinity(0))
 LOAD_START = os.getloadavg()[0]
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 ROD = dict(gamma=0.1, nu=0.5)
-DEFAULT = "default (batched 16/4 x2)"  # engine="auto" on the 1000-element grid
+DEFAULT = "default (batched 16/2 x2)"  # engine="auto" on the 1000-element grid
 
 
 def template():
@@ -387,13 +387,14 @@ def main():
     record("lax.map", run_lax_map(kappas, taus, args.nodes))
     record("scan warm", run_scan_warm(kappas, taus, args.nodes))
     record(DEFAULT, run_sweep(kappas, taus, args.nodes))
+    assert runs[DEFAULT]["result"].engine == "batched" and runs[DEFAULT]["result"].pass_iterations == 2
     record("solves x2", run_sweep(kappas, taus, args.nodes, engine="solves"))
     record("solves x1", run_sweep(kappas, taus, args.nodes, workers=1, engine="solves"))
     batched = dict(engine="batched")
-    record("batched 16/4 x1", run_sweep(kappas, taus, args.nodes, workers=1, **batched))
-    record("batched 8/2 x2", run_sweep(kappas, taus, args.nodes, chunk_size=8, pass_iterations=2, **batched))
-    record("batched 16/2 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=2, **batched))
-    record("batched 32/4 x2", run_sweep(kappas, taus, args.nodes, chunk_size=32, **batched))
+    record("batched 16/2 x1", run_sweep(kappas, taus, args.nodes, workers=1, **batched))
+    record("batched 16/4 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=4, **batched))
+    record("batched 8/2 x2", run_sweep(kappas, taus, args.nodes, chunk_size=8, **batched))
+    record("batched 32/2 x2", run_sweep(kappas, taus, args.nodes, chunk_size=32, **batched))
     record("vmap 16 to completion x1", run_sweep(kappas, taus, args.nodes, pass_iterations=None, workers=1,
                                                  **batched))
     record("warm x2", run_sweep(kappas, taus, args.nodes, warm_start=True))

@@ -10,19 +10,22 @@ options, so any later sweep of the same scene reuses them.
 Engines (`engine=`), every one on explicit solver states (`_newton`'s and `_lbfgs`'s
 init/step/result), none continuing a solve through `solve_raw`:
 
-  solves   (the default on one device below POOL_ELEMENTS) `ec.solve`'s own three compiled stage programs
-           (`_solve.run_stages`) on one worker thread per core, one element at a time per
+  solves   (the default on one device for fewer than POOL_ELEMENTS elements, without the
+           persistent cache POOL_ELEMENTS_UNCACHED, for warm starts and for L-BFGS)
+           `ec.solve`'s own three compiled stage programs (`_solve.run_stages`) on one worker thread per core, one element at a time per
            thread from a shared queue (`_sweep_pool.run_threads`). It compiles nothing a
            solve of the same structure has not compiled (and a later solve compiles
            nothing), every element equals `ec.solve` bit for bit (kbar = 0 elements take
            its specialised program too), and a slow element holds one thread only.
            Warm starts run lanes along a snake through the grid, one lane per thread at
            a time.
-  batched  (the default for Newton sweeps of POOL_ELEMENTS or more) the state pool
-           (`_sweep_pool.run_pool`, one device): B slots per worker
-           thread of explicit Newton states (or L-BFGS states, a step being a cycle),
-           advanced `pass_iterations` steps per call of one vmapped program, finished
-           slots refilled. With warm starts or several devices, the refill engine below.
+  batched  (the default for cold-start Newton sweeps of POOL_ELEMENTS or more on one
+           device, and on several devices) the state pool (`_sweep_pool.run_pool`, one
+           device): B slots per worker thread of explicit Newton states (or L-BFGS
+           states, a step being a cycle), advanced `pass_iterations` steps per call of one
+           vmapped program, finished slots refilled; about 0.75x a solve's CPU time per
+           element, equal to it to rounding. With warm starts or several devices, the
+           refill engine below.
 
 The refill engine (`_run`) calls one program on B slots: slots that take a new element
 start it (`ec.solve`'s start or the given nodes), every slot advances at most
@@ -70,12 +73,15 @@ ENGINES = ("auto", "solves", "batched")
 # on that grid and keeps one element that runs to the budget from holding its chunk.
 DEFAULT_CHUNK = 16
 DEFAULT_PASS_ITERATIONS = 20
-# engine="auto" on one device: Newton sweeps of at least this many elements (cold starts) run
-# the state pool, the others ec.solve's programs on threads. The pool's CPU time per element
-# is about 0.75x a solve's (benchmarks/sweep.py), but its three programs are its own: a first
-# compilation of some seconds (nothing with the persistent cache filled), which a sweep of a
-# few hundred elements does not win back.
+# engine="auto" on one device: Newton sweeps (cold starts) of at least POOL_ELEMENTS elements
+# with the persistent compilation cache on (ec.enable_cache), or POOL_ELEMENTS_UNCACHED
+# without it, run the state pool; the others ec.solve's programs on threads. The pool's CPU
+# time per element is about 0.8x a solve's (benchmarks/sweep.py: 4.9 against 5.9 ms), but
+# its three programs are its own: 9-20 s to compile the first time (then loaded from the
+# cache in about 3 s), which a few hundred elements do not win back, and without the cache
+# every process pays it again.
 POOL_ELEMENTS = 500
+POOL_ELEMENTS_UNCACHED = 20000
 _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
                    "/jax/core/compile/jaxpr_to_mlir_module_duration",
                    "/jax/core/compile/backend_compile_duration")
@@ -217,14 +223,14 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
         pass_iterations: the batched engines' steps per call (Newton iterations; L-BFGS
             cycles in the state pool); elements that have not finished go on from their
             state in the next call, so one slow element does not hold a whole chunk.
-            "auto": 4 (1 L-BFGS cycle) in the state pool, 20 in the refill engine (warm
+            "auto": 2 (1 L-BFGS cycle) in the state pool, 20 in the refill engine (warm
             starts, several devices), where L-BFGS is not capped. None: each chunk runs to
             completion. The solves engine runs every element to its end in one go.
         workers: threads of the solves engine or of the state pool (each with its own
             chunk_size slots): "auto" is one per core; 1 keeps to the calling thread.
-        engine: "auto" (on the default device alone: "batched" for Newton sweeps of at least
-            POOL_ELEMENTS = 500 elements without warm starts, else "solves"; on several
-            devices "batched"), "solves" (ec.solve's programs on worker threads) or
+        engine: "auto" (on the default device alone: "batched" for Newton sweeps without
+            warm starts of at least 500 elements with the persistent cache on, 20000
+            without it, else "solves"; on several devices "batched"), "solves" (ec.solve's programs on worker threads) or
             "batched" (vmapped explicit solver states; see the module docstring).
         client: a `dask.distributed.Client`: the elements run on its workers in zipped
             chunks of `client_chunk` elements (default: about four chunks per worker
@@ -268,7 +274,8 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
     n = int(np.prod(shape, dtype=int))
     if engine == "auto":
         # The pool costs less per element but compiles programs of its own (see POOL_ELEMENTS).
-        pool = method == "newton" and not warm_start and n >= POOL_ELEMENTS
+        cached = bool(jax.config.jax_compilation_cache_dir)
+        pool = method == "newton" and not warm_start and n >= (POOL_ELEMENTS if cached else POOL_ELEMENTS_UNCACHED)
         engine = "batched" if pool or not on_default else "solves"
     if engine == "solves" and not on_default:
         raise ValueError("engine='solves' runs on the default device; pass devices=jax.devices()[:1] or "

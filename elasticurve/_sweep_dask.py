@@ -56,7 +56,7 @@ def _solve_on_worker(scene, params, init, options, cache_dir):
     out["stats"] = dict(time=r.time, compile_time=r.compile_time, compilations=r.compilations, calls=r.calls,
                         cpu_time=r.cpu_time, wall=time.perf_counter() - began, efficiency=r.efficiency,
                         pass_iterations=r.pass_iterations, iterations=int(np.sum(r.iterations)),
-                        worker=f"{socket.gethostname()}:{os.getpid()}")
+                        engine=r.engine, worker=f"{socket.gethostname()}:{os.getpid()}")
     return out
 
 
@@ -69,6 +69,14 @@ def _check_picklable(scene):
         except Exception as error:
             raise ValueError(f"{label} cannot be sent to the Dask workers ({type(error).__name__}: {error}); "
                              "define its functions at module level or use a built-in surface.") from None
+
+
+def _engine_of(stats, asked):
+    """The engine the chunks ran ("auto" chooses per chunk, by its size; "mixed" if they differ)."""
+    engines = {s["engine"] for s in stats}
+    if not engines:
+        return "batched" if asked == "batched" else "solves"
+    return engines.pop() if len(engines) == 1 else "mixed"
 
 
 def sweep_on_client(client, scene, params, nodes, solver, *, mode, fields, chunk_size, pass_iterations, init,
@@ -174,7 +182,7 @@ def sweep_on_client(client, scene, params, nodes, solver, *, mode, fields, chunk
         chunk_size=chunk_size, pass_iterations=stats[0]["pass_iterations"] if stats else 0, warm_start=False,
         devices=0, workers=threads,
         cpu_time=sum(s["cpu_time"] for s in stats) + time.process_time() - cpu,
-        errors=tuple(errors), chunks=tuple(stats), engine="batched" if engine == "batched" else "solves",
+        errors=tuple(errors), chunks=tuple(stats), engine=_engine_of(stats, engine),
     )
     if warn and not np.all(result.converged):
         failed = int(np.sum(~result.converged))

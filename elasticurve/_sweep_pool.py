@@ -56,7 +56,10 @@ from . import _linalg, _programs
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 from ._sweep_result import allocate, store
 
-DEFAULT_STEPS = 4  # Newton iterations per call of `advance` (benchmarks/sweep.py); L-BFGS: 1 cycle
+# Newton iterations per call of `advance`; L-BFGS: 1 cycle. benchmarks/sweep.py, 16 slots:
+# 2 idles fewer slot-iterations than 4 (efficiency 0.92 against 0.83) for twice the calls,
+# 4.65 against 4.82-4.90 s of CPU on its grid.
+DEFAULT_STEPS = 2
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
 
 

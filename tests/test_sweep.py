@@ -291,7 +291,7 @@ def test_sharded_sweep_over_two_cpu_devices(grid, sharded_process):
     pytest.param(False, 1, marks=pytest.mark.slow), pytest.param(False, 3, marks=pytest.mark.slow),
     pytest.param(False, "auto", marks=pytest.mark.slow)])
 def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
-    """The batched engine, capped at 1, 3 or "auto" (4) Newton iterations per call,
+    """The batched engine, capped at 1, 3 or "auto" (2) Newton iterations per call,
     continues each element exactly where the uninterrupted solve goes: the explicit state
     (multipliers, escape radius, failure count, ...) stays in its slot, and a pass that stops
     on its cap at nodes the report would call torn goes on.
@@ -306,7 +306,7 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
     result = ec.sweep(scene, {"kappa": [0.7] * 4}, mode="zip", init=np.stack(starts), nodes=NODES,
                       max_iterations=BUDGET, pass_iterations=cap, chunk_size=CHUNK, progress=False, warn=False,
                       engine="batched")
-    assert result.pass_iterations == (4 if cap == "auto" else cap)
+    assert result.pass_iterations == (2 if cap == "auto" else cap)
     statuses = set()
     for k, start in enumerate(starts):
         sol = loop_solve(scene, init=start)
