@@ -83,6 +83,31 @@ from elasticurve._sweep_grid import batched_scene, resolve  # noqa: E402
 
 CORES = len(os.sched_getaffinity(0))
 LOAD_START = os.getloadavg()[0]
+
+
+def available_cores(seconds=1.0):
+    """Cores this process gets now: two threads hashing outside the Python lock, CPU / wall.
+    On a shared machine the kernel's per-session fair share caps every strategy's cores."""
+    import hashlib
+    import threading
+
+    data = os.urandom(8_000_000)
+    stop = time.perf_counter() + seconds
+
+    def work():
+        while time.perf_counter() < stop:
+            hashlib.sha256(data).digest()
+
+    threads = [threading.Thread(target=work) for _ in range(CORES)]
+    wall, cpu = time.perf_counter(), time.process_time()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return (time.process_time() - cpu) / (time.perf_counter() - wall)
+
+
+CORES_START = available_cores()
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 ROD = dict(gamma=0.1, nu=0.5)
 DEFAULT = "default (batched 16/2 x2)"  # engine="auto" on the 1000-element grid
@@ -438,7 +463,10 @@ def write_markdown(rows, args, kappas, taus, grid_rows, first_rows):
         f"{args.nodes} nodes",
         "",
         f"Load average (1 min) at the start and end of the run: {LOAD_START:.1f}, {os.getloadavg()[0]:.1f} "
-        f"on {CORES} cores (other sessions' jobs; the cores busy column is this process's share).",
+        f"on {CORES} cores: other sessions' jobs and compilations ran on the machine at the time, so wall "
+        f"times are inflated. Cores this process could get ({CORES} threads hashing outside the Python "
+        f"lock) at the start and end: {CORES_START:.2f}, {available_cores():.2f}; the cores busy column is "
+        "each strategy's share.",
         "",
         f"kbar in [{kappas[0]:.2f}, {kappas[-1]:.2f}], taubar in [{taus[0]:.1f}, {taus[-1]:.1f}], gamma 0.1, "
         "nu 0.5, heading atan2(kbar, taubar). Wall times exclude compilation. The machine is shared: "
