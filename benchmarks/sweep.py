@@ -11,13 +11,13 @@ statuses are compared with the Python loop over ec.solve:
   scan warm      one program, jax.lax.scan along a snake through the grid, each element
                  starting from the previous solution
   default        ec.sweep with engine="auto": here (1000 elements, Newton, persistent cache on)
-                 the state pool, batched 16/2 x2 (two threads of 8 slots)
+                 the state pool, batched 16/2 x2
   solves xW      ec.sweep(engine="solves"), the default below 500 elements: W worker threads
                  (default one per core), each solving one element at a time with ec.solve's
                  own compiled stage programs, elements taken from one queue
-  batched B/K xW ec.sweep(engine="batched"), the state pool: W worker threads with B slots
-                 in all (B/W each) of explicit Newton states advanced K iterations per call,
-                 finished slots refilled; "to completion": K = the budget, one thread
+  batched B/K xW ec.sweep(engine="batched"), the state pool: W worker threads, each with B
+                 slots of explicit Newton states advanced K iterations per call, finished
+                 slots refilled; "to completion": K = the budget, one thread
   warm           the solves engine with each element starting from its grid neighbour's
                  solution (warm_start=True, 16 lanes along the snake)
   warm batched   the batched refill engine with warm starts (16 slots, 20 iterations per call)
@@ -413,12 +413,12 @@ def main():
     record("scan warm", run_scan_warm(kappas, taus, args.nodes))
     record(DEFAULT, run_sweep(kappas, taus, args.nodes))
     assert runs[DEFAULT]["result"].engine == "batched" and runs[DEFAULT]["result"].pass_iterations == 2
-    assert runs[DEFAULT]["result"].chunk_size == 8 and runs[DEFAULT]["result"].workers == 2
     record("solves x2", run_sweep(kappas, taus, args.nodes, engine="solves"))
     record("solves x1", run_sweep(kappas, taus, args.nodes, workers=1, engine="solves"))
     batched = dict(engine="batched")
     record("batched 16/2 x1", run_sweep(kappas, taus, args.nodes, workers=1, **batched))
     record("batched 16/4 x2", run_sweep(kappas, taus, args.nodes, pass_iterations=4, **batched))
+    record("batched 8/2 x2", run_sweep(kappas, taus, args.nodes, chunk_size=8, **batched))
     record("batched 32/2 x2", run_sweep(kappas, taus, args.nodes, chunk_size=32, **batched))
     record("vmap 16 to completion x1", run_sweep(kappas, taus, args.nodes, pass_iterations=None, workers=1,
                                                  **batched))

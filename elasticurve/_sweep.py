@@ -219,7 +219,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
         mode: "grid" (outer product of the arrays, in the order given) or "zip".
         fields: per-node fields to keep ("u", "v", "phi", "xyz", "stretch", ...; "all").
         chunk_size: elements solved at once, 16 by default (rounded up to a multiple of the
-            device count; the state pool splits them over its worker threads).
+            device count).
         pass_iterations: the batched engines' steps per call (Newton iterations; L-BFGS
             cycles in the state pool); elements that have not finished go on from their
             state in the next call, so one slow element does not hold a whole chunk.
@@ -322,11 +322,6 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
             batched, n, starts, options, workers, progress, fields, lanes)
         cap = budget  # each element runs to its end in one go
     elif pooled:
-        # chunk_size slots in all, split over the worker threads: two threads of 8 slots
-        # used more of the machine than two of 16 in both benchmark runs (5.21 against
-        # 9.16 s, 4.36 against 4.54 s, the same CPU time to 7 %), the working set of the
-        # Hessian's products per core staying that of 8 slots (32 slots cost 1.4x 16).
-        chunk = -(-chunk_size // workers)
         out, stats, elapsed, compile_time, compilations = _run_pooled(
             batched, n, starts, options, chunk, steps, workers, progress, fields, devices[0])
         cap = steps
