@@ -76,10 +76,10 @@ DEFAULT_PASS_ITERATIONS = 20
 # engine="auto" on one device: Newton sweeps (cold starts) of at least POOL_ELEMENTS elements
 # with the persistent compilation cache on (ec.enable_cache), or POOL_ELEMENTS_UNCACHED
 # without it, run the state pool; the others ec.solve's programs on threads. The pool's CPU
-# time per element is about 0.8x a solve's (benchmarks/sweep.py: 4.9 against 5.9 ms), but
-# its three programs are its own: 9-20 s to compile the first time (then loaded from the
-# cache in about 3 s), which a few hundred elements do not win back, and without the cache
-# every process pays it again.
+# time per element is about 0.85x the solves engine's (benchmarks/sweep.py: 4.9-5.1 against
+# 5.9-6.0 ms), but its three programs are its own: 6-20 s to compile the first time (3-7 s
+# to load from the cache), which a few hundred elements do not win back, and without the
+# cache every process pays it again.
 POOL_ELEMENTS = 500
 POOL_ELEMENTS_UNCACHED = 20000
 _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
