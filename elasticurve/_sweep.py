@@ -12,8 +12,9 @@ init/step/result), none continuing a solve through `solve_raw`:
 
   solves   (the default on one device for fewer than POOL_ELEMENTS elements, without the
            persistent cache POOL_ELEMENTS_UNCACHED, for warm starts and for L-BFGS)
-           `ec.solve`'s own three compiled stage programs (`_solve.run_stages`) on one worker thread per core, one element at a time per
-           thread from a shared queue (`_sweep_pool.run_threads`). It compiles nothing a
+           `ec.solve`'s own three compiled stage programs (`_solve.run_stages`) on one
+           worker thread per core, one element at a time per thread from a shared queue
+           (`_sweep_pool.run_threads`). It compiles nothing a
            solve of the same structure has not compiled (and a later solve compiles
            nothing), every element equals `ec.solve` bit for bit (kbar = 0 elements take
            its specialised program too), and a slow element holds one thread only.
@@ -230,8 +231,9 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
             chunk_size slots): "auto" is one per core; 1 keeps to the calling thread.
         engine: "auto" (on the default device alone: "batched" for Newton sweeps without
             warm starts of at least 500 elements with the persistent cache on, 20000
-            without it, else "solves"; on several devices "batched"), "solves" (ec.solve's programs on worker threads) or
-            "batched" (vmapped explicit solver states; see the module docstring).
+            without it, else "solves"; on several devices "batched"), "solves" (ec.solve's
+            programs on worker threads) or "batched" (vmapped explicit solver states; see
+            the module docstring).
         client: a `dask.distributed.Client`: the elements run on its workers in zipped
             chunks of `client_chunk` elements (default: about four chunks per worker
             thread), each worker sweeping its chunk locally (see `_sweep_dask`).
