@@ -291,7 +291,7 @@ def test_sharded_sweep_over_two_cpu_devices(grid, sharded_process):
     pytest.param(False, 1, marks=pytest.mark.slow), pytest.param(False, 3, marks=pytest.mark.slow),
     pytest.param(False, "auto", marks=pytest.mark.slow)])
 def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
-    """The batched engine, capped at 1, 3 or "auto" (4) Newton iterations per call,
+    """The batched engine, capped at 1, 3 or "auto" (2) Newton iterations per call,
     continues each element exactly where the uninterrupted solve goes: the explicit state
     (multipliers, escape radius, failure count, ...) stays in its slot, and a pass that stops
     on its cap at nodes the report would call torn goes on.
@@ -306,7 +306,7 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
     result = ec.sweep(scene, {"kappa": [0.7] * 4}, mode="zip", init=np.stack(starts), nodes=NODES,
                       max_iterations=BUDGET, pass_iterations=cap, chunk_size=CHUNK, progress=False, warn=False,
                       engine="batched")
-    assert result.pass_iterations == (4 if cap == "auto" else cap)
+    assert result.pass_iterations == (2 if cap == "auto" else cap)
     statuses = set()
     for k, start in enumerate(starts):
         sol = loop_solve(scene, init=start)
@@ -314,6 +314,25 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
         statuses.add(int(sol.status))
     assert int(result.iterations.max()) > result.pass_iterations  # some element ran over several calls
     assert statuses >= ({0, 1, 9} if extensible else {0})  # the mix the test is for
+
+
+def test_auto_engine_pools_newton_sweeps_of_many_elements(monkeypatch):
+    """engine="auto" on one device: the state pool from POOL_ELEMENTS elements on (lowered
+    to 3 here, so the programs are the capped test's "auto" ones), ec.solve's programs below
+    it and for warm starts; either way each element equals its solve."""
+    from elasticurve import _sweep
+
+    monkeypatch.setattr(_sweep, "POOL_ELEMENTS", 3)
+    scene = template(extensible=True)
+    start = np.array(loop_solve(scene).nodes)
+    start[NODES // 2:, 1] += 0.032  # a few iterations from a torn start, as in the capped test
+    sol = loop_solve(scene, init=start)
+    for count, warm, engine in ((3, False, "batched"), (2, False, "solves"), (3, True, "solves")):
+        result = ec.sweep(scene, {"kappa": [0.7] * count}, mode="zip", init=np.stack([start] * count),
+                          nodes=NODES, max_iterations=BUDGET, chunk_size=CHUNK, warm_start=warm,
+                          progress=False, warn=False)
+        assert result.engine == engine, (count, warm)
+        assert_matches(result, (0,), sol)
 
 
 # Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
