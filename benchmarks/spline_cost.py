@@ -1,24 +1,28 @@
 """What the spline's cost is made of, and what each change of issue 15 buys.
 
-Writes benchmarks/results/spline_cost.md and spline_cost.csv. Two tables:
+Writes benchmarks/results/spline_cost.md and spline_cost.csv. Three tables:
 
 * pieces: one Newton iteration's parts at a converged point, each its own compiled
   program (median of 30 calls): value and gradient, the derivatives (value, gradient and
   banded Hessian) by the coloured products of `_hessian.banded_hessian` and by the spline's
   point Hessians (`_spline_hessian.derivatives`), the damped factorisation, one retraction
-  of a trial step with one and two Gauss-Newton passes (moves of both coordinates, or
-  tangential ones, at the Gauss points), and the line search's vmapped pair
+  of a trial step with one and two Gauss-Newton passes (moves of both coordinates,
+  tangential ones or frame ones at the Gauss points), and the line search's vmapped pair
   of merit evaluations; fd2's for comparison.
 * solves: whole solves (the compiled program `ec.solve` runs, median of warm calls, as
   error_vs_time.py times them) of the default scene, the saddle helix and the stiff rods
   of stability.py, for fd2 and spline variants: the Hessian by coloured products or by
-  point Hessians, one or two retraction passes or none, moves of both coordinates or
-  tangential ones at the Gauss points (`_objective.RETRACTION_MOVES`), three or two Gauss
-  points.
+  point Hessians, one or two retraction passes or none, moves of both coordinates,
+  tangential ones or frame ones (tangent free, normal damped) at the Gauss points
+  (`_objective.RETRACTION_MOVES`), three or two Gauss points.
+* torus: issue 15's convergence study on the torus (16-128 nodes) for each kind of
+  retraction move: the branch each node count lands on.
 
-The point Hessians need a hook in `Objective.derivatives` (the lead's file); this script
-installs it for the variants that say "point Hessian" (`use_point_hessian`), so those rows
-measure the proposed code, not the library as merged.
+The library's `Objective.derivatives` hands a spline to the point Hessians; the variants
+that say "coloured Hessian" replace that, for this script only, by the generic coloured
+products (`use_point_hessian(False)`), so both are measured on the same code. (Before the
+point Hessians were merged the hook went the other way: in runs before 2026-12-15 11:00,
+the coloured rows were the library and the point-Hessian rows the hook.)
 
 Run:  python benchmarks/spline_cost.py [--quick]
       python benchmarks/spline_cost.py --source DIR --suffix before   (DIR's elasticurve:
@@ -50,6 +54,8 @@ jax.config.update("jax_enable_x64", True)
 
 from elasticurve import _discretisation as disc_mod  # noqa: E402
 from elasticurve import _newton, _objective, _solve, surfaces  # noqa: E402
+from elasticurve._hessian import banded_hessian  # noqa: E402
+from elasticurve._linalg import Dense  # noqa: E402
 
 try:
     from elasticurve import _spline_hessian  # noqa: E402
@@ -57,18 +63,30 @@ except ImportError:  # a checkout before the point Hessians (--source)
     _spline_hessian = None
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
-_COLOURED = _objective.Objective.derivatives
+_LIBRARY = _objective.Objective.derivatives  # hands a spline to _spline_hessian (point Hessians)
 
 
 def _point_derivatives(self, x, lam):
-    if isinstance(self.problem.discretisation, disc_mod.Spline):
+    if isinstance(self.problem.discretisation, disc_mod.Spline) and _spline_hessian is not None:
         return _spline_hessian.derivatives(self, x, lam)
-    return _COLOURED(self, x, lam)
+    return _LIBRARY(self, x, lam)
+
+
+def _coloured_derivatives(self, x, lam):
+    """`Objective.derivatives` by the generic path for banded schemes: 21 coloured
+    Hessian-vector products of the whole energy (`_hessian.banded_hessian`)."""
+    disc = self.problem.discretisation
+    if not isinstance(disc, disc_mod.Spline):
+        return _LIBRARY(self, x, lam)
+    value_and_grad = jax.value_and_grad(lambda y: self._value_of_nodes(self._node_array(y), lam))
+    primal, banded = banded_hessian(value_and_grad, x, jnp.ones_like(self.mask), disc.bandwidth,
+                                    max(self.block_nodes, disc.bandwidth), self.components)
+    return primal, Dense(banded.to_dense()) if self.linear_solver == "dense" else banded
 
 
 def use_point_hessian(on):
-    """The proposed hook: `Objective.derivatives` hands a spline to `_spline_hessian`."""
-    _objective.Objective.derivatives = _point_derivatives if on else _COLOURED
+    """Point Hessians (the library's way since they were merged) or the coloured products."""
+    _objective.Objective.derivatives = _point_derivatives if on else _coloured_derivatives
 
 
 def cylinder(gamma=0.1, extensible=True):
@@ -94,6 +112,7 @@ VARIANTS = [
     ("spline, point Hessian, 1 pass everywhere", disc_mod.Spline(), True, (1, 1), "both"),
     ("spline, point Hessian, tangential retraction", disc_mod.Spline(), True, LIBRARY_PASSES, "tangent"),
     ("spline, point Hessian, tangential, 1 pass everywhere", disc_mod.Spline(), True, (1, 1), "tangent"),
+    ("spline, point Hessian, frame retraction", disc_mod.Spline(), True, LIBRARY_PASSES, "frame"),
     ("spline, point Hessian, no retraction", disc_mod.Spline(), True, None, "both"),
     ("spline 2 Gauss points, point Hessian", disc_mod.Spline(quadrature_points=2), True, LIBRARY_PASSES, "both"),
 ]
@@ -135,14 +154,14 @@ def timed_solve(scene, nodes, disc, repeats):
         times.append(time.perf_counter() - start)
         if sum(times) > 10.0:
             break
-    return raw, 1e3 * statistics.median(times)
+    return raw, 1e3 * statistics.median(times), 1e3 * min(times)
 
 
 def pieces(scene_name, scene, nodes, disc):
     """One iteration's parts at the converged point of `scene`."""
     configure(False, LIBRARY_PASSES)
     options = _solve.make_options(nodes, "newton", disc, scene=scene, linear_solver="banded")
-    raw, _ = timed_solve(scene, nodes, disc, 1)
+    raw, _, _ = timed_solve(scene, nodes, disc, 1)
     problem = _solve.problem_of(scene, options)
     nodes_out = jnp.stack([raw["u"], raw["v"], raw["phi"]], axis=1)
     objective = _solve.objective_from(problem, nodes_out, options)
@@ -164,11 +183,11 @@ def pieces(scene_name, scene, nodes, disc):
             jax.make_jaxpr(lambda x: _spline_hessian.derivatives(objective, x, lam))(x).eqns)
     row["damped factor"] = median_ms(
         eqx.filter_jit(lambda h: _newton.damped_factor(h, _newton.scaling(h))[0]), hessian)
-    for passes, moves in ((1, "both"), (2, "both"), (2, "tangent")) if isinstance(disc, disc_mod.Spline) \
-            else ((1, "both"),):
+    for passes, moves in ((1, "both"), (2, "both"), (2, "tangent"), (2, "frame")) \
+            if isinstance(disc, disc_mod.Spline) else ((1, "both"),):
         configure(False, (passes, passes), moves)
         label = f"retraction, {passes} pass{'es' if passes > 1 else ''}"
-        label += ", tangential" if moves == "tangent" else ""
+        label += {"tangent": ", tangential", "frame": ", frame"}.get(moves, "")
         row[label] = median_ms(eqx.filter_jit(lambda o, x, s: o.retract(x, s)), objective, x, step)
     row["merit pair"] = median_ms(
         eqx.filter_jit(lambda o, y: jax.vmap(lambda z: o.merit(z, lam))(y)), objective, jnp.stack([x, x + step]))
@@ -193,10 +212,10 @@ def solves(quick):
             if nodes > 64 and label.startswith("spline 2") or (quick and "everywhere" in label):
                 continue
             configure(point_hessian, passes, moves)
-            raw, warm = timed_solve(scene, nodes, disc, 3 if nodes > 64 else 7)
+            raw, warm, warm_min = timed_solve(scene, nodes, disc, 5 if nodes > 64 else 30)
             reference = references.get(name)
             row = dict(table="solves", scene=name, nodes=nodes, variant=label, iterations=int(raw["iterations"]),
-                       status=int(raw["status"]), warm_ms=warm, energy=float(raw["energy"]),
+                       status=int(raw["status"]), warm_ms=warm, warm_min_ms=warm_min, energy=float(raw["energy"]),
                        relative_error=abs(float(raw["energy"]) / reference - 1) if reference else float("nan"),
                        min_eigenvalue=float(raw["min_eigenvalue"]))
             rows.append(row)
@@ -205,13 +224,30 @@ def solves(quick):
     return rows
 
 
-def write(piece_rows, solve_rows, stem):
+def torus_study():
+    """Issue 15's convergence study on the torus, spline at 16-128 nodes, for each way the
+    retraction moves the control points: does every node count land on one branch?"""
+    scene = ec.Scene(surfaces.torus(), ec.ReferenceCurve(kappa=1.5, tau=0.2, length=3.0),
+                     ec.Rod(gamma=0.05, nu=0.3), heading=math.pi / 4)
+    rows = []
+    for moves in ("both", "tangent", "frame"):
+        configure(True, LIBRARY_PASSES, moves)
+        for nodes in (16, 32, 64, 128):
+            raw, _, _ = timed_solve(scene, nodes, disc_mod.Spline(), 1)
+            rows.append(dict(table="torus", moves=moves, nodes=nodes, energy=float(raw["energy"]),
+                             iterations=int(raw["iterations"]), status=int(raw["status"])))
+            print(rows[-1], flush=True)
+    configure(False, LIBRARY_PASSES)
+    return rows
+
+
+def write(piece_rows, solve_rows, stem, torus_rows=()):
     os.makedirs(RESULTS, exist_ok=True)
-    keys = list(dict.fromkeys(k for r in piece_rows + solve_rows for k in r))
+    keys = list(dict.fromkeys(k for r in piece_rows + solve_rows + list(torus_rows) for k in r))
     with open(os.path.join(RESULTS, f"{stem}.csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=keys)
         writer.writeheader()
-        writer.writerows(piece_rows + solve_rows)
+        writer.writerows(piece_rows + solve_rows + list(torus_rows))
     columns = [k for k in dict.fromkeys(k for r in piece_rows for k in r) if k not in ("table",)]
     library = os.path.dirname(os.path.abspath(ec.__file__))
     lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}",
@@ -219,14 +255,28 @@ def write(piece_rows, solve_rows, stem):
              "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in piece_rows:
         lines.append("| " + " | ".join(_cell(r.get(k)) for k in columns) + " |")
-    lines += ["", "## Whole solves (warm ms: median of the compiled program's calls)", "",
-              "| scene | N | variant | iterations | status | warm (ms) | x fd2 | relative error | min eigenvalue |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "## Whole solves (warm ms: median and minimum of the compiled program's calls, up to 30 "
+              "at 64 nodes and 5 at 1024; other sessions were compiling on the machine, so the minimum is "
+              "the steadier figure)", "",
+              "| scene | N | variant | iterations | status | warm median (ms) | x fd2 | warm min (ms) | x fd2 (min) "
+              "| relative error | min eigenvalue |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in solve_rows:
         fd2 = next(s for s in solve_rows if (s["scene"], s["nodes"], s["variant"]) == (r["scene"], r["nodes"], "fd2"))
         lines.append(f"| {r['scene']} | {r['nodes']} | {r['variant']} | {r['iterations']} | {r['status']} "
-                     f"| {r['warm_ms']:.2f} | {r['warm_ms'] / fd2['warm_ms']:.2f} | {_cell(r['relative_error'])} "
+                     f"| {r['warm_ms']:.2f} | {r['warm_ms'] / fd2['warm_ms']:.2f} "
+                     f"| {r['warm_min_ms']:.2f} | {r['warm_min_ms'] / fd2['warm_min_ms']:.2f} "
+                     f"| {_cell(r['relative_error'])} "
                      f"| {r['min_eigenvalue']:.1e} |")
+    if torus_rows:
+        lines += ["", "## The torus convergence study (kbar 1.5, taubar 0.2, gamma 0.05, nu 0.3, L 3, "
+                  "heading pi/4; spline, point Hessians): energy / iterations / status", "",
+                  "| retraction moves | " + " | ".join(f"N={n}" for n in (16, 32, 64, 128)) + " |",
+                  "|---|---|---|---|---|"]
+        for moves in dict.fromkeys(r["moves"] for r in torus_rows):
+            cells = [f"{r['energy']:.6e} / {r['iterations']} / {r['status']}"
+                     for r in torus_rows if r["moves"] == moves]
+            lines.append(f"| {moves} | " + " | ".join(cells) + " |")
     with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
 
@@ -250,7 +300,9 @@ def main(argv=None):
         for name, scene in (("cylinder helix 0.7/0.4", cylinder()), ("saddle helix -1.2/-0.3", saddle())):
             for disc in ("fd2", disc_mod.Spline()):
                 piece_rows.append(pieces(name, scene, nodes, disc))
-    write(piece_rows, solves(args.quick), "spline_cost" + (f"_{args.suffix}" if args.suffix else ""))
+    solve_rows = solves(args.quick)
+    torus_rows = [] if args.quick or _spline_hessian is None else torus_study()
+    write(piece_rows, solve_rows, "spline_cost" + (f"_{args.suffix}" if args.suffix else ""), torus_rows)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,8 @@ converges; iterations at gamma = 1e-4 at most 3x those at gamma = 1e-1; no NaN; 
 inextensible stretch within 1e-8 of 1.
 
 Run:  python benchmarks/stability.py [--quick] [--discretisation spline --name stability_spline]
-      [--point-hessian]   (the spline's point Hessians through the proposed hook in
-      Objective.derivatives, as benchmarks/spline_cost.py installs it)
+      [--point-hessian]   (the spline's point Hessians; the library's own way since they were
+      merged, kept for runs of older checkouts)  [--retraction-moves both|tangent|frame]
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def main(argv=None):
     parser.add_argument("--name", default="stability", help="output file name stem in results/")
     parser.add_argument("--point-hessian", action="store_true",
                         help="spline: derivatives from point Hessians (installs the hook spline_cost.py proposes)")
-    parser.add_argument("--retraction-moves", choices=("both", "tangent"), default=None,
+    parser.add_argument("--retraction-moves", choices=("both", "tangent", "frame"), default=None,
                         help="spline: how the retraction moves the control points at the Gauss points")
     args = parser.parse_args(argv)
     if args.retraction_moves:

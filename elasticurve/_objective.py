@@ -31,13 +31,19 @@ from ._linalg import BlockTridiagonal, Dense
 # iterations on every stiff rod); benchmarks/README.md, spline_cost.py.
 RETRACTION_ITERATIONS = 2
 RETRACTION_ITERATIONS_AT_CONSTRAINTS = 1
-# How the control points move at the Gauss points: "both" coordinates (the normal moves
-# damped by 1e-10 of the largest diagonal of J^T J) or along the "tangent" only. Tangential
-# moves take fewer Newton iterations (3 against 4 on the default scene, 8 against 10 on the
-# saddle helix, 9 against 12 on the stiff saddle rod) but send the torus convergence study
-# of issue 15 onto two branches and tear cylinder kbar=10 taubar=10 from the default start
-# (benchmarks/README.md, spline_cost.py). Where Lam = 1 is imposed the moves are tangential.
+# How the control points move at the Gauss points: "both" coordinates (u, v), damped
+# by 1e-10 of the largest diagonal of J^T J; along the "tangent" only; or in each control
+# point's "frame" (unit tangent t and the coordinate normal (-t_v, t_u)), the normal moves
+# damped by FRAME_NORMAL_DAMPING of the largest diagonal. Tangential and frame moves take
+# fewer Newton iterations (3 against 4 on the default scene, the Newton decrements of fd2
+# to two digits; 8 against 10 on the saddle helix; 9 against 12 on the stiff saddle rod) but
+# send the torus convergence study of issue 15 onto two branches, and tangential moves once
+# tore cylinder kbar=10 taubar=10 (benchmarks/README.md, spline_cost.py). The 1e-10 damping
+# of "both" is not idle: J^T J is that ill-conditioned, and in the frame with the same 1e-10
+# on the normal moves alone the default scene's decrements are the tangential ones. Where
+# Lam = 1 is imposed the moves are tangential.
 RETRACTION_MOVES = "both"
+FRAME_NORMAL_DAMPING = 1e-4
 
 
 class Objective(eqx.Module):
@@ -238,25 +244,33 @@ class Objective(eqx.Module):
         # of 1e-10 of the largest diagonal for the normal directions, which change Lam only
         # at second order.
         tangential = at_constraints or RETRACTION_MOVES == "tangent"
+        in_frame = not tangential and RETRACTION_MOVES == "frame"
         k = 1 if tangential else 2
         free_k = free[:, :k]
 
         def project(carry, _):
             w_trial, ok = carry
             values, rows, first = _spline_hessian.stretch_rows(problem, w_trial, at_constraints)
-            if tangential:
+            if tangential or in_frame:
                 tangent, _ = disc.node_derivatives(w_trial, problem.length)
                 tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent, axis=1, keepdims=True), 1e-300)
+                # (N, 2 coordinates, k directions): the tangent, and for frame moves the normal
+                frame = tangent[:, :, None] if tangential else jnp.stack(
+                    [tangent, jnp.stack([-tangent[:, 1], tangent[:, 0]], axis=1)], axis=2)
                 index = first[:, None] + np.arange(_spline_hessian.SUPPORT)[None, :]
-                rows = jnp.sum(rows * tangent[index], axis=2, keepdims=True)  # J along the tangents
+                rows = jnp.einsum("qka,qkad->qkd", rows, frame[index])  # J along the moves
             matrix = _spline_hessian.normal_matrix(rows, first, n, k).pinned(free_k.reshape(-1))
-            if not tangential:
-                matrix = matrix.add_diagonal(1e-10 * jnp.max(matrix.diagonal()) * free_k.reshape(-1))
+            largest = jnp.max(matrix.diagonal())
+            if in_frame:
+                damping = jnp.array([1e-14, FRAME_NORMAL_DAMPING]) * largest
+                matrix = matrix.add_diagonal((free_k * damping).reshape(-1))
+            elif not tangential:
+                matrix = matrix.add_diagonal(1e-10 * largest * free_k.reshape(-1))
             factor, ok_k = matrix.cholesky()
             rhs = _spline_hessian.transpose_rows(rows, first, target - values, n) * free_k
             a = factor.solve(rhs.reshape(-1)).reshape(n, k) * free_k
-            w_next = w_trial + (a * tangent if tangential else a)
-            return (w_next, ok & ok_k), None
+            moves = jnp.einsum("nad,nd->na", frame, a) if (tangential or in_frame) else a
+            return (w_trial + moves, ok & ok_k), None
 
         (w_new, ok), _ = jax.lax.scan(project, (w_x + w_step, jnp.asarray(True)), None,
                                       length=RETRACTION_ITERATIONS_AT_CONSTRAINTS if at_constraints
