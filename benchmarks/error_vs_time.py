@@ -77,8 +77,10 @@ def timed_solve(scene, nodes, repeats, **kwargs):
     the program's peak device-buffer estimate, arguments + outputs + temporaries), then the
     median of `repeats` warm calls of that program: the call `ec.solve` makes.
     Returns (raw result, warm seconds, compile seconds, peak bytes)."""
-    options = make_options(nodes, kwargs.get("method", "newton"), kwargs.get("discretisation", "fd2"),
-                           max_iterations=kwargs.get("max_iterations"), precondition=kwargs.get("precondition", True),
+    method = kwargs.get("method", "newton")
+    options = make_options(nodes, method, kwargs.get("discretisation", "fd2"),
+                           max_iterations=kwargs.get("max_iterations"),
+                           precondition=kwargs.get("precondition", True) if method == "lbfgs" else None,
                            scene=scene)
     start = time.perf_counter()
     compiled = _solve_compiled.lower(scene, None, options=options).compile()
