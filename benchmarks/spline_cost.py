@@ -25,6 +25,7 @@ point Hessians were merged the hook went the other way: in runs before 2026-12-1
 the coloured rows were the library and the point-Hessian rows the hook.)
 
 Run:  python benchmarks/spline_cost.py [--quick]
+      (--quick: 64 nodes, the two helices and the torus study only; to spline_cost_quick.{md,csv})
       python benchmarks/spline_cost.py --source DIR --suffix before   (DIR's elasticurve:
       the variants it has, written to spline_cost_before.{md,csv})
 """
@@ -301,8 +302,9 @@ def main(argv=None):
             for disc in ("fd2", disc_mod.Spline()):
                 piece_rows.append(pieces(name, scene, nodes, disc))
     solve_rows = solves(args.quick)
-    torus_rows = [] if args.quick or _spline_hessian is None else torus_study()
-    write(piece_rows, solve_rows, "spline_cost" + (f"_{args.suffix}" if args.suffix else ""), torus_rows)
+    torus_rows = [] if _spline_hessian is None else torus_study()
+    suffix = args.suffix or ("quick" if args.quick else "")
+    write(piece_rows, solve_rows, "spline_cost" + (f"_{suffix}" if suffix else ""), torus_rows)
 
 
 if __name__ == "__main__":
