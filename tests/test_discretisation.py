@@ -197,7 +197,8 @@ def _spline_stretch_after_retraction(extensible, sizes):
     return objective, x, [(size * direction,) + trial(objective, x, size * direction) for size in sizes]
 
 
-@pytest.mark.parametrize(("extensible", "moves"), [(True, "both"), (True, "tangent"), (False, "both")])
+@pytest.mark.parametrize(("extensible", "moves"), [(True, "both"), (True, "tangent"), (True, "frame"),
+                                                   (False, "both")])
 def test_spline_retraction_keeps_the_splines_own_stretch_with_a_second_order_change(extensible, moves, monkeypatch):
     from elasticurve import _objective
 
@@ -211,18 +212,19 @@ def test_spline_retraction_keeps_the_splines_own_stretch_with_a_second_order_cha
         # Gauss-Newton projections: exact where Lam = 1 is imposed (N - 1 conditions on
         # N - 1 tangential moves); in the least-squares sense at the 3(N - 3) Gauss points,
         # which leaves 2.4 % of the miss here with tangential moves.
-        assert left < ((0.2 if moves == "both" else 0.05) if extensible else 1e-3) * missed
+        assert left < ((0.2 if moves == "both" else 0.05) if extensible else 1e-3) * missed, (left, missed)
         pinned = np.asarray(objective.mask) == 0.0
         np.testing.assert_array_equal(np.asarray(retracted)[pinned], np.asarray(x)[pinned])
         np.testing.assert_array_equal(np.asarray(retracted).reshape(16, 3)[:, 2],
                                       np.asarray(x + step).reshape(16, 3)[:, 2])
         changes.append(float(np.linalg.norm(np.asarray(retracted - (x + step)))))
-    if not extensible or moves == "tangent":
+    if not extensible or moves in ("tangent", "frame"):
         assert changes[0] / changes[1] == pytest.approx(4.0, rel=0.1)  # a second-order change
     # With moves of both coordinates at the Gauss points the damped least-squares projection
     # also moves along directions the stretch barely sees, by amounts not of second order in
     # this step (0.7x for half the step); Newton keeps the better of the straight and the
-    # retracted trial.
+    # retracted trial. In each control point's frame, with the normal moves damped by 1e-4,
+    # the change is of second order again (4.0x), as with tangential moves.
 
 
 def _saddle(gamma, extensible):
