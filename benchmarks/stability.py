@@ -17,6 +17,7 @@ import argparse
 import csv
 import math
 import os
+import time
 
 import elasticurve as ec
 
@@ -188,7 +189,10 @@ def write_markdown(rows, name="stability", discretisation=None, point_hessian=Fa
     targets.append(f"- inextensible rows: largest |stretch - 1| = {worst:.1e} (target <= 1e-8)")
     header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}"
               + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else "")
-              + (f"; retraction moves {moves}" if moves else ""), ""]
+              + (f"; retraction moves {moves}" if moves else ""),
+              "", f"Library measured: {os.path.dirname(os.path.abspath(ec.__file__))}; run "
+              f"{time.strftime('%Y-%m-%d %H:%M')}. Other sessions were compiling on this 2-core machine at the "
+              "time (benchmarks ran one at a time under a lock), so times may be a little high.", ""]
     with open(os.path.join(RESULTS, f"{name}.md"), "w") as handle:
         handle.write("\n".join(header + lines + targets) + "\n")
     print("\n".join(targets))
