@@ -251,7 +251,9 @@ def write(piece_rows, solve_rows, stem, torus_rows=()):
         writer.writerows(piece_rows + solve_rows + list(torus_rows))
     columns = [k for k in dict.fromkeys(k for r in piece_rows for k in r) if k not in ("table",)]
     library = os.path.dirname(os.path.abspath(ec.__file__))
-    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}",
+    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}. Other sessions were "
+             "compiling on this 2-core machine at the time (benchmarks ran one at a time under a lock), so "
+             "times may be a little high.",
              "", "## One iteration's pieces (ms; jaxpr equation counts)", "",
              "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in piece_rows:
