@@ -377,8 +377,12 @@ ORDER_FIT_FLOOR = 1e-10
 
 
 def fitted_order(rs):
-    """Slope of log |error| against log N over the rows above ORDER_FIT_FLOOR."""
-    rs = [r for r in sorted(rs, key=lambda r: r["nodes"]) if r["relative_error"] > ORDER_FIT_FLOOR]
+    """Slope of log |error| against log N over the rows up to the first that falls below
+    ORDER_FIT_FLOOR: past it every error is the solver's floor (the cylinder helix's spline
+    at 256 / 1024 nodes: 1.8e-11 / 1.5e-10 in one run, 6.9e-12 / 2.5e-11 in another)."""
+    rs = sorted(rs, key=lambda r: r["nodes"])
+    below = [i for i, r in enumerate(rs) if not r["relative_error"] > ORDER_FIT_FLOOR]
+    rs = rs[:below[0]] if below else rs
     if len(rs) < 3:
         return float("nan"), rs
     slope = np.polyfit(np.log([r["nodes"] for r in rs]), np.log([r["error"] for r in rs]), 1)[0]
