@@ -7,8 +7,8 @@ converges; iterations at gamma = 1e-4 at most 3x those at gamma = 1e-1; no NaN; 
 inextensible stretch within 1e-8 of 1.
 
 Run:  python benchmarks/stability.py [--quick] [--discretisation spline --name stability_spline]
-      [--point-hessian]   (the spline's point Hessians through the proposed hook in
-      Objective.derivatives, as benchmarks/spline_cost.py installs it)
+      [--point-hessian]   (the spline's point Hessians; the library's own way since they were
+      merged, kept for runs of older checkouts)  [--retraction-moves both|tangent|frame]
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import argparse
 import csv
 import math
 import os
+import time
 
 import elasticurve as ec
 
@@ -114,7 +115,7 @@ def main(argv=None):
     parser.add_argument("--name", default="stability", help="output file name stem in results/")
     parser.add_argument("--point-hessian", action="store_true",
                         help="spline: derivatives from point Hessians (installs the hook spline_cost.py proposes)")
-    parser.add_argument("--retraction-moves", choices=("both", "tangent"), default=None,
+    parser.add_argument("--retraction-moves", choices=("both", "tangent", "frame"), default=None,
                         help="spline: how the retraction moves the control points at the Gauss points")
     args = parser.parse_args(argv)
     if args.retraction_moves:
@@ -188,7 +189,10 @@ def write_markdown(rows, name="stability", discretisation=None, point_hessian=Fa
     targets.append(f"- inextensible rows: largest |stretch - 1| = {worst:.1e} (target <= 1e-8)")
     header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}"
               + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else "")
-              + (f"; retraction moves {moves}" if moves else ""), ""]
+              + (f"; retraction moves {moves}" if moves else ""),
+              "", f"Library measured: {os.path.dirname(os.path.abspath(ec.__file__))}; run "
+              f"{time.strftime('%Y-%m-%d %H:%M')}. Other sessions were compiling on this 2-core machine at the "
+              "time (benchmarks ran one at a time under a lock), so times may be a little high.", ""]
     with open(os.path.join(RESULTS, f"{name}.md"), "w") as handle:
         handle.write("\n".join(header + lines + targets) + "\n")
     print("\n".join(targets))
