@@ -137,16 +137,17 @@ def test_spline_rules_are_exact_on_cubics():
 
 
 def test_spline_equilibrium_energy_gradient_matches_finite_differences():
+    # The order test's saddle helix at one of its node counts: its solve's programs serve.
     def e_star(kappa):
-        scene = ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=kappa, tau=0.4, length=1.0),
-                         ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=math.atan2(0.7, 0.4))
+        scene = ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=kappa, tau=-0.3, length=1.0),
+                         ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=0.3)
         return ec.equilibrium_energy(scene, nodes=24, discretisation="spline")
 
     import jax
 
-    grad = float(jax.grad(e_star)(0.7))
+    grad = float(jax.grad(e_star)(-1.2))
     h = 1e-5
-    fd = (float(e_star(0.7 + h)) - float(e_star(0.7 - h))) / (2 * h)
+    fd = (float(e_star(-1.2 + h)) - float(e_star(-1.2 - h))) / (2 * h)
     assert grad == pytest.approx(fd, rel=1e-6)
 
 
