@@ -359,27 +359,27 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
     if settings.atlas:  # a tether next to a pole of the surface's own chart starts in another
         p0 = rechart(scene.surface, p0, periods)
         x0 = jnp.asarray(x0).at[0, :2].set(p0)
-    nan2 = jnp.full((2,), jnp.nan)
     inner = _inner(scene, p0, x0, options, _charted(scene.surface, settings))
-    raw0 = jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.nan, a.dtype)
-                                  if jnp.issubdtype(a.dtype, jnp.floating) else jnp.zeros(a.shape, a.dtype),
+    # The loop's first state on the host (NumPy): op by op in JAX every constant of a new
+    # shape would be a small compiled program of its own. Dtypes are those the compiled step
+    # returns (strong: float64, int64, int32 `checking`, bool), so its second call reuses it.
+    raw0 = jax.tree_util.tree_map(lambda a: np.full(a.shape, np.nan, a.dtype)
+                                  if jnp.issubdtype(a.dtype, jnp.floating) else np.zeros(a.shape, a.dtype),
                                   inner[0])
+    nan = np.float64(np.nan)
+    steps, nodes = settings.max_steps, options.nodes
     state = _Loop(
-        step=jnp.asarray(0), done=jnp.asarray(False), status=jnp.asarray(MAX_STEPS),
-        radius=jnp.asarray(settings.radius) * scene.reference.length, trial=p0, trial_init=x0,
-        tether=p0, energy=jnp.asarray(jnp.nan), gradient=nan2, hessian=jnp.full((2, 2), jnp.nan),
-        tangent=jnp.zeros((3 * options.nodes, 2)), raw=raw0, nodes=jnp.full((options.nodes, 3), jnp.nan),
-        planned=jnp.zeros((2,)),
-        path_tether=jnp.full((settings.max_steps, 2), jnp.nan),
-        path_energy=jnp.full((settings.max_steps,), jnp.nan),
-        path_accepted=jnp.zeros((settings.max_steps,), bool),
-        decrement=jnp.asarray(jnp.inf), active=jnp.zeros((2,), bool), noise=jnp.asarray(0.0),
-        accuracy=jnp.asarray(0.0), valley=jnp.zeros((2,)), checking=jnp.asarray(0),
-        checked=jnp.asarray(False), fresh_here=jnp.asarray(False), fresh_energy=jnp.asarray(jnp.nan),
-        switches=jnp.asarray(0), path_fresh=jnp.zeros((settings.max_steps,), bool),
+        step=np.int64(0), done=np.bool_(False), status=np.int64(MAX_STEPS),
+        radius=np.float64(settings.radius * float(scene.reference.length)), trial=np.asarray(p0),
+        trial_init=np.asarray(x0, dtype=np.float64), tether=np.asarray(p0), energy=nan, gradient=np.full((2,), nan),
+        hessian=np.full((2, 2), nan), tangent=np.zeros((3 * nodes, 2)), raw=raw0, nodes=np.full((nodes, 3), nan),
+        planned=np.zeros((2,)), path_tether=np.full((steps, 2), nan), path_energy=np.full((steps,), nan),
+        path_accepted=np.zeros((steps,), bool), decrement=np.float64(np.inf), active=np.zeros((2,), bool),
+        noise=np.float64(0.0), accuracy=np.float64(0.0), valley=np.zeros((2,)), checking=np.int32(0),
+        checked=np.bool_(False), fresh_here=np.bool_(False), fresh_energy=nan, switches=np.int64(0),
+        path_fresh=np.zeros((steps,), bool),
     )
-    # Strong dtypes, as the compiled step returns them, so its second call reuses its program.
-    state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
+    state = jax.device_put(state)  # a transfer (jnp.asarray would compile a copy per shape)
     charted = _charted(scene.surface, settings)
 
     def advance(state, inner):
@@ -397,12 +397,17 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         tolerance (E* >= 0, so none is sought below that tolerance)."""
         p = state.tether
         candidates = [p] if settings.fresh_check and not bool(state.fresh_here) else []
+        # The probe tethers in NumPy (`wrap` of the clipped node): op by op in JAX each
+        # operation would be a small compiled program of its own.
         u, v = np.asarray(state.raw["u"]), np.asarray(state.raw["v"])
+        low, high, period = np.asarray(lo[0]), np.asarray(hi[0]), np.asarray(periods[0])
+        safe = np.where(period > 0, period, 1.0)
         for j in range(1, settings.probes + 1):
             k = round(j * (options.nodes - 1) / settings.probes)
-            q = wrap(jnp.clip(jnp.stack([jnp.asarray(u[k]), jnp.asarray(v[k])]), lo[0], hi[0]), periods[0])
-            if not bool(jnp.all(q == p)):
-                candidates.append(q)
+            q = np.clip(np.array([u[k], v[k]]), low, high)
+            q = np.where(period > 0, q - safe * np.floor(q / safe), q)
+            if not np.all(q == np.asarray(p)):
+                candidates.append(jnp.asarray(q))
         candidates = candidates[:settings.max_steps - int(state.step)]
         if not candidates:
             return state
@@ -411,8 +416,9 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
                     for _, _, out in solved]
         best = int(np.argmin(energies))
         for code, (q, x, out) in [(2, c) for i, c in enumerate(solved) if i != best] + [(1, solved[best])]:
-            state = state._replace(done=jnp.asarray(False), checking=jnp.asarray(code), trial=q, trial_init=x,
-                                   planned=jnp.zeros((2,)))
+            # `checking` int32, as the compiled step returns it (else the step compiles again)
+            state = state._replace(done=jnp.asarray(False), checking=jnp.asarray(code, jnp.int32), trial=q,
+                                   trial_init=x, planned=jnp.zeros((2,)))
             state = advance(state, out)
         return state
 
@@ -445,4 +451,6 @@ def _optimize_many(scene, headings, init, lo, hi, periods, settings):
     """The outer loop from each heading in turn, results stacked along a leading axis."""
     states = [_optimize_one(eqx.tree_at(lambda s: s.heading, scene, heading), init, lo, hi, periods, settings)
               for heading in headings]
-    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+    # Stacked on the host: op by op in JAX every leaf's shape would compile a program of its
+    # own, here and in the result's indexing (about 60 small programs, 1 s of a first call).
+    return jax.tree_util.tree_map(lambda *leaves: np.stack([np.asarray(leaf) for leaf in leaves]), *states)
