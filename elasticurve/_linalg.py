@@ -42,11 +42,6 @@ def batched_slots():
         _ELEMENTWISE.reset(token)
 
 
-def in_batched_slots() -> bool:
-    """Whether the code being traced runs inside `batched_slots`."""
-    return _ELEMENTWISE.get()
-
-
 def _small_matmul(a, b):
     return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 

@@ -397,15 +397,13 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
         tolerance (E* >= 0, so none is sought below that tolerance)."""
         p = state.tether
         candidates = [p] if settings.fresh_check and not bool(state.fresh_here) else []
-        # The probe tethers in NumPy (`wrap` of the clipped node): op by op in JAX each
-        # operation would be a small compiled program of its own.
+        # The probe tethers in NumPy: op by op in JAX each operation would be a small
+        # compiled program of its own.
         u, v = np.asarray(state.raw["u"]), np.asarray(state.raw["v"])
         low, high, period = np.asarray(lo[0]), np.asarray(hi[0]), np.asarray(periods[0])
-        safe = np.where(period > 0, period, 1.0)
         for j in range(1, settings.probes + 1):
             k = round(j * (options.nodes - 1) / settings.probes)
-            q = np.clip(np.array([u[k], v[k]]), low, high)
-            q = np.where(period > 0, q - safe * np.floor(q / safe), q)
+            q = wrap(np.clip(np.array([u[k], v[k]]), low, high), period, xp=np)
             if not np.all(q == np.asarray(p)):
                 candidates.append(jnp.asarray(q))
         candidates = candidates[:settings.max_steps - int(state.step)]

@@ -125,8 +125,9 @@ def _truncate(p, s, lo, hi, limit=1.0):
     return jnp.clip(jnp.minimum(jnp.min(up), jnp.min(down)), 0.0, limit)
 
 
-def wrap(p, periods):
-    """Periodic coordinates into [0, period); `periods` holds 0 for non-periodic ones."""
+def wrap(p, periods, xp=jnp):
+    """Periodic coordinates into [0, period); `periods` holds 0 for non-periodic ones.
+    xp=np for host arrays (op by op, JAX would compile each operation)."""
     periodic = periods > 0
-    safe = jnp.where(periodic, periods, 1.0)
-    return jnp.where(periodic, p - safe * jnp.floor(p / safe), p)
+    safe = xp.where(periodic, periods, 1.0)
+    return xp.where(periodic, p - safe * xp.floor(p / safe), p)
