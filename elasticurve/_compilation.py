@@ -27,10 +27,85 @@ def _jaxlib_tested() -> bool:
         return False
 
 
-# Options of every program the library compiles (an unknown option is refused by XLA, so
-# only for jaxlib releases known to have it). It names a CPU setting; no other backend
-# reads it.
-COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False} if _jaxlib_tested() else {}
+# $ELASTICURVE_XLA_OPT_LEVEL, when set, is XLA's backend (LLVM) optimisation level for the
+# library's programs. The test suite sets 0: its programs compile with about 35 % less CPU
+# and run about twice as slowly, a good trade for a suite that is compile-bound; users keep
+# XLA's default (benchmarks/README.md, compile_time.py).
+OPT_LEVEL_VARIABLE = "ELASTICURVE_XLA_OPT_LEVEL"
+
+
+def _opt_level():
+    text = os.environ.get(OPT_LEVEL_VARIABLE, "")
+    if text == "":
+        return None
+    if text not in ("0", "1", "2", "3"):
+        raise ValueError(f"${OPT_LEVEL_VARIABLE} must be 0, 1, 2 or 3 (or unset), got {text!r}.")
+    return int(text)
+
+
+def _compiler_options() -> dict:
+    """Options of every program the library compiles (an unknown option is refused by XLA,
+    so only for jaxlib releases known to have it). They name CPU settings; no other backend
+    reads them."""
+    if not _jaxlib_tested():
+        return {}
+    options = {"xla_cpu_use_fusion_emitters": False}
+    level = _opt_level()
+    if level is not None:
+        options["xla_backend_optimization_level"] = level
+    return options
+
+
+COMPILER_OPTIONS = _compiler_options()
+
+
+_LAPACK_MODULES = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
+_lapack_loaded = False
+
+
+def load_lapack_kernels() -> None:
+    """Hand jaxlib its LAPACK kernels without importing the whole of `scipy.linalg`.
+
+    jaxlib takes its LAPACK kernels from SciPy's `cython_blas` and `cython_lapack` modules,
+    once per process, when the first program with a linear-algebra call is loaded or run.
+    Importing those by name runs `scipy.linalg`'s package initialiser, which imports all of
+    scipy.linalg: 0.4-0.7 s of a first solve here, against 0.05 s for the two extension
+    modules alone. So they are loaded alone, jaxlib initialises from them, and they are
+    taken out of `sys.modules` again, so a later `import scipy.linalg` is an ordinary one.
+    On a jaxlib release not known to work this way, or on any surprise, jaxlib is left to
+    import them itself."""
+    global _lapack_loaded
+    if _lapack_loaded:
+        return
+    _lapack_loaded = True
+    import sys
+
+    if not _jaxlib_tested() or any(name in sys.modules for name in ("scipy.linalg", *_LAPACK_MODULES)):
+        return
+    import importlib.machinery
+    import importlib.util
+
+    loaded = []
+    try:
+        import scipy
+        from jaxlib import lapack
+
+        directory = os.path.join(os.path.dirname(scipy.__file__), "linalg")
+        for full in _LAPACK_MODULES:
+            stem = os.path.join(directory, full.rsplit(".", 1)[1])
+            path = next(stem + suffix for suffix in importlib.machinery.EXTENSION_SUFFIXES
+                        if os.path.exists(stem + suffix))
+            spec = importlib.util.spec_from_file_location(full, path)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[full] = module
+            loaded.append(full)
+            spec.loader.exec_module(module)
+        lapack._lapack.initialize()  # reads the kernels' addresses; the libraries stay loaded
+    except Exception:  # noqa: BLE001 - only a shortcut: jaxlib's own import still works
+        pass
+    finally:
+        for full in loaded:
+            sys.modules.pop(full, None)
 
 
 def jit(fun, **jit_keywords):
@@ -47,9 +122,15 @@ def jit(fun, **jit_keywords):
     @functools.wraps(fun)
     def call(*args, **kwargs):
         traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
+        if not traced:
+            load_lapack_kernels()
         return (nested if traced else own)(*args, **kwargs)
 
-    call.lower = own.lower
+    def lower(*args, **kwargs):
+        load_lapack_kernels()
+        return own.lower(*args, **kwargs)
+
+    call.lower = lower
     return call
 
 

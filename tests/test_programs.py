@@ -88,3 +88,45 @@ def test_two_stages_of_one_name_never_share_a_program():
     (square,), _, _ = _programs.compile_chain([("same-name", lambda a: a * a, {}, lambda: (x,))])
     assert float(double(x)[2]) == 4.0 and float(square(x)[2]) == 4.0
     assert float(double(x + 1.0)[2]) == 6.0 and float(square(x + 1.0)[2]) == 9.0
+
+
+def test_the_optimisation_level_variable_is_checked(monkeypatch):
+    """$ELASTICURVE_XLA_OPT_LEVEL (the suite sets 0) reaches every program's compile options;
+    a value XLA would not take is refused with the variable's name."""
+    from elasticurve import _compilation
+
+    if not _compilation._jaxlib_tested():
+        pytest.skip("this jaxlib gets no compile options from the library")
+    monkeypatch.setenv(_compilation.OPT_LEVEL_VARIABLE, "0")
+    assert _compilation._compiler_options()["xla_backend_optimization_level"] == 0
+    monkeypatch.setenv(_compilation.OPT_LEVEL_VARIABLE, "")
+    assert "xla_backend_optimization_level" not in _compilation._compiler_options()
+    monkeypatch.setenv(_compilation.OPT_LEVEL_VARIABLE, "fast")
+    with pytest.raises(ValueError, match="ELASTICURVE_XLA_OPT_LEVEL"):
+        _compilation._compiler_options()
+
+
+LAPACK_CHILD = r"""
+import sys
+import jax.numpy as jnp
+from elasticurve import _compilation
+factor = _compilation.jit(jnp.linalg.cholesky)(4.0 * jnp.eye(2))  # a LAPACK kernel, run
+assert float(factor[1, 1]) == 2.0
+assert "scipy.linalg" not in sys.modules, "the whole of scipy.linalg was imported"
+assert not any(m in sys.modules for m in _compilation._LAPACK_MODULES)  # taken out again
+import scipy.linalg
+import scipy.linalg.cython_lapack  # an ordinary import afterwards
+assert hasattr(scipy.linalg, "cython_lapack") and float(scipy.linalg.cholesky([[9.0]])[0, 0]) == 3.0
+print("ok")
+"""
+
+
+def test_lapack_kernels_reach_jaxlib_without_all_of_scipy_linalg():
+    """A fresh process's first LAPACK call loads SciPy's two kernel modules alone (0.05 s
+    instead of 0.4-0.7 s for scipy.linalg), and leaves SciPy importable as usual."""
+    from elasticurve import _compilation
+
+    if not _compilation._jaxlib_tested():
+        pytest.skip("on this jaxlib the library leaves the import to jaxlib")
+    out = subprocess.run([sys.executable, "-c", LAPACK_CHILD], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
