@@ -5,11 +5,17 @@ Long checks carry the `slow` marker and run with `--runslow`.
 
 import os
 
-import jax
-import matplotlib
-import pytest
+# The library's programs compile at XLA's backend optimisation level 0 (before elasticurve is
+# imported: it reads this once). The suite is compile-bound, and level 0 costs about 35 % less
+# compile CPU for programs that run about twice as slowly; results agree to rounding.
+# ELASTICURVE_XLA_OPT_LEVEL= (empty) runs the suite on the programs users get.
+os.environ.setdefault("ELASTICURVE_XLA_OPT_LEVEL", "0")
 
-import elasticurve
+import jax  # noqa: E402
+import matplotlib  # noqa: E402
+import pytest  # noqa: E402
+
+import elasticurve  # noqa: E402
 
 elasticurve.use_fast_compilation()  # before the first JAX computation: 2-3x faster compiles
 # Both test workers (and later runs) share compiled programs through the persistent cache.
@@ -25,7 +31,26 @@ def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="also run tests marked slow")
 
 
+# The files with the longest runs (cold, most of it compiling), longest first: xdist hands out
+# files in collection order, so these start first and the short ones fill in at the end
+# instead of one worker running a long file alone. Measured with an empty cache.
+LONGEST_FIRST = (
+    "tests/test_notebooks.py",  # with test_tether_atlas.py (SHARED_PROGRAMS)
+    "tests/test_solve.py",  # with test_stability.py
+    "tests/test_tether.py",
+    "tests/test_hessian.py",
+    "tests/test_discretisation.py",
+    "tests/test_newton.py",
+)
+
+
+def _file_rank(item):
+    path = item.nodeid.split("::", 1)[0]
+    return LONGEST_FIRST.index(path) if path in LONGEST_FIRST else len(LONGEST_FIRST)
+
+
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=_file_rank)  # stable: the order inside a file is kept
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow")
@@ -40,15 +65,20 @@ def pytest_collection_modifyitems(config, items):
 SHARED_PROGRAMS = {
     # notebook 02's tether over the pole is this file's scene (built-in ellipsoid, 32 nodes)
     "tests/test_tether_atlas.py": "tests/test_notebooks.py",
+    # the sphere latitude, near-pole and inextensible cylinder scenes at 64 nodes
+    "tests/test_stability.py": "tests/test_solve.py",
 }
 
 
 @pytest.hookimpl(optionalhook=True)  # a hook of pytest-xdist (the test extra installs it)
 def pytest_xdist_make_scheduler(config, log):
-    """`--dist loadfile` with the files of SHARED_PROGRAMS grouped into one work unit."""
+    """`--dist loadfile` with the files of SHARED_PROGRAMS grouped into one work unit, and
+    the units handed out in collection order (LONGEST_FIRST), not by their number of tests."""
     if config.getoption("dist", None) != "loadfile":
         return None
     from xdist.scheduler import LoadFileScheduling
+
+    config.option.loadscopereorder = False
 
     class SharedProgramsScheduling(LoadFileScheduling):
         def _split_scope(self, nodeid):

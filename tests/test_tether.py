@@ -16,13 +16,19 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _envelope, _tether, _trust_region, surfaces
-from elasticurve._solve import make_options, run_stages, solve_raw
+from elasticurve import _compilation, _envelope, _tether, _trust_region, surfaces
+from elasticurve._solve import make_options, run_stages
 from elasticurve._surface import geometry_from_derivatives
 
 N = 32
 INEXTENSIBLE = ec.Rod(gamma=0.1, nu=0.0, extensible=False)
 EXTENSIBLE = ec.Rod(gamma=0.1, nu=0.5)
+
+
+def jit(fun):
+    """`jax.jit` with the library's compile options, which in the suite include XLA's level
+    0 (conftest): these tests' own programs are whole solves and gradients, compile-bound."""
+    return jax.jit(fun, compiler_options=dict(_compilation.COMPILER_OPTIONS) or None)
 
 
 def _stack(a, b, c):
@@ -65,20 +71,20 @@ def hyperbolic_paraboloid(c=1.0):
                       closed_form=_paraboloid_geometry)
 
 
-def value_and_grad_program(jit=True):
-    """E* and its gradient with respect to the whole scene: under `jit` one compiled
+def value_and_grad_program(traced=True):
+    """E* and its gradient with respect to the whole scene: `traced`, under `jit` one compiled
     program per surface and rod type (the traced path of `equilibrium_energy`); without,
     its concrete path: `solve`'s compiled stages (shared with every solve of the scene
     structure, the loop's too) and two small envelope programs."""
     f = jax.value_and_grad(lambda scene: ec.equilibrium_energy(scene, N, has_aux=True), has_aux=True)
-    return jax.jit(f) if jit else f
+    return jit(f) if traced else f
 
 
 @pytest.fixture(scope="module")
 def energy_and_grad():
     """The catenoid's (inextensible): the concrete path, whose stages the catenoid loops
     below share (the sphere's test keeps the traced one)."""
-    return value_and_grad_program(jit=False)
+    return value_and_grad_program(traced=False)
 
 
 def central_difference(f, x, h):
@@ -175,8 +181,10 @@ def correction_program():
         delta = switch * _envelope._linearisation(scene, x, lam, options)["delta"]
         return jax.grad(lambda s: _envelope._surrogate(s, x, lam, delta, options))(scene)
 
-    solve = jax.jit(lambda scene: solve_raw(scene, None, options))
-    return jax.jit(gradients), solve
+    def solve(scene):  # the library's stages, shared with the file's other cylinder solves
+        return run_stages(scene, None, options)[0]
+
+    return jit(gradients), solve
 
 
 def test_loose_inner_solve_is_corrected_to_second_order(correction_program):
@@ -623,7 +631,7 @@ def test_banded_outer_hessian_equals_the_dense_one():
     x = _envelope.raw_nodes(raw).reshape(-1)
     banded = make_options(N, "newton", "fd2", linear_solver="banded")
 
-    @jax.jit
+    @jit
     def both(x, lam):
         objective, _ = _envelope._objective(scene, x, banded)
         (value, grad_full), h_full = objective.derivatives(objective.tether_values, lam)
@@ -635,6 +643,9 @@ def test_banded_outer_hessian_equals_the_dense_one():
     lam = result.lam
     (energy, gradient, hessian, dx, floor, noise), (hessian_dense, dx_dense), _, l_pp = both(x, lam)
     assert float(noise) == pytest.approx(1e-12 * float(jnp.max(jnp.abs(l_pp))))
-    np.testing.assert_allclose(np.asarray(hessian), np.asarray(hessian_dense), rtol=0, atol=1e-3 * float(noise))
+    # The two differ by rounding alone, which moves with the rounding of x: up to 2.8e-3 of
+    # the noise level when the stages compile at XLA's level 0 (the suite's); 1e-2 is still
+    # far below it.
+    np.testing.assert_allclose(np.asarray(hessian), np.asarray(hessian_dense), rtol=0, atol=1e-2 * float(noise))
     assert abs(float(hessian[0, 0])) > 1e3 * float(noise)  # the u0 curvature is resolved, not noise
     np.testing.assert_allclose(np.asarray(dx), np.asarray(dx_dense), rtol=0, atol=1e-6 * float(jnp.max(jnp.abs(dx))))
