@@ -41,7 +41,6 @@ from typing import ClassVar, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optax
 
 from . import _checks, _status
 from ._newton import (
@@ -140,6 +139,8 @@ class LbfgsState(NamedTuple):
 
 
 def _optax_lbfgs(lbfgs):
+    import optax  # here, not at the top: a Newton solve does not pay its import (0.1 s)
+
     # In the preconditioned variables the identity is already the right initial inverse
     # Hessian (the first step is Newton's); optax's rescaling of it by s^T y / y^T y costs
     # iterations there (benchmarks/README.md, design choices). Plain L-BFGS needs it.
@@ -254,6 +255,8 @@ def _refresh(objective, state: LbfgsState, lbfgs: LBFGS) -> LbfgsState:
 
 def _iterate(objective, state: LbfgsState, lbfgs: LBFGS) -> LbfgsState:
     """One L-BFGS iteration in the variables of the current factor (or the end of the cycle)."""
+    import optax
+
     optimiser = _optax_lbfgs(lbfgs)
     fun = lambda z: objective.value(_to_x(objective, state, z, lbfgs), state.lam)  # noqa: E731
     value, grad_z = optax.value_and_grad_from_state(fun)(state.z, state=state.opt_state)
