@@ -31,7 +31,7 @@ from . import _atlas, _checks, _compilation
 from . import _discretisation as disc_mod
 from ._curve_geometry import darboux, squared_length
 from ._scene import Scene
-from ._surface import Surface
+from ._surface import Surface, midpoint_geometry, slice_geometry
 
 ENERGY_PARTS = ("stretch", "bend_g", "bend_n", "twist")
 # Energies below ENERGY_FLOOR * energy_scale are resolved absolutely, not relatively.
@@ -172,21 +172,88 @@ def densities(problem: Problem, evaluated):
     else:
         lam1 = lam2 = 1.0
         stretch = jnp.zeros_like(stretch_samples.lam_sq)
-    kappa1, tau1, kappa2 = problem.kappa_first, problem.tau_first, problem.kappa_second
-    if problem.twist_eliminated:
-        # kbar = 0: the bending terms do not see phi and the twist term is minimised to zero.
-        bend_n = problem.bend_n_modulus * d1.k_n**2
-        twist = jnp.zeros_like(d1.k_n)
-        bend_g = problem.bend_g_modulus * d2.k_g**2
-    else:
-        bend_n = problem.bend_n_modulus * (d1.k_n - kappa1 * jnp.sin(first.phi) / lam1**2) ** 2
-        twist = (problem.bend_n_modulus * problem.twist_factor
-                 * (d1.tau_g - (tau1 - first.dphi) / lam1) ** 2)
-        bend_g = problem.bend_g_modulus * (d2.k_g - kappa2 * jnp.cos(second.phi) / lam2**2) ** 2
+    bend_n, twist = _first_order_densities(problem, d1, first, lam1, problem.kappa_first, problem.tau_first)
+    bend_g = _bend_g_density(problem, d2, second, lam2, problem.kappa_second)
     parts = {"stretch": stretch, "bend_g": bend_g, "bend_n": bend_n, "twist": twist}
     weights = {"stretch": stretch_samples.weight, "bend_g": second.weight,
                "bend_n": first.weight, "twist": first.weight}
     return parts, weights
+
+
+def _first_order_densities(problem: Problem, d1, first, lam1, kappa1, tau1):
+    """The bend_n and twist densities at first-order samples (eq.23a)."""
+    if problem.twist_eliminated:
+        # kbar = 0: the bending terms do not see phi and the twist term is minimised to zero.
+        return problem.bend_n_modulus * d1.k_n**2, jnp.zeros_like(d1.k_n)
+    bend_n = problem.bend_n_modulus * (d1.k_n - kappa1 * jnp.sin(first.phi) / lam1**2) ** 2
+    twist = problem.bend_n_modulus * problem.twist_factor * (d1.tau_g - (tau1 - first.dphi) / lam1) ** 2
+    return bend_n, twist
+
+
+def _bend_g_density(problem: Problem, d2, second, lam2, kappa2):
+    """The bend_g density at the k_g samples (eq.23a)."""
+    if problem.twist_eliminated:
+        return problem.bend_g_modulus * d2.k_g**2
+    return problem.bend_g_modulus * (d2.k_g - kappa2 * jnp.cos(second.phi) / lam2**2) ** 2
+
+
+def has_stencil_terms(problem: Problem) -> bool:
+    """fd2 on a surface without charts: the energy is a sum of edge terms (nodes i, i+1)
+    and k_g terms (nodes i-1, i, i+1), which `stencil_terms` writes one at a time."""
+    return isinstance(problem.discretisation, disc_mod.FiniteDifference) and not problem.surface.atlas
+
+
+def stencil_terms(problem: Problem, lam, rho):
+    """The fd2 energy (plus, for inextensible rods, the augmented Lagrangian's constraint
+    term sum w (lam c + rho c^2 / 2)) as a sum of one local term per window of three
+    nodes, for Hessians assembled window by window (`_hessian.stencil_derivatives`):
+
+        L(x) = sum_{i=1}^{N-1} window(x_i-1, x_i, x_i+1; data_i),
+
+    window i holding edge (i-1, i) (its stretch, bend_n and twist terms at the midpoint,
+    and the constraint there) and, for i <= N-2, the bend_g term at node i; x_N is padding
+    that only the last window's missing bend_g term would read. The arithmetic is
+    `evaluate` and `densities`' on three nodes, the surface evaluated at x_i-1 and x_i.
+    Returns (window, data): window(three (3, C), *row) is a scalar function, the data
+    arrays have one row per window (N - 1); C is 3, or 2 with phi eliminated."""
+    length, n, surface = problem.length, problem.nodes, problem.surface
+    ds = length / (n - 1)
+    umbilic = surface.umbilic
+
+    def window(three, kappa1, tau1, lam_e, kappa2, has_centre):
+        if problem.twist_eliminated:  # phi = 0, as Objective._node_array
+            three = jnp.concatenate([three, jnp.zeros((3, 1))], axis=1)
+        w, phi = three[:, :2], three[:, 2]
+        at_nodes = surface.geometry(w[:2, 0], w[:2, 1])
+        first = disc_mod.Samples(s=None, w=None, dw=(w[1:2] - w[:1]) / ds, ddw=None,
+                                 phi=0.5 * (phi[1:2] + phi[:1]), dphi=(phi[1:2] - phi[:1]) / ds, weight=ds)
+        g1 = midpoint_geometry(at_nodes)
+        d1 = darboux(g1, first.dw, umbilic=umbilic)
+        if problem.extensible:
+            lam1, stretch = d1.stretch, (1.0 - 1.0 / d1.stretch**2) ** 2
+        else:
+            lam1, stretch = 1.0, 0.0
+        bend_n, twist = _first_order_densities(problem, d1, first, lam1, kappa1, tau1)
+        value = jnp.sum(stretch + bend_n + twist)
+        second = disc_mod.Samples(s=None, w=None, dw=(w[2:] - w[:1]) / (2.0 * ds),
+                                  ddw=(w[2:] - 2.0 * w[1:2] + w[:1]) / ds**2,
+                                  phi=phi[1:2], dphi=None, weight=ds)
+        d2 = darboux(slice_geometry(at_nodes, slice(1, 2)), second.dw, second.ddw, umbilic=umbilic)
+        lam2 = d2.stretch if problem.extensible else 1.0
+        value = value + jnp.where(has_centre, jnp.sum(_bend_g_density(problem, d2, second, lam2, kappa2)), 0.0)
+        value = ds * value / length
+        if not problem.extensible:
+            c = stretch_squared(g1, first.dw) - 1.0
+            value = value + jnp.sum((ds / length) * (lam_e * c + 0.5 * rho * c**2))
+        # NaN where `is_degenerate` finds this window's samples degenerate.
+        bad = g1.degenerate | (d1.stretch <= COLLAPSED_STRETCH) | (d1.stretch**2 <= COLLAPSED_STRETCH**2)
+        bad = bad | (has_centre & (at_nodes.degenerate[1:2] | (d2.stretch <= COLLAPSED_STRETCH)))
+        return jnp.where(jnp.any(bad), jnp.nan, value)
+
+    lam_edges = lam if not problem.extensible else jnp.zeros(n - 1)
+    kappa2 = jnp.concatenate([problem.kappa_second, problem.kappa_second[-1:]])
+    has_centre = jnp.arange(n - 1) < n - 2
+    return window, (problem.kappa_first, problem.tau_first, lam_edges, kappa2, has_centre)
 
 
 def is_degenerate(evaluated):

@@ -13,6 +13,8 @@ replaced by the identity, so the Newton step leaves them where they are.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -100,3 +102,85 @@ def banded_hessian(value_and_grad_fn, x, mask, bandwidth, block_nodes, component
     fixed = (1.0 - mask_nodes).reshape(k, size)
     diag = diag + jax.vmap(jnp.diag)(fixed)
     return primal, BlockTridiagonal(diag, lower, n * COMPONENTS)
+
+
+@functools.lru_cache(maxsize=None)
+def _band_table(n, block_nodes, components):
+    """Gather indices that read the block-tridiagonal blocks out of the band storage
+    band[d, i, a, b] = H[(i, a), (i - d, b)], d = 0, 1, 2, flattened with one zero
+    appended (index 3 n C^2): entries above the diagonal read their transpose, entries
+    more than two nodes apart or past n read the zero."""
+    g, c = block_nodes, components
+    k = -(-n // g)
+    zero = 3 * n * c * c
+    il = np.arange(g)
+    comp = np.arange(c)
+
+    def table(row_offset):
+        kb = np.arange(k)[:, None, None, None, None]
+        i = kb * g + row_offset + il[None, :, None, None, None]
+        j = kb * g + il[None, None, None, :, None]
+        a = comp[None, None, :, None, None]
+        b = comp[None, None, None, None, :]
+        shape = (k, g, c, g, c)
+        i, j, a, b = (np.broadcast_to(z, shape) for z in (i, j, a, b))
+        lower = i >= j
+        row, col = np.where(lower, i, j), np.where(lower, j, i)
+        ra, cb = np.where(lower, a, b), np.where(lower, b, a)
+        d = row - col
+        flat = ((d * n + row) * c + ra) * c + cb
+        valid = (d <= 2) & (i < n) & (j < n)
+        return np.where(valid, flat, zero).reshape(k, g * c, g * c)
+
+    padded = np.repeat((np.arange(k * g) >= n).astype(float), c).reshape(k, g * c)
+    return table(0), table(g)[:-1], padded
+
+
+def stencil_hessian(window, data, x, block_nodes, components):
+    """(gradient, block-tridiagonal Hessian) of sum_i window(x_i-1, x_i, x_i+1; data_i)
+    over the windows i = 1..N-1 (`_energy.stencil_terms`; x_N is padding, which the last
+    window must not read) at x (N C,), every unknown free: each window's gradient and
+    3 C x 3 C Hessian (3 C Hessian-vector products of the window, vmapped over the
+    windows) added into the vector and the band. Equal to `banded_hessian` of the same sum
+    to rounding; where the coloured products push 5 C tangents through the whole energy,
+    this pushes 3 C through one edge and one k_g term."""
+    c = components
+    n = x.shape[0] // c
+    if block_nodes < 2:
+        raise ValueError(f"block_nodes must be >= 2, got {block_nodes}.")
+    y = x.reshape(n, c)
+    y = jnp.concatenate([y, 2.0 * y[-1:] - y[-2:-1]])
+    windows = jnp.stack([y[:-2], y[1:-1], y[2:]], axis=1)  # (N-1, 3, C)
+    basis = jnp.eye(3 * c).reshape(3 * c, 3, c)
+
+    def local(z, *row):
+        (value, grad), hvp = jax.linearize(jax.value_and_grad(lambda q: window(q, *row)), z)
+        return value, grad, jax.vmap(lambda t: hvp(t)[1])(basis)  # (), (3, C), (3 C, 3, C)
+
+    values, g, h = jax.vmap(local)(windows, *data)
+    h = h.reshape(n - 1, 3, c, 3, c)
+
+    def at(rows, r):  # window w's row r is node w + r, of nodes 0..N (N the padding)
+        return jnp.pad(rows, ((r, 2 - r),) + ((0, 0),) * (rows.ndim - 1))
+
+    grad = (at(g[:, 0], 0) + at(g[:, 1], 1) + at(g[:, 2], 2))[:n].reshape(-1)
+    band0 = at(h[:, 0, :, 0], 0) + at(h[:, 1, :, 1], 1) + at(h[:, 2, :, 2], 2)
+    band1 = at(h[:, 1, :, 0], 1) + at(h[:, 2, :, 1], 2)
+    band2 = at(h[:, 2, :, 0], 2)
+    flat = jnp.concatenate([jnp.stack([band0, band1, band2])[:, :n].reshape(-1), jnp.zeros(1)])
+    diag_idx, lower_idx, padded = _band_table(n, block_nodes, c)
+    diag = flat[diag_idx] + jax.vmap(jnp.diag)(jnp.asarray(padded))
+    return (jnp.sum(values), grad), BlockTridiagonal(diag, flat[lower_idx], n * c)
+
+
+def stencil_derivatives(objective, x, lam):
+    """`Objective.derivatives` of fd2 on a surface without charts (`_energy.has_stencil_terms`):
+    the value from one evaluation of the objective (the numbers its line search compares
+    with), gradient and Hessian window by window (`stencil_hessian`)."""
+    from . import _energy  # _energy does not import this module; the import is kept local anyway
+
+    window, data = _energy.stencil_terms(objective.problem, lam, objective.rho)
+    primal, hessian = stencil_hessian(window, data, x, max(objective.block_nodes, 2), objective.components)
+    if objective.linear_solver == "dense":
+        return primal, Dense(hessian.to_dense())
+    return primal, hessian

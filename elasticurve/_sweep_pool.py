@@ -52,7 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _linalg, _programs
+from . import _energy, _hessian, _linalg, _programs
+from ._objective import Objective
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 from ._sweep_result import allocate, store
 
@@ -60,6 +61,9 @@ from ._sweep_result import allocate, store
 # 2 idles fewer slot-iterations than 4 (efficiency 0.92 against 0.83) for twice the calls,
 # 4.65 against 4.82-4.90 s of CPU on its grid.
 DEFAULT_STEPS = 2
+# fd2 without charts: the advance program's Hessians are assembled window by window
+# (`_hessian.stencil_derivatives`) instead of from 15 coloured products.
+STENCIL_HESSIAN = True
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
 
 
@@ -98,11 +102,25 @@ def sweep_advance(scenes, states, options, steps):
         return _advance(scenes, states, options, steps)
 
 
+class _StencilObjective(Objective):
+    """The objective with its fd2 Hessian assembled window by window."""
+
+    def derivatives(self, x, lam):
+        return _hessian.stencil_derivatives(self, x, lam)
+
+
+def _stencil_objective(objective):
+    if not (STENCIL_HESSIAN and _energy.has_stencil_terms(objective.problem)):
+        return objective
+    return _StencilObjective(objective.problem, objective.tether_values, objective.mask, objective.rho,
+                             objective.linear_solver, objective.block_nodes)
+
+
 def _advance(scenes, states, options, steps):
     solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
 
     def one(scene, state):
-        objective = objective_at(problem_of(scene, options), _point(state), options)
+        objective = _stencil_objective(objective_at(problem_of(scene, options), _point(state), options))
 
         def body(carry):
             st, k = carry

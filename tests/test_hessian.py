@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _solve
-from elasticurve._hessian import banded_hessian, dense_hessian
+from elasticurve import _energy, _hessian, _solve
+from elasticurve._hessian import _band_table, banded_hessian, dense_hessian
 from elasticurve._linalg import BlockTridiagonal, Dense
 
 N = 11  # nodes of the synthetic objective
@@ -147,7 +147,10 @@ def evaluate(scene, options):
     (f, g), h = objective.value_grad_hessian(x, lam)
     expected = masked(jax.hessian(lambda y: objective.value(y, lam))(x), objective.mask)
     value, full_grad = jax.value_and_grad(objective.value)(x, lam)
-    return objective, x, lam, f, g, h, expected, full_grad, value
+    stencil = None
+    if _energy.has_stencil_terms(objective.problem):  # the sweep pool's Hessian, window by window
+        stencil = _hessian.stencil_derivatives(objective, x, lam), objective.derivatives(x, lam)
+    return objective, x, lam, f, g, h, expected, full_grad, value, stencil
 
 
 # The user surface (autodiff geometry, the slowest to compile) runs with --runslow; the
@@ -155,7 +158,7 @@ def evaluate(scene, options):
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "user surface" else n
                                   for n in SCENES])
 def test_energy_hessian_matches_jax_hessian(name):
-    objective, x, lam, f, g, h, expected, full_grad, value = evaluate(*scene_and_options(name))
+    objective, x, lam, f, g, h, expected, full_grad, value, _ = evaluate(*scene_and_options(name))
     if name.startswith("straight"):
         assert objective.components == 2
     if name in ("inextensible", "straight, twist eliminated"):
@@ -172,6 +175,43 @@ def test_energy_hessian_matches_jax_hessian(name):
 
 def test_energy_hessian_chebyshev_is_dense():
     # Chebyshev differentiation couples every node: no band, so value_grad_hessian takes dense_hessian.
-    *_, h, expected, _, _ = evaluate(*scene_and_options("inextensible", "dense", "chebyshev"))
+    *_, h, expected, _, _, stencil = evaluate(*scene_and_options("inextensible", "dense", "chebyshev"))
+    assert stencil is None
     assert isinstance(h, Dense)
     assert max_relative_error(h.to_dense(), expected) < 1e-9
+
+
+# The same scenes' programs (evaluate is compiled once per scene): the window-by-window Hessian of
+# fd2 equals the coloured one to rounding, and jax.hessian of the objective where the tether is free.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "user surface" else n
+                                  for n in SCENES])
+def test_stencil_hessian_matches_coloured_and_jax_hessian(name):
+    objective, x, lam, f, g, h, expected, full_grad, value, stencil = evaluate(*scene_and_options(name))
+    ((f_s, g_s), h_s), ((f_c, g_c), h_c) = stencil
+    assert isinstance(h_s, BlockTridiagonal) and h_s.diag.shape == h_c.diag.shape
+    assert max_relative_error(h_s.to_dense(), h_c.to_dense()) < 1e-13
+    # Where the tether is pinned both equal jax.hessian of the objective (which sees the pin).
+    assert max_relative_error(h_s.pinned(objective.mask).to_dense(), expected) < 1e-9
+    assert float(f_s) == pytest.approx(float(value), rel=1e-14)
+    np.testing.assert_allclose(np.asarray(g_s), np.asarray(g_c), rtol=1e-12,
+                               atol=1e-13 * float(jnp.max(jnp.abs(g_c))))
+    np.testing.assert_allclose(np.asarray(g_s * objective.mask), np.asarray(full_grad * objective.mask),
+                               rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(full_grad))))
+
+
+def test_band_table_reads_each_entry_once():
+    # 11 nodes in blocks of 3 (padded): every entry within two nodes is read from the band storage,
+    # the entries above the diagonal from their transposes, and nothing else.
+    n, g, c = 11, 3, 2
+    band = np.random.default_rng(2).normal(size=(3, n, c, c))
+    flat = np.concatenate([band.ravel(), [0.0]])
+    diag_idx, lower_idx, padded = _band_table(n, g, c)
+    dense = BlockTridiagonal(jnp.asarray(flat[diag_idx]), jnp.asarray(flat[lower_idx]), n * c).to_dense()
+    expected = np.zeros((n, c, n, c))
+    for d in range(3):
+        for i in range(d, n):
+            if d:  # above the diagonal: the transpose (node blocks on the diagonal are read as stored)
+                expected[i - d, :, i, :] = band[d, i].T
+            expected[i, :, i - d, :] = band[d, i]
+    np.testing.assert_array_equal(np.asarray(dense), expected.reshape(n * c, n * c))
+    assert padded.sum() == (4 * g - n) * c
