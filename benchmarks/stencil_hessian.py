@@ -119,6 +119,8 @@ def main():
     load = [os.getloadavg()[0]]
     env = dict(os.environ, JAX_ENABLE_X64="1")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    # This checkout's elasticurve, not an editable install of another.
+    env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(HERE)] + [p for p in [env.get("PYTHONPATH")] if p])
     for name, source in SCENES.items():
         for variant in ("coloured", "stencil"):
             proc = subprocess.run([sys.executable, __file__, "--child", source, variant], env=env,

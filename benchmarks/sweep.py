@@ -26,7 +26,9 @@ statuses are compared with the Python loop over ec.solve:
   dask 2x1       ec.sweep(..., client=) on a LocalCluster of 2 worker processes of 1 thread
                  (127.0.0.1), after one warm-up sweep that loads the programs on each worker
 
-More grids, default sweep against the loop over the same scenes (result.scene_at):
+More grids, the default sweep (engine="auto", run first: the pool when this process holds its
+programs for the scenes, as for the cylinder grids after the main grid), then both engines,
+against the loop over the same scenes (result.scene_at):
   cylinder 10x10 fixed heading   kbar 0.3-1.3, taubar 0-0.6, heading 1.0 (issue 14's first grid)
   sphere 30x8 length 2           kbar 0.2-3 x gamma 0.01-0.3 on the unit sphere, L = 2,
                                  tether (1, 0), heading 0.5
@@ -346,11 +348,13 @@ def other_grids(nodes, out):
               {"kappa": np.linspace(0.2, 3.0, 30), "gamma": np.geomspace(0.01, 0.3, 8)}, "grid"),
              ("one slow element", cylinder, slow, "zip")]
     rows = []
-    for (name, scene, params, mode), engine in [(case, engine) for case in cases for engine in ("solves", "batched")]:
+    engines = ("auto", "solves", "batched")  # the default first: what a user gets before any other
+    for (name, scene, params, mode), engine in [(case, engine) for case in cases for engine in engines]:
         ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False, engine=engine)  # compiles once
         result = ec.sweep(scene, params, nodes=nodes, mode=mode, progress=False, warn=False, engine=engine)
-        if engine == "solves":  # the loop once per grid, in the same run
+        if engine == "auto":  # the loop once per grid, in the same run
             energy, status, loop_clock = loop_over(result)
+            engine = f"default ({result.engine})"
         differ, status_differ, _ = compare(dict(energy=result.energy, status=result.status),
                                            dict(energy=energy, status=status))
         row = dict(grid=name, engine=engine, elements=result.size, loop_wall_s=round(loop_clock.wall, 3),
@@ -491,8 +495,11 @@ def write_markdown(rows, args, kappas, taus, grid_rows, first_rows):
                      f"{r['speedup_vs_loop_cpu']:.2f} | {r['iterations']} | {r['slot_iterations']} | "
                      f"{r['efficiency']:.2f} | {r['energy_differs']} ({r['lower_energy']}) | "
                      f"{r['status_differs']} | {r['converged']} |")
-    lines += ["", "The solves engine (the default below 500 elements) and the batched engine (the state pool) "
-              "against a loop of ec.solve over the same scenes, other grids:", "",
+    lines += ["", "The default (engine=\"auto\": the state pool from 500 elements with the cache on, or when this "
+              "process holds the pool's programs for the scenes' structure, here after the 25 x 40 grid's runs "
+              "for the cylinder grids; else the solves engine), the solves engine and the batched engine (the "
+              "state pool) against a loop of ec.solve over the same scenes, other grids (each sweep run once "
+              "to compile, then timed):", "",
               "| grid | engine | elements | loop wall s | loop cpu s | sweep wall s | sweep cpu s | cores busy | "
               "x loop (wall) | x loop (cpu) | iterations (max) | efficiency | energy differs | status differs | "
               "converged |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

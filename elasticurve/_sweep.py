@@ -11,7 +11,8 @@ Engines (`engine=`), every one on explicit solver states (`_newton`'s and `_lbfg
 init/step/result), none continuing a solve through `solve_raw`:
 
   solves   (the default on one device for fewer than POOL_ELEMENTS elements, without the
-           persistent cache POOL_ELEMENTS_UNCACHED, for warm starts and for L-BFGS)
+           persistent cache POOL_ELEMENTS_UNCACHED, unless this process holds the pool's
+           programs for the scenes already; for warm starts and for L-BFGS)
            `ec.solve`'s own three compiled stage programs (`_solve.run_stages`) on one
            worker thread per core, one element at a time per thread from a shared queue
            (`_sweep_pool.run_threads`). It compiles nothing a
@@ -21,7 +22,8 @@ init/step/result), none continuing a solve through `solve_raw`:
            Warm starts run lanes along a snake through the grid, one lane per thread at
            a time.
   batched  (the default for cold-start Newton sweeps of POOL_ELEMENTS or more on one
-           device, and on several devices) the state pool (`_sweep_pool.run_pool`, one
+           device, or of any size once this process has compiled the pool for scenes of
+           this structure and these options, and on several devices) the state pool (`_sweep_pool.run_pool`, one
            device): B slots per worker thread of explicit Newton states (or L-BFGS
            states, a step being a cycle), advanced `pass_iterations` steps per call of one
            vmapped program, finished slots refilled; about 0.75x a solve's CPU time per
@@ -274,10 +276,21 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
     on_default = devices == [jax.local_devices()[0]]
     names, shape, echo, flat = resolve(scene, params, mode)
     n = int(np.prod(shape, dtype=int))
+    # The element's whole budget: the solver states carry it over the calls. Without a
+    # scene, the batched engines run the general program, whatever the values (solve,
+    # and so the solves engine, specialises kbar = 0 scenes).
+    options = make_options(nodes, solver, disc, start=start)
+    batched = batched_scene(scene, flat, n)
+    check_surfaces_and_tethers(scene, batched, flat)
+    starts = check_init(init, shape, nodes)
     if engine == "auto":
-        # The pool costs less per element but compiles programs of its own (see POOL_ELEMENTS).
+        # The pool costs less per element but compiles programs of its own (see POOL_ELEMENTS):
+        # it is taken for many elements, or whenever this process already holds its programs.
         cached = bool(jax.config.jax_compilation_cache_dir)
-        pool = method == "newton" and not warm_start and n >= (POOL_ELEMENTS if cached else POOL_ELEMENTS_UNCACHED)
+        pool = method == "newton" and not warm_start and (
+            n >= (POOL_ELEMENTS if cached else POOL_ELEMENTS_UNCACHED)
+            or (len(devices) == 1 and _pool_at_hand(batched, options, pass_iterations, method, budget,
+                                                    chunk_size, workers, auto_banded)))
         engine = "batched" if pool or not on_default else "solves"
     if engine == "solves" and not on_default:
         raise ValueError("engine='solves' runs on the default device; pass devices=jax.devices()[:1] or "
@@ -288,13 +301,6 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
     else:
         steps = _pass_cap(pass_iterations, method, budget) if method == "newton" else budget
         # (L-BFGS runs each element of the refill engine to its end, see _solve_chunk)
-    # The element's whole budget: the solver states carry it over the calls. Without a
-    # scene, the batched engines run the general program, whatever the values (solve,
-    # and so the solves engine, specialises kbar = 0 scenes).
-    options = make_options(nodes, solver, disc, start=start)
-    batched = batched_scene(scene, flat, n)
-    check_surfaces_and_tethers(scene, batched, flat)
-    starts = check_init(init, shape, nodes)
     n_devices = 1 if engine == "solves" else len(devices)
     chunk = 1 if engine == "solves" else -(-chunk_size // n_devices) * n_devices
     mesh = None
@@ -309,14 +315,8 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
                              "'fd2' with linear_solver='auto' or 'banded', or devices=jax.devices()[:1].")
         mesh = jax.sharding.Mesh(np.array(devices), ("sweep",))
 
-    if pooled and workers > 1 and options.linear_solver == "dense":
-        if auto_banded:
-            # Dense triangular solves hang when two threads run vmapped ones at once (XLA
-            # CPU runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
-            # with them to rounding.
-            options = options.with_solver(linear_solver="banded")
-        else:
-            workers = 1  # the dense solver, asked for or needed (Chebyshev): one thread
+    if pooled:
+        options, workers = _pool_options(options, workers, auto_banded)
     if engine == "solves":
         # ec.solve's own programs: its options (fields=None: its report, every field computed).
         lanes = _lanes(_snake_order(shape), min(chunk_size, n)) if warm_start else None
@@ -385,6 +385,24 @@ def _pass_cap(pass_iterations, method, budget):
         return budget
     cap = _checks.node_count("pass_iterations", pass_iterations, 1)
     return min(cap, budget)
+
+
+def _pool_options(options, workers, auto_banded):
+    """The options and worker threads the state pool runs with."""
+    if workers > 1 and options.linear_solver == "dense":
+        if auto_banded:
+            # Dense triangular solves hang when two threads run vmapped ones at once (XLA
+            # CPU runtime, jax 0.10.2, as on several CPU devices); the banded solver agrees
+            # with them to rounding.
+            return options.with_solver(linear_solver="banded"), workers
+        return options, 1  # the dense solver, asked for or needed (Chebyshev): one thread
+    return options, workers
+
+
+def _pool_at_hand(batched, options, pass_iterations, method, budget, chunk_size, workers, auto_banded):
+    """The state pool of these scenes and options is compiled in this process already."""
+    options, _ = _pool_options(options, workers, auto_banded)
+    return _sweep_pool.programs_ready(batched, options, _pool_steps(pass_iterations, method, budget), chunk_size)
 
 
 def _pool_steps(pass_iterations, method, budget):

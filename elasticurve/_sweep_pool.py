@@ -165,6 +165,22 @@ def _concrete(placeholders):
     return jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), placeholders)
 
 
+_READY = set()  # pool_key of every pool this process has compiled
+
+
+def pool_key(batched, options, steps, chunk):
+    """What the pool's three programs depend on: the options, the steps per call, the
+    slots, and the structure (tree, shapes past the element axis, dtypes) of the scenes."""
+    leaves, tree = jax.tree_util.tree_flatten(batched)
+    return (options, steps, chunk, tree, tuple((np.shape(a)[1:], np.asarray(a).dtype.str) for a in leaves))
+
+
+def programs_ready(batched, options, steps, chunk) -> bool:
+    """This process holds the pool's programs for these scenes and options: a pool costs
+    no compilation."""
+    return pool_key(batched, options, steps, chunk) in _READY
+
+
 def compile_programs(batched, nodes, options, steps, chunk):
     """The three programs for B = chunk slots: (start, advance, finish), seconds tracing,
     seconds compiling (both 0 when this process already holds them)."""
@@ -179,6 +195,7 @@ def compile_programs(batched, nodes, options, steps, chunk):
          lambda started, advanced: (scenes, _concrete(started[0]), cold)),
     ]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
+    _READY.add(pool_key(batched, options, steps, chunk))
     return programs, trace_s, compile_s
 
 

@@ -318,16 +318,19 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
 
 def test_auto_engine_pools_newton_sweeps_of_many_elements(monkeypatch):
     """engine="auto" on one device: the state pool from POOL_ELEMENTS elements on (lowered
-    to 3 here, so the programs are the capped test's "auto" ones), ec.solve's programs below
-    it and for warm starts; either way each element equals its solve."""
-    from elasticurve import _sweep
+    to 3 here, so the programs are the capped test's "auto" ones), and below it once this
+    process holds the pool's programs; ec.solve's programs below it before that, and for
+    warm starts; either way each element equals its solve."""
+    from elasticurve import _sweep, _sweep_pool
 
     monkeypatch.setattr(_sweep, "POOL_ELEMENTS", 3)
+    monkeypatch.setattr(_sweep_pool, "_READY", set())  # as if no pool had been compiled yet
     scene = template(extensible=True)
     start = np.array(loop_solve(scene).nodes)
     start[NODES // 2:, 1] += 0.032  # a few iterations from a torn start, as in the capped test
     sol = loop_solve(scene, init=start)
-    for count, warm, engine in ((3, False, "batched"), (2, False, "solves"), (3, True, "solves")):
+    for count, warm, engine in ((2, False, "solves"), (3, False, "batched"), (2, False, "batched"),
+                                (3, True, "solves")):
         result = ec.sweep(scene, {"kappa": [0.7] * count}, mode="zip", init=np.stack([start] * count),
                           nodes=NODES, max_iterations=BUDGET, chunk_size=CHUNK, warm_start=warm,
                           progress=False, warn=False)
