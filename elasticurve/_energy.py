@@ -214,13 +214,14 @@ def stencil_terms(problem: Problem, lam, rho):
     and the constraint there) and, for i <= N-2, the bend_g term at node i; x_N is padding
     that only the last window's missing bend_g term would read. The arithmetic is
     `evaluate` and `densities`' on three nodes, the surface evaluated at x_i-1 and x_i.
-    Returns (window, data): window(three (3, C), *row) is a scalar function, the data
-    arrays have one row per window (N - 1); C is 3, or 2 with phi eliminated."""
+    Returns (window, data): window(three (3, C), *row) is a scalar function, NaN where
+    `is_degenerate` finds the window's samples degenerate; the data arrays have one row
+    per window (N - 1); C is 3, or 2 with phi eliminated."""
     length, n, surface = problem.length, problem.nodes, problem.surface
     ds = length / (n - 1)
     umbilic = surface.umbilic
 
-    def window(three, kappa1, tau1, lam_e, kappa2, has_centre):
+    def window(three, kappa1, tau1, lam_e, kappa2, centre_weight):
         if problem.twist_eliminated:  # phi = 0, as Objective._node_array
             three = jnp.concatenate([three, jnp.zeros((3, 1))], axis=1)
         w, phi = three[:, :2], three[:, 2]
@@ -234,26 +235,24 @@ def stencil_terms(problem: Problem, lam, rho):
         else:
             lam1, stretch = 1.0, 0.0
         bend_n, twist = _first_order_densities(problem, d1, first, lam1, kappa1, tau1)
-        value = jnp.sum(stretch + bend_n + twist)
         second = disc_mod.Samples(s=None, w=None, dw=(w[2:] - w[:1]) / (2.0 * ds),
                                   ddw=(w[2:] - 2.0 * w[1:2] + w[:1]) / ds**2,
                                   phi=phi[1:2], dphi=None, weight=ds)
         d2 = darboux(slice_geometry(at_nodes, slice(1, 2)), second.dw, second.ddw, umbilic=umbilic)
         lam2 = d2.stretch if problem.extensible else 1.0
-        value = value + jnp.where(has_centre, jnp.sum(_bend_g_density(problem, d2, second, lam2, kappa2)), 0.0)
-        value = ds * value / length
+        bend_g = centre_weight * _bend_g_density(problem, d2, second, lam2, kappa2)
+        value = ds * (stretch + bend_n + twist + bend_g) / length
         if not problem.extensible:
             c = stretch_squared(g1, first.dw) - 1.0
-            value = value + jnp.sum((ds / length) * (lam_e * c + 0.5 * rho * c**2))
-        # NaN where `is_degenerate` finds this window's samples degenerate.
+            value = value + (ds / length) * (lam_e * c + 0.5 * rho * c**2)
         bad = g1.degenerate | (d1.stretch <= COLLAPSED_STRETCH) | (d1.stretch**2 <= COLLAPSED_STRETCH**2)
-        bad = bad | (has_centre & (at_nodes.degenerate[1:2] | (d2.stretch <= COLLAPSED_STRETCH)))
-        return jnp.where(jnp.any(bad), jnp.nan, value)
+        bad = bad | ((centre_weight > 0) & (at_nodes.degenerate[1:2] | (d2.stretch <= COLLAPSED_STRETCH)))
+        return jnp.where(bad[0], jnp.nan, value[0])
 
     lam_edges = lam if not problem.extensible else jnp.zeros(n - 1)
     kappa2 = jnp.concatenate([problem.kappa_second, problem.kappa_second[-1:]])
-    has_centre = jnp.arange(n - 1) < n - 2
-    return window, (problem.kappa_first, problem.tau_first, lam_edges, kappa2, has_centre)
+    centre_weight = jnp.concatenate([jnp.ones(n - 2), jnp.zeros(1)])  # window N-1 has no k_g term
+    return window, (problem.kappa_first, problem.tau_first, lam_edges, kappa2, centre_weight)
 
 
 def is_degenerate(evaluated):

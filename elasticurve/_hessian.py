@@ -105,14 +105,17 @@ def banded_hessian(value_and_grad_fn, x, mask, bandwidth, block_nodes, component
 
 
 @functools.lru_cache(maxsize=None)
-def _band_table(n, block_nodes, components):
-    """Gather indices that read the block-tridiagonal blocks out of the band storage
-    band[d, i, a, b] = H[(i, a), (i - d, b)], d = 0, 1, 2, flattened with one zero
-    appended (index 3 n C^2): entries above the diagonal read their transpose, entries
-    more than two nodes apart or past n read the zero."""
+def _window_table(n, block_nodes, components):
+    """Gather indices that sum the block-tridiagonal blocks, and the gradient, out of the
+    windows' Hessians (N-1, 3, C, 3, C) and gradients (N-1, 3, C), window w holding nodes
+    w, w+1, w+2: each entry within two nodes has up to three windows holding both its
+    nodes (three on the diagonal, one two nodes apart). Flat indices, the value one past
+    the end reading an appended zero. Returns (diag index (K, b, b, 3), lower index
+    (K-1, b, b, 3), gradient index (N C, 3), padded diagonal (K, b): 1.0 past n)."""
     g, c = block_nodes, components
     k = -(-n // g)
-    zero = 3 * n * c * c
+    windows = n - 1
+    hessian_zero, gradient_zero = windows * (3 * c) ** 2, windows * 3 * c
     il = np.arange(g)
     comp = np.arange(c)
 
@@ -124,26 +127,33 @@ def _band_table(n, block_nodes, components):
         b = comp[None, None, None, None, :]
         shape = (k, g, c, g, c)
         i, j, a, b = (np.broadcast_to(z, shape) for z in (i, j, a, b))
-        lower = i >= j
-        row, col = np.where(lower, i, j), np.where(lower, j, i)
-        ra, cb = np.where(lower, a, b), np.where(lower, b, a)
-        d = row - col
-        flat = ((d * n + row) * c + ra) * c + cb
-        valid = (d <= 2) & (i < n) & (j < n)
-        return np.where(valid, flat, zero).reshape(k, g * c, g * c)
+        out = np.full(shape + (3,), hessian_zero)
+        for slot in range(3):
+            w = np.maximum(i, j) - 2 + slot
+            ok = (w >= 0) & (w < windows) & (w <= np.minimum(i, j)) & (i < n) & (j < n)
+            flat = (((w * 3 + (i - w)) * c + a) * 3 + (j - w)) * c + b
+            out[..., slot] = np.where(ok, flat, hessian_zero)
+        return out.reshape(k, g * c, g * c, 3)
 
+    node, a = np.repeat(np.arange(n), c), np.tile(comp, n)
+    gradient = np.full((n * c, 3), gradient_zero)
+    for slot in range(3):
+        w = node - slot
+        gradient[:, slot] = np.where((w >= 0) & (w < windows), (w * 3 + slot) * c + a, gradient_zero)
     padded = np.repeat((np.arange(k * g) >= n).astype(float), c).reshape(k, g * c)
-    return table(0), table(g)[:-1], padded
+    return table(0), table(g)[:-1], gradient, padded
 
 
 def stencil_hessian(window, data, x, block_nodes, components):
-    """(gradient, block-tridiagonal Hessian) of sum_i window(x_i-1, x_i, x_i+1; data_i)
-    over the windows i = 1..N-1 (`_energy.stencil_terms`; x_N is padding, which the last
-    window must not read) at x (N C,), every unknown free: each window's gradient and
-    3 C x 3 C Hessian (3 C Hessian-vector products of the window, vmapped over the
-    windows) added into the vector and the band. Equal to `banded_hessian` of the same sum
-    to rounding; where the coloured products push 5 C tangents through the whole energy,
-    this pushes 3 C through one edge and one k_g term."""
+    """((value, gradient), block-tridiagonal Hessian) of sum_i window(x_i-1, x_i, x_i+1;
+    data_i) over the windows i = 1..N-1 (`_energy.stencil_terms`; x_N is padding, which
+    the last window must not read) at x (N C,), every unknown free: each window's value,
+    gradient and 3 C x 3 C Hessian (one linearisation of its gradient and 3 C products,
+    vmapped over the windows), summed into the vector and the band by one gather each
+    (`_window_table`). Equal to `banded_hessian` of the same sum to rounding; where the
+    coloured products push 5 C tangents through the whole energy, this pushes 3 C through
+    one edge and one k_g term per window. (The same sum written for all windows at once,
+    without the vmap, has 6 % fewer jaxpr equations but took 1.1-2x the CPU time.)"""
     c = components
     n = x.shape[0] // c
     if block_nodes < 2:
@@ -157,26 +167,18 @@ def stencil_hessian(window, data, x, block_nodes, components):
         (value, grad), hvp = jax.linearize(jax.value_and_grad(lambda q: window(q, *row)), z)
         return value, grad, jax.vmap(lambda t: hvp(t)[1])(basis)  # (), (3, C), (3 C, 3, C)
 
-    values, g, h = jax.vmap(local)(windows, *data)
-    h = h.reshape(n - 1, 3, c, 3, c)
-
-    def at(rows, r):  # window w's row r is node w + r, of nodes 0..N (N the padding)
-        return jnp.pad(rows, ((r, 2 - r),) + ((0, 0),) * (rows.ndim - 1))
-
-    grad = (at(g[:, 0], 0) + at(g[:, 1], 1) + at(g[:, 2], 2))[:n].reshape(-1)
-    band0 = at(h[:, 0, :, 0], 0) + at(h[:, 1, :, 1], 1) + at(h[:, 2, :, 2], 2)
-    band1 = at(h[:, 1, :, 0], 1) + at(h[:, 2, :, 1], 2)
-    band2 = at(h[:, 2, :, 0], 2)
-    flat = jnp.concatenate([jnp.stack([band0, band1, band2])[:, :n].reshape(-1), jnp.zeros(1)])
-    diag_idx, lower_idx, padded = _band_table(n, block_nodes, c)
-    diag = flat[diag_idx] + jax.vmap(jnp.diag)(jnp.asarray(padded))
-    return (jnp.sum(values), grad), BlockTridiagonal(diag, flat[lower_idx], n * c)
+    values, g, h = jax.vmap(local)(windows, *data)  # h symmetric: (N-1, 3, C, 3, C) as it is
+    diag_idx, lower_idx, grad_idx, padded = _window_table(n, block_nodes, c)
+    h = jnp.concatenate([h.reshape(-1), jnp.zeros(1)])
+    grad = jnp.sum(jnp.concatenate([g.reshape(-1), jnp.zeros(1)])[grad_idx], axis=-1)
+    diag = jnp.sum(h[diag_idx], axis=-1) + jax.vmap(jnp.diag)(jnp.asarray(padded))
+    return (jnp.sum(values), grad), BlockTridiagonal(diag, jnp.sum(h[lower_idx], axis=-1), n * c)
 
 
 def stencil_derivatives(objective, x, lam):
     """`Objective.derivatives` of fd2 on a surface without charts (`_energy.has_stencil_terms`):
-    the value from one evaluation of the objective (the numbers its line search compares
-    with), gradient and Hessian window by window (`stencil_hessian`)."""
+    value, gradient and Hessian window by window (`stencil_hessian`); the value is the
+    objective's to rounding (summed by window instead of by term), NaN where it is."""
     from . import _energy  # _energy does not import this module; the import is kept local anyway
 
     window, data = _energy.stencil_terms(objective.problem, lam, objective.rho)

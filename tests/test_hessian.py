@@ -15,7 +15,7 @@ import pytest
 
 import elasticurve as ec
 from elasticurve import _energy, _hessian, _solve
-from elasticurve._hessian import _band_table, banded_hessian, dense_hessian
+from elasticurve._hessian import _window_table, banded_hessian, dense_hessian
 from elasticurve._linalg import BlockTridiagonal, Dense
 
 N = 11  # nodes of the synthetic objective
@@ -199,19 +199,23 @@ def test_stencil_hessian_matches_coloured_and_jax_hessian(name):
                                rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(full_grad))))
 
 
-def test_band_table_reads_each_entry_once():
-    # 11 nodes in blocks of 3 (padded): every entry within two nodes is read from the band storage,
-    # the entries above the diagonal from their transposes, and nothing else.
+def test_window_table_sums_every_window_into_its_entries():
+    # 11 nodes in blocks of 3 (padded), two components: the gathers add each window's gradient and
+    # Hessian (nodes w, w+1, w+2) into the vector and the blocks as a dense accumulation does.
     n, g, c = 11, 3, 2
-    band = np.random.default_rng(2).normal(size=(3, n, c, c))
-    flat = np.concatenate([band.ravel(), [0.0]])
-    diag_idx, lower_idx, padded = _band_table(n, g, c)
-    dense = BlockTridiagonal(jnp.asarray(flat[diag_idx]), jnp.asarray(flat[lower_idx]), n * c).to_dense()
-    expected = np.zeros((n, c, n, c))
-    for d in range(3):
-        for i in range(d, n):
-            if d:  # above the diagonal: the transpose (node blocks on the diagonal are read as stored)
-                expected[i - d, :, i, :] = band[d, i].T
-            expected[i, :, i - d, :] = band[d, i]
-    np.testing.assert_array_equal(np.asarray(dense), expected.reshape(n * c, n * c))
+    rng = np.random.default_rng(2)
+    local = rng.normal(size=(n - 1, 3 * c, 3 * c))
+    local = local + np.swapaxes(local, 1, 2)  # window Hessians are symmetric
+    grads = rng.normal(size=(n - 1, 3, c))
+    expected, expected_grad = np.zeros(((n + 1) * c, (n + 1) * c)), np.zeros((n + 1) * c)
+    for w in range(n - 1):
+        expected[w * c:(w + 3) * c, w * c:(w + 3) * c] += local[w]
+        expected_grad[w * c:(w + 3) * c] += grads[w].ravel()
+    diag_idx, lower_idx, grad_idx, padded = _window_table(n, g, c)
+    flat = np.concatenate([local.ravel(), [0.0]])
+    dense = BlockTridiagonal(jnp.asarray(flat[diag_idx].sum(-1)), jnp.asarray(flat[lower_idx].sum(-1)),
+                             n * c).to_dense()
+    np.testing.assert_allclose(np.asarray(dense), expected[:n * c, :n * c], rtol=0, atol=1e-14)
+    grad = np.concatenate([grads.ravel(), [0.0]])[grad_idx].sum(-1)
+    np.testing.assert_allclose(grad, expected_grad[:n * c], rtol=0, atol=1e-14)
     assert padded.sum() == (4 * g - n) * c
