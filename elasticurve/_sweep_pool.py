@@ -32,12 +32,15 @@ the loop's iterations are indefinite, 90 % of first iterations), so it is not do
 The advance program is traced under `_linalg.batched_slots`: the block-tridiagonal
 Cholesky, solves and products of every slot's Hessian are elementwise products and sums
 fused over the slots instead of one small LAPACK call or dot per slot (0.61 -> 0.50 ms per
-slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). What a
-slot-iteration still costs (benchmarks/sweep.py, 16 slots): the Hessian's 15 coloured
-products about half (0.23-0.26 ms, a few large XLA fusions that are compute-bound: a
-batched Hessian costs 0.7x a single one per slot), the shift search, line search and
-escape the rest, each run until the batch's slowest slot is done (16 copies of one element
-cost 0.31-0.36 ms per slot-iteration, 16 different elements 0.40-0.50).
+slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). On fd2
+without charts its Hessian is assembled window by window (`_StencilObjective`,
+`_hessian.stencil_derivatives`: 9 products of a three-node window vmapped over the
+windows, where the coloured path pushes 15 through the whole energy; 0.19-0.20 -> 0.12
+ms CPU per slot at 16 slots on the benchmark cylinder; the same numbers to rounding, and
+on the benchmark grid the same iterations). What a slot-iteration still costs: the
+Hessian, then the shift search, line search and escape, each run until the batch's
+slowest slot is done (16 copies of one element cost 0.31-0.36 ms per slot-iteration with
+the coloured Hessian, 16 different elements 0.40-0.50).
 `workers` threads each drive their own pool through the same programs. All arrays
 between calls are NumPy arrays on the host (the Python side is under 0.1 ms per element).
 """
