@@ -295,6 +295,7 @@ def first_sweeps(nodes):
 
 def child(args):
     kappas, taus = grid_values(args.kappas, args.taus)
+    run_sweep(kappas, taus, args.nodes)  # compiles: its time minus the compile events is no measure
     out = run_sweep(kappas, taus, args.nodes)
     print(json.dumps(dict(energy=out["energy"].ravel().tolist(), status=out["status"].ravel().tolist(),
                           iterations=out["iterations"].ravel().tolist(), wall=out["wall"], cpu=out["cpu"],
