@@ -16,6 +16,7 @@ import textwrap
 import warnings
 
 import matplotlib.pyplot as plt
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -375,3 +376,21 @@ def test_lbfgs_sweep_with_any_pass_cap_equals_solve(engine, cap):
 def test_engine_is_checked():
     with pytest.raises(ValueError, match="engine must be one of"):
         run({"kappa": [0.7]}, engine="vmap")
+
+
+def test_pool_takes_the_window_hessian_where_fd2_has_no_charts():
+    # The pool's advance program assembles fd2's Hessian window by window (tests/test_hessian.py
+    # checks it equals the coloured one); surfaces with charts and the spline keep their own.
+    from elasticurve import _discretisation, _energy, _objective, _sweep_pool
+
+    def objective(scene, discretisation):
+        problem = _energy.make_problem(scene, NODES, _discretisation.get(discretisation))
+        x0 = jnp.zeros((NODES, 3))
+        return _sweep_pool._stencil_objective(
+            _objective.make_objective(problem, x0, rho=1.0, linear_solver="banded", block_nodes=2))
+
+    sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0, length=2.0), ec.Rod(gamma=0.1),
+                      tether=(1.0, 0.0), heading=0.5)
+    assert isinstance(objective(template(), "fd2"), _sweep_pool._StencilObjective)
+    assert not isinstance(objective(sphere, "fd2"), _sweep_pool._StencilObjective)
+    assert not isinstance(objective(template(), "spline"), _sweep_pool._StencilObjective)
