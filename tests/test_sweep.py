@@ -15,8 +15,8 @@ import sys
 import textwrap
 import warnings
 
-import matplotlib.pyplot as plt
 import jax.numpy as jnp
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
