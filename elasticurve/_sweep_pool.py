@@ -32,12 +32,15 @@ the loop's iterations are indefinite, 90 % of first iterations), so it is not do
 The advance program is traced under `_linalg.batched_slots`: the block-tridiagonal
 Cholesky, solves and products of every slot's Hessian are elementwise products and sums
 fused over the slots instead of one small LAPACK call or dot per slot (0.61 -> 0.50 ms per
-slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). What a
-slot-iteration still costs (benchmarks/sweep.py, 16 slots): the Hessian's 15 coloured
-products about half (0.23-0.26 ms, a few large XLA fusions that are compute-bound: a
-batched Hessian costs 0.7x a single one per slot), the shift search, line search and
-escape the rest, each run until the batch's slowest slot is done (16 copies of one element
-cost 0.31-0.36 ms per slot-iteration, 16 different elements 0.40-0.50).
+slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). On fd2
+without charts its Hessian is assembled window by window (`_StencilObjective`,
+`_hessian.stencil_derivatives`: 9 products of a three-node window vmapped over the
+windows, where the coloured path pushes 15 through the whole energy; 0.19-0.20 -> 0.12
+ms CPU per slot at 16 slots on the benchmark cylinder; the same numbers to rounding, and
+on the benchmark grid the same iterations). What a slot-iteration still costs: the
+Hessian, then the shift search, line search and escape, each run until the batch's
+slowest slot is done (16 copies of one element cost 0.31-0.36 ms per slot-iteration with
+the coloured Hessian, 16 different elements 0.40-0.50).
 `workers` threads each drive their own pool through the same programs. All arrays
 between calls are NumPy arrays on the host (the Python side is under 0.1 ms per element).
 """
@@ -52,7 +55,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _linalg, _programs
+from . import _energy, _hessian, _linalg, _programs
+from ._objective import Objective
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 from ._sweep_result import allocate, store
 
@@ -60,6 +64,9 @@ from ._sweep_result import allocate, store
 # 2 idles fewer slot-iterations than 4 (efficiency 0.92 against 0.83) for twice the calls,
 # 4.65 against 4.82-4.90 s of CPU on its grid.
 DEFAULT_STEPS = 2
+# fd2 without charts: the advance program's Hessians are assembled window by window
+# (`_hessian.stencil_derivatives`) instead of from 15 coloured products.
+STENCIL_HESSIAN = True
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
 
 
@@ -98,11 +105,25 @@ def sweep_advance(scenes, states, options, steps):
         return _advance(scenes, states, options, steps)
 
 
+class _StencilObjective(Objective):
+    """The objective with its fd2 Hessian assembled window by window."""
+
+    def derivatives(self, x, lam):
+        return _hessian.stencil_derivatives(self, x, lam)
+
+
+def _stencil_objective(objective):
+    if not (STENCIL_HESSIAN and _energy.has_stencil_terms(objective.problem)):
+        return objective
+    return _StencilObjective(objective.problem, objective.tether_values, objective.mask, objective.rho,
+                             objective.linear_solver, objective.block_nodes)
+
+
 def _advance(scenes, states, options, steps):
     solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
 
     def one(scene, state):
-        objective = objective_at(problem_of(scene, options), _point(state), options)
+        objective = _stencil_objective(objective_at(problem_of(scene, options), _point(state), options))
 
         def body(carry):
             st, k = carry
@@ -147,6 +168,22 @@ def _concrete(placeholders):
     return jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), placeholders)
 
 
+_READY = set()  # pool_key of every pool this process has compiled
+
+
+def pool_key(batched, options, steps, chunk):
+    """What the pool's three programs depend on: the options, the steps per call, the
+    slots, and the structure (tree, shapes past the element axis, dtypes) of the scenes."""
+    leaves, tree = jax.tree_util.tree_flatten(batched)
+    return (options, steps, chunk, tree, tuple((np.shape(a)[1:], np.asarray(a).dtype.str) for a in leaves))
+
+
+def programs_ready(batched, options, steps, chunk) -> bool:
+    """This process holds the pool's programs for these scenes and options: a pool costs
+    no compilation."""
+    return pool_key(batched, options, steps, chunk) in _READY
+
+
 def compile_programs(batched, nodes, options, steps, chunk):
     """The three programs for B = chunk slots: (start, advance, finish), seconds tracing,
     seconds compiling (both 0 when this process already holds them)."""
@@ -161,6 +198,7 @@ def compile_programs(batched, nodes, options, steps, chunk):
          lambda started, advanced: (scenes, _concrete(started[0]), cold)),
     ]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
+    _READY.add(pool_key(batched, options, steps, chunk))
     return programs, trace_s, compile_s
 
 

@@ -15,6 +15,7 @@ import sys
 import textwrap
 import warnings
 
+import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
@@ -318,16 +319,19 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
 
 def test_auto_engine_pools_newton_sweeps_of_many_elements(monkeypatch):
     """engine="auto" on one device: the state pool from POOL_ELEMENTS elements on (lowered
-    to 3 here, so the programs are the capped test's "auto" ones), ec.solve's programs below
-    it and for warm starts; either way each element equals its solve."""
-    from elasticurve import _sweep
+    to 3 here, so the programs are the capped test's "auto" ones), and below it once this
+    process holds the pool's programs; ec.solve's programs below it before that, and for
+    warm starts; either way each element equals its solve."""
+    from elasticurve import _sweep, _sweep_pool
 
     monkeypatch.setattr(_sweep, "POOL_ELEMENTS", 3)
+    monkeypatch.setattr(_sweep_pool, "_READY", set())  # as if no pool had been compiled yet
     scene = template(extensible=True)
     start = np.array(loop_solve(scene).nodes)
     start[NODES // 2:, 1] += 0.032  # a few iterations from a torn start, as in the capped test
     sol = loop_solve(scene, init=start)
-    for count, warm, engine in ((3, False, "batched"), (2, False, "solves"), (3, True, "solves")):
+    for count, warm, engine in ((2, False, "solves"), (3, False, "batched"), (2, False, "batched"),
+                                (3, True, "solves")):
         result = ec.sweep(scene, {"kappa": [0.7] * count}, mode="zip", init=np.stack([start] * count),
                           nodes=NODES, max_iterations=BUDGET, chunk_size=CHUNK, warm_start=warm,
                           progress=False, warn=False)
@@ -372,3 +376,21 @@ def test_lbfgs_sweep_with_any_pass_cap_equals_solve(engine, cap):
 def test_engine_is_checked():
     with pytest.raises(ValueError, match="engine must be one of"):
         run({"kappa": [0.7]}, engine="vmap")
+
+
+def test_pool_takes_the_window_hessian_where_fd2_has_no_charts():
+    # The pool's advance program assembles fd2's Hessian window by window (tests/test_hessian.py
+    # checks it equals the coloured one); surfaces with charts and the spline keep their own.
+    from elasticurve import _discretisation, _energy, _objective, _sweep_pool
+
+    def objective(scene, discretisation):
+        problem = _energy.make_problem(scene, NODES, _discretisation.get(discretisation))
+        x0 = jnp.zeros((NODES, 3))
+        return _sweep_pool._stencil_objective(
+            _objective.make_objective(problem, x0, rho=1.0, linear_solver="banded", block_nodes=2))
+
+    sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0, length=2.0), ec.Rod(gamma=0.1),
+                      tether=(1.0, 0.0), heading=0.5)
+    assert isinstance(objective(template(), "fd2"), _sweep_pool._StencilObjective)
+    assert not isinstance(objective(sphere, "fd2"), _sweep_pool._StencilObjective)
+    assert not isinstance(objective(template(), "spline"), _sweep_pool._StencilObjective)
