@@ -1,10 +1,10 @@
-"""The fd2 Hessian window by window (`_hessian.stencil_derivatives`) against the coloured
-Hessian-vector products (`_hessian.banded_hessian`, what `Objective.derivatives` uses), in
-single solves and in the sweep pool's advance program.
+"""The fd2 Hessian window by window (`_hessian.stencil_derivatives`, what
+`Objective.derivatives` takes for fd2 without charts) against the coloured Hessian-vector
+products (`Objective.coloured_derivatives`, `_hessian.banded_hessian`), in single solves
+and the Hessian alone, one program and vmapped over the sweep pool's 16 slots.
 
-Single solves: `Objective.derivatives` is patched here, in this process only, to take the
-window-by-window Hessian where `_energy.has_stencil_terms` holds (the change proposed for
-_objective.py, which the sweep's helper does not own). Each variant runs in a fresh process
+Single solves: the "coloured" variant patches `Objective.derivatives` to
+`coloured_derivatives`, in its own process only. Each variant runs in a fresh process
 without the persistent cache (fast-compilation flags, as compile_time.py): the first
 solve's wall time, the minimisation stage's jaxpr equations (nested ones included, as
 compile_time.py counts them), its XLA kernels (fusions) and its compile time, and the warm
@@ -45,22 +45,15 @@ def child(scene_source, variant):
     import jax.numpy as jnp
 
     import elasticurve as ec
-    from elasticurve import _compilation, _energy, _hessian, _objective, _solve
+    from elasticurve import _compilation, _objective, _solve
 
     sys.path.insert(0, HERE)
     from compile_time import count_equations
 
     ec.use_fast_compilation()
     jax.config.update("jax_enable_x64", True)
-    if variant == "stencil":
-        coloured = _objective.Objective.derivatives
-
-        def derivatives(self, x, lam):
-            if _energy.has_stencil_terms(self.problem):
-                return _hessian.stencil_derivatives(self, x, lam)
-            return coloured(self, x, lam)
-
-        _objective.Objective.derivatives = derivatives
+    if variant == "coloured":  # the library's Hessian before the window-by-window one
+        _objective.Objective.derivatives = _objective.Objective.coloured_derivatives
     out = dict(import_s=time.perf_counter() - t0)
     scene = eval(scene_source, {"ec": ec, "jnp": jnp, "math": math})
     t = time.perf_counter()
@@ -147,8 +140,9 @@ def main():
     lines = ["# fd2's Hessian window by window against the coloured products, 64 nodes", "",
              f"Load average (1 min) at the start and end: {load[0]:.1f}, {load[1]:.1f} on 2 cores: other sessions "
              "ran JAX jobs on the machine at the time, so times may be a little high. Fresh process per row, "
-             "no persistent cache, fast-compilation flags. 'stencil' patches Objective.derivatives in its "
-             "process (the proposed change). Command: `python benchmarks/stencil_hessian.py`.", "",
+             "no persistent cache, fast-compilation flags. 'coloured' patches Objective.derivatives in its "
+             "process to the coloured products (the Hessian before; 'stencil' is today's). "
+             "Command: `python benchmarks/stencil_hessian.py`.", "",
              "| " + " | ".join(c[1] for c in columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
         lines.append("| " + " | ".join(fmt.format(row[key]) for key, _, fmt in columns) + " |")

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from . import _atlas, _edge_march, _energy, _spline_hessian
 from . import _discretisation as disc_mod
 from ._curve_geometry import squared_length
-from ._hessian import banded_hessian, dense_hessian
+from ._hessian import banded_hessian, dense_hessian, stencil_derivatives
 from ._linalg import BlockTridiagonal, Dense
 
 # Gauss-Newton projections of the spline retraction (`Objective._retract_spline`): two where
@@ -111,16 +111,28 @@ class Objective(eqx.Module):
 
     def derivatives(self, x, lam):
         """((value, gradient), Hessian) at x with every unknown free, the tether's u_0, v_0
-        included (the outer loop over the tether needs those rows), from one linearisation
-        of the gradient: coloured Hessian-vector products when the discretisation is banded
-        (kept banded, or densified for a dense solve), else 3N products. x's pinned entries
-        must hold the tether (every solver keeps them so)."""
+        included (the outer loop over the tether needs those rows): by sample point for the
+        spline, by window of three nodes for fd2 without charts, else `coloured_derivatives`.
+        Kept banded, or densified for a dense solve. x's pinned entries must hold the tether
+        (every solver keeps them so)."""
         disc = self.problem.discretisation
         if isinstance(disc, disc_mod.Spline):
             # Each spline term depends on the curve's values at one sample point: the Hessian
             # is B^T (point Hessians) B, 8 products of the point density instead of 21
             # coloured products of the energy (benchmarks/README.md, spline_cost.py).
             return _spline_hessian.derivatives(self, x, lam)
+        if _energy.has_stencil_terms(self.problem):
+            # fd2 without charts: a sum of three-node windows, each window's 9 x 9 Hessian
+            # from 9 products of the window alone, added into the band (`_hessian.
+            # stencil_derivatives`): the same matrix as 15 coloured products of the whole
+            # energy, 10-21 % faster solves (benchmarks/stencil_hessian.py).
+            return stencil_derivatives(self, x, lam)
+        return self.coloured_derivatives(x, lam)
+
+    def coloured_derivatives(self, x, lam):
+        """`derivatives` from one linearisation of the gradient: coloured Hessian-vector
+        products of the whole energy (banded discretisations), or 3N products (dense ones)."""
+        disc = self.problem.discretisation
         value_and_grad = jax.value_and_grad(lambda y: self._value_of_nodes(self._node_array(y), lam))
         free = jnp.ones_like(self.mask)
         if not disc.banded:

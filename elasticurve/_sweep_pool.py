@@ -33,8 +33,8 @@ The advance program is traced under `_linalg.batched_slots`: the block-tridiagon
 Cholesky, solves and products of every slot's Hessian are elementwise products and sums
 fused over the slots instead of one small LAPACK call or dot per slot (0.61 -> 0.50 ms per
 slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). On fd2
-without charts its Hessian is assembled window by window (`_StencilObjective`,
-`_hessian.stencil_derivatives`: 9 products of a three-node window vmapped over the
+without charts its Hessian is assembled window by window, as in single solves
+(`_hessian.stencil_derivatives`: 9 products of a three-node window vmapped over the
 windows, where the coloured path pushes 15 through the whole energy; 0.19-0.20 -> 0.12
 ms CPU per slot at 16 slots on the benchmark cylinder; the same numbers to rounding, and
 on the benchmark grid the same iterations). What a slot-iteration still costs: the
@@ -55,8 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _energy, _hessian, _linalg, _programs
-from ._objective import Objective
+from . import _linalg, _programs
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 from ._sweep_result import allocate, store
 
@@ -64,9 +63,6 @@ from ._sweep_result import allocate, store
 # 2 idles fewer slot-iterations than 4 (efficiency 0.92 against 0.83) for twice the calls,
 # 4.65 against 4.82-4.90 s of CPU on its grid.
 DEFAULT_STEPS = 2
-# fd2 without charts: the advance program's Hessians are assembled window by window
-# (`_hessian.stencil_derivatives`) instead of from 15 coloured products.
-STENCIL_HESSIAN = True
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
 
 
@@ -105,25 +101,11 @@ def sweep_advance(scenes, states, options, steps):
         return _advance(scenes, states, options, steps)
 
 
-class _StencilObjective(Objective):
-    """The objective with its fd2 Hessian assembled window by window."""
-
-    def derivatives(self, x, lam):
-        return _hessian.stencil_derivatives(self, x, lam)
-
-
-def _stencil_objective(objective):
-    if not (STENCIL_HESSIAN and _energy.has_stencil_terms(objective.problem)):
-        return objective
-    return _StencilObjective(objective.problem, objective.tether_values, objective.mask, objective.rho,
-                             objective.linear_solver, objective.block_nodes)
-
-
 def _advance(scenes, states, options, steps):
     solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
 
     def one(scene, state):
-        objective = _stencil_objective(objective_at(problem_of(scene, options), _point(state), options))
+        objective = objective_at(problem_of(scene, options), _point(state), options)
 
         def body(carry):
             st, k = carry

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _energy, _hessian, _solve
+from elasticurve import _energy, _solve
 from elasticurve._hessian import _window_table, banded_hessian, dense_hessian
 from elasticurve._linalg import BlockTridiagonal, Dense
 
@@ -148,8 +148,8 @@ def evaluate(scene, options):
     expected = masked(jax.hessian(lambda y: objective.value(y, lam))(x), objective.mask)
     value, full_grad = jax.value_and_grad(objective.value)(x, lam)
     stencil = None
-    if _energy.has_stencil_terms(objective.problem):  # the sweep pool's Hessian, window by window
-        stencil = _hessian.stencil_derivatives(objective, x, lam), objective.derivatives(x, lam)
+    if _energy.has_stencil_terms(objective.problem):  # the solver's Hessian, window by window
+        stencil = objective.derivatives(x, lam), objective.coloured_derivatives(x, lam)
     return objective, x, lam, f, g, h, expected, full_grad, value, stencil
 
 

@@ -15,7 +15,6 @@ import sys
 import textwrap
 import warnings
 
-import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
@@ -378,19 +377,18 @@ def test_engine_is_checked():
         run({"kappa": [0.7]}, engine="vmap")
 
 
-def test_pool_takes_the_window_hessian_where_fd2_has_no_charts():
-    # The pool's advance program assembles fd2's Hessian window by window (tests/test_hessian.py
-    # checks it equals the coloured one); surfaces with charts and the spline keep their own.
-    from elasticurve import _discretisation, _energy, _objective, _sweep_pool
+def test_the_window_hessian_is_taken_where_fd2_has_no_charts():
+    # Objective.derivatives (single solves and the pool alike) assembles fd2's Hessian window by
+    # window (tests/test_hessian.py checks it equals the coloured one); surfaces with charts and
+    # the spline keep their own.
+    from elasticurve import _discretisation, _energy
 
-    def objective(scene, discretisation):
-        problem = _energy.make_problem(scene, NODES, _discretisation.get(discretisation))
-        x0 = jnp.zeros((NODES, 3))
-        return _sweep_pool._stencil_objective(
-            _objective.make_objective(problem, x0, rho=1.0, linear_solver="banded", block_nodes=2))
+    def windowed(scene, discretisation):
+        return _energy.has_stencil_terms(_energy.make_problem(scene, NODES, _discretisation.get(discretisation)))
 
     sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0, length=2.0), ec.Rod(gamma=0.1),
                       tether=(1.0, 0.0), heading=0.5)
-    assert isinstance(objective(template(), "fd2"), _sweep_pool._StencilObjective)
-    assert not isinstance(objective(sphere, "fd2"), _sweep_pool._StencilObjective)
-    assert not isinstance(objective(template(), "spline"), _sweep_pool._StencilObjective)
+    assert windowed(template(), "fd2")
+    assert not windowed(sphere, "fd2")
+    assert not windowed(template(), "spline")
+    assert not windowed(template(), "chebyshev")
