@@ -24,7 +24,10 @@ products (`use_point_hessian(False)`), so both are measured on the same code. (B
 point Hessians were merged the hook went the other way: in runs before 2026-12-15 11:00,
 the coloured rows were the library and the point-Hessian rows the hook.)
 
-Run:  python benchmarks/spline_cost.py [--quick]
+Run:  python benchmarks/spline_cost.py [--quick | --ab]
+      (--ab: the default scene and the saddle helix at 64 nodes, fd2 against the spline's
+      variants, 100 alternating warm calls each; and the torus study of fd2 and spline at
+      16-512 nodes as `ec.solve` runs it; to spline_cost_ab.{md,csv})
       (--quick: 64 nodes, the two helices and the torus study only; to spline_cost_quick.{md,csv})
       python benchmarks/spline_cost.py --source DIR --suffix before   (DIR's elasticurve:
       the variants it has, written to spline_cost_before.{md,csv})
@@ -242,6 +245,104 @@ def torus_study():
     return rows
 
 
+def saddle_helix():
+    """The issue's saddle helix: kbar -1.2, taubar -0.3 on X = (u, v, (u^2 - v^2)/2), heading 0.3."""
+    return ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=-1.2, tau=-0.3),
+                    ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=0.3)
+
+
+# (label, discretisation, module settings) of the A/B table; settings are read at trace time.
+AB_VARIANTS = [
+    ("fd2", "fd2", {}),
+    ("spline (library)", "spline", {}),
+    ("spline, moves of both coordinates (before)", "spline", {(_objective, "RETRACTION_MOVES"): "both"}),
+    ("spline, 1 retraction pass", "spline", {(_objective, "RETRACTION_ITERATIONS"): 1}),
+    ("spline, straight first trial in the quadratic phase", "spline", {(_newton, "STRAIGHT_BELOW"): 1e-3}),
+    ("spline, both of the above", "spline", {(_objective, "RETRACTION_ITERATIONS"): 1,
+                                             (_newton, "STRAIGHT_BELOW"): 1e-3}),
+]
+
+
+def ab_table(calls=100, nodes=64):
+    """Warm solves at `nodes` nodes, the compiled programs of every variant called in turn
+    `calls` times (so load from other sessions falls on all alike); minimum and median."""
+    rows = []
+    for scene_name, scene in (("default scene (cylinder helix 0.7/0.4)", cylinder()),
+                              ("saddle helix -1.2/-0.3, heading 0.3", saddle_helix())):
+        programs = []
+        for label, disc, settings in AB_VARIANTS:
+            jax.clear_caches()
+            saved = {key: getattr(*key) for key in settings}
+            for (module, name), value in settings.items():
+                setattr(module, name, value)
+            options = _solve.make_options(nodes, "newton", disc, scene=scene)
+            compiled = _solve._solve_compiled.lower(scene, None, options=options).compile()
+            for (module, name), value in saved.items():
+                setattr(module, name, value)
+            programs.append((label, compiled, jax.block_until_ready(compiled(scene, None))))
+        times = {label: [] for label, _, _ in programs}
+        for _ in range(calls):
+            for label, compiled, _ in programs:
+                start = time.perf_counter()
+                jax.block_until_ready(compiled(scene, None))
+                times[label].append(time.perf_counter() - start)
+        for label, _, raw in programs:
+            rows.append(dict(table="ab", scene=scene_name, nodes=nodes, variant=label,
+                             iterations=int(raw["iterations"]), status=int(raw["status"]),
+                             energy=float(raw["energy"]), warm_min_ms=1e3 * min(times[label]),
+                             warm_median_ms=1e3 * statistics.median(times[label])))
+            print(rows[-1], flush=True)
+    return rows
+
+
+def torus_branches(node_counts=(16, 32, 64, 128, 256, 512)):
+    """Issue 15's convergence study on the torus with the library's solver, fd2 and spline."""
+    scene = ec.Scene(surfaces.torus(), ec.ReferenceCurve(kappa=1.5, tau=0.2, length=3.0),
+                     ec.Rod(gamma=0.05, nu=0.3), heading=math.pi / 4)
+    rows = []
+    for disc in ("fd2", "spline"):
+        for nodes in node_counts:
+            solution = ec.solve(scene, nodes=nodes, discretisation=disc)
+            rows.append(dict(table="torus", moves=disc, nodes=nodes, energy=float(solution.energy),
+                             iterations=int(solution.iterations), status=int(solution.status)))
+            print(rows[-1], flush=True)
+    return rows
+
+
+def write_ab(ab_rows, torus_rows, stem):
+    os.makedirs(RESULTS, exist_ok=True)
+    rows = ab_rows + torus_rows
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(os.path.join(RESULTS, f"{stem}.csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+    library = os.path.dirname(os.path.abspath(ec.__file__))
+    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}. Other sessions were "
+             "compiling on this 2-core machine at the time (benchmarks ran one at a time under a lock), so "
+             "times may be a little high; the variants' calls alternate, so load falls on all alike.",
+             "", "## Warm solves, 64 nodes (ms: minimum and median of 100 alternating calls)", "",
+             "| scene | variant | iterations | status | energy | warm min | x fd2 | warm median | x fd2 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in ab_rows:
+        fd2 = next(s for s in ab_rows if s["scene"] == r["scene"] and s["variant"] == "fd2")
+        lines.append(f"| {r['scene']} | {r['variant']} | {r['iterations']} | {r['status']} | {r['energy']:.12e} "
+                     f"| {r['warm_min_ms']:.2f} | {r['warm_min_ms'] / fd2['warm_min_ms']:.2f} "
+                     f"| {r['warm_median_ms']:.2f} | {r['warm_median_ms'] / fd2['warm_median_ms']:.2f} |")
+    if torus_rows:
+        counts = list(dict.fromkeys(r["nodes"] for r in torus_rows))
+        lines += ["", "## The torus convergence study (kbar 1.5, taubar 0.2, gamma 0.05, nu 0.3, L 3, heading "
+                  "pi/4; `ec.solve` as a user calls it): energy / iterations / status", "",
+                  "| discretisation | " + " | ".join(f"N={n}" for n in counts) + " |",
+                  "|---|" + "---|" * len(counts)]
+        for disc in dict.fromkeys(r["moves"] for r in torus_rows):
+            cells = [f"{r['energy']:.8e} / {r['iterations']} / {r['status']}"
+                     for r in torus_rows if r["moves"] == disc]
+            lines.append(f"| {disc} | " + " | ".join(cells) + " |")
+    with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+
+
 def write(piece_rows, solve_rows, stem, torus_rows=()):
     os.makedirs(RESULTS, exist_ok=True)
     keys = list(dict.fromkeys(k for r in piece_rows + solve_rows + list(torus_rows) for k in r))
@@ -297,7 +398,13 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--source", help="a checkout whose elasticurve/ to measure (see the module docstring)")
     parser.add_argument("--suffix", default="", help="output name suffix, e.g. before")
+    parser.add_argument("--ab", action="store_true",
+                        help="only the A/B table of warm solves and the torus study of fd2 and spline "
+                             "(to spline_cost_ab.{md,csv})")
     args = parser.parse_args(argv)
+    if args.ab:
+        write_ab(ab_table(), torus_branches(), "spline_cost_ab" + (f"_{args.suffix}" if args.suffix else ""))
+        return
     piece_rows = []
     for nodes in (64,) if args.quick else (64, 1024):
         for name, scene in (("cylinder helix 0.7/0.4", cylinder()), ("saddle helix -1.2/-0.3", saddle())):

@@ -499,6 +499,23 @@ def resample(solution, nodes: int, discretisation: str = DEFAULT_DISCRETISATION)
     return np.stack([np.interp(s_new, s_old, column) for column in columns], axis=1)
 
 
+def node_unit_positions(discretisation, n):
+    """(n,) NumPy: where the n nodes sit on a rod of unit length."""
+    if isinstance(discretisation, Spline):
+        return np.asarray(discretisation._unit_nodes(n))
+    if isinstance(discretisation, Chebyshev):
+        return _chebyshev_unit_nodes(n)
+    return np.linspace(0.0, 1.0, n)
+
+
+def node_weights(discretisation, n):
+    """(n,) the share of the rod's unit length that each node stands for, (p_{i+1} - p_{i-1}) / 2
+    at the nodes' unit positions p (half a spacing at the ends): a lumped mass, the same
+    continuous measure at every node count."""
+    gaps = np.diff(node_unit_positions(discretisation, n))
+    return 0.5 * (np.concatenate([gaps, [0.0]]) + np.concatenate([[0.0], gaps]))
+
+
 def _chebyshev_unit_nodes(n):
     """Chebyshev-Gauss-Lobatto points mapped to [0, 1], increasing."""
     j = np.arange(n)

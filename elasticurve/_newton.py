@@ -5,8 +5,11 @@ mu_pd = PD_SHIFT. Success means the diagonally scaled Hessian D^-1/2 H D^-1/2 ha
 eigenvalue below -PD_SHIFT: the step is the Newton step. Failure means negative
 curvature: the shift grows tenfold until the factorisation succeeds (a modified-Cholesky
 step) and a direction of negative curvature, found by inverse iteration with that factor,
-is added to the step. Without it a symmetric start would stay
-on its saddle for ever: there the gradient vanishes and every damped Newton step is zero.
+is added to the step. Without it a symmetric start would stay on its saddle for ever:
+there the gradient vanishes and every damped Newton step is zero. (INDEFINITE_SHIFT =
+"mass", not the default, shifts by a multiple of -lambda_min of the pencil (H, M) with
+the lumped mass M instead, continuous in the iterate and the same at every node count:
+`_indefinite_mass_step`.)
 A backtracking line search on the quadratic model makes every accepted step decrease the
 objective.
 
@@ -30,8 +33,10 @@ from typing import ClassVar, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _checks, _status
+from . import _discretisation as disc_mod
 
 # Smallest relative shift of the Jacobi-scaled Hessian. Zero modes (symmetries of the
 # surface, such as rotating a curve about the tether on a sphere) sit at rounding level,
@@ -48,6 +53,15 @@ ARMIJO = 1e-4
 MAX_FAILURES = 3
 DEBUG = False
 RETRACT = True
+# The indefinite phase's shift: "jacobi", the search's power of ten of D = |diag H|, or
+# "mass", SHIFT_FACTOR (-lambda_min) of the pencil (H, M), M the lumped mass (continuous in
+# the iterate and the same at every node count; `_indefinite_mass_step`). "mass" keeps
+# issue 15's torus study on one branch with fd2 and the spline, but changes the path of 6
+# tests' solves through indefinite regions (benchmarks/README.md), so it is not the default.
+INDEFINITE_SHIFT = "jacobi"
+SHIFT_FACTOR = 2.0  # the shifted Hessian's smallest eigenvalue is then |lambda_min|
+SHIFT_ROUNDS = 3
+STRAIGHT_BELOW = None
 
 
 class MinimiseResult(NamedTuple):
@@ -69,10 +83,13 @@ def scaling(hessian):
     return jnp.maximum(d, 1e-30 * jnp.max(d) + 1e-300)
 
 
-def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIONS):
+def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIONS, start=None):
     """Inverse iteration with the factor of H + mu D: the direction of most negative
-    curvature of the pencil (H, D), normalised in the D-norm, and its Rayleigh quotient."""
-    start = jnp.sin(jnp.arange(scale.shape[0], dtype=float) * 1.234567 + 0.5) * mask
+    curvature of the pencil (H, D), normalised in the D-norm, and its Rayleigh quotient.
+    `start`: the first vector (default: a fixed oscillation over the unknowns' index)."""
+    if start is None:
+        start = jnp.sin(jnp.arange(scale.shape[0], dtype=float) * 1.234567 + 0.5)
+    start = start * mask
 
     def body(_, y):
         y = factor.solve(scale * y) * mask
@@ -83,13 +100,19 @@ def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIO
     return y, y @ hessian.matvec(y)
 
 
-def damped_factor(hessian, scale):
-    """Factor H + shift D with the smallest shift in PD_SHIFT * 10^k, k = 0, 1, ..., that
-    succeeds. Returns (factor, positive definite at PD_SHIFT?, shift).
+def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0):
+    """Factor H + shift D with the smallest shift in start * growth^k, k = 0, 1, ..., that
+    succeeds. Returns (factor, positive definite at `start`?, shift).
 
-    The smallest working shift exceeds -lambda_min by at most a factor of ten, which keeps
-    inverse iteration with this factor sharply focused on the leftmost eigenvector. One
-    Cholesky in one loop body, so the factorisation is compiled once."""
+    With a `mass` M, the first attempt is still H + start D (the test of positive
+    definiteness) and the later ones are H + mu M, mu = start max(D / M) growth^k (each at
+    least the first attempt's diagonal everywhere); the shift returned is then mu.
+
+    The smallest working shift exceeds -lambda_min by at most a factor of `growth`, which
+    keeps inverse iteration with this factor sharply focused on the leftmost eigenvector.
+    One Cholesky in one loop body, so the factorisation is compiled once."""
+    base = start if mass is None else start * jnp.max(scale / mass)
+    mass = scale if mass is None else mass
 
     def cond(carry):
         _, ok, shift, _ = carry
@@ -97,14 +120,33 @@ def damped_factor(hessian, scale):
 
     def body(carry):
         _, _, shift, attempt = carry
-        shift = jnp.where(attempt == 0, PD_SHIFT, 10.0 * shift)
-        factor, ok = hessian.add_diagonal(shift * scale).cholesky()
+        shift = jnp.where(attempt == 0, start, jnp.where(attempt == 1, base, shift) * growth)
+        diagonal = jnp.where(attempt == 0, start * scale, shift * mass)
+        factor, ok = hessian.add_diagonal(diagonal).cholesky()
         return factor, ok, shift, attempt + 1
 
     factor0 = _identity_factor(hessian)
     factor, _, shift, attempts = jax.lax.while_loop(
         cond, body, (factor0, jnp.asarray(False), jnp.asarray(0.0), jnp.asarray(0)))
     return factor, attempts == 1, shift
+
+
+def smooth_start(objective):
+    """(size,) inverse iteration's first vector: smooth functions of each node's position
+    along the rod (unit length), one per component, so the iterates it produces are the same
+    curves at every node count."""
+    s = disc_mod.node_unit_positions(objective.problem.discretisation, objective.problem.nodes)
+    c = np.arange(objective.components)
+    return jnp.asarray((np.sin(2.1 * s[:, None] + 0.7 + 1.3 * c[None, :])
+                        + 0.5 * np.sin(5.3 * s[:, None] + 0.3 * c[None, :])).reshape(-1))
+
+
+def lumped_mass(objective):
+    """(size,) the share of the rod's unit length each unknown stands for
+    (`_discretisation.node_weights`, repeated over its components): the indefinite phase's
+    shift is a multiple of this, the same continuous measure at every node count."""
+    weights = disc_mod.node_weights(objective.problem.discretisation, objective.problem.nodes)
+    return jnp.asarray(np.repeat(weights, objective.components))
 
 
 def _zeros_like_shapes(tree):
@@ -184,6 +226,44 @@ class Newton(eqx.Module):
         return newton_result(objective, state)
 
 
+def _indefinite_mass_step(objective, hessian, g, scale, mass, factor, pd, stop, shift, step):
+    """INDEFINITE_SHIFT = "mass": (step, leftmost direction, its curvature in the pencil
+    (H, M), the same in (H, D)).
+
+    In the iteration that stops, the certificate's smallest eigenvalue, by inverse
+    iteration with the factor it stopped with (the pencil (H, D) when positive definite,
+    else (H, M)). When H is indefinite the step is -(H + mu M)^-1 g with mu =
+    SHIFT_FACTOR (-lambda_min) of the pencil (H, M), a continuous function of the iterate
+    and the same curve at every node count (a power of ten of the search is neither): with
+    it the torus study of issue 15 stays on one branch. SHIFT_ROUNDS rounds of a factor
+    and inverse iteration with it, each round's shift from the last round's Rayleigh
+    quotient, the first from the search's power of ten (a shift below a tenth of it fails:
+    the search tried it). The inverse iterations start from smooth functions of the node
+    positions (`smooth_start`), the same curves at every node count."""
+    mask = objective.mask
+    start = smooth_start(objective)
+    direction, curvature = jax.lax.cond(
+        stop,
+        lambda: leftmost_direction(factor, hessian, jnp.where(pd, scale, mass), mask, INVERSE_ITERATIONS,
+                                   start),
+        lambda: (jnp.zeros_like(g), jnp.asarray(0.0)))
+
+    def indefinite():
+        def one_round(carry, _):
+            mu, y, _, _ = carry
+            shifted, _, _ = damped_factor(hessian, mass, start=mu, growth=2.0)
+            y, q = leftmost_direction(shifted, hessian, mass, mask, ESCAPE_ITERATIONS, y)
+            return (jnp.maximum(SHIFT_FACTOR * -q, 0.1 * shift), y, q, -shifted.solve(g)), None
+
+        (_, y, q, shifted_step), _ = jax.lax.scan(one_round, (shift, start, jnp.asarray(0.0), step), None,
+                                                  length=SHIFT_ROUNDS)
+        return shifted_step, y, q
+
+    step, direction, curvature = jax.lax.cond(~pd & ~stop, indefinite, lambda: (step, direction, curvature))
+    scaled = jnp.where(pd, curvature, curvature / jnp.maximum(direction @ (scale * direction), 1e-300))
+    return step, direction, curvature, scaled
+
+
 def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     """One Newton iteration from `state`: evaluate, test, step (or stop at x)."""
     mask = objective.mask
@@ -194,7 +274,8 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     g, hessian = g_full * mask, hessian_full.pinned(mask)  # Objective.value_grad_hessian
     finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
     scale = scaling(hessian)
-    factor, pd, shift = damped_factor(hessian, scale)
+    mass = lumped_mass(objective) if INDEFINITE_SHIFT == "mass" else None
+    factor, pd, shift = damped_factor(hessian, scale, mass)
     step = -factor.solve(g)
     decrement_sq = -g @ step
     tolerance = rtol * (jnp.abs(f) + energy_floor)
@@ -219,20 +300,26 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     converged = converged & ~state.just_updated
     stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
 
-    # The leftmost direction: the escape when H is indefinite, and in the iteration that
-    # stops the certificate's smallest eigenvalue, with more inverse iterations. One
-    # inverse iteration in the program serves both (each copy is some 20 compiled kernels).
-    direction, curvature = jax.lax.cond(
-        pd & ~stop,
-        lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
-        lambda: leftmost_direction(factor, hessian, scale, mask,
-                                   jnp.where(stop, INVERSE_ITERATIONS, ESCAPE_ITERATIONS)),
-    )
-    # Negative curvature: add the leftmost direction, pointing downhill. Its length is
-    # a trust radius in the D-norm: first the length whose quadratic model would release
-    # the energy at stake, then twice the length the last line search accepted, so a
-    # slow slide along a nearly flat unstable direction speeds up instead of crawling.
-    use_direction = ~pd & (curvature < -PD_SHIFT)
+    if INDEFINITE_SHIFT == "mass":
+        step, direction, curvature, scaled_curvature = _indefinite_mass_step(
+            objective, hessian, g, scale, mass, factor, pd, stop, shift, step)
+    else:
+        # The leftmost direction: the escape when H is indefinite, and in the iteration that
+        # stops the certificate's smallest eigenvalue, with more inverse iterations. One
+        # inverse iteration in the program serves both (each copy is some 20 compiled kernels).
+        direction, curvature = jax.lax.cond(
+            pd & ~stop,
+            lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
+            lambda: leftmost_direction(factor, hessian, scale, mask,
+                                       jnp.where(stop, INVERSE_ITERATIONS, ESCAPE_ITERATIONS)),
+        )
+        scaled_curvature = curvature
+    # Negative curvature: add the leftmost direction, pointing downhill. Its length is a
+    # trust radius in the pencil's norm (D, or M for "mass"): first the length whose
+    # quadratic model would release the energy at stake, then twice the length the last
+    # line search accepted, so a slow slide along a nearly flat unstable direction speeds
+    # up instead of crawling.
+    use_direction = ~pd & (scaled_curvature < -PD_SHIFT)
     direction = jnp.where(g @ direction > 0, -direction, direction)
     model_size = jnp.sqrt(2.0 * (jnp.abs(f) + energy_floor) / jnp.maximum(-curvature, 1e-300))
     size = jnp.where(state.escape_size > 0, state.escape_size, model_size)
@@ -243,6 +330,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     near_minimum = pd & ((0.5 * decrement_sq <= 1e-6 * (jnp.abs(f) + energy_floor))
                          | state.just_updated)
     rounding = 1e-13 * (jnp.abs(f) + energy_floor)
+    quadratic_phase = pd & (0.5 * decrement_sq <= (STRAIGHT_BELOW or 0.0) * (jnp.abs(f) + energy_floor))
 
     def merit(y):
         # Steps that tear an element (Objective.merit) count as infinitely bad.
@@ -268,7 +356,11 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         straight = x + t * step
         if not RETRACT:
             return t, merit(straight), straight, k + 1
-        retracted = objective.retract(x, t * step)
+        if STRAIGHT_BELOW is None:
+            retracted = objective.retract(x, t * step)
+        else:
+            retracted = jax.lax.cond((k == 0) & quadratic_phase, lambda: straight,
+                                     lambda: objective.retract(x, t * step))
         # One energy evaluation for both trials (vmap traces it once).
         f_straight, f_retracted = jax.vmap(merit)(jnp.stack([straight, retracted]))
         better = jnp.isfinite(f_retracted) & ~(f_retracted >= f_straight)
@@ -315,7 +407,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         g=g,
         decrement_sq=jnp.where(pd, decrement_sq, jnp.inf),
         pd=pd,
-        min_eigenvalue=jnp.where(stop, curvature, state.min_eigenvalue),
+        min_eigenvalue=jnp.where(stop, scaled_curvature, state.min_eigenvalue),
         g_full=g_full,
         hessian_full=hessian_full,
     )
