@@ -28,6 +28,8 @@ Run:  python benchmarks/spline_cost.py [--quick | --ab]
       (--ab: the default scene and the saddle helix at 64 nodes, fd2 against the spline's
       variants, 100 alternating warm calls each; and the torus study of fd2 and spline at
       16-512 nodes as `ec.solve` runs it; to spline_cost_ab.{md,csv})
+      python benchmarks/spline_cost.py --sizes   (the default scene's stages, fd2 against
+      spline: jaxpr equations, XLA kernels, compile CPU; first solves in fresh processes)
       (--quick: 64 nodes, the two helices and the torus study only; to spline_cost_quick.{md,csv})
       python benchmarks/spline_cost.py --source DIR --suffix before   (DIR's elasticurve:
       the variants it has, written to spline_cost_before.{md,csv})
@@ -254,12 +256,13 @@ def saddle_helix():
 # (label, discretisation, module settings) of the A/B table; settings are read at trace time.
 AB_VARIANTS = [
     ("fd2", "fd2", {}),
-    ("spline (library)", "spline", {}),
-    ("spline, moves of both coordinates (before)", "spline", {(_objective, "RETRACTION_MOVES"): "both"}),
-    ("spline, 1 retraction pass", "spline", {(_objective, "RETRACTION_ITERATIONS"): 1}),
-    ("spline, straight first trial in the quadratic phase", "spline", {(_newton, "STRAIGHT_BELOW"): 1e-3}),
-    ("spline, both of the above", "spline", {(_objective, "RETRACTION_ITERATIONS"): 1,
-                                             (_newton, "STRAIGHT_BELOW"): 1e-3}),
+    ("spline (library: moves of both coordinates)", "spline", {}),
+    ("spline, frame moves", "spline", {(_objective, "RETRACTION_MOVES"): "frame"}),
+    ("spline, frame moves, 1 retraction pass", "spline", {(_objective, "RETRACTION_MOVES"): "frame",
+                                                          (_objective, "RETRACTION_ITERATIONS"): 1}),
+    ("spline, tangential moves", "spline", {(_objective, "RETRACTION_MOVES"): "tangent"}),
+    ("spline, tangential moves, 1 retraction pass", "spline", {(_objective, "RETRACTION_MOVES"): "tangent",
+                                                               (_objective, "RETRACTION_ITERATIONS"): 1}),
 ]
 
 
@@ -295,17 +298,40 @@ def ab_table(calls=100, nodes=64):
     return rows
 
 
+# (label, discretisation, module settings) of the torus study.
+TORUS_VARIANTS = [
+    ("fd2 (library)", "fd2", {}),
+    ("fd2, mass shift", "fd2", {(_newton, "INDEFINITE_SHIFT"): "mass"}),
+    ("spline (library)", "spline", {}),
+    ("spline, frame moves", "spline", {(_objective, "RETRACTION_MOVES"): "frame"}),
+    ("spline, mass shift, frame moves", "spline", {(_newton, "INDEFINITE_SHIFT"): "mass",
+                                                   (_objective, "RETRACTION_MOVES"): "frame"}),
+]
+
+
 def torus_branches(node_counts=(16, 32, 64, 128, 256, 512)):
-    """Issue 15's convergence study on the torus with the library's solver, fd2 and spline."""
+    """Issue 15's convergence study on the torus through `ec.solve`, per setting (each with
+    programs of its own: the process's compiled programs are keyed by the source, not by
+    module constants, and this script uses no persistent cache)."""
+    from elasticurve import _programs
+
     scene = ec.Scene(surfaces.torus(), ec.ReferenceCurve(kappa=1.5, tau=0.2, length=3.0),
                      ec.Rod(gamma=0.05, nu=0.3), heading=math.pi / 4)
     rows = []
-    for disc in ("fd2", "spline"):
+    for label, disc, settings in TORUS_VARIANTS:
+        saved = {key: getattr(*key) for key in settings}
+        for (module, name), value in settings.items():
+            setattr(module, name, value)
+        _programs._COMPILED.clear()
+        jax.clear_caches()
         for nodes in node_counts:
             solution = ec.solve(scene, nodes=nodes, discretisation=disc)
-            rows.append(dict(table="torus", moves=disc, nodes=nodes, energy=float(solution.energy),
+            rows.append(dict(table="torus", moves=label, nodes=nodes, energy=float(solution.energy),
                              iterations=int(solution.iterations), status=int(solution.status)))
             print(rows[-1], flush=True)
+        for (module, name), value in saved.items():
+            setattr(module, name, value)
+        _programs._COMPILED.clear()
     return rows
 
 
@@ -333,12 +359,101 @@ def write_ab(ab_rows, torus_rows, stem):
         counts = list(dict.fromkeys(r["nodes"] for r in torus_rows))
         lines += ["", "## The torus convergence study (kbar 1.5, taubar 0.2, gamma 0.05, nu 0.3, L 3, heading "
                   "pi/4; `ec.solve` as a user calls it): energy / iterations / status", "",
-                  "| discretisation | " + " | ".join(f"N={n}" for n in counts) + " |",
+                  "| setting | " + " | ".join(f"N={n}" for n in counts) + " |",
                   "|---|" + "---|" * len(counts)]
         for disc in dict.fromkeys(r["moves"] for r in torus_rows):
             cells = [f"{r['energy']:.8e} / {r['iterations']} / {r['status']}"
                      for r in torus_rows if r["moves"] == disc]
             lines.append(f"| {disc} | " + " | ".join(cells) + " |")
+    with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+
+
+FIRST_SOLVE = r"""
+import math, sys, time
+t0, c0 = time.perf_counter(), time.process_time()
+import elasticurve as ec
+scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1),
+                 tether=(0.0, 0.0), heading=math.atan2(0.7, 0.4))
+t1, c1 = time.perf_counter(), time.process_time()
+solution = ec.solve(scene, nodes=64, discretisation=sys.argv[1])
+t2, c2 = time.perf_counter(), time.process_time()
+print(t2 - t1, c2 - c1, int(solution.iterations))
+"""
+
+
+def program_sizes(repeats=2):
+    """The default scene's three stages at 64 nodes, fd2 against spline: jaxpr equations
+    (nested ones included, as compile_time.py counts them), XLA's kernels (fusions) and the
+    compile's CPU time in this process; then the first `ec.solve` in fresh processes with no
+    persistent cache (wall and CPU time), `repeats` of each, alternating."""
+    import functools
+    import subprocess
+    import tempfile
+
+    from compile_time import count_equations
+
+    from elasticurve import _compilation
+
+    rows = []
+    scene = cylinder()
+    for disc in ("fd2", "spline"):
+        options = _solve.make_options(64, "newton", disc, scene=scene)
+        start_o, minimise_o, report_o = _solve._stage_options(options)
+        x0 = jnp.asarray(_solve.start_nodes(scene, start_o))
+        problem, _ = _solve._objective_of(scene, x0, minimise_o)
+        result = _solve.minimise(problem, x0, minimise_o)
+        stages = [("start", functools.partial(_solve.problem_and_start, options=start_o), (scene,)),
+                  ("minimise", functools.partial(_solve.minimise, options=minimise_o), (problem, x0)),
+                  ("report", functools.partial(_solve.report, options=report_o),
+                   (problem, jnp.asarray(True), result))]
+        for stage, fn, args in stages:
+            equations = count_equations(jax.make_jaxpr(fn)(*args).jaxpr)
+            cpu = time.process_time()
+            compiled = _compilation.jit(fn).lower(*args).compile()
+            rows.append(dict(table="sizes", variant=disc, stage=stage, equations=equations,
+                             kernels=compiled.as_text().count(" fusion("), compile_cpu_s=time.process_time() - cpu))
+            print(rows[-1], flush=True)
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(ec.__file__))))
+    env.pop("ELASTICURVE_CACHE_DIR", None)
+    for _ in range(repeats):
+        for disc in ("fd2", "spline"):
+            out = subprocess.run([sys.executable, "-c", FIRST_SOLVE, disc], capture_output=True, text=True,
+                                 env=env, cwd=tempfile.gettempdir(), check=True).stdout.split()
+            rows.append(dict(table="first solve", variant=disc, wall_s=float(out[0]), cpu_s=float(out[1]),
+                             iterations=int(out[2])))
+            print(rows[-1], flush=True)
+    return rows
+
+
+def write_sizes(rows, stem):
+    os.makedirs(RESULTS, exist_ok=True)
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(os.path.join(RESULTS, f"{stem}.csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+    library = os.path.dirname(os.path.abspath(ec.__file__))
+    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}. Other sessions were "
+             "compiling on this 2-core machine at the time (benchmarks ran one at a time under a lock), so "
+             "CPU times may be a little high; the counts are exact.", "",
+             "## The default scene's stages at 64 nodes", "",
+             "| stage | fd2 equations | spline equations | fd2 kernels | spline kernels | x fd2 | fd2 compile CPU (s) "
+             "| spline compile CPU (s) |", "|---|---|---|---|---|---|---|---|"]
+    sizes = [r for r in rows if r["table"] == "sizes"]
+    for stage in dict.fromkeys(r["stage"] for r in sizes):
+        a, b = (next(r for r in sizes if r["stage"] == stage and r["variant"] == d) for d in ("fd2", "spline"))
+        lines.append(f"| {stage} | {a['equations']} | {b['equations']} | {a['kernels']} | {b['kernels']} "
+                     f"| {b['kernels'] / a['kernels']:.2f} | {a['compile_cpu_s']:.2f} | {b['compile_cpu_s']:.2f} |")
+    total = {d: [sum(r[k] for r in sizes if r["variant"] == d) for k in ("equations", "kernels", "compile_cpu_s")]
+             for d in ("fd2", "spline")}
+    lines.append(f"| all three | {total['fd2'][0]} | {total['spline'][0]} | {total['fd2'][1]} | {total['spline'][1]} "
+                 f"| {total['spline'][1] / total['fd2'][1]:.2f} | {total['fd2'][2]:.2f} | {total['spline'][2]:.2f} |")
+    lines += ["", "## The first `ec.solve` of the default scene in a fresh process, no persistent cache", "",
+              "| discretisation | wall (s) | CPU (s) | iterations |", "|---|---|---|---|"]
+    for r in rows:
+        if r["table"] == "first solve":
+            lines.append(f"| {r['variant']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['iterations']} |")
     with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
 
@@ -401,7 +516,12 @@ def main(argv=None):
     parser.add_argument("--ab", action="store_true",
                         help="only the A/B table of warm solves and the torus study of fd2 and spline "
                              "(to spline_cost_ab.{md,csv})")
+    parser.add_argument("--sizes", action="store_true",
+                        help="only the program sizes and first solves of fd2 and spline (spline_cost_sizes.*)")
     args = parser.parse_args(argv)
+    if args.sizes:
+        write_sizes(program_sizes(), "spline_cost_sizes")
+        return
     if args.ab:
         write_ab(ab_table(), torus_branches(), "spline_cost_ab" + (f"_{args.suffix}" if args.suffix else ""))
         return

@@ -9,7 +9,7 @@ inextensible stretch within 1e-8 of 1.
 Run:  python benchmarks/stability.py [--quick] [--discretisation spline --name stability_spline]
       [--point-hessian]   (the spline's point Hessians; the library's own way since they were
       merged, kept for runs of older checkouts)  [--retraction-moves both|tangent|frame]
-      [--indefinite-shift jacobi|mass]   (_newton.INDEFINITE_SHIFT)
+      [--indefinite-shift jacobi|mass]   (_newton.INDEFINITE_SHIFT)  [--retraction-passes K]
 """
 
 from __future__ import annotations
@@ -120,7 +120,14 @@ def main(argv=None):
                         help="spline: how the retraction moves the control points at the Gauss points")
     parser.add_argument("--indefinite-shift", choices=("jacobi", "mass"), default=None,
                         help="Newton's shift where H is indefinite (_newton.INDEFINITE_SHIFT)")
+    parser.add_argument("--retraction-passes", type=int, default=None,
+                        help="spline: Gauss-Newton passes of the retraction at the Gauss points "
+                             "(_objective.RETRACTION_ITERATIONS)")
     args = parser.parse_args(argv)
+    if args.retraction_passes:
+        from elasticurve import _objective
+
+        _objective.RETRACTION_ITERATIONS = args.retraction_passes
     if args.indefinite_shift:
         from elasticurve import _newton
 
@@ -166,10 +173,12 @@ def main(argv=None):
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows, args.name, disc, args.point_hessian, args.retraction_moves, args.indefinite_shift)
+    write_markdown(rows, args.name, disc, args.point_hessian, args.retraction_moves, args.indefinite_shift,
+                   args.retraction_passes)
 
 
-def write_markdown(rows, name="stability", discretisation=None, point_hessian=False, moves=None, shift=None):
+def write_markdown(rows, name="stability", discretisation=None, point_hessian=False, moves=None, shift=None,
+                   passes=None):
     lines = ["| scene | N | converged | iterations | time (ms) | energy | grad norm | H/K residual | stretch range |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -197,7 +206,8 @@ def write_markdown(rows, name="stability", discretisation=None, point_hessian=Fa
     header = [f"Discretisation: {discretisation or 'the default (' + _discretisation.DEFAULT_DISCRETISATION + ')'}"
               + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else "")
               + (f"; retraction moves {moves}" if moves else "")
-              + (f"; Newton's indefinite shift {shift}" if shift else ""),
+              + (f"; Newton's indefinite shift {shift}" if shift else "")
+              + (f"; {passes} retraction pass(es) at the Gauss points" if passes else ""),
               "", f"Library measured: {os.path.dirname(os.path.abspath(ec.__file__))}; run "
               f"{time.strftime('%Y-%m-%d %H:%M')}. Other sessions were compiling on this 2-core machine at the "
               "time (benchmarks ran one at a time under a lock), so times may be a little high.", ""]

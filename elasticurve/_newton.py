@@ -61,7 +61,6 @@ RETRACT = True
 INDEFINITE_SHIFT = "jacobi"
 SHIFT_FACTOR = 2.0  # the shifted Hessian's smallest eigenvalue is then |lambda_min|
 SHIFT_ROUNDS = 3
-STRAIGHT_BELOW = None
 
 
 class MinimiseResult(NamedTuple):
@@ -226,7 +225,7 @@ class Newton(eqx.Module):
         return newton_result(objective, state)
 
 
-def _indefinite_mass_step(objective, hessian, g, scale, mass, factor, pd, stop, shift, step):
+def _indefinite_mass_step(mask, start, hessian, g, scale, mass, factor, pd, stop, shift, step):
     """INDEFINITE_SHIFT = "mass": (step, leftmost direction, its curvature in the pencil
     (H, M), the same in (H, D)).
 
@@ -238,10 +237,8 @@ def _indefinite_mass_step(objective, hessian, g, scale, mass, factor, pd, stop, 
     it the torus study of issue 15 stays on one branch. SHIFT_ROUNDS rounds of a factor
     and inverse iteration with it, each round's shift from the last round's Rayleigh
     quotient, the first from the search's power of ten (a shift below a tenth of it fails:
-    the search tried it). The inverse iterations start from smooth functions of the node
-    positions (`smooth_start`), the same curves at every node count."""
-    mask = objective.mask
-    start = smooth_start(objective)
+    the search tried it). The inverse iterations start from `start` (`smooth_start`:
+    smooth functions of the node positions, the same curves at every node count)."""
     direction, curvature = jax.lax.cond(
         stop,
         lambda: leftmost_direction(factor, hessian, jnp.where(pd, scale, mass), mask, INVERSE_ITERATIONS,
@@ -302,7 +299,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
 
     if INDEFINITE_SHIFT == "mass":
         step, direction, curvature, scaled_curvature = _indefinite_mass_step(
-            objective, hessian, g, scale, mass, factor, pd, stop, shift, step)
+            mask, smooth_start(objective), hessian, g, scale, mass, factor, pd, stop, shift, step)
     else:
         # The leftmost direction: the escape when H is indefinite, and in the iteration that
         # stops the certificate's smallest eigenvalue, with more inverse iterations. One
@@ -330,7 +327,6 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     near_minimum = pd & ((0.5 * decrement_sq <= 1e-6 * (jnp.abs(f) + energy_floor))
                          | state.just_updated)
     rounding = 1e-13 * (jnp.abs(f) + energy_floor)
-    quadratic_phase = pd & (0.5 * decrement_sq <= (STRAIGHT_BELOW or 0.0) * (jnp.abs(f) + energy_floor))
 
     def merit(y):
         # Steps that tear an element (Objective.merit) count as infinitely bad.
@@ -356,11 +352,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         straight = x + t * step
         if not RETRACT:
             return t, merit(straight), straight, k + 1
-        if STRAIGHT_BELOW is None:
-            retracted = objective.retract(x, t * step)
-        else:
-            retracted = jax.lax.cond((k == 0) & quadratic_phase, lambda: straight,
-                                     lambda: objective.retract(x, t * step))
+        retracted = objective.retract(x, t * step)
         # One energy evaluation for both trials (vmap traces it once).
         f_straight, f_retracted = jax.vmap(merit)(jnp.stack([straight, retracted]))
         better = jnp.isfinite(f_retracted) & ~(f_retracted >= f_straight)

@@ -132,6 +132,45 @@ def test_leftmost_direction_of_the_scaled_masked_pencil():
     assert abs(float(np.sum(d * y[2:] * expected))) == pytest.approx(1.0, abs=1e-6)
 
 
+def test_mass_shift_step_is_continuous_in_the_pencil_of_the_lumped_mass():
+    # INDEFINITE_SHIFT = "mass": the step where H is indefinite is -(H + 2 |lambda| M)^-1 g,
+    # lambda the leftmost eigenvalue of H v = lambda M v on the free unknowns, whatever power
+    # of ten the search found; the direction is that pencil's eigenvector, M-normalised.
+    rng = np.random.default_rng(2)
+    n, block = 12, 3
+    a = rng.normal(size=(n, n))
+    band = np.abs(np.arange(n)[:, None] // block - np.arange(n)[None, :] // block) <= 1
+    m = np.where(band, a + a.T, 0.0) + np.diag(rng.uniform(1.0, 20.0, size=n))
+    mask = np.ones(n)
+    mask[:2] = 0.0
+    m = mask[:, None] * m * mask[None, :] + np.diag(1.0 - mask)
+    hessian = as_block_tridiagonal(m, block)
+    scale = _newton.scaling(hessian)
+    mass = jnp.asarray(rng.uniform(0.5, 2.0, size=n))
+    w = np.asarray(mass)[2:]
+    values, vectors = np.linalg.eigh(m[2:, 2:] / np.sqrt(np.outer(w, w)))
+    assert values[0] < 0.0
+    factor, pd, shift = _newton.damped_factor(hessian, scale, mass)
+    assert not bool(pd)
+    assert -values[0] < float(shift) <= -10.0 * values[0]  # the search's power of ten
+    g = jnp.asarray(rng.normal(size=n) * mask)
+    search_step = -factor.solve(g)
+    start = jnp.asarray(np.sin(np.arange(n) * 0.7 + 0.2))
+    step, y, q, scaled = _newton._indefinite_mass_step(
+        jnp.asarray(mask), start, hessian, g, scale, mass, factor, pd, jnp.asarray(False), shift, search_step)
+    assert float(q) == pytest.approx(values[0], rel=1e-6)
+    expected = np.zeros(n)
+    expected[2:] = -np.linalg.solve(m[2:, 2:] + _newton.SHIFT_FACTOR * -values[0] * np.diag(w), np.asarray(g)[2:])
+    # the last round's shift comes from the round before's Rayleigh quotient
+    np.testing.assert_allclose(np.asarray(step), expected, rtol=1e-5, atol=1e-5 * np.max(np.abs(expected)))
+    assert np.max(np.abs(np.asarray(search_step) - expected)) > 1e-3 * np.max(np.abs(expected))
+    y = np.asarray(y)
+    assert float(np.sum(w * y[2:] ** 2)) == pytest.approx(1.0, rel=1e-12)
+    assert abs(float(np.sum(w * y[2:] * vectors[:, 0] / np.sqrt(w)))) == pytest.approx(1.0, abs=1e-6)
+    d = np.asarray(scale)
+    assert float(scaled) == pytest.approx(float(q) / float(np.sum(d * y**2)), rel=1e-12)
+
+
 def test_damped_factor_of_a_positive_definite_matrix_is_unshifted():
     q = orthogonal(EIGENVALUES.size, seed=3)
     m = q @ np.diag(np.abs(EIGENVALUES) + 0.01) @ q.T
