@@ -373,6 +373,8 @@ FIRST_SOLVE = r"""
 import math, sys, time
 t0, c0 = time.perf_counter(), time.process_time()
 import elasticurve as ec
+import jax
+jax.config.update("jax_enable_x64", True)
 scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1),
                  tether=(0.0, 0.0), heading=math.atan2(0.7, 0.4))
 t1, c1 = time.perf_counter(), time.process_time()

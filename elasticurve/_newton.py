@@ -110,17 +110,19 @@ def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0):
     The smallest working shift exceeds -lambda_min by at most a factor of `growth`, which
     keeps inverse iteration with this factor sharply focused on the leftmost eigenvector.
     One Cholesky in one loop body, so the factorisation is compiled once."""
-    base = start if mass is None else start * jnp.max(scale / mass)
-    mass = scale if mass is None else mass
-
     def cond(carry):
         _, ok, shift, _ = carry
         return ~ok & (shift < 1e30)
 
     def body(carry):
         _, _, shift, attempt = carry
-        shift = jnp.where(attempt == 0, start, jnp.where(attempt == 1, base, shift) * growth)
-        diagonal = jnp.where(attempt == 0, start * scale, shift * mass)
+        if mass is None:
+            shift = jnp.where(attempt == 0, start, growth * shift)
+            diagonal = shift * scale
+        else:
+            base = start * jnp.max(scale / mass)
+            shift = jnp.where(attempt == 0, start, jnp.where(attempt == 1, base, shift) * growth)
+            diagonal = jnp.where(attempt == 0, start * scale, shift * mass)
         factor, ok = hessian.add_diagonal(diagonal).cholesky()
         return factor, ok, shift, attempt + 1
 
