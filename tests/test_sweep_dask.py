@@ -32,6 +32,9 @@ def client():
     cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1",
                                        dashboard_address=None, silence_logs=40)
     with distributed.Client(cluster) as client:
+        # Both worker processes up before the first sweep: a chunk submitted while one is
+        # still starting goes to the other (seen once: both chunks on one worker).
+        client.wait_for_workers(2, timeout=120)
         yield client
     cluster.close()
 
