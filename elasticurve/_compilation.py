@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import os
+import threading
 
 FLAG = "--xla_cpu_use_fusion_emitters=false"
 # jaxlib releases whose XLA is known to accept the flag (an unknown flag aborts XLA).
@@ -61,6 +62,7 @@ COMPILER_OPTIONS = _compiler_options()
 
 _LAPACK_MODULES = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
 _lapack_loaded = False
+_lapack_lock = threading.Lock()  # sweep threads may make their first calls at once
 
 
 def load_lapack_kernels() -> None:
@@ -77,7 +79,15 @@ def load_lapack_kernels() -> None:
     global _lapack_loaded
     if _lapack_loaded:
         return
-    _lapack_loaded = True
+    with _lapack_lock:  # a second thread waits until the first has handed jaxlib the kernels
+        if not _lapack_loaded:
+            try:
+                _load_lapack_modules()
+            finally:
+                _lapack_loaded = True
+
+
+def _load_lapack_modules() -> None:
     import sys
 
     if not _jaxlib_tested() or any(name in sys.modules for name in ("scipy.linalg", *_LAPACK_MODULES)):
