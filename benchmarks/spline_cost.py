@@ -60,8 +60,6 @@ jax.config.update("jax_enable_x64", True)
 
 from elasticurve import _discretisation as disc_mod  # noqa: E402
 from elasticurve import _newton, _objective, _solve, surfaces  # noqa: E402
-from elasticurve._hessian import banded_hessian  # noqa: E402
-from elasticurve._linalg import Dense  # noqa: E402
 
 try:
     from elasticurve import _spline_hessian  # noqa: E402
@@ -78,16 +76,16 @@ def _point_derivatives(self, x, lam):
     return _LIBRARY(self, x, lam)
 
 
+# The generic path for banded schemes (a checkout before it had a name: its derivatives were it).
+_COLOURED = getattr(_objective.Objective, "coloured_derivatives", _LIBRARY)
+
+
 def _coloured_derivatives(self, x, lam):
-    """`Objective.derivatives` by the generic path for banded schemes: 21 coloured
-    Hessian-vector products of the whole energy (`_hessian.banded_hessian`)."""
-    disc = self.problem.discretisation
-    if not isinstance(disc, disc_mod.Spline):
+    """`Objective.derivatives` of a spline by the generic path for banded schemes: 21
+    coloured Hessian-vector products of the whole energy (`_hessian.banded_hessian`)."""
+    if not isinstance(self.problem.discretisation, disc_mod.Spline):
         return _LIBRARY(self, x, lam)
-    value_and_grad = jax.value_and_grad(lambda y: self._value_of_nodes(self._node_array(y), lam))
-    primal, banded = banded_hessian(value_and_grad, x, jnp.ones_like(self.mask), disc.bandwidth,
-                                    max(self.block_nodes, disc.bandwidth), self.components)
-    return primal, Dense(banded.to_dense()) if self.linear_solver == "dense" else banded
+    return _COLOURED(self, x, lam)
 
 
 def use_point_hessian(on):
@@ -335,18 +333,27 @@ def torus_branches(node_counts=(16, 32, 64, 128, 256, 512)):
     return rows
 
 
-def write_ab(ab_rows, torus_rows, stem):
+def _write_csv(rows, stem):
+    """rows (dicts) to results/STEM.csv, the columns in the order they first appear."""
     os.makedirs(RESULTS, exist_ok=True)
-    rows = ab_rows + torus_rows
     keys = list(dict.fromkeys(k for r in rows for k in r))
     with open(os.path.join(RESULTS, f"{stem}.csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=keys)
         writer.writeheader()
         writer.writerows(rows)
+
+
+def _preamble(caveat):
+    """The markdown's first line: which library was measured, when, and the machine's load."""
     library = os.path.dirname(os.path.abspath(ec.__file__))
-    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}. Other sessions were "
-             "compiling on this 2-core machine at the time (benchmarks ran one at a time under a lock), so "
-             "times may be a little high; the variants' calls alternate, so load falls on all alike.",
+    return (f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}. Other sessions were "
+            "compiling on this 2-core machine at the time (benchmarks ran one at a time under a lock), so "
+            + caveat)
+
+
+def write_ab(ab_rows, torus_rows, stem):
+    _write_csv(ab_rows + torus_rows, stem)
+    lines = [_preamble("times may be a little high; the variants' calls alternate, so load falls on all alike."),
              "", "## Warm solves, 64 nodes (ms: minimum and median of 100 alternating calls)", "",
              "| scene | variant | iterations | status | energy | warm min | x fd2 | warm median | x fd2 |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -429,16 +436,8 @@ def program_sizes(repeats=2):
 
 
 def write_sizes(rows, stem):
-    os.makedirs(RESULTS, exist_ok=True)
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    with open(os.path.join(RESULTS, f"{stem}.csv"), "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(rows)
-    library = os.path.dirname(os.path.abspath(ec.__file__))
-    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}. Other sessions were "
-             "compiling on this 2-core machine at the time (benchmarks ran one at a time under a lock), so "
-             "CPU times may be a little high; the counts are exact.", "",
+    _write_csv(rows, stem)
+    lines = [_preamble("CPU times may be a little high; the counts are exact."), "",
              "## The default scene's stages at 64 nodes", "",
              "| stage | fd2 equations | spline equations | fd2 kernels | spline kernels | x fd2 | fd2 compile CPU (s) "
              "| spline compile CPU (s) |", "|---|---|---|---|---|---|---|---|"]
@@ -461,17 +460,9 @@ def write_sizes(rows, stem):
 
 
 def write(piece_rows, solve_rows, stem, torus_rows=()):
-    os.makedirs(RESULTS, exist_ok=True)
-    keys = list(dict.fromkeys(k for r in piece_rows + solve_rows + list(torus_rows) for k in r))
-    with open(os.path.join(RESULTS, f"{stem}.csv"), "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(piece_rows + solve_rows + list(torus_rows))
+    _write_csv(piece_rows + solve_rows + list(torus_rows), stem)
     columns = [k for k in dict.fromkeys(k for r in piece_rows for k in r) if k not in ("table",)]
-    library = os.path.dirname(os.path.abspath(ec.__file__))
-    lines = [f"Library measured: {library}; run {time.strftime('%Y-%m-%d %H:%M')}. Other sessions were "
-             "compiling on this 2-core machine at the time (benchmarks ran one at a time under a lock), so "
-             "times may be a little high.",
+    lines = [_preamble("times may be a little high."),
              "", "## One iteration's pieces (ms; jaxpr equation counts)", "",
              "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in piece_rows:
