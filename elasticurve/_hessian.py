@@ -36,27 +36,32 @@ def dense_hessian(value_and_grad_fn, x, mask):
     return primal, Dense(matrix)
 
 
+def _block_entries(k, block_nodes, components, row_offset):
+    """(i, j, a, b), each of shape (K, g, C, g, C): for every entry of the K blocks of
+    g x g nodes (diagonal blocks with row_offset 0, the blocks below them with g), its row
+    node i and component a, column node j and component b."""
+    g = block_nodes
+    kb = np.arange(k)[:, None, None, None, None]
+    il, comp = np.arange(g), np.arange(components)
+    i = kb * g + row_offset + il[None, :, None, None, None]
+    j = kb * g + il[None, None, None, :, None]
+    a = comp[None, None, :, None, None]
+    b = comp[None, None, None, None, :]
+    shape = (k, g, components, g, components)
+    return tuple(np.broadcast_to(z, shape) for z in (i, j, a, b))
+
+
 def _block_indices(n, bandwidth, block_nodes, components):
     """Gather indices that read block-tridiagonal blocks out of coloured HVPs."""
     colours = 2 * bandwidth + 1
-    g = block_nodes
-    k = -(-n // g)
-    il = np.arange(g)
-    comp = np.arange(components)
+    k = -(-n // block_nodes)
 
     def table(row_offset):
-        # shape (K, g, 3, g, 3): row node i, row comp a, column node j, column comp b
-        kb = np.arange(k)[:, None, None, None, None]
-        i = kb * g + row_offset + il[None, :, None, None, None]
-        j = kb * g + il[None, None, None, :, None]
-        a = comp[None, None, :, None, None]
-        b = comp[None, None, None, None, :]
-        shape = (k, g, components, g, components)
-        i, j, a, b = (np.broadcast_to(z, shape) for z in (i, j, a, b))
+        i, j, a, b = _block_entries(k, block_nodes, components, row_offset)
         valid = (np.abs(i - j) <= bandwidth) & (i < n) & (j < n)
         return (j % colours, b, np.minimum(i, n - 1), a, valid, i, j)
 
-    return table(0), table(g), k
+    return table(0), table(block_nodes), k
 
 
 def colour_tangents(colours: int, nodes: int, components: int):
@@ -116,18 +121,10 @@ def _window_table(n, block_nodes, components):
     k = -(-n // g)
     windows = n - 1
     hessian_zero, gradient_zero = windows * (3 * c) ** 2, windows * 3 * c
-    il = np.arange(g)
-    comp = np.arange(c)
 
     def table(row_offset):
-        kb = np.arange(k)[:, None, None, None, None]
-        i = kb * g + row_offset + il[None, :, None, None, None]
-        j = kb * g + il[None, None, None, :, None]
-        a = comp[None, None, :, None, None]
-        b = comp[None, None, None, None, :]
-        shape = (k, g, c, g, c)
-        i, j, a, b = (np.broadcast_to(z, shape) for z in (i, j, a, b))
-        out = np.full(shape + (3,), hessian_zero)
+        i, j, a, b = _block_entries(k, g, c, row_offset)
+        out = np.full(i.shape + (3,), hessian_zero)
         for slot in range(3):
             w = np.maximum(i, j) - 2 + slot
             ok = (w >= 0) & (w < windows) & (w <= np.minimum(i, j)) & (i < n) & (j < n)
@@ -135,7 +132,7 @@ def _window_table(n, block_nodes, components):
             out[..., slot] = np.where(ok, flat, hessian_zero)
         return out.reshape(k, g * c, g * c, 3)
 
-    node, a = np.repeat(np.arange(n), c), np.tile(comp, n)
+    node, a = np.repeat(np.arange(n), c), np.tile(np.arange(c), n)
     gradient = np.full((n * c, 3), gradient_zero)
     for slot in range(3):
         w = node - slot
