@@ -104,11 +104,10 @@ def as_block_tridiagonal(m, block):
     return BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), m.shape[0])
 
 
-def test_leftmost_direction_of_the_scaled_masked_pencil():
-    # As in the solver: a block-tridiagonal Hessian with identity rows on two pinned unknowns, Jacobi
-    # scale D = |diag H|. The answer is the leftmost eigenpair of H v = lambda D v on the free unknowns.
-    rng = np.random.default_rng(2)
-    n, block = 12, 3
+def pinned_banded_matrix(rng, n=12, block=3):
+    """As in the solver: a random symmetric block-tridiagonal matrix (blocks of `block`
+    unknowns) with identity rows on two pinned unknowns, and its Jacobi scale D = |diag H|.
+    Returns (n, the dense matrix, mask, BlockTridiagonal, D)."""
     a = rng.normal(size=(n, n))
     band = np.abs(np.arange(n)[:, None] // block - np.arange(n)[None, :] // block) <= 1
     m = np.where(band, a + a.T, 0.0) + np.diag(rng.uniform(1.0, 20.0, size=n))
@@ -116,7 +115,14 @@ def test_leftmost_direction_of_the_scaled_masked_pencil():
     mask[:2] = 0.0
     m = mask[:, None] * m * mask[None, :] + np.diag(1.0 - mask)
     hessian = as_block_tridiagonal(m, block)
-    scale = _newton.scaling(hessian)
+    return n, m, mask, hessian, _newton.scaling(hessian)
+
+
+def test_leftmost_direction_of_the_scaled_masked_pencil():
+    # As in the solver: a block-tridiagonal Hessian with identity rows on two pinned unknowns, Jacobi
+    # scale D = |diag H|. The answer is the leftmost eigenpair of H v = lambda D v on the free unknowns.
+    rng = np.random.default_rng(2)
+    n, m, mask, hessian, scale = pinned_banded_matrix(rng)
     d = np.asarray(scale)[2:]
     scaled = m[2:, 2:] / np.sqrt(np.outer(d, d))
     values, vectors = np.linalg.eigh(scaled)
@@ -137,15 +143,7 @@ def test_mass_shift_step_is_continuous_in_the_pencil_of_the_lumped_mass():
     # lambda the leftmost eigenvalue of H v = lambda M v on the free unknowns, whatever power
     # of ten the search found; the direction is that pencil's eigenvector, M-normalised.
     rng = np.random.default_rng(2)
-    n, block = 12, 3
-    a = rng.normal(size=(n, n))
-    band = np.abs(np.arange(n)[:, None] // block - np.arange(n)[None, :] // block) <= 1
-    m = np.where(band, a + a.T, 0.0) + np.diag(rng.uniform(1.0, 20.0, size=n))
-    mask = np.ones(n)
-    mask[:2] = 0.0
-    m = mask[:, None] * m * mask[None, :] + np.diag(1.0 - mask)
-    hessian = as_block_tridiagonal(m, block)
-    scale = _newton.scaling(hessian)
+    n, m, mask, hessian, scale = pinned_banded_matrix(rng)
     mass = jnp.asarray(rng.uniform(0.5, 2.0, size=n))
     w = np.asarray(mass)[2:]
     values, vectors = np.linalg.eigh(m[2:, 2:] / np.sqrt(np.outer(w, w)))
