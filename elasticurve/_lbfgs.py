@@ -51,6 +51,7 @@ from ._newton import (
     damped_factor,
     leftmost_direction,
     scaling,
+    strong_types,
 )
 
 DEBUG = False
@@ -99,7 +100,7 @@ class LBFGS(eqx.Module):
 
     def step(self, objective, state):
         with jax.numpy_dtype_promotion("standard"):
-            return lbfgs_cycle(objective, state, self)
+            return strong_types(lbfgs_cycle(objective, state, self))
 
     def done(self, state):
         return state.done
@@ -164,12 +165,12 @@ def lbfgs_init(objective, x0, lam0, lbfgs: LBFGS) -> LbfgsState:
     factor = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda h: h.cholesky()[0], hessian))
     z0 = jnp.zeros_like(x0)
     zero, false = jnp.asarray(0), jnp.asarray(False)
-    return LbfgsState(
+    return strong_types(LbfgsState(
         anchor=x0, factor=factor, z=z0, lam=lam0, opt_state=_optax_lbfgs(lbfgs).init(z0), iteration=zero,
         refreshes=zero, cycle_value=jnp.asarray(jnp.inf), cycle_steps=zero, window_start=zero,
         window_measure=jnp.asarray(jnp.inf), cycle_over=false, nonfinite=false, done=false,
         status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0), g=z0, decrement_sq=jnp.asarray(0.0),
-        pd=false, hessian=hessian, g_full=z0, hessian_full=hessian)
+        pd=false, hessian=hessian, g_full=z0, hessian_full=hessian))
 
 
 def _refresh(objective, state: LbfgsState, lbfgs: LBFGS) -> LbfgsState:

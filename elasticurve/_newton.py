@@ -150,6 +150,14 @@ def lumped_mass(objective):
     return jnp.asarray(np.repeat(weights, objective.components))
 
 
+def strong_types(state):
+    """`state` with no weakly typed leaf. A literal (jnp.asarray(0.0)) is weakly typed and
+    an iteration's arithmetic is not, so a state from `init` and one from `step` would be
+    two input types: whoever steps a solve under their own `jit` (a paused solve, a test)
+    would compile each step program twice. The conversions vanish in XLA."""
+    return jax.tree_util.tree_map(lambda leaf: jax.lax.convert_element_type(leaf, leaf.dtype), state)
+
+
 def _zeros_like_shapes(tree):
     """Placeholders for loop carries (the loops overwrite them before use)."""
     return jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), tree)
@@ -218,7 +226,7 @@ class Newton(eqx.Module):
         return newton_init(objective, x0, lam0)
 
     def step(self, objective, state):
-        return newton_step(objective, state, self)
+        return strong_types(newton_step(objective, state, self))
 
     def done(self, state):
         return state.done
@@ -410,7 +418,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
 def newton_init(objective, x0, lam0) -> NewtonState:
     """The state before the first iteration (a paused solve is resumed from its state)."""
     hessian = objective.hessian_placeholder()
-    return NewtonState(
+    return strong_types(NewtonState(
         x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(0),
         just_updated=jnp.asarray(False), escape_size=jnp.asarray(0.0),
         done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
@@ -418,7 +426,7 @@ def newton_init(objective, x0, lam0) -> NewtonState:
         min_eigenvalue=jnp.asarray(0.0),
         g_full=jnp.zeros_like(x0),
         hessian_full=hessian,
-    )
+    ))
 
 
 def newton_result(objective, state: NewtonState) -> MinimiseResult:

@@ -193,7 +193,7 @@ newton_result = eqx.filter_jit(NEWTON.result)
 def stepped(request):
     """(objective, first state, every state of a Python-driven solve, the lax.while_loop solve)."""
     objective = objective_of(extensible=request.param)
-    state = _newton.newton_init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
+    state = NEWTON.init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
     states = [state]
     while not bool(states[-1].done):
         assert len(states) <= NEWTON.max_steps + 1
