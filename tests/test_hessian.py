@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _energy, _solve
+from elasticurve import _compilation, _energy, _solve
 from elasticurve._hessian import _window_table, banded_hessian, dense_hessian
 from elasticurve._linalg import BlockTridiagonal, Dense
 
@@ -133,7 +133,9 @@ def scene_and_options(name, linear_solver="banded", discretisation="fd2"):
     return scene, _solve.make_options(nodes, "newton", discretisation, scene=scene, linear_solver=linear_solver)
 
 
-@eqx.filter_jit
+# At the library's compile options (in the suite XLA's level 0, see conftest): the comparisons
+# below are to 1e-9, and this program is the file's largest compile.
+@eqx.filter_jit(compiler_options=dict(_compilation.COMPILER_OPTIONS) or None)
 def evaluate(scene, options):
     """The objective as `solve` builds it, at a point near its start, and what the tests compare:
     (objective, x, lam, value, masked gradient, the solver's Hessian, jax.hessian masked,
