@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _programs
+from . import _compilation, _programs
 from . import _status as inner_status
 from ._envelope import _tether_model, raw_nodes
 from ._objective import tether_mask
@@ -176,6 +176,11 @@ def rechart(surface, p, periods):
     cu, cv = surface.to_chart(target[None], p[0][None], p[1][None], keep=False)
     moved = _wrap_in_chart(surface, jnp.concatenate([cu, cv]), periods[target])
     return jnp.where(target == k, p, moved)
+
+
+# The first tether's chart is found on the host: one small program, where op by op each of
+# its ~90 operations would be compiled on its own (2 s in a new process).
+_rechart_compiled = _compilation.jit(rechart)
 
 
 def _box_of(surface, lo, hi, periods, k):
@@ -357,7 +362,7 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
 
     p0 = scene.tether
     if settings.atlas:  # a tether next to a pole of the surface's own chart starts in another
-        p0 = rechart(scene.surface, p0, periods)
+        p0 = _rechart_compiled(scene.surface, p0, periods)
         x0 = jnp.asarray(x0).at[0, :2].set(p0)
     inner = _inner(scene, p0, x0, options, _charted(scene.surface, settings))
     # The loop's first state on the host (NumPy): op by op in JAX every constant of a new
