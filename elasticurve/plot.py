@@ -19,6 +19,8 @@ needs only `matplotlib.use("Agg")` before pyplot is imported. Inputs are per-nod
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 # The paper's three views (front, top, elevated), as (elevation, azimuth) in degrees.
@@ -146,6 +148,36 @@ def patch_range(surface, solutions, margin=0.5):
     return (float(u_range[0]), float(u_range[1])), (float(v_range[0]), float(v_range[1]))
 
 
+# The smallest batch of points X is evaluated at (see _positions).
+MIN_POSITIONS = 64
+
+
+def _positions(surface, u, v):
+    """surface.positions(u, v) as a NumPy array (..., 3), from one compiled program per
+    surface structure and power-of-two batch size. Op by op, each of X's operations (and
+    a chart's transition) would be a small program compiled on its first use: a first
+    `three_views` of the sphere made 72 of them, 2.5 s."""
+    u, v = np.broadcast_arrays(np.asarray(u, dtype=float), np.asarray(v, dtype=float))
+    shape, count = u.shape, u.size
+    if count == 0:
+        return np.zeros(shape + (3,))
+    size = max(MIN_POSITIONS, 1 << (count - 1).bit_length())
+
+    def padded(a):  # with copies of the first point, where X is defined
+        flat = a.reshape(-1)
+        return np.concatenate([flat, np.full(size - count, flat[0])])
+
+    points = np.asarray(_positions_program()(surface, padded(u), padded(v)))
+    return points[:count].reshape(shape + (3,))
+
+
+@functools.lru_cache(maxsize=1)
+def _positions_program():
+    from . import _compilation
+
+    return _compilation.jit(lambda surface, u, v: surface.positions(u, v))
+
+
 def _period(surface, axis, u, v):
     """The declared period of coordinate `axis`, else 2 pi if X repeats after 2 pi at
     the nodes (an angle the user's Surface did not declare), else None."""
@@ -154,7 +186,7 @@ def _period(surface, axis, u, v):
     pick = np.linspace(0, u.size - 1, min(u.size, 5)).astype(int)
     up, vp = u[pick], v[pick]
     shifted = (up + TWO_PI, vp) if axis == 0 else (up, vp + TWO_PI)
-    here, there = np.asarray(surface.positions(up, vp)), np.asarray(surface.positions(*shifted))
+    here, there = _positions(surface, up, vp), _positions(surface, *shifted)
     scale = max(1.0, float(np.max(np.abs(here))))
     return TWO_PI if np.all(np.isfinite(there)) and float(np.max(np.abs(there - here))) <= 1e-9 * scale else None
 
@@ -176,8 +208,8 @@ def _clip_at_singular(surface, coordinate, inner, outer, other_range):
     tt, aa = np.meshgrid(t, across, indexing="ij")
     uu, vv = (tt, aa) if coordinate == "u" else (aa, tt)
     h = 1e-6 * max(1.0, float(np.max(np.abs(t))))
-    # One call of X for the four shifted grids (each call is a separate JAX dispatch).
-    shifted = np.asarray(surface.positions(np.stack([uu + h, uu - h, uu, uu]), np.stack([vv, vv, vv + h, vv - h])))
+    # One call of X for the four shifted grids.
+    shifted = _positions(surface, np.stack([uu + h, uu - h, uu, uu]), np.stack([vv, vv, vv + h, vv - h]))
     x_u, x_v = (shifted[0] - shifted[1]) / (2 * h), (shifted[2] - shifted[3]) / (2 * h)
     area = np.mean(np.linalg.norm(np.cross(x_u, x_v), axis=-1), axis=1)  # along the strip
     area = np.where(np.isfinite(area), area, 0.0)
@@ -198,7 +230,7 @@ def surface_patch(surface, solutions, margin=0.5, resolution=40, patch=None):
     """
     u_range, v_range = patch_range(surface, solutions, margin) if patch is None else patch
     grid_u, grid_v = np.meshgrid(np.linspace(*u_range, resolution), np.linspace(*v_range, resolution))
-    points = np.asarray(surface.positions(grid_u, grid_v))
+    points = _positions(surface, grid_u, grid_v)
     return points[..., 0], points[..., 1], points[..., 2]
 
 
@@ -207,8 +239,8 @@ def _coordinate_speeds(surface, u, v):
     h = 1e-5
     pick = np.linspace(0, u.size - 1, min(u.size, 8)).astype(int)
     up, vp = u[pick], v[pick]
-    x_u = (np.asarray(surface.positions(up + h, vp)) - np.asarray(surface.positions(up - h, vp))) / (2 * h)
-    x_v = (np.asarray(surface.positions(up, vp + h)) - np.asarray(surface.positions(up, vp - h))) / (2 * h)
+    x_u = (_positions(surface, up + h, vp) - _positions(surface, up - h, vp)) / (2 * h)
+    x_v = (_positions(surface, up, vp + h) - _positions(surface, up, vp - h)) / (2 * h)
     speed_u = float(np.mean(np.linalg.norm(x_u, axis=-1)))
     speed_v = float(np.mean(np.linalg.norm(x_v, axis=-1)))
     return max(speed_u, 1e-3), max(speed_v, 1e-3)
@@ -550,10 +582,14 @@ def reference_space_curve(reference, nodes=201):
 def reference_values(reference, s):
     """kbar and taubar of a `ReferenceCurve` at arc lengths `s`, in one compiled call
     (curvature callables, e.g. from `from_space_curve`, are slow op by op)."""
-    import jax
-    import jax.numpy as jnp
+    return _reference_values_program()(reference, np.asarray(s, dtype=float))
 
-    return jax.jit(lambda r, x: (r.kappa_at(x), r.tau_at(x)))(reference, jnp.asarray(s, dtype=float))
+
+@functools.lru_cache(maxsize=1)
+def _reference_values_program():
+    from . import _compilation  # one program per reference structure and shape, kept
+
+    return _compilation.jit(lambda reference, s: (reference.kappa_at(s), reference.tau_at(s)))
 
 
 def reference_3d(reference, ax=None, *, view="elevated", nodes=201, linewidth=2.5, colour="0.2",

@@ -116,6 +116,20 @@ def test_non_finite_nodes_do_not_break_the_picture(solved):
     assert all(np.all(np.isfinite(lim)) for lim in (ax.get_xlim(), ax.get_ylim(), ax.get_zlim()))
 
 
+@pytest.mark.parametrize("shape", [(5,), (3, 70), (0,)])
+def test_positions_are_those_of_the_surface_at_any_shape(shape):
+    """The pictures evaluate X through one padded compiled program (plot._positions): the
+    same points as the surface's own positions, in the caller's shape; the sphere's atlas
+    encodes u by chart, so points of both charts are included."""
+    sphere = surfaces.sphere(1.3)
+    rng = np.random.default_rng(3)
+    u = rng.uniform(0.2, 2.9, shape) + np.where(rng.uniform(size=shape) < 0.5, 0.0, sphere.encode(1, 0.0))
+    v = rng.uniform(-3.0, 3.0, shape)
+    got = plot._positions(sphere, u, v)
+    assert got.shape == shape + (3,)
+    np.testing.assert_allclose(got, np.asarray(sphere.positions(u, v)).reshape(shape + (3,)), rtol=0, atol=1e-14)
+
+
 def test_surface_patch_surrounds_the_curve_inside_the_domain(solved):
     scene, sol = solved
     xs, ys, zs = plot.surface_patch(scene.surface, sol)
