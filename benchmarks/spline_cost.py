@@ -29,7 +29,8 @@ Run:  python benchmarks/spline_cost.py [--quick | --ab]
       variants, 100 alternating warm calls each; and the torus study of fd2 and spline at
       16-512 nodes as `ec.solve` runs it; to spline_cost_ab.{md,csv})
       python benchmarks/spline_cost.py --sizes   (the default scene's stages, fd2 against
-      spline: jaxpr equations, XLA kernels, compile CPU; first solves in fresh processes)
+      spline: jaxpr equations, XLA kernels, compile CPU; one retraction compiled alone, fd2's
+      and the spline's with its two kinds of moves; first solves in fresh processes)
       (--quick: 64 nodes, the two helices and the torus study only; to spline_cost_quick.{md,csv})
       python benchmarks/spline_cost.py --source DIR --suffix before   (DIR's elasticurve:
       the variants it has, written to spline_cost_before.{md,csv})
@@ -254,13 +255,12 @@ def saddle_helix():
 # (label, discretisation, module settings) of the A/B table; settings are read at trace time.
 AB_VARIANTS = [
     ("fd2", "fd2", {}),
-    ("spline (library: moves of both coordinates)", "spline", {}),
-    ("spline, frame moves", "spline", {(_objective, "RETRACTION_MOVES"): "frame"}),
-    ("spline, frame moves, 1 retraction pass", "spline", {(_objective, "RETRACTION_MOVES"): "frame",
-                                                          (_objective, "RETRACTION_ITERATIONS"): 1}),
-    ("spline, tangential moves", "spline", {(_objective, "RETRACTION_MOVES"): "tangent"}),
-    ("spline, tangential moves, 1 retraction pass", "spline", {(_objective, "RETRACTION_MOVES"): "tangent",
-                                                               (_objective, "RETRACTION_ITERATIONS"): 1}),
+    ("spline (library: moves of both coordinates, jacobi shift)", "spline", {}),
+    ("spline, tangential moves, mass shift", "spline",
+     {(_objective, "RETRACTION_MOVES"): "tangent", (_newton, "INDEFINITE_SHIFT"): "mass"}),
+    ("spline, tangential moves, jacobi shift", "spline", {(_objective, "RETRACTION_MOVES"): "tangent"}),
+    ("spline, frame moves, mass shift", "spline",
+     {(_objective, "RETRACTION_MOVES"): "frame", (_newton, "INDEFINITE_SHIFT"): "mass"}),
 ]
 
 
@@ -300,10 +300,10 @@ def ab_table(calls=100, nodes=64):
 TORUS_VARIANTS = [
     ("fd2 (library)", "fd2", {}),
     ("fd2, mass shift", "fd2", {(_newton, "INDEFINITE_SHIFT"): "mass"}),
-    ("spline (library)", "spline", {}),
-    ("spline, frame moves", "spline", {(_objective, "RETRACTION_MOVES"): "frame"}),
-    ("spline, mass shift, frame moves", "spline", {(_newton, "INDEFINITE_SHIFT"): "mass",
-                                                   (_objective, "RETRACTION_MOVES"): "frame"}),
+    ("spline (library: moves of both coordinates, jacobi shift)", "spline", {}),
+    ("spline, tangential moves, mass shift", "spline",
+     {(_objective, "RETRACTION_MOVES"): "tangent", (_newton, "INDEFINITE_SHIFT"): "mass"}),
+    ("spline, tangential moves, jacobi shift", "spline", {(_objective, "RETRACTION_MOVES"): "tangent"}),
 ]
 
 
@@ -423,6 +423,23 @@ def program_sizes(repeats=2):
             rows.append(dict(table="sizes", variant=disc, stage=stage, equations=equations,
                              kernels=compiled.as_text().count(" fusion("), compile_cpu_s=time.process_time() - cpu))
             print(rows[-1], flush=True)
+    # The retraction of one trial compiled alone (its kernels appear in the minimisation stage).
+    for label, disc, moves in (("fd2", "fd2", None), ("spline (library: moves of both coordinates)", "spline", None),
+                               ("spline, tangential moves", "spline", "tangent")):
+        saved = _objective.RETRACTION_MOVES
+        if moves is not None:
+            _objective.RETRACTION_MOVES = moves
+        options = _solve.make_options(64, "newton", disc, scene=scene)
+        start_o, minimise_o, _ = _solve._stage_options(options)
+        x0 = jnp.asarray(_solve.start_nodes(scene, start_o))
+        _, objective = _solve._objective_of(scene, x0, minimise_o)
+        x = objective.tether_values
+        step = 1e-3 * jnp.sin(jnp.arange(x.shape[0])) * objective.mask
+        compiled = jax.jit(lambda o, x, s: o.retract(x, s)).lower(objective, x, step).compile()
+        rows.append(dict(table="retraction", variant=label, kernels=compiled.as_text().count(" fusion("),
+                         ms=median_ms(compiled, objective, x, step, repeats=300)))
+        _objective.RETRACTION_MOVES = saved
+        print(rows[-1], flush=True)
     env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(ec.__file__))))
     env.pop("ELASTICURVE_CACHE_DIR", None)
     for _ in range(repeats):
@@ -450,6 +467,11 @@ def write_sizes(rows, stem):
              for d in ("fd2", "spline")}
     lines.append(f"| all three | {total['fd2'][0]} | {total['spline'][0]} | {total['fd2'][1]} | {total['spline'][1]} "
                  f"| {total['spline'][1] / total['fd2'][1]:.2f} | {total['fd2'][2]:.2f} | {total['spline'][2]:.2f} |")
+    lines += ["", "## One retraction of a trial step compiled alone (64 nodes, the default scene's start; ms: median "
+              "of up to 300 calls)", "", "| variant | XLA kernels | ms |", "|---|---|---|"]
+    for r in rows:
+        if r["table"] == "retraction":
+            lines.append(f"| {r['variant']} | {r['kernels']} | {r['ms']:.3f} |")
     lines += ["", "## The first `ec.solve` of the default scene in a fresh process, no persistent cache", "",
               "| discretisation | wall (s) | CPU (s) | iterations |", "|---|---|---|---|"]
     for r in rows:
