@@ -153,14 +153,15 @@ def test_spline_equilibrium_energy_gradient_matches_finite_differences():
 
 @pytest.fixture
 def mass_shift(monkeypatch, tmp_path):
-    """Newton's "mass" shift for every discretisation (the spline's own under "auto"), read
-    when a solve is traced: with programs of their own (the process's compiled programs and
-    the persistent store are keyed by the source, not by module constants)."""
+    """Newton's "mass" shift and the spline's frame moves, read when a solve is traced: with
+    programs of their own (the process's compiled programs and the persistent store are
+    keyed by the source, not by module constants)."""
     import jax
 
-    from elasticurve import _newton, _programs
+    from elasticurve import _newton, _objective, _programs
 
     monkeypatch.setattr(_newton, "INDEFINITE_SHIFT", "mass")
+    monkeypatch.setattr(_objective, "RETRACTION_MOVES", "frame")
     monkeypatch.setattr(_programs, "_COMPILED", {})
     saved = jax.config.jax_compilation_cache_dir
     jax.config.update("jax_compilation_cache_dir", str(tmp_path))
@@ -172,18 +173,30 @@ def mass_shift(monkeypatch, tmp_path):
 @pytest.mark.parametrize(("discretisation", "nodes", "order"), [("spline", (32, 64, 128, 256), 3.5),
                                                                  ("fd2", (64, 128, 256, 512), 1.8)])
 def test_convergence_study_follows_one_branch_on_the_torus(discretisation, nodes, order, mass_shift):
-    # Issue 15. With fd2's shift (a power of ten of D = |diag H|, whose size changes with N)
-    # fd2 lands on 8.25e-4 at 64/128 nodes and on 1.068e-3 at 256/512. With the "mass"
-    # shift (_newton._indefinite_mass_step) each lands on 1.0678e-3 at every node count
-    # here; for the spline that shift and its tangential retraction moves are the library's
-    # (at 16 nodes, whose start curve is 7e-4 off, it lands on 8.26e-4; with the "jacobi"
-    # shift its tangential moves split the study: benchmarks/results/spline_cost_ab.md).
+    # Issue 15. With the library's shift (a power of ten of D = |diag H|, whose size
+    # changes with N) fd2 lands on 8.25e-4 at 64/128 nodes and on 1.068e-3 at 256/512, and
+    # the spline's branch depends on its retraction's moves. With the "mass" shift
+    # (_newton._indefinite_mass_step) each lands on 1.0678e-3 at every node count here
+    # (the spline at 16 nodes, whose start curve is 7e-4 off, on 8.26e-4:
+    # benchmarks/results/spline_cost_ab.md), with the spline's frame moves.
     scene = ec.Scene(surfaces.torus(), ec.ReferenceCurve(kappa=1.5, tau=0.2, length=3.0),
                      ec.Rod(gamma=0.05, nu=0.3), heading=math.pi / 4)
     energies = [float(ec.solve(scene, nodes=n, discretisation=discretisation).energy) for n in nodes]
     assert max(energies) / min(energies) - 1 < 2e-3, energies
     slope, _ = observed_order(list(nodes[:3]), energies[:3], energies[3])
     assert slope < -order, energies
+
+
+@pytest.mark.slow
+def test_spline_convergence_study_follows_one_branch_on_the_torus():
+    # The library's own settings (the spline's moves of both coordinates): one branch from
+    # 16 nodes, which no design guarantees (frame moves with this shift split it).
+    scene = ec.Scene(surfaces.torus(), ec.ReferenceCurve(kappa=1.5, tau=0.2, length=3.0),
+                     ec.Rod(gamma=0.05, nu=0.3), heading=math.pi / 4)
+    energies = [float(ec.solve(scene, nodes=n, discretisation="spline").energy) for n in (16, 32, 64, 128)]
+    assert max(energies) / min(energies) - 1 < 1e-3, energies
+    order, _ = observed_order([16, 32, 64], energies[:3], energies[3])
+    assert order < -3.5, energies
 
 
 # The spline retraction (Objective._retract_spline): the stretch it keeps is the spline's
