@@ -277,9 +277,16 @@ def test_spline_stretch_at_the_constraint_points_removes_membrane_locking(monkey
     # above at 32 nodes. At the N-1 points where an inextensible rod has Lam = 1 it does
     # not (6e-8 at 32 nodes; that rule costs order at gamma = 0.1, see the Spline docstring).
     monkeypatch.setitem(disc_mod.DISCRETISATIONS, "spline-reduced", disc_mod.Spline(stretch_points="constraints"))
-    limit = float(ec.solve(_saddle(1e-4, False), nodes=32, discretisation="spline").energy)
-    locked = float(ec.solve(_saddle(1e-4, True), nodes=32, discretisation="spline").energy)
-    reduced = float(ec.solve(_saddle(1e-4, True), nodes=32, discretisation="spline-reduced").energy)
+    # The extensible solves start from the inextensible minimum, so all three are on one
+    # branch: from the default start, with tangential retraction moves and the mass shift,
+    # the stiff extensible rod at 32 nodes lands on this scene's other, lower minimum
+    # (8.60e-11; the inextensible rod's there is 8.497e-11 at 32-128 nodes, v(L) = -0.06
+    # against 0.19).
+    inextensible = ec.solve(_saddle(1e-4, False), nodes=32, discretisation="spline")
+    limit = float(inextensible.energy)
+    init = np.stack([np.asarray(inextensible.u), np.asarray(inextensible.v), np.asarray(inextensible.phi)], axis=1)
+    locked = float(ec.solve(_saddle(1e-4, True), nodes=32, discretisation="spline", init=init).energy)
+    reduced = float(ec.solve(_saddle(1e-4, True), nodes=32, discretisation="spline-reduced", init=init).energy)
     assert (locked - limit) / limit > 1e-3
     assert abs(reduced - limit) / limit < 1e-6
 
