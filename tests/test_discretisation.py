@@ -35,7 +35,8 @@ def test_second_order_finite_differences_converge_at_order_two(extensible):
 
 def test_chebyshev_converges_spectrally():
     scene = incompatible_helix()
-    energies = {n: float(ec.solve(scene, nodes=n, discretisation="chebyshev").energy) for n in (6, 8, 12, 24)}
+    # 24 nodes: the fd2 order test's reference, the same program.
+    energies = {n: float(ec.solve(scene, nodes=n, discretisation="chebyshev").energy) for n in (6, 12, 24)}
     reference = energies[24]
     assert abs(energies[6] / reference - 1) < 1e-5
     assert abs(energies[12] / reference - 1) < 1e-11
