@@ -59,6 +59,7 @@ RETRACT = True
 # issue 15's torus study on one branch with fd2 and the spline, but changes the path of 6
 # tests' solves through indefinite regions (benchmarks/README.md), so it is not the default.
 INDEFINITE_SHIFT = "jacobi"
+SHIFT_GUESS = 8  # the shift search's first guess of k in a solve (later: the last k found)
 SHIFT_FACTOR = 2.0  # the shifted Hessian's smallest eigenvalue is then |lambda_min|
 SHIFT_ROUNDS = 3
 
@@ -99,7 +100,7 @@ def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIO
     return y, y @ hessian.matvec(y)
 
 
-def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0):
+def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0, guess=None):
     """Factor H + shift D with the smallest shift in start * growth^k, k = 0, 1, ..., that
     succeeds. Returns (factor, positive definite at `start`?, shift).
 
@@ -109,7 +110,14 @@ def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0):
 
     The smallest working shift exceeds -lambda_min by at most a factor of `growth`, which
     keeps inverse iteration with this factor sharply focused on the leftmost eigenvector.
-    One Cholesky in one loop body, so the factorisation is compiled once."""
+    One Cholesky in one loop body, so the factorisation is compiled once.
+
+    `guess` (traced int, no `mass`): where the search looks after k = 0 fails, `_warm_search`
+    (the same k, the same factor; fewer attempts when k is near the guess). Returns then
+    also the k found."""
+    if guess is not None:
+        return _warm_search(hessian, scale, guess, start, growth)
+
     def cond(carry):
         _, ok, shift, _ = carry
         return ~ok & (shift < 1e30)
@@ -130,6 +138,48 @@ def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0):
     factor, _, shift, attempts = jax.lax.while_loop(
         cond, body, (factor0, jnp.asarray(False), jnp.asarray(0.0), jnp.asarray(0)))
     return factor, attempts == 1, shift
+
+
+def shift_ladder(start=PD_SHIFT, growth=10.0):
+    """The shifts `damped_factor`'s search tries, start growth^k, multiplied up as it does
+    (the same float64 products), up to the first >= 1e30, where it gives up."""
+    shifts = [float(start)]
+    while shifts[-1] < 1e30:
+        shifts.append(float(np.float64(growth) * np.float64(shifts[-1])))
+    return np.array(shifts)
+
+
+def _warm_search(hessian, scale, guess, start, growth):
+    """`damped_factor`'s answer (the smallest k of the ladder whose factor succeeds), found
+    from a guess: k = 0 first (positive definite: one attempt), then k = guess, then one
+    step at a time down while the factor succeeds, or up while it fails. Success grows
+    with the shift (H + s D, D > 0), so this is the k of the search from 0, with the very
+    factor (the same diagonal, the same Cholesky). Under vmap the loop runs as many
+    attempts as the batch's slowest slot: from the last iteration's k (NewtonState.
+    shift_index) that is about 3, where the search from 0 takes k + 1 (up to 12 or more).
+    Returns (factor, positive definite?, shift, k)."""
+    ladder = jnp.asarray(shift_ladder(start, growth))
+    top = ladder.shape[0] - 1
+
+    def cond(carry):
+        _, lo, hi, _ = carry
+        return (hi > lo + 1) & (lo < top)
+
+    def body(carry):
+        factor, lo, hi, k = carry
+        new, ok = hessian.add_diagonal(ladder[k] * scale).cholesky()
+        # Keep the lowest success; before any, the last attempt (the search's answer when
+        # every shift fails).
+        keep = ok | (hi > top)
+        factor = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, factor)
+        lo, hi = jnp.where(ok, lo, k), jnp.where(ok, k, hi)
+        after = jnp.where(k == 0, jnp.clip(guess, 1, top), jnp.where(ok, k - 1, k + 1))
+        return factor, lo, hi, after
+
+    factor, lo, hi, _ = jax.lax.while_loop(
+        cond, body, (_identity_factor(hessian), jnp.asarray(-1), jnp.asarray(top + 1), jnp.asarray(0)))
+    k = jnp.minimum(hi, top)
+    return factor, hi == 0, ladder[k], k
 
 
 def smooth_start(objective):
@@ -181,6 +231,7 @@ class NewtonState(NamedTuple):
     failures: jax.Array
     just_updated: jax.Array  # the multipliers changed in the previous iteration
     escape_size: jax.Array  # trust radius for the negative-curvature direction (0: unset)
+    shift_index: jax.Array  # the shift search's k in the last indefinite iteration (its guess)
     done: jax.Array
     status: jax.Array
     # What was evaluated at x in the iteration that stopped (placeholders before that).
@@ -273,8 +324,12 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     g, hessian = g_full * mask, hessian_full.pinned(mask)  # Objective.value_grad_hessian
     finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
     scale = scaling(hessian)
-    mass = lumped_mass(objective) if INDEFINITE_SHIFT == "mass" else None
-    factor, pd, shift = damped_factor(hessian, scale, mass)
+    if INDEFINITE_SHIFT == "mass":
+        mass = lumped_mass(objective)
+        factor, pd, shift = damped_factor(hessian, scale, mass)
+        shift_index = state.shift_index
+    else:  # the search from the last indefinite iteration's k: the same factor, fewer attempts
+        factor, pd, shift, shift_index = damped_factor(hessian, scale, guess=state.shift_index)
     step = -factor.solve(g)
     decrement_sq = -g @ step
     tolerance = rtol * (jnp.abs(f) + energy_floor)
@@ -392,6 +447,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         failures=jnp.where(stop, state.failures, failures),
         # On stopping, keep what this iteration was entered with (as for failures).
         just_updated=jnp.where(stop, state.just_updated, update_multipliers),
+        shift_index=jnp.where(stop | pd, state.shift_index, shift_index),
         escape_size=jnp.where(stop, state.escape_size,
                               jnp.where(use_direction & accepted, 2.0 * t * size,
                                         jnp.where(use_direction, 0.25 * size, 0.0))),
@@ -413,6 +469,7 @@ def newton_init(objective, x0, lam0) -> NewtonState:
     return NewtonState(
         x=x0, lam=lam0, iteration=jnp.asarray(0), failures=jnp.asarray(0),
         just_updated=jnp.asarray(False), escape_size=jnp.asarray(0.0),
+        shift_index=jnp.asarray(SHIFT_GUESS),
         done=jnp.asarray(False), status=jnp.asarray(_status.RUNNING), f=jnp.asarray(0.0),
         g=jnp.zeros_like(x0), decrement_sq=jnp.asarray(0.0), pd=jnp.asarray(False),
         min_eigenvalue=jnp.asarray(0.0),
