@@ -15,12 +15,17 @@ three batched programs, each `jax.vmap` over B slots:
   start    B elements: problem, starting nodes (the one `ec.solve` takes), initial state;
   advance  B states: at most K steps (Newton iterations or L-BFGS cycles; a vmapped while
            loop that stops when every slot is done or after K steps), the states back;
-  finish   B finished states: the certificate and `_solve.report`.
+  finish   B finished states: the certificate and `_solve.report`;
+  tail     `advance` at B / 4 slots (from B = 8), for a worker's last few live slots.
 
 A worker keeps B slots. After each call of `advance`, the slots whose element is done
 hand their state to the finish buffer and take an element started earlier; the finish and
 start programs run on full batches of B (only the last batch of each is padded). So a
-slot idles at most K - 1 steps per element, whatever the slowest element needs. The state
+slot idles at most K - 1 steps per element, whatever the slowest element needs. The tail:
+once a worker's elements are all in slots and at most B / 4 are live, a fourth program,
+`advance` at B / 4 slots, runs them (the idle slots of a full batch would cost as much as
+live ones: one slow element then holds 4 slots, not 16; benchmarks/sweep.py's grid with
+one slow element, 0.56 -> 0.45 s CPU, 0.43-0.53 -> 0.26-0.31 s wall). The state
 is the solver's whole state (Newton: nodes, multipliers, escape radius, failures, the last
 Hessian and factor; L-BFGS: anchor, factor, optax memory, ...), so a continued slot takes
 exactly the steps of the uninterrupted solve, and every element equals `ec.solve` (to
@@ -64,6 +69,16 @@ from ._sweep_result import allocate, store
 # 4.65 against 4.82-4.90 s of CPU on its grid.
 DEFAULT_STEPS = 2
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
+# The tail: once a worker's elements are all started and at most chunk // TAIL_DIVISOR of
+# its slots are live, it advances them with a second advance program of that many slots
+# (a slow element then holds a small batch, not a full one). Only from chunk >= 2 *
+# TAIL_DIVISOR (16 slots: a tail of 4).
+TAIL_DIVISOR = 4
+
+
+def tail_slots(chunk) -> int:
+    """Slots of the tail's advance program (0: none)."""
+    return chunk // TAIL_DIVISOR if chunk >= 2 * TAIL_DIVISOR else 0
 
 
 def default_workers() -> int:
@@ -167,21 +182,28 @@ def programs_ready(batched, options, steps, chunk) -> bool:
 
 
 def compile_programs(batched, nodes, options, steps, chunk):
-    """The three programs for B = chunk slots: (start, advance, finish), seconds tracing,
-    seconds compiling (both 0 when this process already holds them)."""
+    """The programs for B = chunk slots: (start, advance, finish, the tail's advance or
+    None), seconds tracing, seconds compiling (both 0 when this process already holds
+    them)."""
     scenes = _take(batched, np.zeros(chunk, int))
     init = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
+    tail = tail_slots(chunk)
+
+    def tail_args(started, *_):
+        states = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((tail,) + s.shape[1:], s.dtype), started[0])
+        return _take(scenes, np.zeros(tail, int)), states
+
     stages = [
         ("sweep_start", sweep_start, {"options": options}, lambda: (scenes, init, cold)),
         ("sweep_advance", sweep_advance, {"options": options, "steps": steps},
          lambda started: (scenes, _concrete(started[0]))),
         ("sweep_finish", sweep_finish, {"options": options},
          lambda started, advanced: (scenes, _concrete(started[0]), cold)),
-    ]
+    ] + ([("sweep_advance", sweep_advance, {"options": options, "steps": steps}, tail_args)] if tail else [])
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     _READY.add(pool_key(batched, options, steps, chunk))
-    return programs, trace_s, compile_s
+    return tuple(programs) + (None,) * (4 - len(programs)), trace_s, compile_s
 
 
 class _Queue:
@@ -202,7 +224,8 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
     `on_done(count)` is called (under a lock) as elements finish; results go into `out`
     (an empty dict, filled from the first finished batch, see `allocate`). Returns
     (calls of advance, slot-iterations executed, iterations useful)."""
-    start_program, advance_program, finish_program = programs
+    start_program, advance_program, finish_program, tail_program = programs
+    tail = tail_slots(chunk) if tail_program is not None else 0
     queue = _Queue(n)
     lock = threading.Lock()
     totals = dict(calls=0, executed=0, useful=0)
@@ -239,12 +262,14 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
         unresolved = np.zeros(chunk, bool)
         ready = None  # (ids, states, unresolved) started and waiting for a slot
         finished = []  # (id, state, unresolved) waiting for the finish program
+        drained = False  # the queue is empty and every element taken is in a slot
         while not stop.is_set():
             free = np.flatnonzero(element < 0)
             while free.size:
                 if ready is None or ready[0].size == 0:
                     ids = queue.take(chunk)
                     if ids.size == 0:
+                        drained = True
                         break
                     ready = start_batch(ids)
                 ids, states, flags = ready
@@ -258,17 +283,25 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             live = np.flatnonzero(element >= 0)
             if live.size == 0:
                 break
-            # Idle slots copy a live slot, so they never run longer than it does.
-            source = np.where(element >= 0, np.arange(chunk), live[0])
-            inputs = slots if live.size == chunk else _take(slots, source)
-            new, evaluated = jax.device_get(advance_program(scenes_of(element[source]), inputs))
-            evaluated = np.asarray(evaluated)
-            _put(slots, live, _take(new, live))
+            if drained and live.size <= tail:  # the tail: the live slots in a small batch
+                source = np.concatenate([live, np.full(tail - live.size, live[0])])
+                new, evaluated = jax.device_get(tail_program(scenes_of(element[source]), _take(slots, source)))
+                _put(slots, live, _take(new, slice(0, live.size)))
+                per_slot = np.zeros(chunk, int)
+                per_slot[live] = np.asarray(evaluated)[:live.size]
+                evaluated, batch = per_slot, tail
+            else:
+                # Idle slots copy a live slot, so they never run longer than it does.
+                source = np.where(element >= 0, np.arange(chunk), live[0])
+                inputs = slots if live.size == chunk else _take(slots, source)
+                new, evaluated = jax.device_get(advance_program(scenes_of(element[source]), inputs))
+                evaluated, batch = np.asarray(evaluated), chunk
+                _put(slots, live, _take(new, live))
             with lock:
                 totals["calls"] += 1
-                totals["executed"] += chunk * int(evaluated.max())
+                totals["executed"] += batch * int(evaluated.max())
                 totals["useful"] += int(evaluated[live].sum())
-            done = live[np.asarray(new.done)[live]]
+            done = live[np.asarray(slots.done)[live]]
             for slot in done:
                 finished.append((element[slot], _take(slots, slot), unresolved[slot]))
             element[done] = -1

@@ -316,6 +316,28 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
     assert statuses >= ({0, 1, 9} if extensible else {0})  # the mix the test is for
 
 
+def test_pool_tail_advances_the_last_live_slots_in_a_small_batch(loop, monkeypatch):
+    """Once a worker's elements are all in slots and at most chunk // TAIL_DIVISOR of them
+    are live (2 of 4 here), it advances them with the tail's advance program: the slots
+    keep their states, and every element equals its solve."""
+    from elasticurve import _sweep_pool
+
+    monkeypatch.setattr(_sweep_pool, "TAIL_DIVISOR", 2)
+    tail_calls = []
+    compile_programs = _sweep_pool.compile_programs
+
+    def counting(*args):
+        (start, advance, finish, tail), traced, compiled = compile_programs(*args)
+        assert tail is not None
+        return (start, advance, finish, lambda *a: tail_calls.append(1) or tail(*a)), traced, compiled
+
+    monkeypatch.setattr(_sweep_pool, "compile_programs", counting)
+    result = run({"kappa": KAPPAS, "tau": TAUS}, engine="batched", pass_iterations="auto")
+    assert tail_calls and result.calls > len(tail_calls)
+    for index, sol in loop.items():
+        assert_matches(result, index, sol)
+
+
 def test_auto_engine_pools_newton_sweeps_of_many_elements(monkeypatch):
     """engine="auto" on one device: the state pool from POOL_ELEMENTS elements on (lowered
     to 3 here, so the programs are the capped test's "auto" ones), and below it once this
