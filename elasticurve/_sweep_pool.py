@@ -305,12 +305,13 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             for slot in done:
                 finished.append((element[slot], _take(slots, slot), unresolved[slot]))
             element[done] = -1
-            if len(finished) >= chunk:
-                flush(finished)
+            flush(finished, full_only=True)
         flush(finished)
 
-    def flush(finished):
-        while finished:
+    def flush(finished, full_only=False):
+        """Finish the waiting states, B at a time (`full_only`: only full batches, the rest
+        waits for more)."""
+        while len(finished) >= (chunk if full_only else 1):
             batch, finished[:] = finished[:chunk], finished[chunk:]
             ids = np.array([b[0] for b in batch])
             states = jax.tree_util.tree_map(lambda *a: np.stack(a), *[b[1] for b in batch])
