@@ -126,6 +126,20 @@ def neighbours(surface, w):
     return both[:m], both[m:]
 
 
+def window_in_centre_chart(surface, w, has_next):
+    """An fd2 window's nodes w (3, 2) (encoded) with the outer two carried into the chart
+    of the centre node, periodic coordinates next to it: (prev, w_1, next) as `neighbours`
+    gives them to edge (i-1, i) and the k_g term at node i (`_energy.stencil_terms`).
+    Without a next node (`has_next` False: the last window, whose w_2 is padding) next is
+    2 w_1 - prev, read only by the absent k_g term, and w_2 never enters a transition."""
+    k = jnp.full((2,), surface.decode(w[1, 0])[0])
+    ahead = jnp.where(has_next, w[2], w[1])
+    cu, cv = surface.to_chart(k, jnp.stack([w[0, 0], ahead[0]]), jnp.stack([w[0, 1], ahead[1]]),
+                              jnp.full((2,), w[1, 0]), jnp.full((2,), w[1, 1]))
+    before, after = jnp.stack([cu[0], cv[0]]), jnp.stack([cu[1], cv[1]])
+    return jnp.stack([before, w[1], jnp.where(has_next, after, 2.0 * w[1] - before)])
+
+
 def _pair_midpoints(g_a, g_b):
     """Midpoint geometry of the pairs (g_a[i], g_b[i]), as fd2 averages an edge's ends."""
     pairs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), g_a, g_b)

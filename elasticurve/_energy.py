@@ -198,9 +198,10 @@ def _bend_g_density(problem: Problem, d2, second, lam2, kappa2):
 
 
 def has_stencil_terms(problem: Problem) -> bool:
-    """fd2 on a surface without charts: the energy is a sum of edge terms (nodes i, i+1)
-    and k_g terms (nodes i-1, i, i+1), which `stencil_terms` writes one at a time."""
-    return isinstance(problem.discretisation, disc_mod.FiniteDifference) and not problem.surface.atlas
+    """fd2: the energy is a sum of edge terms (nodes i, i+1) and k_g terms (nodes i-1, i,
+    i+1), which `stencil_terms` writes one at a time (on a surface with charts too: each
+    window in its centre node's chart, `_atlas.window_in_centre_chart`)."""
+    return isinstance(problem.discretisation, disc_mod.FiniteDifference)
 
 
 def stencil_terms(problem: Problem, lam, rho):
@@ -214,6 +215,9 @@ def stencil_terms(problem: Problem, lam, rho):
     and the constraint there) and, for i <= N-2, the bend_g term at node i; x_N is padding
     that only the last window's missing bend_g term would read. The arithmetic is
     `evaluate` and `densities`' on three nodes, the surface evaluated at x_i-1 and x_i.
+    On a surface with charts the window is evaluated in the chart of its centre node
+    x_i, with x_i-1 and x_i+1 carried into it, as `_atlas.fd2_samples` evaluates edge
+    (i-1, i) and the k_g term at node i (`_atlas.window_in_centre_chart`).
     Returns (window, data): window(three (3, C), *row) is a scalar function, NaN where
     `is_degenerate` finds the window's samples degenerate; the data arrays have one row
     per window (N - 1); C is 3, or 2 with phi eliminated."""
@@ -225,6 +229,8 @@ def stencil_terms(problem: Problem, lam, rho):
         if problem.twist_eliminated:  # phi = 0, as Objective._node_array
             three = jnp.concatenate([three, jnp.zeros((3, 1))], axis=1)
         w, phi = three[:, :2], three[:, 2]
+        if surface.atlas:
+            w = _atlas.window_in_centre_chart(surface, w, centre_weight > 0)
         at_nodes = surface.geometry(w[:2, 0], w[:2, 1])
         first = disc_mod.Samples(s=None, w=None, dw=(w[1:2] - w[:1]) / ds, ddw=None,
                                  phi=0.5 * (phi[1:2] + phi[:1]), dphi=(phi[1:2] - phi[:1]) / ds, weight=ds)

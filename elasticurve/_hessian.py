@@ -173,7 +173,8 @@ def stencil_hessian(window, data, x, block_nodes, components):
 
 
 def stencil_derivatives(objective, x, lam):
-    """`Objective.derivatives` of fd2 on a surface without charts (`_energy.has_stencil_terms`):
+    """`Objective.derivatives` of fd2 (`_energy.has_stencil_terms`; with charts each window
+    in its centre node's chart):
     value, gradient and Hessian window by window (`stencil_hessian`); the value is the
     objective's to rounding (summed by window instead of by term), NaN where it is."""
     from . import _energy  # _energy does not import this module; the import is kept local anyway

@@ -122,10 +122,10 @@ class Objective(eqx.Module):
             # coloured products of the energy (benchmarks/README.md, spline_cost.py).
             return _spline_hessian.derivatives(self, x, lam)
         if _energy.has_stencil_terms(self.problem):
-            # fd2 without charts: a sum of three-node windows, each window's 9 x 9 Hessian
-            # from 9 products of the window alone, added into the band (`_hessian.
-            # stencil_derivatives`): the same matrix as 15 coloured products of the whole
-            # energy, 10-21 % faster solves (benchmarks/stencil_hessian.py).
+            # fd2: a sum of three-node windows (with charts, each in its centre node's chart),
+            # each window's 9 x 9 Hessian from 9 products of the window alone, added into the
+            # band (`_hessian.stencil_derivatives`): the same matrix as 15 coloured products of
+            # the whole energy, 10-21 % faster solves (benchmarks/stencil_hessian.py).
             return stencil_derivatives(self, x, lam)
         return self.coloured_derivatives(x, lam)
 

@@ -124,12 +124,15 @@ SCENES = {
     "user surface": (saddle_surface, ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1), 12),
     "straight, twist eliminated": (ec.surfaces.cylinder, ec.ReferenceCurve(kappa=0.0, tau=0.4),
                                    ec.Rod(gamma=0.1, extensible=False), 11),
+    # Nodes 1-3 near the pole in the sphere's second chart (each window in its centre node's chart).
+    "sphere, two charts": (ec.surfaces.sphere, ec.ReferenceCurve(kappa=1.0, tau=0.0, length=2.0),
+                           ec.Rod(gamma=0.1), 12, dict(tether=(0.3, 0.0), heading=2.5)),
 }
 
 
 def scene_and_options(name, linear_solver="banded", discretisation="fd2"):
-    surface, reference, rod, nodes = SCENES[name]
-    scene = ec.Scene(surface(), reference, rod, tether=(0.0, 0.0), heading=1.0)
+    surface, reference, rod, nodes, *placed = SCENES[name]
+    scene = ec.Scene(surface(), reference, rod, **(placed[0] if placed else dict(tether=(0.0, 0.0), heading=1.0)))
     return scene, _solve.make_options(nodes, "newton", discretisation, scene=scene, linear_solver=linear_solver)
 
 
@@ -188,6 +191,9 @@ def test_energy_hessian_chebyshev_is_dense():
 def test_stencil_hessian_matches_coloured_and_jax_hessian(name):
     objective, x, lam, f, g, h, expected, full_grad, value, stencil = evaluate(*scene_and_options(name))
     ((f_s, g_s), h_s), ((f_c, g_c), h_c) = stencil
+    if name.startswith("sphere"):  # the transitions between charts are exercised
+        charts = objective.problem.surface.decode(x.reshape(-1, objective.components)[:, 0])[0]
+        assert len(set(np.asarray(charts).tolist())) == 2
     assert isinstance(h_s, BlockTridiagonal) and h_s.diag.shape == h_c.diag.shape
     assert max_relative_error(h_s.to_dense(), h_c.to_dense()) < 1e-13
     # Where the tether is pinned both equal jax.hessian of the objective (which sees the pin).
