@@ -399,10 +399,11 @@ def test_engine_is_checked():
         run({"kappa": [0.7]}, engine="vmap")
 
 
-def test_the_window_hessian_is_taken_where_fd2_has_no_charts():
+def test_the_window_hessian_is_taken_for_fd2():
     # Objective.derivatives (single solves and the pool alike) assembles fd2's Hessian window by
-    # window (tests/test_hessian.py checks it equals the coloured one); surfaces with charts and
-    # the spline keep their own.
+    # window, on surfaces with charts too, each window in its centre node's chart
+    # (tests/test_hessian.py checks it equals the coloured one); the spline and Chebyshev keep
+    # their own.
     from elasticurve import _discretisation, _energy
 
     def windowed(scene, discretisation):
@@ -411,6 +412,6 @@ def test_the_window_hessian_is_taken_where_fd2_has_no_charts():
     sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0, length=2.0), ec.Rod(gamma=0.1),
                       tether=(1.0, 0.0), heading=0.5)
     assert windowed(template(), "fd2")
-    assert not windowed(sphere, "fd2")
+    assert windowed(sphere, "fd2")
     assert not windowed(template(), "spline")
     assert not windowed(template(), "chebyshev")
