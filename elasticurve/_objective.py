@@ -112,7 +112,7 @@ class Objective(eqx.Module):
     def derivatives(self, x, lam):
         """((value, gradient), Hessian) at x with every unknown free, the tether's u_0, v_0
         included (the outer loop over the tether needs those rows): by sample point for the
-        spline, by window of three nodes for fd2 without charts, else `coloured_derivatives`.
+        spline, by window of three nodes for fd2 (charts too), else `coloured_derivatives`.
         Kept banded, or densified for a dense solve. x's pinned entries must hold the tether
         (every solver keeps them so)."""
         disc = self.problem.discretisation

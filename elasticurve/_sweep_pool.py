@@ -38,7 +38,7 @@ The advance program is traced under `_linalg.batched_slots`: the block-tridiagon
 Cholesky, solves and products of every slot's Hessian are elementwise products and sums
 fused over the slots instead of one small LAPACK call or dot per slot (0.61 -> 0.50 ms per
 slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). On fd2
-without charts its Hessian is assembled window by window, as in single solves
+(with charts too: each window in its centre node's chart) its Hessian is assembled window by window, as in single solves
 (`_hessian.stencil_derivatives`: 9 products of a three-node window vmapped over the
 windows, where the coloured path pushes 15 through the whole energy; 0.19-0.20 -> 0.12
 ms CPU per slot at 16 slots on the benchmark cylinder; the same numbers to rounding, and
