@@ -55,6 +55,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -182,28 +183,67 @@ def programs_ready(batched, options, steps, chunk) -> bool:
 
 
 def compile_programs(batched, nodes, options, steps, chunk):
-    """The programs for B = chunk slots: (start, advance, finish, the tail's advance or
+    """The programs for B = chunk slots: (start, advance, finish, the tail's `_Tail` or
     None), seconds tracing, seconds compiling (both 0 when this process already holds
-    them)."""
+    them). The tail's advance program compiles on a thread of its own meanwhile (`_Tail`)."""
     scenes = _take(batched, np.zeros(chunk, int))
     init = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
-    tail = tail_slots(chunk)
-
-    def tail_args(started, *_):
-        states = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((tail,) + s.shape[1:], s.dtype), started[0])
-        return _take(scenes, np.zeros(tail, int)), states
-
     stages = [
         ("sweep_start", sweep_start, {"options": options}, lambda: (scenes, init, cold)),
         ("sweep_advance", sweep_advance, {"options": options, "steps": steps},
          lambda started: (scenes, _concrete(started[0]))),
         ("sweep_finish", sweep_finish, {"options": options},
          lambda started, advanced: (scenes, _concrete(started[0]), cold)),
-    ] + ([("sweep_advance", sweep_advance, {"options": options, "steps": steps}, tail_args)] if tail else [])
+    ]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
-    _READY.add(pool_key(batched, options, steps, chunk))
-    return tuple(programs) + (None,) * (4 - len(programs)), trace_s, compile_s
+    key = pool_key(batched, options, steps, chunk)
+    _READY.add(key)
+    tail = tail_slots(chunk)
+    if not tail:
+        return (*programs, None), trace_s, compile_s
+
+    def tail_args(started):
+        states = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((tail,) + s.shape[1:], s.dtype), started[0])
+        return _take(scenes, np.zeros(tail, int)), states
+
+    tail_stages = [stages[0], ("sweep_advance", sweep_advance, {"options": options, "steps": steps}, tail_args)]
+    with _TAILS_LOCK:
+        if (key, tail) not in _TAILS:
+            _TAILS[key, tail] = _Tail(tail_stages)
+        return (*programs, _TAILS[key, tail]), trace_s, compile_s
+
+
+_TAILS = {}  # (pool_key, tail slots) -> _Tail
+_TAILS_LOCK = threading.Lock()
+
+
+class _Tail:
+    """The tail's advance program, compiled (or loaded) on a thread of its own, so that no
+    sweep waits for it: a pool uses it from the first call after it is ready (a first
+    sweep in a fresh process without the cache usually ends before). The thread is not a
+    daemon: at exit the interpreter waits for a compilation under way."""
+
+    def __init__(self, stages):
+        self.program, self.error = None, None
+        self.thread = threading.Thread(target=self._compile, args=(stages,), name="elasticurve-tail-compile")
+        self.thread.start()
+
+    def _compile(self, stages):
+        try:
+            self.program = _programs.compile_chain(stages)[0][1]
+        except Exception as error:  # noqa: BLE001 - the pool runs on without a tail, and says so
+            self.error = error
+            warnings.warn(f"elasticurve: the sweep's tail program did not compile ({error!r}); the pool runs "
+                          "its last slots in full batches.", RuntimeWarning, stacklevel=1)
+
+    def get(self):
+        """The program, or None while it compiles (or when its compilation failed)."""
+        return self.program
+
+    def wait(self):
+        self.thread.join()
+        return self.program
 
 
 class _Queue:
@@ -224,8 +264,8 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
     `on_done(count)` is called (under a lock) as elements finish; results go into `out`
     (an empty dict, filled from the first finished batch, see `allocate`). Returns
     (calls of advance, slot-iterations executed, iterations useful)."""
-    start_program, advance_program, finish_program, tail_program = programs
-    tail = tail_slots(chunk) if tail_program is not None else 0
+    start_program, advance_program, finish_program, tail_compiled = programs
+    tail = tail_slots(chunk) if tail_compiled is not None else 0
     queue = _Queue(n)
     lock = threading.Lock()
     totals = dict(calls=0, executed=0, useful=0)
@@ -283,7 +323,8 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             live = np.flatnonzero(element >= 0)
             if live.size == 0:
                 break
-            if drained and live.size <= tail:  # the tail: the live slots in a small batch
+            tail_program = tail_compiled.get() if drained and live.size <= tail else None
+            if tail_program is not None:  # the tail: the live slots in a small batch
                 source = np.concatenate([live, np.full(tail - live.size, live[0])])
                 new, evaluated = jax.device_get(tail_program(scenes_of(element[source]), _take(slots, source)))
                 _put(slots, live, _take(new, slice(0, live.size)))

@@ -318,21 +318,33 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
 
 def test_pool_tail_advances_the_last_live_slots_in_a_small_batch(loop, monkeypatch):
     """Once a worker's elements are all in slots and at most chunk // TAIL_DIVISOR of them
-    are live (2 of 4 here), it advances them with the tail's advance program: the slots
-    keep their states, and every element equals its solve."""
+    are live (2 of 4 here), it advances them with the tail's advance program, compiled on
+    a thread of its own while the first sweep runs: the slots keep their states, and every
+    element equals its solve."""
     from elasticurve import _sweep_pool
 
     monkeypatch.setattr(_sweep_pool, "TAIL_DIVISOR", 2)
+    params = {"kappa": KAPPAS, "tau": TAUS}
+    run(params, engine="batched", pass_iterations="auto")  # starts the tail's compilation
+    for tail in list(_sweep_pool._TAILS.values()):
+        assert tail.wait() is not None and tail.error is None
     tail_calls = []
     compile_programs = _sweep_pool.compile_programs
 
+    class Counting:
+        def __init__(self, tail):
+            self.tail = tail
+
+        def get(self):
+            program = self.tail.get()
+            return lambda *a: tail_calls.append(1) or program(*a)
+
     def counting(*args):
         (start, advance, finish, tail), traced, compiled = compile_programs(*args)
-        assert tail is not None
-        return (start, advance, finish, lambda *a: tail_calls.append(1) or tail(*a)), traced, compiled
+        return (start, advance, finish, Counting(tail)), traced, compiled
 
     monkeypatch.setattr(_sweep_pool, "compile_programs", counting)
-    result = run({"kappa": KAPPAS, "tau": TAUS}, engine="batched", pass_iterations="auto")
+    result = run(params, engine="batched", pass_iterations="auto")
     assert tail_calls and result.calls > len(tail_calls)
     for index, sol in loop.items():
         assert_matches(result, index, sol)
