@@ -31,6 +31,7 @@ import io
 import os
 import pickle
 import sys
+import threading
 import warnings
 
 import jax
@@ -299,7 +300,9 @@ def store(path, function, args):
         storable = False
     if storable:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        temporary = f"{path}.{os.getpid()}.tmp"
+        # One name per thread: two threads of one process may store the same program at once
+        # (the solves engine's workers meeting a stage neither has compiled).
+        temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
         with open(temporary, "wb") as handle:
             handle.write(data)
         os.replace(temporary, path)  # atomic: a concurrent reader sees all of it or nothing
