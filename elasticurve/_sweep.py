@@ -442,7 +442,7 @@ def _run_pooled(batched, n, starts, options, chunk, steps, workers, progress, fi
     before = _programs.compiled_count()
     began = time.perf_counter()
     with jax.default_device(device):
-        programs, _, _ = _sweep_pool.compile_programs(batched, options.nodes, options, steps, chunk)
+        programs, _, _ = _sweep_pool.compile_programs(batched, options.nodes, options, steps, chunk, n)
     compiled, cpu = time.perf_counter(), time.process_time()
     out = {}
     with tqdm(total=n, disable=not progress, unit="scene", desc="sweep", smoothing=0.1) as bar:

@@ -61,7 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _linalg, _programs
+from . import _linalg, _program_store, _programs
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 from ._sweep_result import allocate, store
 
@@ -75,6 +75,7 @@ PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
 # (a slow element then holds a small batch, not a full one). Only from chunk >= 2 *
 # TAIL_DIVISOR (16 slots: a tail of 4).
 TAIL_DIVISOR = 4
+TAIL_ELEMENTS = 500  # without the persistent cache, sweeps this long compile the tail
 
 
 def tail_slots(chunk) -> int:
@@ -182,10 +183,13 @@ def programs_ready(batched, options, steps, chunk) -> bool:
     return pool_key(batched, options, steps, chunk) in _READY
 
 
-def compile_programs(batched, nodes, options, steps, chunk):
+def compile_programs(batched, nodes, options, steps, chunk, elements=None):
     """The programs for B = chunk slots: (start, advance, finish, the tail's `_Tail` or
     None), seconds tracing, seconds compiling (both 0 when this process already holds
-    them). The tail's advance program compiles on a thread of its own meanwhile (`_Tail`)."""
+    them). The tail's advance program compiles on a thread of its own meanwhile (`_Tail`)
+    when the persistent cache is on (then it is mostly loaded) or the sweep has at least
+    TAIL_ELEMENTS `elements` (None: any); else a short first sweep would share the
+    interpreter with its tracing (a 4-element sweep ran 0.03 -> 1.06 s)."""
     scenes = _take(batched, np.zeros(chunk, int))
     init = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
@@ -200,7 +204,9 @@ def compile_programs(batched, nodes, options, steps, chunk):
     key = pool_key(batched, options, steps, chunk)
     _READY.add(key)
     tail = tail_slots(chunk)
-    if not tail:
+    cached = _program_store._directory() is not None  # the persistent cache and the program store are on
+    wanted = elements is None or elements >= TAIL_ELEMENTS or cached
+    if not tail or not (wanted or (key, tail) in _TAILS):
         return (*programs, None), trace_s, compile_s
 
     def tail_args(started):
