@@ -112,7 +112,7 @@ class Objective(eqx.Module):
     def derivatives(self, x, lam):
         """((value, gradient), Hessian) at x with every unknown free, the tether's u_0, v_0
         included (the outer loop over the tether needs those rows): by sample point for the
-        spline, by window of three nodes for fd2 without charts, else `coloured_derivatives`.
+        spline, by window of three nodes for fd2 (charts too), else `coloured_derivatives`.
         Kept banded, or densified for a dense solve. x's pinned entries must hold the tether
         (every solver keeps them so)."""
         disc = self.problem.discretisation
@@ -122,10 +122,10 @@ class Objective(eqx.Module):
             # coloured products of the energy (benchmarks/README.md, spline_cost.py).
             return _spline_hessian.derivatives(self, x, lam)
         if _energy.has_stencil_terms(self.problem):
-            # fd2 without charts: a sum of three-node windows, each window's 9 x 9 Hessian
-            # from 9 products of the window alone, added into the band (`_hessian.
-            # stencil_derivatives`): the same matrix as 15 coloured products of the whole
-            # energy, 10-21 % faster solves (benchmarks/stencil_hessian.py).
+            # fd2: a sum of three-node windows (with charts, each in its centre node's chart),
+            # each window's 9 x 9 Hessian from 9 products of the window alone, added into the
+            # band (`_hessian.stencil_derivatives`): the same matrix as 15 coloured products of
+            # the whole energy, 10-21 % faster solves (benchmarks/stencil_hessian.py).
             return stencil_derivatives(self, x, lam)
         return self.coloured_derivatives(x, lam)
 

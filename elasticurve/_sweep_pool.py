@@ -15,12 +15,17 @@ three batched programs, each `jax.vmap` over B slots:
   start    B elements: problem, starting nodes (the one `ec.solve` takes), initial state;
   advance  B states: at most K steps (Newton iterations or L-BFGS cycles; a vmapped while
            loop that stops when every slot is done or after K steps), the states back;
-  finish   B finished states: the certificate and `_solve.report`.
+  finish   B finished states: the certificate and `_solve.report`;
+  tail     `advance` at B / 4 slots (from B = 8), for a worker's last few live slots.
 
 A worker keeps B slots. After each call of `advance`, the slots whose element is done
 hand their state to the finish buffer and take an element started earlier; the finish and
 start programs run on full batches of B (only the last batch of each is padded). So a
-slot idles at most K - 1 steps per element, whatever the slowest element needs. The state
+slot idles at most K - 1 steps per element, whatever the slowest element needs. The tail:
+once a worker's elements are all in slots and at most B / 4 are live, a fourth program,
+`advance` at B / 4 slots, runs them (the idle slots of a full batch would cost as much as
+live ones: one slow element then holds 4 slots, not 16; benchmarks/sweep.py's grid with
+one slow element, 0.56 -> 0.45 s CPU, 0.43-0.53 -> 0.26-0.31 s wall). The state
 is the solver's whole state (Newton: nodes, multipliers, escape radius, failures, the last
 Hessian and factor; L-BFGS: anchor, factor, optax memory, ...), so a continued slot takes
 exactly the steps of the uninterrupted solve, and every element equals `ec.solve` (to
@@ -33,7 +38,7 @@ The advance program is traced under `_linalg.batched_slots`: the block-tridiagon
 Cholesky, solves and products of every slot's Hessian are elementwise products and sums
 fused over the slots instead of one small LAPACK call or dot per slot (0.61 -> 0.50 ms per
 slot-iteration; single solves keep LAPACK, so pool and loop agree to rounding). On fd2
-without charts its Hessian is assembled window by window, as in single solves
+(with charts too: each window in its centre node's chart) its Hessian is assembled window by window, as in single solves
 (`_hessian.stencil_derivatives`: 9 products of a three-node window vmapped over the
 windows, where the coloured path pushes 15 through the whole energy; 0.19-0.20 -> 0.12
 ms CPU per slot at 16 slots on the benchmark cylinder; the same numbers to rounding, and
@@ -50,12 +55,13 @@ from __future__ import annotations
 import os
 import threading
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _linalg, _programs
+from . import _linalg, _program_store, _programs
 from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
 from ._sweep_result import allocate, store
 
@@ -64,6 +70,17 @@ from ._sweep_result import allocate, store
 # 4.65 against 4.82-4.90 s of CPU on its grid.
 DEFAULT_STEPS = 2
 PROGRAM_NAMES = ("sweep_start", "sweep_advance", "sweep_finish")
+# The tail: once a worker's elements are all started and at most chunk // TAIL_DIVISOR of
+# its slots are live, it advances them with a second advance program of that many slots
+# (a slow element then holds a small batch, not a full one). Only from chunk >= 2 *
+# TAIL_DIVISOR (16 slots: a tail of 4).
+TAIL_DIVISOR = 4
+TAIL_ELEMENTS = 500  # without the persistent cache, sweeps this long compile the tail
+
+
+def tail_slots(chunk) -> int:
+    """Slots of the tail's advance program (0: none)."""
+    return chunk // TAIL_DIVISOR if chunk >= 2 * TAIL_DIVISOR else 0
 
 
 def default_workers() -> int:
@@ -166,9 +183,13 @@ def programs_ready(batched, options, steps, chunk) -> bool:
     return pool_key(batched, options, steps, chunk) in _READY
 
 
-def compile_programs(batched, nodes, options, steps, chunk):
-    """The three programs for B = chunk slots: (start, advance, finish), seconds tracing,
-    seconds compiling (both 0 when this process already holds them)."""
+def compile_programs(batched, nodes, options, steps, chunk, elements=None):
+    """The programs for B = chunk slots: (start, advance, finish, the tail's `_Tail` or
+    None), seconds tracing, seconds compiling (both 0 when this process already holds
+    them). The tail's advance program compiles on a thread of its own meanwhile (`_Tail`)
+    when the persistent cache is on (then it is mostly loaded) or the sweep has at least
+    TAIL_ELEMENTS `elements` (None: any); else a short first sweep would share the
+    interpreter with its tracing (a 4-element sweep ran 0.03 -> 1.06 s)."""
     scenes = _take(batched, np.zeros(chunk, int))
     init = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
@@ -180,8 +201,55 @@ def compile_programs(batched, nodes, options, steps, chunk):
          lambda started, advanced: (scenes, _concrete(started[0]), cold)),
     ]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
-    _READY.add(pool_key(batched, options, steps, chunk))
-    return programs, trace_s, compile_s
+    key = pool_key(batched, options, steps, chunk)
+    _READY.add(key)
+    tail = tail_slots(chunk)
+    cached = _program_store._directory() is not None  # the persistent cache and the program store are on
+    wanted = elements is None or elements >= TAIL_ELEMENTS or cached
+    if not tail or not (wanted or (key, tail) in _TAILS):
+        return (*programs, None), trace_s, compile_s
+
+    def tail_args(started):
+        states = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((tail,) + s.shape[1:], s.dtype), started[0])
+        return _take(scenes, np.zeros(tail, int)), states
+
+    tail_stages = [stages[0], ("sweep_advance", sweep_advance, {"options": options, "steps": steps}, tail_args)]
+    with _TAILS_LOCK:
+        if (key, tail) not in _TAILS:
+            _TAILS[key, tail] = _Tail(tail_stages)
+        return (*programs, _TAILS[key, tail]), trace_s, compile_s
+
+
+_TAILS = {}  # (pool_key, tail slots) -> _Tail
+_TAILS_LOCK = threading.Lock()
+
+
+class _Tail:
+    """The tail's advance program, compiled (or loaded) on a thread of its own, so that no
+    sweep waits for it: a pool uses it from the first call after it is ready (a first
+    sweep in a fresh process without the cache usually ends before). The thread is not a
+    daemon: at exit the interpreter waits for a compilation under way."""
+
+    def __init__(self, stages):
+        self.program, self.error = None, None
+        self.thread = threading.Thread(target=self._compile, args=(stages,), name="elasticurve-tail-compile")
+        self.thread.start()
+
+    def _compile(self, stages):
+        try:
+            self.program = _programs.compile_chain(stages)[0][1]
+        except Exception as error:  # noqa: BLE001 - the pool runs on without a tail, and says so
+            self.error = error
+            warnings.warn(f"elasticurve: the sweep's tail program did not compile ({error!r}); the pool runs "
+                          "its last slots in full batches.", RuntimeWarning, stacklevel=1)
+
+    def get(self):
+        """The program, or None while it compiles (or when its compilation failed)."""
+        return self.program
+
+    def wait(self):
+        self.thread.join()
+        return self.program
 
 
 class _Queue:
@@ -202,7 +270,8 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
     `on_done(count)` is called (under a lock) as elements finish; results go into `out`
     (an empty dict, filled from the first finished batch, see `allocate`). Returns
     (calls of advance, slot-iterations executed, iterations useful)."""
-    start_program, advance_program, finish_program = programs
+    start_program, advance_program, finish_program, tail_compiled = programs
+    tail = tail_slots(chunk) if tail_compiled is not None else 0
     queue = _Queue(n)
     lock = threading.Lock()
     totals = dict(calls=0, executed=0, useful=0)
@@ -239,12 +308,14 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
         unresolved = np.zeros(chunk, bool)
         ready = None  # (ids, states, unresolved) started and waiting for a slot
         finished = []  # (id, state, unresolved) waiting for the finish program
+        drained = False  # the queue is empty and every element taken is in a slot
         while not stop.is_set():
             free = np.flatnonzero(element < 0)
             while free.size:
                 if ready is None or ready[0].size == 0:
                     ids = queue.take(chunk)
                     if ids.size == 0:
+                        drained = True
                         break
                     ready = start_batch(ids)
                 ids, states, flags = ready
@@ -258,26 +329,36 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             live = np.flatnonzero(element >= 0)
             if live.size == 0:
                 break
-            # Idle slots copy a live slot, so they never run longer than it does.
-            source = np.where(element >= 0, np.arange(chunk), live[0])
-            inputs = slots if live.size == chunk else _take(slots, source)
-            new, evaluated = jax.device_get(advance_program(scenes_of(element[source]), inputs))
-            evaluated = np.asarray(evaluated)
-            _put(slots, live, _take(new, live))
+            tail_program = tail_compiled.get() if drained and live.size <= tail else None
+            if tail_program is not None:  # the tail: the live slots in a small batch
+                source = np.concatenate([live, np.full(tail - live.size, live[0])])
+                new, evaluated = jax.device_get(tail_program(scenes_of(element[source]), _take(slots, source)))
+                _put(slots, live, _take(new, slice(0, live.size)))
+                per_slot = np.zeros(chunk, int)
+                per_slot[live] = np.asarray(evaluated)[:live.size]
+                evaluated, batch = per_slot, tail
+            else:
+                # Idle slots copy a live slot, so they never run longer than it does.
+                source = np.where(element >= 0, np.arange(chunk), live[0])
+                inputs = slots if live.size == chunk else _take(slots, source)
+                new, evaluated = jax.device_get(advance_program(scenes_of(element[source]), inputs))
+                evaluated, batch = np.asarray(evaluated), chunk
+                _put(slots, live, _take(new, live))
             with lock:
                 totals["calls"] += 1
-                totals["executed"] += chunk * int(evaluated.max())
+                totals["executed"] += batch * int(evaluated.max())
                 totals["useful"] += int(evaluated[live].sum())
-            done = live[np.asarray(new.done)[live]]
+            done = live[np.asarray(slots.done)[live]]
             for slot in done:
                 finished.append((element[slot], _take(slots, slot), unresolved[slot]))
             element[done] = -1
-            if len(finished) >= chunk:
-                flush(finished)
+            flush(finished, full_only=True)
         flush(finished)
 
-    def flush(finished):
-        while finished:
+    def flush(finished, full_only=False):
+        """Finish the waiting states, B at a time (`full_only`: only full batches, the rest
+        waits for more)."""
+        while len(finished) >= (chunk if full_only else 1):
             batch, finished[:] = finished[:chunk], finished[chunk:]
             ids = np.array([b[0] for b in batch])
             states = jax.tree_util.tree_map(lambda *a: np.stack(a), *[b[1] for b in batch])

@@ -316,6 +316,40 @@ def test_capped_passes_retrace_solve_from_torn_starts(extensible, cap):
     assert statuses >= ({0, 1, 9} if extensible else {0})  # the mix the test is for
 
 
+def test_pool_tail_advances_the_last_live_slots_in_a_small_batch(loop, monkeypatch):
+    """Once a worker's elements are all in slots and at most chunk // TAIL_DIVISOR of them
+    are live (2 of 4 here), it advances them with the tail's advance program, compiled on
+    a thread of its own while the first sweep runs: the slots keep their states, and every
+    element equals its solve."""
+    from elasticurve import _sweep_pool
+
+    monkeypatch.setattr(_sweep_pool, "TAIL_DIVISOR", 2)
+    params = {"kappa": KAPPAS, "tau": TAUS}
+    run(params, engine="batched", pass_iterations="auto")  # starts the tail's compilation
+    for tail in list(_sweep_pool._TAILS.values()):
+        assert tail.wait() is not None and tail.error is None
+    tail_calls = []
+    compile_programs = _sweep_pool.compile_programs
+
+    class Counting:
+        def __init__(self, tail):
+            self.tail = tail
+
+        def get(self):
+            program = self.tail.get()
+            return lambda *a: tail_calls.append(1) or program(*a)
+
+    def counting(*args):
+        (start, advance, finish, tail), traced, compiled = compile_programs(*args)
+        return (start, advance, finish, Counting(tail)), traced, compiled
+
+    monkeypatch.setattr(_sweep_pool, "compile_programs", counting)
+    result = run(params, engine="batched", pass_iterations="auto")
+    assert tail_calls and result.calls > len(tail_calls)
+    for index, sol in loop.items():
+        assert_matches(result, index, sol)
+
+
 def test_auto_engine_pools_newton_sweeps_of_many_elements(monkeypatch):
     """engine="auto" on one device: the state pool from POOL_ELEMENTS elements on (lowered
     to 3 here, so the programs are the capped test's "auto" ones), and below it once this
@@ -377,10 +411,11 @@ def test_engine_is_checked():
         run({"kappa": [0.7]}, engine="vmap")
 
 
-def test_the_window_hessian_is_taken_where_fd2_has_no_charts():
+def test_the_window_hessian_is_taken_for_fd2():
     # Objective.derivatives (single solves and the pool alike) assembles fd2's Hessian window by
-    # window (tests/test_hessian.py checks it equals the coloured one); surfaces with charts and
-    # the spline keep their own.
+    # window, on surfaces with charts too, each window in its centre node's chart
+    # (tests/test_hessian.py checks it equals the coloured one); the spline and Chebyshev keep
+    # their own.
     from elasticurve import _discretisation, _energy
 
     def windowed(scene, discretisation):
@@ -389,6 +424,6 @@ def test_the_window_hessian_is_taken_where_fd2_has_no_charts():
     sphere = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=1.0, length=2.0), ec.Rod(gamma=0.1),
                       tether=(1.0, 0.0), heading=0.5)
     assert windowed(template(), "fd2")
-    assert not windowed(sphere, "fd2")
+    assert windowed(sphere, "fd2")
     assert not windowed(template(), "spline")
     assert not windowed(template(), "chebyshev")
