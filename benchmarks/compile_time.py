@@ -45,7 +45,7 @@ SCENES = {
 # (scene, solve keywords, extras measured after the solve)
 CASES = [
     ("cylinder (built-in)", {}, ("sweep", "tether")),
-    ("sphere (built-in)", {}, ("estar",)),
+    ("sphere (built-in)", {}, ("estar", "tether")),  # an atlas: the tether is re-charted
     ("user saddle", {}, ()),
     ("user ellipsoid", {}, ("estar",)),
     ("user saddle", {"discretisation": "chebyshev", "nodes": 16}, ()),
