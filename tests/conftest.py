@@ -31,16 +31,31 @@ def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="also run tests marked slow")
 
 
-# The files with the longest runs (cold, most of it compiling), longest first: xdist hands out
-# files in collection order, so these start first and the short ones fill in at the end
-# instead of one worker running a long file alone. Measured with an empty cache.
+# Test files longest first (cold, most of it compiling), measured with an empty cache
+# (`--durations=0`, seconds summed per file, SHARED_PROGRAMS units together): xdist hands
+# out files in collection order, so the long ones start first and the short ones fill in
+# at the end, and neither worker runs a long file alone at the end. Files not listed
+# (new ones) come last.
 LONGEST_FIRST = (
-    "tests/test_notebooks.py",  # with test_tether_atlas.py (SHARED_PROGRAMS)
-    "tests/test_solve.py",  # with test_stability.py
-    "tests/test_tether.py",
-    "tests/test_hessian.py",
-    "tests/test_discretisation.py",
-    "tests/test_newton.py",
+    "tests/test_notebooks.py",  # 85 s, with test_tether_atlas.py (SHARED_PROGRAMS) 105 s
+    "tests/test_solve.py",  # 61 s, with test_stability.py 72 s
+    "tests/test_discretisation.py",  # 63 s
+    "tests/test_tether.py",  # 54 s
+    "tests/test_hessian.py",  # 44 s
+    "tests/test_newton.py",  # 34 s
+    "tests/test_sweep.py",  # 21 s
+    "tests/test_programs.py",  # 17 s (in its child processes)
+    "tests/test_energy.py",
+    "tests/test_surface.py",
+    "tests/test_curve_geometry.py",
+    "tests/test_atlas.py",
+    "tests/test_cli.py",
+    "tests/test_plot.py",
+    "tests/test_linalg.py",
+    "tests/test_reference.py",
+    "tests/test_sweep_dask.py",
+    "tests/test_lbfgs.py",
+    "tests/test_lean.py",  # 4 s
 )
 
 
