@@ -271,7 +271,18 @@ def _outer_in_primary(surface, p, gradient, hessian, valley):
 
 
 outer_in_primary = jax.jit(_outer_in_primary)
-path_in_primary = jax.jit(lambda surface, p: _plain_in_chart(surface, 0, p, surface.period))
+
+
+def _loop_ends_in_primary(surface, tether, gradient, hessian, valley, path):
+    """`_outer_in_primary` of the tether loops' end points (S, ...), the chart each loop held
+    its tether in (S,), and their paths (S, steps, 2) in the surface's own chart: one
+    program, where op by op the chart arithmetic would be a dozen programs of its own."""
+    chart, q, g, h, d = jax.vmap(lambda *a: _outer_in_primary(surface, *a))(tether, gradient, hessian, valley)
+    held = surface.decode(tether[:, 0])[0]
+    return chart, q, g, h, d, held, _plain_in_chart(surface, 0, path, surface.period)
+
+
+loop_ends_in_primary = jax.jit(_loop_ends_in_primary)
 
 
 def edge_stretch(surface, w, length):

@@ -233,12 +233,9 @@ def _in_primary(scene, states, atlas):
     zeros = np.zeros((count,), np.int32)
     if not atlas:
         return fields | dict(chart=zeros, held_chart=zeros)
-    surface = scene.surface
-    out = [_atlas.outer_in_primary(surface, states.tether[i], states.gradient[i], states.hessian[i],
-                                   states.valley[i]) for i in range(count)]
-    chart, tether, gradient, hessian, valley = (jnp.stack(parts) for parts in zip(*out, strict=True))
-    held = surface.decode(states.tether[:, 0])[0]
-    path = _atlas.path_in_primary(surface, states.path_tether)
+    # On the host (NumPy), as the states are: the result's indexing then compiles nothing.
+    chart, tether, gradient, hessian, valley, held, path = (np.asarray(a) for a in _atlas.loop_ends_in_primary(
+        scene.surface, states.tether, states.gradient, states.hessian, states.valley, states.path_tether))
     return fields | dict(chart=chart, held_chart=held, tether=tether, gradient=gradient, hessian=hessian,
                          valley=valley, path_tether=path)
 
