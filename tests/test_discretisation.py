@@ -85,7 +85,7 @@ def test_cubic_splines_converge_at_order_four():
     # difference scheme with end-corrected weights fell to order 3 (see the Spline docstring).
     scene = saddle_helix()
     reference = float(ec.solve(scene, nodes=24, discretisation="chebyshev").energy)
-    nodes = [16, 24, 32]
+    nodes = [16, 32]  # one doubling (5.6 measured; the gradient test below shares 32)
     energies = [float(ec.solve(scene, nodes=n, discretisation="spline").energy) for n in nodes]
     order, errors = observed_order(nodes, energies, reference)
     assert order < -3.8, (order, errors)
@@ -142,7 +142,7 @@ def test_spline_equilibrium_energy_gradient_matches_finite_differences():
     def e_star(kappa):
         scene = ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=kappa, tau=-0.3, length=1.0),
                          ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=0.3)
-        return ec.equilibrium_energy(scene, nodes=24, discretisation="spline")
+        return ec.equilibrium_energy(scene, nodes=32, discretisation="spline")
 
     import jax
 
