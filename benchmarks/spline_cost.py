@@ -363,15 +363,7 @@ def write_ab(ab_rows, torus_rows, stem):
                      f"| {r['warm_min_ms']:.2f} | {r['warm_min_ms'] / fd2['warm_min_ms']:.2f} "
                      f"| {r['warm_median_ms']:.2f} | {r['warm_median_ms'] / fd2['warm_median_ms']:.2f} |")
     if torus_rows:
-        counts = list(dict.fromkeys(r["nodes"] for r in torus_rows))
-        lines += ["", "## The torus convergence study (kbar 1.5, taubar 0.2, gamma 0.05, nu 0.3, L 3, heading "
-                  "pi/4; `ec.solve` as a user calls it): energy / iterations / status", "",
-                  "| setting | " + " | ".join(f"N={n}" for n in counts) + " |",
-                  "|---|" + "---|" * len(counts)]
-        for disc in dict.fromkeys(r["moves"] for r in torus_rows):
-            cells = [f"{r['energy']:.8e} / {r['iterations']} / {r['status']}"
-                     for r in torus_rows if r["moves"] == disc]
-            lines.append(f"| {disc} | " + " | ".join(cells) + " |")
+        lines += _torus_table(torus_rows, "`ec.solve` as a user calls it", "setting", 8)
     with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
 
@@ -503,16 +495,22 @@ def write(piece_rows, solve_rows, stem, torus_rows=()):
                      f"| {_cell(r['relative_error'])} "
                      f"| {r['min_eigenvalue']:.1e} |")
     if torus_rows:
-        lines += ["", "## The torus convergence study (kbar 1.5, taubar 0.2, gamma 0.05, nu 0.3, L 3, "
-                  "heading pi/4; spline, point Hessians): energy / iterations / status", "",
-                  "| retraction moves | " + " | ".join(f"N={n}" for n in (16, 32, 64, 128)) + " |",
-                  "|---|---|---|---|---|"]
-        for moves in dict.fromkeys(r["moves"] for r in torus_rows):
-            cells = [f"{r['energy']:.6e} / {r['iterations']} / {r['status']}"
-                     for r in torus_rows if r["moves"] == moves]
-            lines.append(f"| {moves} | " + " | ".join(cells) + " |")
+        lines += _torus_table(torus_rows, "spline, point Hessians", "retraction moves", 6)
     with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
+
+
+def _torus_table(rows, what, label, digits):
+    """Markdown lines of the torus convergence study: one row per setting (`moves`), one
+    column per node count, energy / iterations / status."""
+    counts = list(dict.fromkeys(r["nodes"] for r in rows))
+    lines = ["", "## The torus convergence study (kbar 1.5, taubar 0.2, gamma 0.05, nu 0.3, L 3, heading "
+             f"pi/4; {what}): energy / iterations / status", "",
+             f"| {label} | " + " | ".join(f"N={n}" for n in counts) + " |", "|---|" + "---|" * len(counts)]
+    for moves in dict.fromkeys(r["moves"] for r in rows):
+        cells = [f"{r['energy']:.{digits}e} / {r['iterations']} / {r['status']}" for r in rows if r["moves"] == moves]
+        lines.append(f"| {moves} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _cell(value):
