@@ -100,7 +100,7 @@ def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIO
     return y, y @ hessian.matvec(y)
 
 
-def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0, guess=None):
+def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0):
     """Factor H + shift D with the smallest shift in start * growth^k, k = 0, 1, ..., that
     succeeds. Returns (factor, positive definite at `start`?, shift).
 
@@ -110,13 +110,8 @@ def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0, guess=
 
     The smallest working shift exceeds -lambda_min by at most a factor of `growth`, which
     keeps inverse iteration with this factor sharply focused on the leftmost eigenvector.
-    One Cholesky in one loop body, so the factorisation is compiled once.
-
-    `guess` (traced int, no `mass`): where the search looks after k = 0 fails, `_warm_search`
-    (the same k, the same factor; fewer attempts when k is near the guess). Returns then
-    also the k found."""
-    if guess is not None:
-        return _warm_search(hessian, scale, guess, start, growth)
+    One Cholesky in one loop body, so the factorisation is compiled once. (Newton's loop
+    runs the same search from a guess, `warm_damped_factor`.)"""
 
     def cond(carry):
         _, ok, shift, _ = carry
@@ -149,7 +144,7 @@ def shift_ladder(start=PD_SHIFT, growth=10.0):
     return np.array(shifts)
 
 
-def _warm_search(hessian, scale, guess, start, growth):
+def warm_damped_factor(hessian, scale, guess, start=PD_SHIFT, growth=10.0):
     """`damped_factor`'s answer (the smallest k of the ladder whose factor succeeds), found
     from a guess: k = 0 first (positive definite: one attempt), then k = guess, then one
     step at a time down while the factor succeeds, or up while it fails. Success grows
@@ -337,7 +332,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         factor, pd, shift = damped_factor(hessian, scale, mass)
         shift_index = state.shift_index
     else:  # the search from the last indefinite iteration's k: the same factor, fewer attempts
-        factor, pd, shift, shift_index = damped_factor(hessian, scale, guess=state.shift_index)
+        factor, pd, shift, shift_index = warm_damped_factor(hessian, scale, state.shift_index)
     step = -factor.solve(g)
     decrement_sq = -g @ step
     tolerance = rtol * (jnp.abs(f) + energy_floor)
