@@ -2,8 +2,9 @@
 
 `solve` checks its arguments in Python, then runs one jitted program: initial guess,
 minimisation (Newton or optax L-BFGS), second-order certificate and the solution fields.
-The node count, method, discretisation and tolerances are static; every value in the
-scene is traced, so a new value reuses the compiled program.
+The node count, method and discretisation are static; every value in the scene is
+traced, and so are the solver's tolerances and budget (`_solvers.LIMITS`), so a new value
+of either reuses the compiled programs.
 """
 
 from __future__ import annotations
@@ -333,20 +334,43 @@ def run_stages(scene: Scene, init, options: SolveOptions):
     def problem_shape(first_output):
         return first_output[0] if init is None else first_output
 
+    # The tolerances and the budget are arguments of the minimisation and the report, not
+    # part of their keys: a new rtol or max_iterations reuses both programs.
+    limits = _solvers.limits(options.solver)
+    report_limits = _solvers.limits(options.solver, ("rtol", "ctol"))
     stages = [first,
-              ("minimise", minimise, {"options": minimise_options},
-               lambda out: (problem_shape(out), x0_shape)),
-              ("report", report, {"options": report_options},
-               lambda out, result: (problem_shape(out), given_start_resolved, result))]
+              ("minimise", minimise_within, {"options": _without_limits(minimise_options)},
+               lambda out: (problem_shape(out), x0_shape, limits)),
+              ("report", report_within, {"options": _without_limits(report_options)},
+               lambda out, result: (problem_shape(out), given_start_resolved, result, report_limits))]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     began = time.perf_counter()
     if init is None:
         problem, x0, unresolved = programs[0](scene)
     else:
         problem, x0, unresolved = programs[0](scene), init, given_start_resolved
-    result = programs[1](problem, x0)
-    raw = jax.block_until_ready(programs[2](problem, unresolved, result))
+    result = programs[1](problem, x0, limits)
+    raw = jax.block_until_ready(programs[2](problem, unresolved, result, report_limits))
     return raw, result, dict(time=time.perf_counter() - began, compile_time=trace_s + compile_s)
+
+
+@functools.lru_cache(maxsize=512)
+def _without_limits(options: SolveOptions) -> SolveOptions:
+    return options._replace(solver=_solvers.without_limits(options.solver))
+
+
+def _within(options: SolveOptions, limits: dict) -> SolveOptions:
+    return options._replace(solver=_solvers.with_limits(options.solver, limits))
+
+
+def minimise_within(problem, x0, limits: dict, options: SolveOptions):
+    """`minimise` with the solver's limits (tolerances, budget) given as traced values."""
+    return minimise(problem, x0, _within(options, limits))
+
+
+def report_within(problem, start_unresolved, result, limits: dict, options: SolveOptions):
+    """`report` with rtol and ctol given as traced values."""
+    return report(problem, start_unresolved, result, _within(options, limits))
 
 
 def problem_of(scene: Scene, options: SolveOptions):

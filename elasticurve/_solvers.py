@@ -12,10 +12,12 @@ keywords (`as_solver`), so the option lists live here, once.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 
 import jax
+import numpy as np
 
 from . import _checks
 from ._lbfgs import LBFGS
@@ -78,6 +80,34 @@ def replace(solver, **fields):
     """A copy of `solver` with some options changed (checked again)."""
     current = {name: getattr(solver, name) for name in _option_names(type(solver))}
     return _made(type(solver), current | fields)
+
+
+# The options that only traced comparisons read: the tolerances and the budget. A solve's
+# compiled stages take them as arguments (`_solve.run_stages`), so a new rtol or
+# max_iterations runs the programs already compiled for the scene's structure.
+LIMITS = {"newton": ("rtol", "ctol", "max_steps"), "lbfgs": ("rtol", "ctol", "gtol", "max_steps")}
+
+
+def limits(solver, names=None) -> dict:
+    """The solver's limits (or those in `names`) as numpy scalars, a stage's traced arguments."""
+    return {name: np.asarray(getattr(solver, name), np.int64 if name == "max_steps" else np.float64)
+            for name in (LIMITS[solver.name] if names is None else names)}
+
+
+def without_limits(solver):
+    """The solver with its limits at their defaults: what a stage's key keeps of it."""
+    defaults = _made(type(solver), {})
+    return replace(solver, **{name: getattr(defaults, name) for name in LIMITS[solver.name]})
+
+
+def with_limits(solver, values: dict):
+    """The solver with limits `values`, traced inside a stage. The constructor's checks need
+    concrete values, and these values were checked when the caller's solver was made, so
+    the fields of a copy are set directly."""
+    out = copy.copy(solver)
+    for name, value in values.items():
+        object.__setattr__(out, name, value)
+    return out
 
 
 def run(solver, objective, x0, lam0, state=None):

@@ -189,6 +189,26 @@ def test_changing_values_does_not_recompile():
     assert compiled_names()[before:] in ([], ["envelope_correction"])
 
 
+def test_new_tolerances_and_budgets_run_the_compiled_programs():
+    """rtol, ctol and max_iterations are arguments of the compiled stages, not part of their
+    keys: changing them compiles nothing, and each still acts (a looser rtol stops sooner,
+    a budget of one iteration stops there, and the report judges by the solve's own rtol)."""
+    tight = ec.solve(default_scene(), nodes=32)
+    before = compiled_count()
+    loose = ec.solve(default_scene(), nodes=32, rtol=1e-4, ctol=1e-3)
+    short = ec.solve(default_scene(), nodes=32, max_iterations=1, warn=False)
+    lbfgs_short = ec.solve(default_scene(), nodes=32, solver="lbfgs", max_iterations=4, warn=False)
+    lbfgs_before = compiled_count()
+    lbfgs_loose = ec.solve(default_scene(), nodes=32, solver="lbfgs", gtol=1e-3, rtol=1e-2, warn=False)
+    assert compiled_count() == lbfgs_before
+    assert compiled_names()[before:] == ["minimise"]  # L-BFGS's loop; its start and report are shared
+    assert (int(tight.iterations), int(loose.iterations), int(short.iterations)) == (3, 2, 1)
+    assert bool(loose.converged) and float(loose.energy_error_estimate) > 1e-12 * float(loose.energy)
+    assert int(short.status) == ec._status.MAX_ITERATIONS
+    assert int(lbfgs_short.status) == ec._status.MAX_ITERATIONS and int(lbfgs_short.iterations) == 4
+    assert int(lbfgs_loose.iterations) < int(ec.solve(default_scene(), nodes=32, solver="lbfgs").iterations)
+
+
 def test_first_solve_reports_compiling_apart_from_solving():
     scene = ec.Scene(surfaces.cylinder(0.9), ec.ReferenceCurve(kappa=0.6, tau=0.2), ec.Rod(gamma=0.1),
                      tether=(0.0, 0.0), heading=1.0)
