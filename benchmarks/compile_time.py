@@ -4,7 +4,8 @@
    the pieces inside one Newton iteration, for a built-in and a user-defined surface.
 2. First calls: each scene in its own Python process with no persistent cache (a first call
    is only first once): import, the first `ec.solve` (wall time, and the solution's own
-   split into compiling and solving), `init=` from that solution, the warm solve, and for
+   split into compiling and solving), `init=` from that solution, a solve with another
+   rtol and max_iterations (arguments of the compiled stages), the warm solve, and for
    some scenes the first `equilibrium_energy`, its `jax.grad`, the first `sweep` and the first
    `optimize_tether` (each with a second call beside it, which is its run time alone).
 3. The persistent cache: the default scene solved by a second process that finds the first
@@ -82,6 +83,9 @@ out["energy"] = float(sol.energy)
 t = time.perf_counter()
 ec.solve(scene, init=sol.nodes, warn=False, **kw)
 out["init_solve_s"] = time.perf_counter() - t
+t = time.perf_counter()  # other tolerances and budget: arguments of the compiled stages
+ec.solve(scene, warn=False, **(kw | dict(rtol=1e-10, max_iterations=400)))
+out["limits_solve_s"] = time.perf_counter() - t
 warm = []
 for _ in range(15):
     t = time.perf_counter()
@@ -241,16 +245,18 @@ def write(rows, sizes, suffix):
         writer.writeheader()
         writer.writerows(rows)
     lines = ["# First calls, each case in a fresh process (2-core CPU, no GPU, 64 nodes unless said)", "",
-             "| case | import (s) | first solve (s) | of which compiling (s) | init= after it (s) | warm (ms) "
+             "| case | import (s) | first solve (s) | of which compiling (s) | init= after it (s) "
+             "| new rtol and max_iterations after it (s) | warm (ms) "
              "| E* first / second (s) | grad E* first / second (s) | sweep first / second (s) "
              "| tether first / second (s) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     def pair(r, k):
         return f"{fmt(r.get(k + '_first_s'))} / {fmt(r.get(k + '_second_s'))}" if k + "_first_s" in r else ""
 
     for r in rows:
         lines.append(f"| {r['case']} | {fmt(r['import_s'])} | {fmt(r['first_solve_s'])} | "
                      f"{fmt(r.get('first_solve_compile_s'))} | {fmt(r['init_solve_s'], digits=3)} | "
+                     f"{fmt(r.get('limits_solve_s'), digits=3)} | "
                      f"{fmt(r['warm_ms'], digits=2)} | {pair(r, 'estar')} | {pair(r, 'grad')} | {pair(r, 'sweep')} | "
                      f"{pair(r, 'tether')} | {r['status']} |")
     if sizes:
