@@ -82,6 +82,8 @@ SHARED_PROGRAMS = {
     "tests/test_tether_atlas.py": "tests/test_notebooks.py",
     # the sphere latitude, near-pole and inextensible cylinder scenes at 64 nodes
     "tests/test_stability.py": "tests/test_solve.py",
+    # the inextensible cylinder's L-BFGS at 24 nodes (its budget is an argument of the program)
+    "tests/test_lbfgs.py": "tests/test_newton.py",
 }
 
 

@@ -68,8 +68,8 @@ def test_lbfgs_converges_on_the_saddle_helix():
 
 
 def test_lbfgs_out_of_budget_says_so():
-    # test_newton's inextensible cylinder at 24 nodes: its start and report stages are that
-    # test's (the budget is an option of the minimisation stage alone).
+    # test_newton's inextensible cylinder at 24 nodes: all three stages are that test's (the
+    # budget is an argument of the compiled minimisation; conftest runs the two files together).
     scene = ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4),
                      ec.Rod(gamma=0.1, extensible=False), tether=(0.0, 0.0), heading=1.0)
     lbfgs = ec.solve(scene, nodes=24, solver="lbfgs", max_iterations=3, warn=False)
