@@ -207,6 +207,13 @@ def test_new_tolerances_and_budgets_run_the_compiled_programs():
     assert int(short.status) == ec._status.MAX_ITERATIONS
     assert int(lbfgs_short.status) == ec._status.MAX_ITERATIONS and int(lbfgs_short.iterations) == 4
     assert int(lbfgs_loose.iterations) < int(ec.solve(default_scene(), nodes=32, solver="lbfgs").iterations)
+    # E* and its gradient: the solve's stages and the two envelope programs serve any rtol.
+    grad = jax.grad(ec.equilibrium_energy)
+    exact = grad(default_scene(), 32)
+    before = compiled_count()
+    loose_grad = grad(default_scene(), 32, rtol=1e-4)
+    assert compiled_count() == before
+    assert float(loose_grad.reference.kappa) == pytest.approx(float(exact.reference.kappa), rel=1e-3)
 
 
 def test_first_solve_reports_compiling_apart_from_solving():
