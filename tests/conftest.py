@@ -16,7 +16,14 @@ import matplotlib  # noqa: E402
 import pytest  # noqa: E402
 
 import elasticurve  # noqa: E402
+from elasticurve import _compilation  # noqa: E402
 
+# XLA splits each program's machine-code generation into parallel parts by default; with two
+# test workers both cores are busy already, and one part per program costs about 8 % less CPU
+# (a cold suite under the same load: 8 min 47 s -> 8 min 7 s of user time). Results change at
+# rounding (1e-14). Child processes (notebook kernels, the CLI's) inherit it: the same cache keys.
+if _compilation._jaxlib_tested() and "codegen_split_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_parallel_codegen_split_count=1").strip()
 elasticurve.use_fast_compilation()  # before the first JAX computation: 2-3x faster compiles
 # Both test workers (and later runs) share compiled programs through the persistent cache.
 elasticurve.enable_cache()
