@@ -156,6 +156,11 @@ class Chart(eqx.Module):
       chart's inverse after A^-1, and its geometry comes from the primary's derivatives
       (with `rotation=True`, A orthogonal with det +1, the fundamental forms are the
       primary's and only the vectors turn). One evaluation of X_0 serves every chart.
+      With `params(**params) -> dict`, the chart is A times the primary parametrisation of
+      other parameters: X_k(u, v) = A X_0(u, v; params(p)) (the ellipsoid's x-polar chart
+      is the cyclic rotation of its z-polar chart with the semi-axes cycled); then the
+      primary's inverse, closed form and first form receive parameters of the points'
+      shape (each point's chart's), so write them elementwise, and X_0 itself is vmapped.
     * general: `Chart(position, inverse)`: `X_k(u, v, **params) -> (3,)` and
       `inverse(x, y, z, **params) -> (u, v)`, the chart's coordinates of a point of the
       surface (arrays of any one shape), finite with finite derivatives everywhere, its
@@ -175,18 +180,23 @@ class Chart(eqx.Module):
     closed_form: Callable | None = eqx.field(static=True)
     matrix_fn: Callable | None = eqx.field(static=True)
     rotation: bool = eqx.field(static=True)
+    params_fn: Callable | None = eqx.field(static=True, default=None)
 
-    def __init__(self, position=None, inverse=None, *, matrix=None, rotation=False, domain=None,
+    def __init__(self, position=None, inverse=None, *, matrix=None, rotation=False, params=None, domain=None,
                  period=None, closed_form=None):
         if matrix is None and not (callable(position) and callable(inverse)):
             raise ValueError("a Chart needs matrix(**params) -> (3, 3), or callables "
                              "position(u, v, **params) and inverse(x, y, z, **params).")
         if matrix is not None and not callable(matrix):
             raise ValueError(f"matrix must be a callable matrix(**params) -> (3, 3), got {matrix!r}.")
+        if params is not None and (matrix is None or not callable(params)):
+            raise ValueError("params of a Chart must be a callable params(**params) -> dict of the primary "
+                             f"chart's parameters, and needs matrix=; got params={params!r}, matrix={matrix!r}.")
         self.position_fn = position
         self.inverse_fn = inverse
         self.matrix_fn = matrix
         self.rotation = bool(rotation)
+        self.params_fn = params
         self.domain = None if domain is None and matrix is not None else _normalise_domain(domain)
         self.period = None if period is None and matrix is not None else _normalise_period(period)
         self.closed_form = closed_form
@@ -216,6 +226,9 @@ class Surface(eqx.Module):
         period: `(period_u, period_v)`; `None` for a non-periodic coordinate.
         closed_form: optional `geometry(u, v, **params) -> SurfaceGeometry` that replaces
             the autodiff path (the built-ins test theirs against autodiff).
+        first_form: optional `first_form(u, v, **params) -> (a_uu, a_uv, a_vv)`, the metric
+            alone in closed form, for callers that need no curvature (the retraction, the
+            chart qualities); without it the metric comes from `closed_form` or autodiff.
         umbilic: declare that every point is umbilic (b = H a: spheres and planes), so the
             solver takes k_N = H and tau_g = 0 without computing them.
         inverse: with `charts`: `inverse(x, y, z, **params) -> (u, v)`, the coordinates of
@@ -236,9 +249,10 @@ class Surface(eqx.Module):
     umbilic: bool = eqx.field(static=True)  # b = H a everywhere: k_N = H, tau_g = 0
     inverse_fn: Callable | None = eqx.field(static=True, default=None)
     charts: tuple = eqx.field(static=True, default=())
+    first_form_fn: Callable | None = eqx.field(static=True, default=None)
 
     def __init__(self, position, params=None, *, name="surface", domain=None, period=None,
-                 closed_form=None, umbilic=False, inverse=None, charts=()):
+                 closed_form=None, first_form=None, umbilic=False, inverse=None, charts=()):
         if not callable(position):
             raise ValueError(f"position must be a callable X(u, v) -> shape (3,), got {position!r}.")
         params = {} if params is None else dict(params)
@@ -253,6 +267,10 @@ class Surface(eqx.Module):
         self.domain = _normalise_domain(domain)
         self.period = _normalise_period(period)
         self.closed_form = closed_form
+        if first_form is not None and not callable(first_form):
+            raise ValueError(f"first_form must be a callable first_form(u, v, **params) -> (a_uu, a_uv, a_vv), "
+                             f"got {first_form!r}.")
+        self.first_form_fn = first_form
         if not isinstance(umbilic, bool):
             raise ValueError(f"umbilic must be True or False, got {umbilic!r}.")
         self.umbilic = umbilic
@@ -261,7 +279,7 @@ class Surface(eqx.Module):
             if not isinstance(chart, Chart):
                 raise ValueError(f"charts[{i}] must be an elasticurve Chart, got {type(chart).__name__}.")
         charts = tuple(
-            Chart(c.position_fn, c.inverse_fn, matrix=c.matrix_fn, rotation=c.rotation,
+            Chart(c.position_fn, c.inverse_fn, matrix=c.matrix_fn, rotation=c.rotation, params=c.params_fn,
                   domain=self.domain if c.domain is None else c.domain,
                   period=self.period if c.period is None else c.period, closed_form=c.closed_form)
             if c.domain is None or c.period is None else c for c in charts)
@@ -279,6 +297,8 @@ class Surface(eqx.Module):
         for i, chart in enumerate(charts):
             if chart.position_fn is not None:
                 _check_output_shape(self, chart.position_fn, f"chart {i + 1} of ")
+            if chart.params_fn is not None:
+                _check_mapped_params(self, chart.params_fn, i + 1)
 
     # --- the atlas -----------------------------------------------------------------------
 
@@ -303,16 +323,42 @@ class Surface(eqx.Module):
             return self.position_fn, self.inverse_fn, self.closed_form, self.period
         c = self.charts[k - 1]
         if c.matrix_fn is not None:
+            def mapped(params):
+                return params if c.params_fn is None else dict(c.params_fn(**params))
+
             def position(u, v, **params):
-                return c.matrix_fn(**params) @ self.position_fn(u, v, **params)
+                return c.matrix_fn(**params) @ self.position_fn(u, v, **mapped(params))
 
             def inverse(x, y, z, **params):
                 back = c.matrix_fn(**params).T if c.rotation else _inverse_3x3(c.matrix_fn(**params))
                 xyz = jnp.einsum("ij,...j->...i", back, jnp.stack([x, y, z], axis=-1))
-                return self.inverse_fn(xyz[..., 0], xyz[..., 1], xyz[..., 2], **params)
+                return self.inverse_fn(xyz[..., 0], xyz[..., 1], xyz[..., 2], **mapped(params))
 
             return position, inverse, None, c.period
         return c.position_fn, c.inverse_fn, c.closed_form, c.period
+
+    def _chart_params(self, k):
+        """The primary's parameters that chart k (static) evaluates X_0 with: the surface's
+        own, or a linear chart's mapped ones."""
+        c = self.charts[k - 1] if k > 0 else None
+        if c is None or c.params_fn is None:
+            return self.params
+        return dict(c.params_fn(**self.params))
+
+    def _params_at(self, k):
+        """For a linear atlas: the primary's parameters at points of chart index k (...),
+        each of shape k.shape + its own, or the surface's own when no chart maps them."""
+        if not any(c.params_fn is not None for c in self.charts):
+            return self.params
+        per_chart = [self._chart_params(j) for j in range(self.chart_count)]
+        out = {}
+        for key, own in self.params.items():
+            value = jnp.broadcast_to(own, k.shape + jnp.shape(own))
+            for j in range(1, self.chart_count):
+                pick = (k == j).reshape(k.shape + (1,) * jnp.ndim(own))
+                value = jnp.where(pick, per_chart[j][key], value)
+            out[key] = value
+        return out
 
     @property
     def linear_atlas(self) -> bool:
@@ -353,10 +399,21 @@ class Surface(eqx.Module):
                 out, values[j])
         return out
 
-    def _chart_positions(self, k, u, v):
-        position_fn = self._chart(k)[0]
-        flat = jax.vmap(lambda a, b: position_fn(a, b, **self.params))(u.reshape(-1), v.reshape(-1))
-        return flat.reshape(u.shape + (3,))
+    def _at_points(self, fn, u, v, params=None):
+        """fn(u, v, **params) of scalar u, v, vmapped over arrays u, v of one shape (...);
+        its outputs get the leading shape (...). `params` (default the surface's): each of
+        its own shape, or per point (shape (...) + its own, as `_params_at` gives them)."""
+        params = self.params if params is None else params
+        batched = {key: jnp.ndim(value) > jnp.ndim(self.params[key]) for key, value in params.items()}
+        flat = {key: value.reshape((-1,) + jnp.shape(value)[u.ndim:]) if batched[key] else value
+                for key, value in params.items()}
+        axes = {key: 0 if batched[key] else None for key in params}
+        out = jax.vmap(lambda a, b, p: fn(a, b, **p), in_axes=(0, 0, axes))(u.reshape(-1), v.reshape(-1), flat)
+        return jax.tree_util.tree_map(lambda x: x.reshape(u.shape + x.shape[1:]), out)
+
+    def _chart_positions(self, k, u, v, params=None):
+        """X of chart k at arrays u, v (...): (..., 3); `params` as in `_at_points` (chart 0)."""
+        return self._at_points(self._chart(k)[0], u, v, params)
 
     def inverse(self, k, xyz):
         """Chart-k coordinates (u, v) (not encoded) of points xyz (..., 3) of the surface."""
@@ -367,8 +424,9 @@ class Surface(eqx.Module):
     def _inverse_to(self, target, xyz):
         """Coordinates (u, v) of xyz (..., 3) in chart target (int array (...))."""
         if self.linear_atlas:
-            back = self._matrices(target, inverse=True)
-            return self.inverse(0, jnp.einsum("...ij,...j->...i", back, xyz))
+            back = jnp.einsum("...ij,...j->...i", self._matrices(target, inverse=True), xyz)
+            u, v = self.inverse_fn(back[..., 0], back[..., 1], back[..., 2], **self._params_at(target))
+            return jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float)
         return self._select(target, [self.inverse(j, xyz) for j in range(self.chart_count)])
 
     def chart_quality(self, k, u, v):
@@ -443,10 +501,11 @@ class Surface(eqx.Module):
 
     def general(self) -> "Surface":
         """The same surface on the general autodiff path (no closed-form geometry)."""
-        if self.closed_form is None and not self.umbilic and all(c.closed_form is None for c in self.charts):
+        if (self.closed_form is None and self.first_form_fn is None and not self.umbilic
+                and all(c.closed_form is None for c in self.charts)):
             return self
-        charts = tuple(Chart(c.position_fn, c.inverse_fn, matrix=c.matrix_fn, domain=c.domain, period=c.period)
-                       for c in self.charts)
+        charts = tuple(Chart(c.position_fn, c.inverse_fn, matrix=c.matrix_fn, params=c.params_fn, domain=c.domain,
+                             period=c.period) for c in self.charts)
         return Surface(self.position_fn, self.params, name=self.name, domain=self.domain,
                        period=self.period, closed_form=None, umbilic=False, inverse=self.inverse_fn,
                        charts=charts)
@@ -457,40 +516,54 @@ class Surface(eqx.Module):
             return self.position_fn(u, v, **self.params)
         k, u_local = self.decode(u)
         if self.linear_atlas:
-            return self._matrices(k) @ self.position_fn(u_local, v, **self.params)
+            return self._matrices(k) @ self.position_fn(u_local, v, **self._params_at(k))
         return self._select(k, [self._chart(j)[0](u_local, v, **self.params) for j in range(self.chart_count)])
 
     def positions(self, u, v):
         """X at arrays u, v of one shape (...): shape (..., 3)."""
         u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
         if not self.atlas:
-            flat = jax.vmap(self.position)(u.reshape(-1), v.reshape(-1))
-            return flat.reshape(u.shape + (3,))
+            return self._chart_positions(0, u, v)
         k, u_local = self.decode(u)
         if self.linear_atlas:
-            return _apply(self._matrices(k), self._chart_positions(0, u_local, v))
+            return _apply(self._matrices(k), self._chart_positions(0, u_local, v, self._params_at(k)))
         return self._select(k, [self._chart_positions(j, u_local, v) for j in range(self.chart_count)])
 
     def geometry(self, u, v) -> SurfaceGeometry:
         """Geometry at arrays u, v (any one shape): closed form if the surface has one."""
         u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
         if not self.atlas:
-            return self._chart_geometry(0, u, v)
+            return self._primary_geometry(u, v)
         k, u_local = self.decode(u)
-        if self.rotation_atlas:  # X_k = A_k X_0, A_k a rotation: the same forms, turned vectors
-            g = self._chart_geometry(0, u_local, v)
-            m = self._matrices(k)
-            return g._replace(position=_apply(m, g.position), x_u=_apply(m, g.x_u), x_v=_apply(m, g.x_v),
-                              normal=_apply(m, g.normal))
-        if self.linear_atlas:  # derivatives of X_k = A_k X_0 are A_k times X_0's
-            m = self._matrices(k)
-            return geometry_from_derivatives(*(_apply(m, d) for d in self._derivatives(0, u_local, v)))
+        if self.linear_atlas:  # X_k = A_k X_0 (mapped parameters): one evaluation per point
+            return self._mapped_geometry(self._matrices(k), self.rotation_atlas, u_local, v, self._params_at(k))
         return self._select(k, [self._chart_geometry(j, u_local, v) for j in range(self.chart_count)])
 
+    def _primary_geometry(self, u, v, params=None) -> SurfaceGeometry:
+        """Geometry of the primary parametrisation X_0 (closed form if any); `params` as in
+        `_at_points`."""
+        if self.closed_form is not None:
+            return self.closed_form(u, v, **(self.params if params is None else params))
+        return geometry_from_derivatives(*self._derivatives(0, u, v, params))
+
+    def _mapped_geometry(self, m, rotation, u, v, params) -> SurfaceGeometry:
+        """Geometry of X = m X_0(u, v; params), m (3, 3) or per point (..., 3, 3)."""
+        if rotation:  # m a rotation: the fundamental forms are X_0's, only the vectors turn
+            g = self._primary_geometry(u, v, params)
+            return g._replace(position=_apply(m, g.position), x_u=_apply(m, g.x_u), x_v=_apply(m, g.x_v),
+                              normal=_apply(m, g.normal))
+        # the derivatives of m X_0 are m times X_0's
+        return geometry_from_derivatives(*(_apply(m, d) for d in self._derivatives(0, u, v, params)))
+
     def _chart_geometry(self, k, u, v) -> SurfaceGeometry:
-        closed_form = self._chart(k)[2]
-        if closed_form is not None:
-            return closed_form(u, v, **self.params)
+        """Geometry of chart k (static) at its plain coordinates u, v."""
+        if k == 0:
+            return self._primary_geometry(u, v)
+        c = self.charts[k - 1]
+        if c.matrix_fn is not None:
+            return self._mapped_geometry(c.matrix_fn(**self.params), c.rotation, u, v, self._chart_params(k))
+        if c.closed_form is not None:
+            return c.closed_form(u, v, **self.params)
         return self._autodiff_geometry(k, u, v)
 
     def first_form(self, u, v):
@@ -498,36 +571,55 @@ class Surface(eqx.Module):
         (or the closed form), for callers that need no curvature."""
         u, v = jnp.broadcast_arrays(jnp.asarray(u, dtype=float), jnp.asarray(v, dtype=float))
         if not self.atlas:
-            return self._chart_first_form(0, u, v)
+            return self._primary_first_form(u, v)
         k, u_local = self.decode(u)
         if self.rotation_atlas:
-            return self._chart_first_form(0, u_local, v)
+            return self._primary_first_form(u_local, v, self._params_at(k))
         if self.linear_atlas:
-            m = self._matrices(k)
-            _, x_u, x_v = self._tangents(0, u_local, v)
-            x_u, x_v = _apply(m, x_u), _apply(m, x_v)
-            return _dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)
+            return self._mapped_first_form(self._matrices(k), u_local, v, self._params_at(k))
         return self._select(k, [self._chart_first_form(j, u_local, v) for j in range(self.chart_count)])
 
-    def _chart_first_form(self, k, u, v):
-        position_fn, _, closed_form, _ = self._chart(k)
-        if closed_form is not None:
-            g = closed_form(u, v, **self.params)
+    def _primary_first_form(self, u, v, params=None):
+        """The metric of X_0: its own closed form, the closed geometry's, or autodiff."""
+        if self.first_form_fn is not None:
+            return self.first_form_fn(u, v, **(self.params if params is None else params))
+        if self.closed_form is not None:
+            g = self.closed_form(u, v, **(self.params if params is None else params))
             return g.a_uu, g.a_uv, g.a_vv
+        return self._mapped_first_form(None, u, v, params)
 
-        _, x_u, x_v = self._tangents(k, u, v)
+    def _mapped_first_form(self, m, u, v, params=None):
+        """The metric of m X_0(u, v; params) (m None: X_0's) from autodiff tangents."""
+        x_u, x_v = self._tangents(0, u, v, params)
+        if m is not None:
+            x_u, x_v = _apply(m, x_u), _apply(m, x_v)
         return _dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)
 
-    def _tangents(self, k, u, v):
-        """X, X_u, X_v of chart k by forward-mode autodiff, each (..., 3)."""
+    def _chart_first_form(self, k, u, v):
+        """The metric of chart k (static) at its plain coordinates u, v."""
+        if k == 0:
+            return self._primary_first_form(u, v)
+        c = self.charts[k - 1]
+        if c.matrix_fn is not None and c.rotation:
+            return self._primary_first_form(u, v, self._chart_params(k))
+        if c.matrix_fn is not None:
+            return self._mapped_first_form(c.matrix_fn(**self.params), u, v, self._chart_params(k))
+        if c.closed_form is not None:
+            g = c.closed_form(u, v, **self.params)
+            return g.a_uu, g.a_uv, g.a_vv
+        x_u, x_v = self._tangents(k, u, v)
+        return _dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)
+
+    def _tangents(self, k, u, v, params=None):
+        """X_u, X_v of chart k by forward-mode autodiff, each (..., 3); `params` as in
+        `_at_points`."""
         position_fn = self._chart(k)[0]
 
-        def tangents(uu, vv):
-            return jax.jacfwd(lambda w: position_fn(w[0], w[1], **self.params))(jnp.stack([uu, vv]))
+        def tangents(uu, vv, **p):
+            return jax.jacfwd(lambda w: position_fn(w[0], w[1], **p))(jnp.stack([uu, vv]))
 
-        jacobian = jax.vmap(tangents)(u.reshape(-1), v.reshape(-1))
-        shape = u.shape + (3,)
-        return None, jacobian[..., 0].reshape(shape), jacobian[..., 1].reshape(shape)
+        jacobian = self._at_points(tangents, u, v, params)
+        return jacobian[..., 0], jacobian[..., 1]
 
     def autodiff_geometry(self, u, v) -> SurfaceGeometry:
         """Geometry at arrays u, v by forward-mode autodiff of X (the general path)."""
@@ -540,26 +632,25 @@ class Surface(eqx.Module):
     def _autodiff_geometry(self, k, u, v) -> SurfaceGeometry:
         return geometry_from_derivatives(*self._derivatives(k, u, v))
 
-    def _derivatives(self, k, u, v):
-        """X, X_u, X_v, X_uu, X_uv, X_vv of chart k by forward-mode autodiff, each (..., 3)."""
+    def _derivatives(self, k, u, v, params=None):
+        """X, X_u, X_v, X_uu, X_uv, X_vv of chart k by forward-mode autodiff, each (..., 3);
+        `params` as in `_at_points`."""
         position_fn = self._chart(k)[0]
 
-        def x_of(w):
-            return position_fn(w[0], w[1], **self.params)
+        def derivatives(uu, vv, **p):
+            def x_of(w):
+                return position_fn(w[0], w[1], **p)
 
-        def jacobian_and_aux(w):
-            jacobian = jax.jacfwd(x_of)(w)
-            return jacobian, (x_of(w), jacobian)
+            def jacobian_and_aux(w):
+                jacobian = jax.jacfwd(x_of)(w)
+                return jacobian, (x_of(w), jacobian)
 
-        def derivatives(uu, vv):
             # One nested forward pass, tangents batched: X, dX (3, 2) and d2X (3, 2, 2).
             hessian, (x, jacobian) = jax.jacfwd(jacobian_and_aux, has_aux=True)(jnp.stack([uu, vv]))
             return x, jacobian, hessian
 
-        x, d1, d2 = jax.vmap(derivatives)(u.reshape(-1), v.reshape(-1))
-        shape = u.shape + (3,)
-        return (x.reshape(shape), d1[..., 0].reshape(shape), d1[..., 1].reshape(shape),
-                d2[..., 0, 0].reshape(shape), d2[..., 0, 1].reshape(shape), d2[..., 1, 1].reshape(shape))
+        x, d1, d2 = self._at_points(derivatives, u, v, params)
+        return x, d1[..., 0], d1[..., 1], d2[..., 0, 0], d2[..., 0, 1], d2[..., 1, 1]
 
     def in_domain(self, u, v) -> bool:
         """True when (u, v) lies inside the declared open domain (Python floats)."""
@@ -613,6 +704,23 @@ def _normalise_period(period):
             raise ValueError(f"period for {axis} must be positive and finite or None, got {p}.")
         out.append(p)
     return tuple(out)
+
+
+def _check_mapped_params(surface: Surface, params_fn, k) -> None:
+    """A linear chart's params(**params) must give the primary's parameters: the same names
+    and shapes (checked without compiling)."""
+    def mapped(params):
+        return dict(params_fn(**params))
+    try:
+        out = jax.eval_shape(mapped, surface.params)
+    except Exception as error:
+        raise ValueError(f"params of chart {k} of surface {surface.name!r} failed on the surface's "
+                         f"parameters: {error}") from error
+    want = {key: jnp.shape(value) for key, value in surface.params.items()}
+    got = {key: tuple(value.shape) for key, value in out.items()}
+    if got != want:
+        raise ValueError(f"params of chart {k} of surface {surface.name!r} must return the surface's "
+                         f"parameters {want} (name: shape), got {got}.")
 
 
 def _check_output_shape(surface: Surface, position=None, which="") -> None:

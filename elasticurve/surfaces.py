@@ -72,6 +72,11 @@ def _sphere_geometry(u, v, radius):
     )
 
 
+def _sphere_first_form(u, v, radius):
+    zero = jnp.zeros_like(u)
+    return radius**2 + zero, zero, (radius * jnp.sin(u)) ** 2
+
+
 def _safe_hypot(x, y):
     """sqrt(x^2 + y^2) with a finite derivative at 0 (double-where)."""
     sq = x**2 + y**2
@@ -125,7 +130,8 @@ def sphere(radius=1.0, closed_form: bool = True, atlas: bool = True) -> Surface:
         charts = (Chart(matrix=_sphere_rotation, rotation=True),)
     return Surface(_sphere, {"radius": radius}, name="sphere",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
-                   closed_form=_sphere_geometry if closed_form else None, umbilic=closed_form,
+                   closed_form=_sphere_geometry if closed_form else None,
+                   first_form=_sphere_first_form if closed_form else None, umbilic=closed_form,
                    inverse=_sphere_inverse if atlas else None, charts=charts)
 
 
@@ -137,25 +143,76 @@ def _ellipsoid_inverse(x, y, z, a, b, c):
     return _polar_angles(x / a, y / b, z / c)
 
 
-def _ellipsoid_map(a, b, c):
-    # D P D^-1 with D = diag(a, b, c): maps the ellipsoid onto itself, and X_1 = D P D^-1 X_0
-    # = D (the sphere's x-polar chart), with the normal on the same (outer) side.
-    scale = jnp.stack([a, b, c])
-    return scale[:, None] * jnp.asarray(_CYCLE) / scale[None, :]
+def _ellipsoid_metric_terms(u, v, a, b, c):
+    """sin u, cos u, and with p = a^2 cos^2 v + b^2 sin^2 v, q = a^2 sin^2 v + b^2 cos^2 v,
+    s = (a^2 - b^2) sin v cos v: the first form a_uu = cos^2 u p + c^2 sin^2 u,
+    a_uv = -sin u cos u s, a_vv = sin^2 u q."""
+    su, cu, sv, cv = jnp.sin(u), jnp.cos(u), jnp.sin(v), jnp.cos(v)
+    a_sq, b_sq = a**2, b**2
+    p = a_sq * cv**2 + b_sq * sv**2
+    q = a_sq * sv**2 + b_sq * cv**2
+    s = (a_sq - b_sq) * sv * cv
+    return su, cu, sv, cv, q, s, (cu**2 * p + (c * su) ** 2, -su * cu * s, su**2 * q)
 
 
-def ellipsoid(a=1.0, b=1.0, c=1.0, atlas: bool = True) -> Surface:
+def _ellipsoid_first_form(u, v, a, b, c):
+    return _ellipsoid_metric_terms(u, v, a, b, c)[-1]
+
+
+def _ellipsoid_geometry(u, v, a, b, c):
+    su, cu, sv, cv, q, s, (a_uu, a_uv, a_vv) = _ellipsoid_metric_terms(u, v, a, b, c)
+    zero = jnp.zeros_like(a_uu)
+    ab_sq, c_sq = (a * b) ** 2, c**2
+    # X_u x X_v = sin(u) m with m = (bc sin u cos v, ac sin u sin v, ab cos u), abc/2 times the
+    # gradient of x^2/a^2 + y^2/b^2 + z^2/c^2 (never 0): det a = sin^2(u) |m|^2, and
+    # |m|^2 = c^2 sin^2 u q + a^2 b^2 cos^2 u (p q - s^2 = a^2 b^2).
+    m_sq = c_sq * su**2 * q + ab_sq * cu**2
+    det_a = su**2 * m_sq
+    degenerate = ~(det_a > DEGENERATE_AREA * jnp.maximum(a_uu, a_vv) ** 2)
+    side = jnp.where(su < 0, -1.0, 1.0)  # the normal flips past a pole (as autodiff's)
+    safe_su = jnp.where(degenerate, 1.0, su)
+    m_norm = jnp.sqrt(m_sq)
+    # X_uu = -X, X . m = abc, X_uv . m = 0, X_vv . m = -abc sin^2 u
+    b_uu = -side * a * b * c / m_norm
+    # Gamma^c_ab = a^cd (X_ab . X_d), the sin u factors of det a cancelled.
+    return SurfaceGeometry(
+        position=_vector(a * su * cv, b * su * sv, c * cu),
+        x_u=_vector(a * cu * cv, b * cu * sv, -c * su), x_v=_vector(-a * su * sv, b * su * cv, zero),
+        normal=side[..., None] * _vector(b * c * su * cv, a * c * su * sv, a * b * cu) / m_norm[..., None],
+        a_uu=a_uu, a_uv=a_uv, a_vv=a_vv, b_uu=b_uu, b_uv=zero, b_vv=su**2 * b_uu,
+        gamma_u_uu=su * cu * (c_sq * q - ab_sq) / m_sq, gamma_u_uv=zero, gamma_u_vv=-su * cu * ab_sq / m_sq,
+        gamma_v_uu=c_sq * s / m_sq, gamma_v_uv=cu / safe_su, gamma_v_vv=c_sq * su**2 * s / m_sq,
+        area_element=jnp.abs(safe_su) * m_norm, mean_curvature=0.5 * b_uu * (q + a_uu) / m_sq,
+        gaussian_curvature=ab_sq * c_sq / m_sq**2, degenerate=degenerate,
+    )
+
+
+def _ellipsoid_rotation(a, b, c):
+    del a, b, c
+    return jnp.asarray(_CYCLE)
+
+
+def _ellipsoid_axes_x(a, b, c):
+    # X_1 = (a cos u, b sin u cos v, c sin u sin v) = P X_0(u, v; b, c, a), P the cycle
+    return {"a": b, "b": c, "c": a}
+
+
+def ellipsoid(a=1.0, b=1.0, c=1.0, closed_form: bool = True, atlas: bool = True) -> Surface:
     """X = (a sin u cos v, b sin u sin v, c cos u): semi-axes a, b, c along x, y, z; u the
     polar angle from +z, v the azimuth; the normal points outwards. With `atlas`
     (default) a second polar chart about the x-axis, X_1 = (a cos u, b sin u cos v,
-    c sin u sin v), takes the nodes near the poles u = 0, pi. Geometry by autodiff.
+    c sin u sin v), takes the nodes near the poles u = 0, pi: it is the sphere's rotation
+    P (x, y, z) -> (z, x, y) of chart 0 with the semi-axes cycled, X_1 = P X_0(u, v; b, c, a),
+    so both charts share one closed-form evaluation per point (`closed_form=False`: autodiff).
     """
     a, b, c = (_checks.positive(name, value) for name, value in (("a", a), ("b", b), ("c", c)))
     charts = ()
     if atlas:
-        charts = (Chart(matrix=_ellipsoid_map),)
+        charts = (Chart(matrix=_ellipsoid_rotation, rotation=True, params=_ellipsoid_axes_x),)
     return Surface(_ellipsoid, {"a": a, "b": b, "c": c}, name="ellipsoid",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
+                   closed_form=_ellipsoid_geometry if closed_form else None,
+                   first_form=_ellipsoid_first_form if closed_form else None,
                    inverse=_ellipsoid_inverse if atlas else None, charts=charts)
 
 

@@ -81,6 +81,7 @@ def test_sphere_christoffel_symbols():
     lambda closed: surfaces.helicoid(0.8, closed_form=closed),
     lambda closed: surfaces.hyperbolic_paraboloid(1.2, closed_form=closed),
     lambda closed: surfaces.torus(2.0, 0.6, closed_form=closed),
+    lambda closed: surfaces.ellipsoid(1.0, 1.4, 0.7, closed_form=closed),
 ])
 def test_builtin_closed_forms_match_autodiff(make):
     u, v = points(u=(0.2, 2.9))
@@ -88,6 +89,43 @@ def test_builtin_closed_forms_match_autodiff(make):
     for field in GEOMETRY_FIELDS:
         np.testing.assert_allclose(getattr(closed, field), getattr(general, field), rtol=1e-12,
                                    atol=1e-13, err_msg=field)
+
+
+def test_the_ellipsoids_closed_form_matches_autodiff_in_both_charts():
+    """One closed-form evaluation per point, each with its chart's semi-axes (X_1 =
+    P X_0(u, v; b, c, a)), against autodiff of A_k X_0 (`general()`) on points of both charts
+    in one call, past the poles (u < 0, u > pi), at them and 1e-6 from one; the metric alone and the chart
+    qualities too."""
+    ellipsoid = surfaces.ellipsoid(1.3, 0.6, 0.9)
+    general = ellipsoid.general()
+    assert not general.charts[0].rotation and general.first_form_fn is None
+    u, v = points(n=60, u=(-0.4, math.pi + 0.4), v=(-4.0, 8.0))
+    u = np.concatenate([u, [0.0, math.pi, 1e-6]])
+    v = np.concatenate([v, [0.3, 1.0, 2.0]])
+    k = np.arange(len(u)) % 2
+    encoded = ellipsoid.encode(k, u)
+    closed, expected = ellipsoid.geometry(encoded, v), general.geometry(encoded, v)
+    np.testing.assert_array_equal(closed.degenerate, expected.degenerate)
+    np.testing.assert_array_equal(closed.degenerate[-3:], [True, True, False])
+    regular = ~np.asarray(expected.degenerate)
+    for field in GEOMETRY_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(closed, field))[regular],
+                                   np.asarray(getattr(expected, field))[regular], rtol=1e-12, atol=1e-12,
+                                   err_msg=field)
+    # At the singular points: the same point and first form, finite curvatures.
+    for field in ("position", "a_uu", "a_uv", "a_vv"):
+        np.testing.assert_allclose(getattr(closed, field), getattr(expected, field), rtol=1e-12, atol=1e-12)
+    assert all(np.all(np.isfinite(np.asarray(getattr(closed, f)))) for f in GEOMETRY_FIELDS)
+    for name, mine, theirs in zip(("a_uu", "a_uv", "a_vv"), ellipsoid.first_form(encoded, v),
+                                  general.first_form(encoded, v), strict=True):
+        np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=1e-12, err_msg=name)
+    xyz = ellipsoid.positions(encoded, v)
+    np.testing.assert_allclose(xyz, general.positions(encoded, v), atol=1e-14)
+    np.testing.assert_allclose(ellipsoid.chart_qualities(xyz), general.chart_qualities(xyz), atol=1e-12)
+    # The inverse of each chart takes its points back to the same place.
+    for chart in (0, 1):
+        cu, cv = ellipsoid.inverse(chart, xyz[regular])
+        np.testing.assert_allclose(ellipsoid.positions(ellipsoid.encode(chart, cu), cv), xyz[regular], atol=1e-14)
 
 
 def test_user_surface_from_lambda_and_params_are_traced():
@@ -136,8 +174,9 @@ def test_surface_parameters_are_checked():
 
 
 def test_the_second_charts_geometry_matches_autodiff_of_its_formula():
-    """The sphere's rotated chart (closed form turned) and the ellipsoid's linear chart
-    (derivatives of X_0 mapped) against autodiff of the charts written out."""
+    """The rotated charts (closed form turned; the ellipsoid's with its semi-axes cycled)
+    and their general paths (derivatives of X_0 mapped) against autodiff of the charts
+    written out."""
     u, v = points(n=12, u=(0.3, 2.8))
     sphere = surfaces.sphere(1.3)
     written = ec.Surface(lambda a, b, radius: radius * jnp.stack([jnp.cos(a), jnp.sin(a) * jnp.cos(b),
@@ -145,7 +184,8 @@ def test_the_second_charts_geometry_matches_autodiff_of_its_formula():
     ellipsoid = surfaces.ellipsoid(1.0, 1.4, 0.7)
     written_e = ec.Surface(lambda a, b: jnp.stack([jnp.cos(a), 1.4 * jnp.sin(a) * jnp.cos(b),
                                                    0.7 * jnp.sin(a) * jnp.sin(b)]))
-    for atlas, plain in ((sphere, written), (sphere.general(), written), (ellipsoid, written_e)):
+    for atlas, plain in ((sphere, written), (sphere.general(), written), (ellipsoid, written_e),
+                         (ellipsoid.general(), written_e)):
         g, expected = atlas.geometry(atlas.encode(1, u), v), plain.geometry(u, v)
         for name in GEOMETRY_FIELDS:
             np.testing.assert_allclose(getattr(g, name), getattr(expected, name), rtol=1e-12, atol=1e-12,
@@ -164,3 +204,18 @@ def test_a_chart_with_the_wrong_output_shape_is_refused():
         ec.Surface(lambda u, v: jnp.stack([u, v, u]), inverse=lambda x, y, z: (x, y), domain=((0.0, 1.0), None),
                    charts=(ec.Chart(lambda u, v: jnp.stack([u, v]), lambda x, y, z: (x, y),
                                     domain=((0.0, 1.0), None)),))
+
+
+def test_a_charts_parameter_map_is_checked():
+    with pytest.raises(ValueError, match="params of a Chart .* needs matrix="):
+        ec.Chart(lambda u, v: jnp.stack([u, v, u]), lambda x, y, z: (x, y), params=lambda: {})
+    def make(params):
+        return ec.Surface(lambda u, v, r: r * jnp.stack([u, v, u]), {"r": 1.0}, inverse=lambda x, y, z, r: (x, y),
+                          domain=((0.0, 1.0), None),
+                          charts=(ec.Chart(matrix=lambda r: jnp.eye(3), rotation=True, params=params),))
+    with pytest.raises(ValueError, match=r"params of chart 1 of surface 'surface' must return the surface's "
+                                         r"parameters \{'r': \(\)\}"):
+        make(lambda r: {"radius": r})
+    with pytest.raises(ValueError, match="params of chart 1 .* failed"):
+        make(lambda radius: {"r": radius})
+    np.testing.assert_allclose(make(lambda r: {"r": 2 * r}).position(1.0 * 4 + 0.5, 0.25), [1.0, 0.5, 1.0])

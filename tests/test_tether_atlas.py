@@ -1,9 +1,7 @@
 """The tether loop across charts (issue 16): `optimize_tether` moves a tether over a pole.
 
 On a round sphere E*(tether) is constant (every rotation is a symmetry), so the scene is a
-triaxial ellipsoid (1, 1.2, 0.8) with the sphere's two polar charts (about z and about x),
-written here in closed form so that its programs compile in seconds (the built-in
-`surfaces.ellipsoid` differentiates X by autodiff; the first test checks the two agree).
+triaxial ellipsoid (1, 1.2, 0.8) with the sphere's two polar charts (about z and about x).
 A nearly straight rod (kbar = 0.4, below every normal curvature, L = 1) is least bent
 where the surface is flattest, along y over the z-pole, so E* is lowest with the rod
 centred on that pole: the tether at a polar angle of about 0.42 on the -y side. Started
@@ -12,9 +10,9 @@ where the surface's own chart is singular.
 
 Every test uses the built-in `surfaces.ellipsoid`, 32 nodes and the same scene structure:
 one set of compiled programs, which notebook 02 compiles too (tests/conftest.py runs this
-file after the notebooks, on the same worker). The ellipsoid is also written here in
-closed form in both of its charts, an independent check of the built-in's geometry by
-autodiff.
+file after the notebooks, on the same worker). The ellipsoid is also written here in both
+of its charts, from its derivatives written out: an independent check of the built-in's
+closed-form geometry (its chart 1 the rotation of chart 0 with the semi-axes cycled).
 """
 
 import math
@@ -83,8 +81,8 @@ def _inverse_x(x, y, z, a, b, c):
 
 
 def ellipsoid(a=AXES[0], b=AXES[1], c=AXES[2], atlas=True):
-    """`surfaces.ellipsoid(a, b, c)` with closed-form geometry in both of its charts (a
-    reference for the built-in's autodiff geometry)."""
+    """`surfaces.ellipsoid(a, b, c)` with each chart's geometry from its derivatives written
+    out (a reference for the built-in's closed form)."""
     charts = ()
     if atlas:
         charts = (ec.Chart(_position_x, _inverse_x, domain=((0.0, math.pi), None), period=(None, 2 * math.pi),
@@ -107,9 +105,10 @@ def test_the_closed_form_is_the_built_in_ellipsoid():
     v = jnp.array([1.5, -2.0, 4.0, 0.7])
     for k in (0, 1):
         g, h = mine.geometry(mine.encode(k, u), v), built_in.geometry(built_in.encode(k, u), v)
-        for name in ("position", "normal", "a_uu", "a_uv", "a_vv", "b_uu", "b_uv", "b_vv", "gamma_u_uv",
-                     "gamma_v_vv", "mean_curvature", "gaussian_curvature"):
+        for name in g._fields:
             np.testing.assert_allclose(getattr(g, name), getattr(h, name), rtol=1e-12, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(built_in.first_form(built_in.encode(k, u), v), (g.a_uu, g.a_uv, g.a_vv),
+                                   rtol=1e-12, atol=1e-12)
         back = mine.chart_coordinates(*mine.chart_coordinates(u, v, chart=1 - k, source=k), chart=k, source=1 - k)
         np.testing.assert_allclose(np.asarray(mine.positions(mine.encode(k, back[0]), back[1])),
                                    np.asarray(mine.positions(mine.encode(k, u), v)), atol=1e-14)
