@@ -126,6 +126,15 @@ def test_the_ellipsoids_closed_form_matches_autodiff_in_both_charts():
     for chart in (0, 1):
         cu, cv = ellipsoid.inverse(chart, xyz[regular])
         np.testing.assert_allclose(ellipsoid.positions(ellipsoid.encode(chart, cu), cv), xyz[regular], atol=1e-14)
+    # The semi-axes are traced: derivatives with respect to them through both charts.
+    def total(axes, closed):
+        s = surfaces.ellipsoid(*axes, closed_form=closed)
+        g = s.geometry(encoded[:-3], v[:-3])  # cot u 1e6 next to the pole would amplify rounding
+        return sum(jnp.sum(jnp.sin(getattr(g, f))) for f in GEOMETRY_FIELDS)
+
+    axes = jnp.array([1.3, 0.6, 0.9])
+    gradient = jax.jit(jax.grad(total), static_argnums=1)
+    np.testing.assert_allclose(gradient(axes, True), gradient(axes, False), rtol=1e-11)
 
 
 def test_user_surface_from_lambda_and_params_are_traced():
