@@ -4,7 +4,7 @@ Each constructor returns a `Surface` whose parameters (radius, neck radius, pitc
 traced values, so a sweep over them compiles once. Domains are the open boxes where the
 parametrisation is regular; periods mark angular coordinates.
 
-Every built-in of the paper carries its geometry in closed form (fundamental forms,
+Every built-in but `revolution` carries its geometry in closed form (fundamental forms,
 Christoffel symbols, H, K), which skips the nested autodiff of X: the energy's Hessian would
 otherwise differentiate X four times. `closed_form=False` gives the general autodiff path,
 and the tests check the two against each other. The closed surfaces (`sphere`, `ellipsoid`,
