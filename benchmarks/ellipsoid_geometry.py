@@ -201,8 +201,8 @@ def main():
             for surface in args.surfaces.split(","):
                 for label, source in sources:
                     print(f"  {label}: {surface}, first calls {repeat + 1} ...", flush=True)
-                    runs.append(dict(revision=label, surface=surface, repeat=repeat, **sizes[label, surface],
-                                     **child(source, surface, "calls")))
+                    runs.append({"revision": label, "surface": surface, "repeat": repeat, **sizes[label, surface],
+                                 **child(source, surface, "calls")})
     write(aggregate(runs), args.before, runs)
 
 

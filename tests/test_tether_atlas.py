@@ -161,8 +161,14 @@ def test_the_tether_crosses_the_pole_to_the_minimum(over_the_pole):
 @pytest.mark.slow  # a second surface structure to compile (20 s); benchmarks/tether.py measures it too
 def test_the_single_chart_stops_on_the_box_at_the_pole():
     """Without the atlas the same loop is stuck on the face u0 = margin next to the pole:
-    status 1, not a minimum."""
-    result = ec.optimize_tether(scene(surface=surfaces.ellipsoid(*AXES, atlas=False)), N, warn=False)
+    status 1, not a minimum. The start is on the mirror line x = 0 (dE*/dv0 is rounding,
+    d2E*/dv0^2 < 0), and the path from it over the single chart's pole depends on rounding:
+    the closed-form geometry at XLA's optimisation level 0 (this suite's) ends instead on
+    another stationary point of E* (1.1693e-4 at (0.4286, 4.5586), status 0, 30 inner
+    solves; 1.1503e-4 is the minimum); the autodiff path, as this test was written for,
+    and the closed form at the default level stop on the face (E* 3.445985e-4)."""
+    surface = surfaces.ellipsoid(*AXES, atlas=False, closed_form=False)
+    result = ec.optimize_tether(scene(surface=surface), N, warn=False)
     assert int(result.status) == _tether.BOUNDARY and not bool(result.converged)
     assert float(result.tether[0]) == pytest.approx(1e-3)
 
