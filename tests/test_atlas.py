@@ -136,7 +136,7 @@ def test_a_tether_next_to_the_pole_heading_round_it():
     assert 0.0 < float(sol.energy) < 1e-2
 
 
-@pytest.mark.slow  # compile-bound: the ellipsoid's autodiff geometry in two charts
+@pytest.mark.slow  # compile-bound: a scene structure of its own (about 20 s with an empty cache)
 def test_an_ellipsoid_rod_over_the_pole():
     surface = surfaces.ellipsoid(1.0, 1.2, 0.8)
     scene = issue_scene(surface=surface)
