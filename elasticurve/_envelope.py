@@ -34,10 +34,10 @@ from ._linalg import BlockTridiagonal
 from ._newton import PD_SHIFT, scaling
 from ._objective import tether_mask
 from ._solve import (
-    _without_limits,
     check_initial_nodes,
     entry_options,
     objective_at,
+    options_without_limits,
     run_stages,
     traced_stages,
 )
@@ -121,7 +121,7 @@ def _forward(options, correction, scene, init):
         raw, result, _ = run_stages(scene, init, options)
         args = (scene, result.x, result.grad, result.hessian_full)
         (correction_program,), _, _ = _programs.compile_chain(
-            [("envelope_correction", _envelope_correction, {"options": _without_limits(options)}, lambda: args)])
+            [("envelope_correction", _envelope_correction, {"options": options_without_limits(options)}, lambda: args)])
         delta = correction_program(*args) if correction else jnp.zeros_like(result.x)
     else:
         raw, result = traced_stages(scene, init, options)
@@ -164,7 +164,7 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
         # envelope program reads the solver's tolerances or budget: they are not in the key.
         args = jax.tree_util.tree_map(jnp.asarray, args)
         (program,), _, _ = _programs.compile_chain(
-            [("envelope_gradient", _surrogate_gradient, {"options": _without_limits(options)}, lambda: args)])
+            [("envelope_gradient", _surrogate_gradient, {"options": options_without_limits(options)}, lambda: args)])
         gradient = program(*args)
     else:  # under the caller's trace: part of the caller's program
         gradient = _surrogate_gradient(*args, options=options)

@@ -339,9 +339,9 @@ def run_stages(scene: Scene, init, options: SolveOptions):
     limits = _solvers.limits(options.solver)
     report_limits = _solvers.limits(options.solver, ("rtol", "ctol"))
     stages = [first,
-              ("minimise", minimise_within, {"options": _without_limits(minimise_options)},
+              ("minimise", minimise_within, {"options": options_without_limits(minimise_options)},
                lambda out: (problem_shape(out), x0_shape, limits)),
-              ("report", report_within, {"options": _without_limits(report_options)},
+              ("report", report_within, {"options": options_without_limits(report_options)},
                lambda out, result: (problem_shape(out), given_start_resolved, result, report_limits))]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     began = time.perf_counter()
@@ -355,7 +355,9 @@ def run_stages(scene: Scene, init, options: SolveOptions):
 
 
 @functools.lru_cache(maxsize=512)
-def _without_limits(options: SolveOptions) -> SolveOptions:
+def options_without_limits(options: SolveOptions) -> SolveOptions:
+    """The options with the solver's limits at their defaults: a program's key, for programs
+    that take the limits as arguments or do not read them."""
     return options._replace(solver=_solvers.without_limits(options.solver))
 
 
