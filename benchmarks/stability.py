@@ -10,6 +10,8 @@ Run:  python benchmarks/stability.py [--quick] [--discretisation spline --name s
       [--point-hessian]   (the spline's point Hessians; the library's own way since they were
       merged, kept for runs of older checkouts)  [--retraction-moves both|tangent|frame]
       [--indefinite-shift jacobi|mass]   (_newton.INDEFINITE_SHIFT)  [--retraction-passes K]
+      [--quadrature-points K]   (spline: K Gauss points per knot interval; the name "spline"
+      then stands for Spline(quadrature_points=K) in this process)
 """
 
 from __future__ import annotations
@@ -123,7 +125,11 @@ def main(argv=None):
     parser.add_argument("--retraction-passes", type=int, default=None,
                         help="spline: Gauss-Newton passes of the retraction at the Gauss points "
                              "(_objective.RETRACTION_ITERATIONS)")
+    parser.add_argument("--quadrature-points", type=int, default=None,
+                        help="spline: Gauss points per knot interval (Spline.quadrature_points)")
     args = parser.parse_args(argv)
+    if args.quadrature_points:
+        _discretisation.DISCRETISATIONS["spline"] = _discretisation.Spline(quadrature_points=args.quadrature_points)
     if args.retraction_passes:
         from elasticurve import _objective
 
@@ -174,11 +180,11 @@ def main(argv=None):
         writer.writeheader()
         writer.writerows(rows)
     write_markdown(rows, args.name, disc, args.point_hessian, args.retraction_moves, args.indefinite_shift,
-                   args.retraction_passes)
+                   args.retraction_passes, args.quadrature_points)
 
 
 def write_markdown(rows, name="stability", discretisation=None, point_hessian=False, moves=None, shift=None,
-                   passes=None):
+                   passes=None, quadrature_points=None):
     lines = ["| scene | N | converged | iterations | time (ms) | energy | grad norm | H/K residual | stretch range |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -207,7 +213,8 @@ def write_markdown(rows, name="stability", discretisation=None, point_hessian=Fa
               + (" (point Hessians, benchmarks/spline_cost.py's hook)" if point_hessian else "")
               + (f"; retraction moves {moves}" if moves else "")
               + (f"; Newton's indefinite shift {shift}" if shift else "")
-              + (f"; {passes} retraction pass(es) at the Gauss points" if passes else ""),
+              + (f"; {passes} retraction pass(es) at the Gauss points" if passes else "")
+              + (f"; {quadrature_points} Gauss points per knot interval" if quadrature_points else ""),
               "", f"Library measured: {os.path.dirname(os.path.abspath(ec.__file__))}; run "
               f"{time.strftime('%Y-%m-%d %H:%M')}. Other sessions were compiling on this 2-core machine at the "
               "time (benchmarks ran one at a time under a lock), so times may be a little high.", ""]
