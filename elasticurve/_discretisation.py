@@ -332,6 +332,20 @@ class Spline:
     # end intervals: order 1.1; kept for the measurement).
     stretch_points: str = "gauss"
 
+    def __post_init__(self):
+        from . import _checks
+
+        # The point Hessians and the retraction's rows assume cubics (4 control points a point).
+        if self.degree != 3:
+            raise ValueError(f"degree must be 3 (cubic B-splines), got {self.degree!r}.")
+        # One point per interval sees w'' (linear there) only at the midpoint: the k_g term then
+        # has zero-energy modes.
+        q = self.quadrature_points
+        if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or q < 2:
+            raise ValueError(f"quadrature_points must be an integer >= 2 (Gauss points per knot interval), "
+                             f"got {q!r}.")
+        _checks.one_of("stretch_points", self.stretch_points, ("gauss", "constraints", "mixed"))
+
     @property
     def stretch_at_constraints(self) -> bool:
         return self.stretch_points in ("constraints", "mixed")

@@ -137,6 +137,24 @@ def test_spline_rules_are_exact_on_cubics():
     assert float(np.sum(both.weight * t**5)) == pytest.approx(length**6 / 6, rel=1e-13)
 
 
+def test_two_gauss_points_integrate_cubics_but_not_quartics():
+    # quadrature_points=2: the k_g term's (w'')^2, quadratic on each interval, is still exact;
+    # the rule's error is O(h^4), the Ritz error's order (benchmarks/results/spline_gauss2.md).
+    t, weights = disc_mod.Spline(quadrature_points=2)._gauss(9)
+    assert t.shape == (12,)
+    assert float(np.sum(weights * t**3)) == pytest.approx(0.25, rel=1e-14)
+    assert abs(float(np.sum(weights * t**4)) - 0.2) > 1e-6  # 4.3e-6 on 6 intervals; 3 points: 1e-17
+
+
+@pytest.mark.parametrize(("options", "argument"), [({"quadrature_points": 1}, "quadrature_points"),
+                                                   ({"quadrature_points": 2.5}, "quadrature_points"),
+                                                   ({"stretch_points": "knots"}, "stretch_points"),
+                                                   ({"degree": 5}, "degree")])
+def test_spline_options_are_checked(options, argument):
+    with pytest.raises(ValueError, match=argument):
+        ec.Spline(**options)
+
+
 def test_spline_equilibrium_energy_gradient_matches_finite_differences():
     # The order test's saddle helix at one of its node counts: its solve's programs serve.
     def e_star(kappa):
