@@ -197,8 +197,9 @@ def _e(x):
 
 def write(rows, stem, calls):
     spline_cost._write_csv(rows, stem)
+    warm = [r for r in rows if r["table"] == "warm"]
     lines = [spline_cost._preamble("times may be a little high; the warm table's calls alternate, so load "
-                                   "falls on all alike."), ""]
+                                   "falls on all alike." if warm else "only iteration counts and energies here."), ""]
     refs = [r for r in rows if r["table"] == "reference"]
     lines += ["## References (gamma 0.1, nu 0.5, L 1, tether (0, 0))", "",
               "| scene | Chebyshev 48 nodes | spline (3 points) 256 nodes | relative difference |", "|---|---|---|---|"]
@@ -213,7 +214,7 @@ def write(rows, stem, calls):
             sel = {r["nodes"]: r for r in order if r["scene"] == scene and r["variant"] == variant}
             cells = [f"{_e(sel[n]['relative_error'])} ({sel[n]['iterations']} it{_status(sel[n])})" if n in sel else ""
                      for n in NODES]
-            orders = " / ".join(f"{sel[n]['order']:.2f}" for n in NODES[1:] if n in sel)
+            orders = " / ".join(f"{sel[n]['order']:.2f}" for n in NODES[1:] if n in sel and n // 2 in sel)
             lines.append(f"| {scene} | {variant} | " + " | ".join(cells) + f" | {orders or '-'} |")
     stiff = [r for r in rows if r["table"] == "stiff"]
     if stiff:
@@ -230,7 +231,6 @@ def write(rows, stem, calls):
                 lines.append(f"| {scene} | {variant} | " + " | ".join(cells) + " |")
             lines.append(f"| {scene} | inextensible limit | E = {limit['energy']:.10e} ({limit['iterations']} it) "
                          "| | |")
-    warm = [r for r in rows if r["table"] == "warm"]
     if warm:
         lines += ["", f"## Warm solves, 64 nodes (ms: minimum and median of {calls} alternating calls)", "",
                   "| scene | variant | iterations | energy | warm min | x fd2 | warm median | x fd2 |",

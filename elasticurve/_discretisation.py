@@ -318,6 +318,26 @@ class Spline:
     Every term is a density of the spline's values at one sample point, so the exact banded
     Hessian also follows from 8 point Hessians chained through the basis rows
     (`_spline_hessian.derivatives`: 0.2-0.6x the time of the 21 coloured products).
+
+    Two Gauss points per interval (`quadrature_points=2`) still integrate (w'')^2, quadratic
+    on an interval, exactly, and leave a quadrature error of O(h^4), the Ritz error's order
+    (benchmarks/results/spline_gauss2.md): order 4.1-4.6 on the default scene and the saddle
+    helix, but 6.9e-8 and 4.1e-8 at 64 nodes (from below; three points 2.4e-9 and 1.8e-9),
+    for 1.2-1.3x less warm time (1.84x fd2's on the default scene, 1.27x on the saddle
+    helix; three points 2.23x and 1.68x). Its 2(N-3) stretch samples still outnumber the
+    N-1 an inextensible rod keeps, and it locks more: the stiff saddle rod is 3.1e-4 above
+    the inextensible limit at 64 nodes (three points 1.1e-4) and takes 19-33 iterations at
+    32 and 128 nodes (three points 10-19). On benchmarks/stability.py's grid it converges on
+    the same 43 of 45 rows but takes more iterations on 13 of them (841 in all against 705;
+    cylinder kbar 10 and 50, taubar 0.4: 45 and 60 against 15 and 15), and on kbar 10 it
+    lands 17 % lower (1.145e-3; three points 1.386e-3, fd2 1.385e-3). So three points stay
+    the default. A stretch projected onto polynomials on each knot interval (B-bar: a
+    stretch field of its own per interval, eliminated there) keeps the band but does not
+    cure the locking (results/spline_projected_stretch.md): onto linear functions (2
+    conditions per interval) it locks as the Gauss points do; onto constants (N - 3
+    conditions) Lam is free inside each interval, the order falls to 3.0 (6.5e-5 at 64
+    nodes; 2.0 with that Lam in the bending terms too) and the stiff saddle rod takes
+    145-200 iterations.
     """
 
     name: str = "spline"
