@@ -13,6 +13,9 @@ Writes benchmarks/results/spline_gauss2.md and spline_gauss2.csv (issue 15). Tab
   inextensible limit (the three-point spline's inextensible rod at 128 nodes).
 * warm: fd2 and both rules at 64 nodes, the compiled solves called in turn 100 times
   (load from other sessions falls on all alike): minimum and median.
+* two stretch points (`--two-stretch-points`): the stretch term alone at 2 Gauss points per
+  interval (2(N-3) samples), the bending terms at 3: does the smaller count ease the locking
+  without the two-point rule's larger bending error? Patched in as the projections are.
 * projected (`--projected`): the stretch term's Lam^2 replaced by its L2 projection onto
   constants (P0) or linear functions (P1) on each knot interval, computed from the interval's
   own Gauss points, so the energy is still a sum of per-interval terms and the Hessian's
@@ -22,7 +25,7 @@ Writes benchmarks/results/spline_gauss2.md and spline_gauss2.csv (issue 15). Tab
   and such an energy couples the Gauss points of an interval, so its Hessian comes from
   the coloured products (`spline_cost.use_point_hessian(False)`), not the point Hessians.
 
-Run:  python benchmarks/spline_gauss.py [--projected] [--calls 100]
+Run:  python benchmarks/spline_gauss.py [--projected | --two-stretch-points] [--calls 100]
       (under flock /work/bench.lock: the warm table is a timing)
 """
 
@@ -43,8 +46,8 @@ import numpy as np  # noqa: E402
 import spline_cost  # noqa: E402  (its scenes, writers and the coloured-Hessian hook)
 
 import elasticurve as ec  # noqa: E402
+from elasticurve import _bspline, _energy, _programs, _solve, surfaces  # noqa: E402
 from elasticurve import _discretisation as disc_mod  # noqa: E402
-from elasticurve import _energy, _programs, _solve, surfaces  # noqa: E402
 
 RESULTS = spline_cost.RESULTS
 NODES = (16, 32, 64, 128)
@@ -79,12 +82,27 @@ def _projected(values, weights, q, degree):
     return out.reshape(-1)
 
 
+def _stretch_at_two_points(problem, w):
+    """Lam^2 and weights at two Gauss points per knot interval, from the coordinates w (N, 2)."""
+    from elasticurve._curve_geometry import squared_length
+    from elasticurve._discretisation import _apply_rows
+
+    disc, length = problem.discretisation, problem.length
+    t, weights = _bspline.gauss_points(w.shape[0], disc.degree, 2)
+    rows, first = disc._rows(w.shape[0], t, 1)
+    at, dw = _apply_rows(rows[0], first, w), _apply_rows(rows[1], first, w) / length
+    a_uu, a_uv, a_vv = problem.surface.first_form(at[:, 0], at[:, 1])
+    return squared_length(a_uu, a_uv, a_vv, dw[:, 0], dw[:, 1]), length * jnp.asarray(weights)
+
+
 def projected_evaluate(problem, nodes):
     evaluated = _LIBRARY_EVALUATE(problem, nodes)
     disc = problem.discretisation
     if PROJECTION["degree"] is None or not isinstance(disc, disc_mod.Spline) or disc.stretch_at_constraints:
         return evaluated
     (first, g1, d1), (second, g2, d2), stretch = evaluated
+    if PROJECTION["degree"] == "two points":  # the stretch term alone at 2 Gauss points per interval
+        return (first, g1, d1), (second, g2, d2), _energy.StretchSamples(*_stretch_at_two_points(problem, nodes[:, :2]))
     lam_sq = _projected(stretch.lam_sq, stretch.weight, disc.quadrature_points, PROJECTION["degree"])
     if PROJECTION["bending"]:
         lam = jnp.sqrt(jnp.maximum(lam_sq, 1e-300))
@@ -108,6 +126,8 @@ RULES = [("spline, 3 Gauss points (library)", disc_mod.Spline(), None),
 PROJECTED = [("spline 3 points, stretch P0 per interval", disc_mod.Spline(), (0, False)),
              ("spline 3 points, stretch P0 per interval, bending with projected Lam", disc_mod.Spline(), (0, True)),
              ("spline 3 points, stretch P1 per interval, bending with projected Lam", disc_mod.Spline(), (1, True))]
+TWO_STRETCH_POINTS = [("spline 3 points, the stretch term alone at 2 Gauss points", disc_mod.Spline(),
+                       ("two points", False))]
 
 
 def order_rows(rules):
@@ -248,8 +268,13 @@ def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--projected", action="store_true",
                         help="the projected-stretch rules only (to spline_projected_stretch.{md,csv})")
+    parser.add_argument("--two-stretch-points", action="store_true",
+                        help="only the stretch term at 2 Gauss points, the rest at 3 (to spline_stretch_two_points.*)")
     parser.add_argument("--calls", type=int, default=100)
     args = parser.parse_args(argv)
+    if args.two_stretch_points:
+        write(order_rows(TWO_STRETCH_POINTS) + stiff_rows(TWO_STRETCH_POINTS), "spline_stretch_two_points", args.calls)
+        return
     if args.projected:
         rows = order_rows(PROJECTED) + stiff_rows(PROJECTED)
         write(rows, "spline_projected_stretch", args.calls)

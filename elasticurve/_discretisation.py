@@ -331,13 +331,15 @@ class Spline:
     the same 43 of 45 rows but takes more iterations on 13 of them (841 in all against 705;
     cylinder kbar 10 and 50, taubar 0.4: 45 and 60 against 15 and 15), and on kbar 10 it
     lands 17 % lower (1.145e-3; three points 1.386e-3, fd2 1.385e-3). So three points stay
-    the default. A stretch projected onto polynomials on each knot interval (B-bar: a
-    stretch field of its own per interval, eliminated there) keeps the band but does not
-    cure the locking (results/spline_projected_stretch.md): onto linear functions (2
-    conditions per interval) it locks as the Gauss points do; onto constants (N - 3
-    conditions) Lam is free inside each interval, the order falls to 3.0 (6.5e-5 at 64
-    nodes; 2.0 with that Lam in the bending terms too) and the stiff saddle rod takes
-    145-200 iterations.
+    the default. The stretch term alone at two points, the rest at three
+    (results/spline_stretch_two_points.md), locks exactly as the two-point rule does (3.1e-4
+    at 64 nodes), in the three-point rule's iterations: fewer stretch samples lock more, not
+    less. A stretch projected onto polynomials on each knot interval (B-bar: a stretch field
+    of its own per interval, eliminated there) keeps the band but does not cure the locking
+    (results/spline_projected_stretch.md): onto linear functions (2 conditions per interval)
+    it locks as the Gauss points do; onto constants (N - 3 conditions) Lam is free inside
+    each interval, the order falls to 3.0 (6.5e-5 at 64 nodes; 2.0 with that Lam in the
+    bending terms too) and the stiff saddle rod takes 145-200 iterations.
     """
 
     name: str = "spline"
