@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _bspline
+from . import _bspline, _checks
 from ._linalg import BlockTridiagonal
 from ._surface import midpoint_geometry, slice_geometry
 
@@ -355,8 +355,6 @@ class Spline:
     stretch_points: str = "gauss"
 
     def __post_init__(self):
-        from . import _checks
-
         # The point Hessians and the retraction's rows assume cubics (4 control points a point).
         if self.degree != 3:
             raise ValueError(f"degree must be 3 (cubic B-splines), got {self.degree!r}.")
