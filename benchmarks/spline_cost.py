@@ -281,18 +281,26 @@ def ab_table(calls=100, nodes=64):
             for (module, name), value in saved.items():
                 setattr(module, name, value)
             programs.append((label, compiled, jax.block_until_ready(compiled(scene, None))))
-        times = {label: [] for label, _, _ in programs}
-        for _ in range(calls):
-            for label, compiled, _ in programs:
-                start = time.perf_counter()
-                jax.block_until_ready(compiled(scene, None))
-                times[label].append(time.perf_counter() - start)
-        for label, _, raw in programs:
-            rows.append(dict(table="ab", scene=scene_name, nodes=nodes, variant=label,
-                             iterations=int(raw["iterations"]), status=int(raw["status"]),
-                             energy=float(raw["energy"]), warm_min_ms=1e3 * min(times[label]),
-                             warm_median_ms=1e3 * statistics.median(times[label])))
-            print(rows[-1], flush=True)
+        rows += alternating_warm_rows("ab", scene_name, scene, nodes, programs, calls)
+    return rows
+
+
+def alternating_warm_rows(table, scene_name, scene, nodes, programs, calls):
+    """Rows of warm times of compiled solves `programs` [(label, compiled, first raw result)],
+    each called in turn `calls` times (so load from other sessions falls on all alike)."""
+    times = {label: [] for label, _, _ in programs}
+    for _ in range(calls):
+        for label, compiled, _ in programs:
+            start = time.perf_counter()
+            jax.block_until_ready(compiled(scene, None))
+            times[label].append(time.perf_counter() - start)
+    rows = []
+    for label, _, raw in programs:
+        rows.append(dict(table=table, scene=scene_name, nodes=nodes, variant=label,
+                         iterations=int(raw["iterations"]), status=int(raw["status"]),
+                         energy=float(raw["energy"]), warm_min_ms=1e3 * min(times[label]),
+                         warm_median_ms=1e3 * statistics.median(times[label])))
+        print(rows[-1], flush=True)
     return rows
 
 

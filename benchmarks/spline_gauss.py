@@ -34,9 +34,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import statistics
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -192,18 +190,7 @@ def warm_rows(calls, nodes=64):
             options = _solve.make_options(nodes, "newton", disc, scene=scene)
             compiled = _solve._solve_compiled.lower(scene, None, options=options).compile()
             programs.append((label, compiled, jax.block_until_ready(compiled(scene, None))))
-        times = {label: [] for label, _, _ in programs}
-        for _ in range(calls):
-            for label, compiled, _ in programs:
-                start = time.perf_counter()
-                jax.block_until_ready(compiled(scene, None))
-                times[label].append(time.perf_counter() - start)
-        for label, _, raw in programs:
-            rows.append(dict(table="warm", scene=scene_name, nodes=nodes, variant=label,
-                             iterations=int(raw["iterations"]), status=int(raw["status"]),
-                             energy=float(raw["energy"]), warm_min_ms=1e3 * min(times[label]),
-                             warm_median_ms=1e3 * statistics.median(times[label])))
-            print(rows[-1], flush=True)
+        rows += spline_cost.alternating_warm_rows("warm", scene_name, scene, nodes, programs, calls)
     return rows
 
 
