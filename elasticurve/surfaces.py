@@ -111,8 +111,9 @@ def _rotated(vector):
     return jnp.stack([vector[..., 2], vector[..., 0], vector[..., 1]], axis=-1)
 
 
-def _sphere_rotation(radius):
-    del radius
+def _cycle_rotation(**params):
+    """The cyclic rotation P as a chart's matrix (it reads none of the surface's parameters)."""
+    del params
     return jnp.asarray(_CYCLE)
 
 
@@ -127,7 +128,7 @@ def sphere(radius=1.0, closed_form: bool = True, atlas: bool = True) -> Surface:
     radius = _checks.positive("radius", radius)
     charts = ()
     if atlas:
-        charts = (Chart(matrix=_sphere_rotation, rotation=True),)
+        charts = (Chart(matrix=_cycle_rotation, rotation=True),)
     return Surface(_sphere, {"radius": radius}, name="sphere",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
                    closed_form=_sphere_geometry if closed_form else None,
@@ -187,11 +188,6 @@ def _ellipsoid_geometry(u, v, a, b, c):
     )
 
 
-def _ellipsoid_rotation(a, b, c):
-    del a, b, c
-    return jnp.asarray(_CYCLE)
-
-
 def _ellipsoid_axes_x(a, b, c):
     # X_1 = (a cos u, b sin u cos v, c sin u sin v) = P X_0(u, v; b, c, a), P the cycle
     return {"a": b, "b": c, "c": a}
@@ -208,7 +204,7 @@ def ellipsoid(a=1.0, b=1.0, c=1.0, closed_form: bool = True, atlas: bool = True)
     a, b, c = (_checks.positive(name, value) for name, value in (("a", a), ("b", b), ("c", c)))
     charts = ()
     if atlas:
-        charts = (Chart(matrix=_ellipsoid_rotation, rotation=True, params=_ellipsoid_axes_x),)
+        charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_ellipsoid_axes_x),)
     return Surface(_ellipsoid, {"a": a, "b": b, "c": c}, name="ellipsoid",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
                    closed_form=_ellipsoid_geometry if closed_form else None,
