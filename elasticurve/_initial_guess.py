@@ -151,12 +151,18 @@ def geodesic_guess(scene, s, kappa=None, tau=None):
     return shot_nodes(scene, s, jnp.asarray(0.0), kappa, tau)
 
 
-def best_start(scene, s, energy_of, kappa=None, tau=None):
-    """The lowest-energy shot of TURNS (vmapped: one compiled shot), by `energy_of(nodes)`.
+def best_start(scene, s, energy_of, kappa=None, tau=None, prepare=None):
+    """The lowest-energy shot of TURNS (vmapped: one compiled shot), by `energy_of(nodes)`,
+    each shot first passed through `prepare(nodes)` when given (the atlas's charting: the
+    winner is returned prepared, so it is not prepared twice).
 
     A shot whose energy is not finite (it ran into a singular point) never wins unless
     all do; the geodesic wins ties."""
-    candidates = jax.vmap(lambda turn: shot_nodes(scene, s, turn, kappa, tau))(jnp.asarray(TURNS))
+    def candidate(turn):
+        nodes = shot_nodes(scene, s, turn, kappa, tau)
+        return nodes if prepare is None else prepare(nodes)
+
+    candidates = jax.vmap(candidate)(jnp.asarray(TURNS))
     energies = jax.vmap(energy_of)(candidates)
     energies = jnp.where(jnp.isfinite(energies), energies, jnp.inf)
     return candidates[jnp.argmin(energies)]

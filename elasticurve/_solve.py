@@ -284,11 +284,13 @@ def starting_nodes(scene: Scene, problem, options: SolveOptions):
     kappa, tau = problem.kappa_nodes, problem.tau_nodes  # sampled once, in the problem
     if options.start == "geodesic":
         return _atlas.chart_values(problem, geodesic_guess(scene, s_nodes, kappa, tau))
-    def energy_of(nodes):  # the shots are node values: the energy reads the unknowns
-        nodes = _atlas.chart_values(problem, nodes)  # each node in its chart (issue 16)
+    def energy_of(nodes):  # the shots are charted node values: the energy reads the unknowns
         return total_energy(problem, problem.discretisation.unknowns_from_values(nodes, problem.length))
 
-    return _atlas.chart_values(problem, best_start(scene, s_nodes, energy_of, kappa, tau))
+    def charted(nodes):  # each node in its chart (issue 16)
+        return _atlas.chart_values(problem, nodes)
+
+    return best_start(scene, s_nodes, energy_of, kappa, tau, prepare=charted)
 
 
 def start_is_unresolved(problem, nodes, tether):
@@ -361,18 +363,20 @@ def options_without_limits(options: SolveOptions) -> SolveOptions:
     return options._replace(solver=_solvers.without_limits(options.solver))
 
 
-def _within(options: SolveOptions, limits: dict) -> SolveOptions:
+def with_limits(options: SolveOptions, limits: dict) -> SolveOptions:
+    """The options with the solver's limits (tolerances, budget) set to `limits`, traced
+    values inside a program keyed by `options_without_limits`."""
     return options._replace(solver=_solvers.with_limits(options.solver, limits))
 
 
 def minimise_within(problem, x0, limits: dict, options: SolveOptions):
     """`minimise` with the solver's limits (tolerances, budget) given as traced values."""
-    return minimise(problem, x0, _within(options, limits))
+    return minimise(problem, x0, with_limits(options, limits))
 
 
 def report_within(problem, start_unresolved, result, limits: dict, options: SolveOptions):
     """`report` with rtol and ctol given as traced values."""
-    return report(problem, start_unresolved, result, _within(options, limits))
+    return report(problem, start_unresolved, result, with_limits(options, limits))
 
 
 def problem_of(scene: Scene, options: SolveOptions):
@@ -424,10 +428,9 @@ def minimise(problem, x0, options: SolveOptions):
     def solve_with(objective, lam0):
         return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
 
-    objective = objective_from(problem, x0, options)
-    lam0 = jnp.zeros(objective.n_constraints)
     if not (problem.surface.atlas and _atlas.per_node(problem)):
-        return solve_with(objective, lam0)
+        objective = objective_from(problem, x0, options)
+        return solve_with(objective, jnp.zeros(objective.n_constraints))
     # With an atlas the solver's unknowns are coordinates in the charts chosen at the start
     # and held while it runs. Where the minimum puts a node in another chart's territory,
     # its energy is that of another discretisation than `ec.energy` of the result gives
@@ -438,19 +441,27 @@ def minimise(problem, x0, options: SolveOptions):
     def charts(nodes):
         return surface.decode(nodes[:, 0])[0]
 
+    def objective_of_charted(nodes):
+        return objective_at(problem, problem.discretisation.unknowns_from_values(nodes, problem.length), options)
+
     def another_pass(carry):
+        # The carried nodes are charted already: a pass's re-chart check is the next pass's
+        # charting, traced once (each chart_values is some 560 equations on the sphere).
         nodes, lam, passes, iterations, _, _ = carry
-        pass_objective = objective_from(problem, nodes, options)
+        pass_objective = objective_of_charted(nodes)
         result = solve_with(pass_objective, lam)
         out = pass_objective.nodes(result.x)
-        moved = jnp.any(charts(out) != charts(_atlas.chart_values(problem, out)))
-        return (out, result.lam, passes + 1, iterations + result.iterations, result,
+        charted = _atlas.chart_values(problem, out)
+        moved = jnp.any(charts(out) != charts(charted))
+        return (charted, result.lam, passes + 1, iterations + result.iterations, result,
                 moved & (result.status == _status.CONVERGED))
 
+    charted = _atlas.chart_values(problem, jnp.asarray(x0, float).reshape(problem.nodes, 3))
+    objective = objective_of_charted(charted)
+    lam0 = jnp.zeros(objective.n_constraints)
     shapes = jax.eval_shape(lambda: solver.result(objective, solver.init(objective, objective.tether_values, lam0)))
     placeholder = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
-    carry = (jnp.asarray(x0, float).reshape(problem.nodes, -1), lam0, jnp.asarray(0), jnp.asarray(0), placeholder,
-             jnp.asarray(True))
+    carry = (charted, lam0, jnp.asarray(0), jnp.asarray(0), placeholder, jnp.asarray(True))
     carry = jax.lax.while_loop(lambda c: c[5] & (c[2] < MAX_CHART_PASSES), another_pass, carry)
     return carry[4]._replace(iterations=carry[3])
 
