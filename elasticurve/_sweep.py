@@ -57,7 +57,15 @@ from . import _checks, _compilation, _programs, _solvers, _sweep_pool
 from . import _discretisation as disc_mod
 from ._energy import ENERGY_PARTS
 from ._scene import Scene
-from ._solve import check_solve_arguments, make_options, minimise, problem_and_start, report
+from ._solve import (
+    check_solve_arguments,
+    make_options,
+    minimise,
+    options_without_limits,
+    problem_and_start,
+    report,
+    with_limits,
+)
 from ._sweep_grid import (
     MODES,
     batched_scene,
@@ -92,7 +100,7 @@ _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
 
 # --------------------------------------------------------------------------- the program
 
-def _solve_chunk(scenes, init, cold, fresh, states, slot_unresolved, options, steps):
+def _solve_chunk(scenes, init, cold, fresh, states, slot_unresolved, limits, options, steps):
     """One call of the refill engine on B slots. Newton: slots where `fresh` (B,) take a new
     element, started from `init` (B, N, 3) or, where `cold`, from `ec.solve`'s own start
     (`_sweep_pool.sweep_start`); every slot then runs at most `steps` iterations from its
@@ -100,8 +108,10 @@ def _solve_chunk(scenes, init, cold, fresh, states, slot_unresolved, options, st
     slot (`_sweep_pool.sweep_finish`; the driver keeps the finished ones). Returns (report
     dict with a leading axis B, the states, whether each slot's element began from a start
     its nodes do not resolve: `slot_unresolved` (B,) for slots going on). L-BFGS (`states`
-    None) runs each element to completion through `ec.solve`'s stages."""
+    None) runs each element to completion through `ec.solve`'s stages. The solver's
+    tolerances and budget are `limits` (traced: the program is keyed without them)."""
     if options.method != "newton":
+        options = with_limits(options, limits)
 
         def one(scene, x0, use_start):
             problem, start, unresolved = problem_and_start(scene, options)
@@ -115,14 +125,14 @@ def _solve_chunk(scenes, init, cold, fresh, states, slot_unresolved, options, st
     states = jax.tree_util.tree_map(
         lambda new, old: jnp.where(fresh.reshape(fresh.shape + (1,) * (new.ndim - 1)), new, old), started, states)
     unresolved = jnp.where(fresh, started_unresolved, slot_unresolved)
-    states, _ = _sweep_pool.sweep_advance(scenes, states, options, steps)
-    return _sweep_pool.sweep_finish(scenes, states, unresolved, options), states, unresolved
+    states, _ = _sweep_pool.sweep_advance(scenes, states, limits, options, steps)
+    return _sweep_pool.sweep_finish(scenes, states, unresolved, limits, options), states, unresolved
 
 
 _solve_chunk_compiled = _compilation.jit(_solve_chunk, static_argnames=("options", "steps"))
 
 
-def _solve_sharded(scenes, init, cold, fresh, states, slot_unresolved, options, steps, mesh):
+def _solve_sharded(scenes, init, cold, fresh, states, slot_unresolved, limits, options, steps, mesh):
     """`_solve_chunk` with the batch split over the devices of `mesh`. Each device runs
     its own vmapped loops on its share: it waits only for its own slowest element and
     needs no collective, where jit's automatic partitioning of the same program keeps one
@@ -132,9 +142,10 @@ def _solve_sharded(scenes, init, cold, fresh, states, slot_unresolved, options, 
     On CPU host devices the shards share the machine's cores, so the split saves little
     there (benchmarks/sweep.py); it pays on several accelerators."""
     spec = jax.sharding.PartitionSpec("sweep")
-    per_device = jax.shard_map(lambda a, b, c, d, e, f: _solve_chunk(a, b, c, d, e, f, options, steps), mesh=mesh,
-                               in_specs=spec, out_specs=spec, check_vma=False)
-    return per_device(scenes, init, cold, fresh, states, slot_unresolved)
+    per_device = jax.shard_map(lambda a, b, c, d, e, f, g: _solve_chunk(a, b, c, d, e, f, g, options, steps),
+                               mesh=mesh, in_specs=(spec,) * 6 + (jax.sharding.PartitionSpec(),), out_specs=spec,
+                               check_vma=False)
+    return per_device(scenes, init, cold, fresh, states, slot_unresolved, limits)
 
 
 _solve_sharded_compiled = _compilation.jit(_solve_sharded, static_argnames=("options", "steps", "mesh"))
@@ -191,14 +202,18 @@ def _devices(devices):
 
 
 def _call(mesh, scenes, init, cold, fresh, states, unresolved, options, steps):
-    """One call of the batched program, on one device or split over a mesh."""
+    """One call of the batched program, on one device or split over a mesh. The solver's
+    limits are the program's arguments: a sweep with another rtol or budget reuses it."""
+    limits = _solvers.limits(options.solver)
+    options = options_without_limits(options)
     if mesh is None:
-        return _solve_chunk_compiled(scenes, init, cold, fresh, states, unresolved, options=options, steps=steps)
+        return _solve_chunk_compiled(scenes, init, cold, fresh, states, unresolved, limits, options=options,
+                                     steps=steps)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sweep"))
     scenes, init, cold, fresh, states, unresolved = jax.device_put((scenes, init, cold, fresh, states, unresolved),
                                                                    sharding)
-    return _solve_sharded_compiled(scenes, init, cold, fresh, states, unresolved, options=options, steps=steps,
-                                   mesh=mesh)
+    return _solve_sharded_compiled(scenes, init, cold, fresh, states, unresolved, limits, options=options,
+                                   steps=steps, mesh=mesh)
 
 
 def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode: str = "grid",

@@ -61,8 +61,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _linalg, _program_store, _programs
-from ._solve import objective_at, objective_from, problem_of, report, start_is_unresolved, starting_nodes
+from . import _linalg, _program_store, _programs, _solvers
+from ._solve import (
+    objective_at,
+    objective_from,
+    options_without_limits,
+    problem_of,
+    report,
+    start_is_unresolved,
+    starting_nodes,
+    with_limits,
+)
 from ._sweep_result import allocate, store
 
 # Newton iterations per call of `advance`; L-BFGS: 1 cycle. benchmarks/sweep.py, 16 slots:
@@ -112,10 +121,11 @@ def _point(state):
     return state.x if hasattr(state, "x") else state.anchor
 
 
-def sweep_advance(scenes, states, options, steps):
-    """At most `steps` solver steps of every slot; (states, steps evaluated per slot)."""
+def sweep_advance(scenes, states, limits, options, steps):
+    """At most `steps` solver steps of every slot; (states, steps evaluated per slot). The
+    solver's tolerances and budget are `limits` (traced, `_solvers.limits`), not the options'."""
     with _linalg.batched_slots():  # see there: fewer kernels per slot-iteration
-        return _advance(scenes, states, options, steps)
+        return _advance(scenes, states, with_limits(options, limits), steps)
 
 
 def _advance(scenes, states, options, steps):
@@ -134,9 +144,11 @@ def _advance(scenes, states, options, steps):
     return jax.vmap(one)(scenes, states)
 
 
-def sweep_finish(scenes, states, unresolved, options):
+def sweep_finish(scenes, states, unresolved, limits, options):
     """`_solve.report` of finished states: solve_raw's dict with a leading axis B.
-    `unresolved` (B,): the slot's element began from a start its nodes do not resolve."""
+    `unresolved` (B,): the slot's element began from a start its nodes do not resolve;
+    `limits` the solver's (traced) tolerances."""
+    options = with_limits(options, limits)
     solver = options.solver  # Newton or LBFGS: init / step / result on explicit state
 
     def one(scene, state, start_unresolved):
@@ -171,10 +183,12 @@ _READY = set()  # pool_key of every pool this process has compiled
 
 
 def pool_key(batched, options, steps, chunk):
-    """What the pool's three programs depend on: the options, the steps per call, the
-    slots, and the structure (tree, shapes past the element axis, dtypes) of the scenes."""
+    """What the pool's three programs depend on: the options (not the solver's limits,
+    which are the programs' arguments), the steps per call, the slots, and the structure
+    (tree, shapes past the element axis, dtypes) of the scenes."""
     leaves, tree = jax.tree_util.tree_flatten(batched)
-    return (options, steps, chunk, tree, tuple((np.shape(a)[1:], np.asarray(a).dtype.str) for a in leaves))
+    return (options_without_limits(options), steps, chunk, tree,
+            tuple((np.shape(a)[1:], np.asarray(a).dtype.str) for a in leaves))
 
 
 def programs_ready(batched, options, steps, chunk) -> bool:
@@ -193,12 +207,16 @@ def compile_programs(batched, nodes, options, steps, chunk, elements=None):
     scenes = _take(batched, np.zeros(chunk, int))
     init = np.zeros((chunk, nodes, 3))
     cold = np.ones(chunk, bool)
+    # The tolerances and the budget are arguments of advance and finish (start reads
+    # neither): a sweep with another rtol or max_iterations reuses all three programs.
+    limits = _solvers.limits(options.solver)
+    options = options_without_limits(options)
     stages = [
         ("sweep_start", sweep_start, {"options": options}, lambda: (scenes, init, cold)),
         ("sweep_advance", sweep_advance, {"options": options, "steps": steps},
-         lambda started: (scenes, _concrete(started[0]))),
+         lambda started: (scenes, _concrete(started[0]), limits)),
         ("sweep_finish", sweep_finish, {"options": options},
-         lambda started, advanced: (scenes, _concrete(started[0]), cold)),
+         lambda started, advanced: (scenes, _concrete(started[0]), cold, limits)),
     ]
     programs, trace_s, compile_s = _programs.compile_chain(stages)
     key = pool_key(batched, options, steps, chunk)
@@ -211,7 +229,7 @@ def compile_programs(batched, nodes, options, steps, chunk, elements=None):
 
     def tail_args(started):
         states = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((tail,) + s.shape[1:], s.dtype), started[0])
-        return _take(scenes, np.zeros(tail, int)), states
+        return _take(scenes, np.zeros(tail, int)), states, limits
 
     tail_stages = [stages[0], ("sweep_advance", sweep_advance, {"options": options, "steps": steps}, tail_args)]
     with _TAILS_LOCK:
@@ -271,6 +289,7 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
     (an empty dict, filled from the first finished batch, see `allocate`). Returns
     (calls of advance, slot-iterations executed, iterations useful)."""
     start_program, advance_program, finish_program, tail_compiled = programs
+    limits = _solvers.limits(options.solver)  # the advance and finish programs' arguments
     tail = tail_slots(chunk) if tail_compiled is not None else 0
     queue = _Queue(n)
     lock = threading.Lock()
@@ -293,7 +312,8 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
         count = ids.size
         pad = np.concatenate([np.arange(count), np.zeros(chunk - count, int)])
         padded_states = _take(states, pad)
-        raw = jax.device_get(finish_program(scenes_of(ids[pad]), padded_states, np.asarray(unresolved)[pad]))
+        raw = jax.device_get(finish_program(scenes_of(ids[pad]), padded_states, np.asarray(unresolved)[pad],
+                                            limits))
         raw = {k: (np.asarray(v)[:count] if not isinstance(v, dict) else
                    {p: np.asarray(q)[:count] for p, q in v.items()}) for k, v in raw.items() if v is not None}
         with lock:
@@ -332,7 +352,8 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
             tail_program = tail_compiled.get() if drained and live.size <= tail else None
             if tail_program is not None:  # the tail: the live slots in a small batch
                 source = np.concatenate([live, np.full(tail - live.size, live[0])])
-                new, evaluated = jax.device_get(tail_program(scenes_of(element[source]), _take(slots, source)))
+                new, evaluated = jax.device_get(tail_program(scenes_of(element[source]), _take(slots, source),
+                                                             limits))
                 _put(slots, live, _take(new, slice(0, live.size)))
                 per_slot = np.zeros(chunk, int)
                 per_slot[live] = np.asarray(evaluated)[:live.size]
@@ -341,7 +362,7 @@ def run_pool(batched, n, starts, options, chunk, steps, workers, programs, on_do
                 # Idle slots copy a live slot, so they never run longer than it does.
                 source = np.where(element >= 0, np.arange(chunk), live[0])
                 inputs = slots if live.size == chunk else _take(slots, source)
-                new, evaluated = jax.device_get(advance_program(scenes_of(element[source]), inputs))
+                new, evaluated = jax.device_get(advance_program(scenes_of(element[source]), inputs, limits))
                 evaluated, batch = np.asarray(evaluated), chunk
                 _put(slots, live, _take(new, live))
             with lock:

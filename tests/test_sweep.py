@@ -372,6 +372,47 @@ def test_auto_engine_pools_newton_sweeps_of_many_elements(monkeypatch):
         assert_matches(result, (0,), sol)
 
 
+def _torn_start(scene):
+    """The converged rod with a jump in v of 0.032 at mid-length (a few iterations to go)."""
+    start = np.array(loop_solve(scene).nodes)
+    start[NODES // 2:, 1] += 0.032
+    return start
+
+
+@pytest.mark.parametrize("engine, warm_start", [
+    ("batched", False), pytest.param("batched", True, marks=pytest.mark.slow)])
+def test_new_tolerances_and_budgets_reuse_the_sweep_programs(engine, warm_start):
+    """The state pool's advance and finish programs (and the refill engine's program, with
+    warm starts) take the solver's rtol, ctol and budget as arguments: a sweep with other
+    values compiles nothing, and each value acts as it does in ec.solve. (The steps per call
+    are min(pass_iterations, budget), static: here 2 for every budget.)"""
+    scene = template(extensible=True)
+    start = _torn_start(scene)
+    kappas = [0.7, 0.9]
+
+    def swept(**limits):
+        return ec.sweep(scene, {"kappa": kappas}, mode="zip", init=np.stack([start] * 2), nodes=NODES,
+                        chunk_size=CHUNK, pass_iterations=2, warm_start=warm_start, engine=engine,
+                        progress=False, warn=False, **({"max_iterations": BUDGET} | limits))
+
+    swept()
+    budget_stops = None
+    for limits in ({"max_iterations": 2}, {"rtol": 1e-4, "ctol": 1e-6}):
+        before = _programs.compiled_count()  # (the solves below compile solve's programs)
+        result = swept(**limits)
+        assert result.compilations == 0 and _programs.compiled_count() == before, limits
+        for i, kappa in enumerate(kappas):
+            element = ec.Scene(scene.surface, ec.ReferenceCurve(kappa=kappa, tau=0.4), scene.rod,
+                               tether=scene.tether, heading=scene.heading)
+            init = start if i == 0 or not warm_start else np.asarray(result.nodes_at((0,)))
+            sol = ec.solve(element, nodes=NODES, init=init, warn=False, **({"max_iterations": BUDGET} | limits))
+            assert_matches(result, (i,), sol)
+        budget_stops = result if budget_stops is None else budget_stops
+    # The budget acted: both elements need more than 2 iterations from this start, and after
+    # 2 their nodes are still torn (which the report's status says before the budget).
+    assert np.all(budget_stops.iterations == 2) and not np.any(budget_stops.converged)
+
+
 # Slow: compile-bound (kept out of the default suite's 5 minutes; run with --runslow).
 @pytest.mark.slow
 def test_spline_sweep_equals_a_loop_of_solve():
