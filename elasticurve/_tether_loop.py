@@ -45,11 +45,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _compilation, _programs
+from . import _compilation, _programs, _solvers
 from . import _status as inner_status
 from ._envelope import _tether_model, raw_nodes
 from ._objective import tether_mask
-from ._solve import _stage_options, problem_and_start, run_stages
+from ._solve import _stage_options, options_without_limits, problem_and_start, run_stages, with_limits
 from ._trust_region import (
     _active,
     _restrict,
@@ -144,7 +144,9 @@ def _inner(scene, p, start, options, atlas=False):
     x = nodes.reshape(-1)
     # The multipliers Newton minimised the augmented Lagrangian with, from its state.
     args = (sc, x, result.lam, result.objective, result.grad_full, result.hessian_full)
-    (model,), _, _ = _programs.compile_chain([("tether_model", _tether_model, {"options": options}, lambda: args)])
+    # The model reads none of the solver's limits: one program for every rtol and budget.
+    keyed = {"options": options_without_limits(options)}
+    (model,), _, _ = _programs.compile_chain([("tether_model", _tether_model, keyed, lambda: args)])
     return (raw, nodes) + tuple(model(*args))
 
 
@@ -188,6 +190,28 @@ def _box_of(surface, lo, hi, periods, k):
     tables."""
     shift = jnp.stack([surface.encode(k, 0.0), jnp.asarray(0.0)]) if surface.atlas else 0.0
     return lo[k] + shift, hi[k] + shift, periods[k]
+
+
+# The outer loop's tolerances and largest trust radius, and the inner solver's limits: only
+# traced comparisons read them, so the step program takes them as arguments
+# (`settings_without_limits`); the initial radius is read on the host alone.
+OUTER_LIMITS = ("outer_rtol", "valley_rtol", "max_radius")
+
+
+def settings_without_limits(settings: OuterSettings):
+    """(the settings a step program is keyed by, the limits it takes as arguments)."""
+    outer = {name: np.float64(getattr(settings, name)) for name in OUTER_LIMITS}
+    limits = (_solvers.limits(settings.inner.solver), outer)
+    keyed = settings._replace(inner=options_without_limits(settings.inner), radius=0.0,
+                              **{name: 0.0 for name in OUTER_LIMITS})
+    return keyed, limits
+
+
+def advance_within(scene, lo_table, hi_table, period_table, st, inner, limits, settings: OuterSettings) -> _Loop:
+    """`_advance` with the limits of `settings_without_limits` given as traced values."""
+    inner_limits, outer_limits = limits
+    settings = settings._replace(inner=with_limits(settings.inner, inner_limits), **outer_limits)
+    return _advance(scene, lo_table, hi_table, period_table, st, inner, settings)
 
 
 def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings: OuterSettings) -> _Loop:
@@ -387,10 +411,12 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
     state = jax.device_put(state)  # a transfer (jnp.asarray would compile a copy per shape)
     charted = _charted(scene.surface, settings)
 
+    keyed, limits = settings_without_limits(settings)
+
     def advance(state, inner):
-        args = (scene, lo, hi, periods, state, inner)
+        args = (scene, lo, hi, periods, state, inner, limits)
         (program,), _, _ = _programs.compile_chain(
-            [("tether_advance", _advance, {"settings": settings}, lambda: args)])
+            [("tether_advance", advance_within, {"settings": keyed}, lambda: args)])
         return program(*args)
 
     def fresh_round(state):

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _compilation, _envelope, _tether, _trust_region, surfaces
+from elasticurve import _compilation, _envelope, _programs, _tether, _trust_region, surfaces
 from elasticurve._solve import make_options, run_stages
 from elasticurve._surface import geometry_from_derivatives
 
@@ -387,6 +387,22 @@ def test_helicoid_helix_reaches_the_compatible_tether(rod):
     assert abs(direction[0]) <= 1e-6 and direction[1] == pytest.approx(1 / math.sqrt(2), rel=1e-6)
     tolerance = 1e-10 * float(result.energy) + 1e-12 * (float(result.energy) + 0.1**2 / 3 * 1e-4)
     assert float(result.decrement) <= tolerance
+
+
+def test_new_tolerances_reuse_the_tether_programs():
+    """The outer step and model take the inner solver's limits, outer_rtol, valley_rtol and
+    max_radius as arguments: a loop with other values compiles nothing, and they act (a
+    looser tolerance stops the helicoid's path one inner solve earlier, on a higher E*)."""
+    tight = ec.optimize_tether(helicoid_scene(0.95), N, max_steps=30, warn=False)
+    before = _programs.compiled_count()
+    loose = ec.optimize_tether(helicoid_scene(0.95), N, max_steps=30, warn=False, outer_rtol=1e-2, rtol=1e-8,
+                               max_iterations=150, valley_rtol=0.2, max_radius=0.8)
+    assert _programs.compiled_count() == before
+    assert bool(loose.converged) and loose.inner_solves < tight.inner_solves
+    assert float(tight.energy) < float(loose.energy) <= 1e-15
+    # Its stopping test is the loose one: the decrement below 1e-2 E* + 1e-8 (E* + floor).
+    floor = 0.1**2 / 3 * 1e-4
+    assert float(loose.decrement) <= 1e-2 * float(loose.energy) + 1e-8 * (float(loose.energy) + floor)
 
 
 def test_follow_branch_false_accepts_the_jump():
