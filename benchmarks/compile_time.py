@@ -1,13 +1,17 @@
 """Time to the first answer: program sizes per stage, and first calls in fresh processes.
 
 1. Program sizes: jaxpr equations (nested jaxprs included) of each stage of a solve, and of
-   the pieces inside one Newton iteration, for a built-in and a user-defined surface.
+   the pieces inside one Newton iteration, for two built-in surfaces (one with an atlas, the
+   sphere) and a user-defined one.
 2. First calls: each scene in its own Python process with no persistent cache (a first call
    is only first once): import, the first `ec.solve` (wall time, and the solution's own
    split into compiling and solving), `init=` from that solution, a solve with another
    rtol and max_iterations (arguments of the compiled stages), the warm solve, and for
    some scenes the first `equilibrium_energy`, its `jax.grad`, the first `sweep` and the first
-   `optimize_tether` (each with a second call beside it, which is its run time alone).
+   `optimize_tether` (each with a second call beside it, which is its run time alone), the
+   state pool's first sweep (engine="batched") and the same sweep with another rtol and
+   budget, and the tether loop with other inner and outer tolerances (the limits are
+   arguments of those programs too).
 3. The persistent cache: the default scene solved by a second process that finds the first
    one's compiled programs in `ec.enable_cache(dir)`.
 
@@ -104,8 +108,18 @@ if "sweep" in extras:
     import numpy as np
     twice("sweep", lambda: ec.sweep(scene, {"kappa": np.linspace(0.5, 0.9, 4)}, nodes=kw["nodes"],
                                     progress=False, warn=False))
+    # The state pool (engine="batched", the default from 500 elements): its own programs,
+    # then the same sweep with other tolerances and budget (arguments of those programs).
+    def pooled(**limits):
+        return ec.sweep(scene, {"kappa": np.linspace(0.5, 0.9, 4)}, nodes=kw["nodes"], engine="batched",
+                        progress=False, warn=False, **limits)
+    t = time.perf_counter(); pooled(); out["pool_first_s"] = time.perf_counter() - t
+    t = time.perf_counter(); pooled(rtol=1e-10, max_iterations=400); out["pool_limits_s"] = time.perf_counter() - t
 if "tether" in extras:
     twice("tether", lambda: ec.optimize_tether(scene, nodes=kw["nodes"], warn=False))
+    t = time.perf_counter()  # the inner and outer tolerances: arguments of the loop's programs
+    ec.optimize_tether(scene, nodes=kw["nodes"], warn=False, rtol=1e-10, outer_rtol=1e-8)
+    out["tether_limits_s"] = time.perf_counter() - t
 print(json.dumps(out))
 """
 
@@ -153,7 +167,7 @@ def program_sizes():
     from elasticurve._fields import node_fields
 
     rows = []
-    for name in ("cylinder (built-in)", "user saddle"):
+    for name in ("cylinder (built-in)", "sphere (built-in)", "user saddle"):
         scene = eval(SCENES[name], {"ec": ec, "jnp": jnp, "math": math})
         rows += _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools, _compilation)
     return rows
@@ -248,21 +262,27 @@ def write(rows, sizes, suffix):
              "| case | import (s) | first solve (s) | of which compiling (s) | init= after it (s) "
              "| new rtol and max_iterations after it (s) | warm (ms) "
              "| E* first / second (s) | grad E* first / second (s) | sweep first / second (s) "
-             "| tether first / second (s) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| batched sweep first / new rtol and max_iterations (s) "
+             "| tether first / second / new rtol and outer_rtol (s) | status |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     def pair(r, k):
         return f"{fmt(r.get(k + '_first_s'))} / {fmt(r.get(k + '_second_s'))}" if k + "_first_s" in r else ""
+
+    def after(r, k):
+        return f" / {fmt(r.get(k + '_limits_s'), digits=3)}" if k + "_limits_s" in r else ""
 
     for r in rows:
         lines.append(f"| {r['case']} | {fmt(r['import_s'])} | {fmt(r['first_solve_s'])} | "
                      f"{fmt(r.get('first_solve_compile_s'))} | {fmt(r['init_solve_s'], digits=3)} | "
                      f"{fmt(r.get('limits_solve_s'), digits=3)} | "
                      f"{fmt(r['warm_ms'], digits=2)} | {pair(r, 'estar')} | {pair(r, 'grad')} | {pair(r, 'sweep')} | "
-                     f"{pair(r, 'tether')} | {r['status']} |")
+                     f"{fmt(r.get('pool_first_s'))}{after(r, 'pool')} | {pair(r, 'tether')}{after(r, 'tether')} | "
+                     f"{r['status']} |")
     if sizes:
         lines += ["", "# Program sizes (jaxpr equations, nested jaxprs included, and XLA's kernels; "
                   "64 nodes, Newton, fd2)", "",
-                  "| piece | " + " | ".join(sorted({s['scene'] for s in sizes})) + " |", "|---|---|---|"]
+                  "| piece | " + " | ".join(sorted({s['scene'] for s in sizes})) + " |",
+                  "|---|" + "---|" * len({s['scene'] for s in sizes})]
         for piece in dict.fromkeys(s["piece"] for s in sizes):
             values = {s["scene"]: s["equations"] for s in sizes if s["piece"] == piece}
             lines.append(f"| {piece} | " + " | ".join(str(values[k]) for k in sorted(values)) + " |")
