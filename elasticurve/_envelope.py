@@ -26,6 +26,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 
 from . import _checks, _programs, _tether_kkt
 from . import _discretisation as disc_mod
@@ -44,6 +45,12 @@ from ._solve import (
 
 # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
 HESSIAN_ROUNDING = 1e-12
+# The gradient of E* in forward mode (forward over the correction's forward derivative)
+# for scenes of at most this many traced scalars: its program has more jaxpr equations
+# than reverse mode's but fewer XLA kernels, and compiles in about 3/4 of the time
+# (sphere, 64 nodes: 195 -> 151 kernels, 2.05 -> 1.52 s; user ellipsoid 292 -> 212,
+# 3.21 -> 2.34 s), for 0.38 -> 0.53 / 0.46 -> 0.51 ms per call (one per gradient).
+FORWARD_GRADIENT_SCALARS = 32
 
 
 def _objective(scene, x, options):
@@ -176,7 +183,23 @@ _equilibrium_energy.defvjp(_equilibrium_energy_fwd, _equilibrium_energy_bwd)
 
 
 def _surrogate_gradient(scene, x, lam, delta, options):
-    return jax.grad(lambda sc: _surrogate(sc, x, lam, delta, options))(scene)
+    """d(surrogate)/d(scene), the scene's structure. A scene of at most
+    FORWARD_GRADIENT_SCALARS traced scalars (every built-in one: some 10) takes it in
+    forward mode, one directional derivative per scalar under vmap; larger ones in reverse
+    mode."""
+    def surrogate(sc):
+        return _surrogate(sc, x, lam, delta, options)
+
+    leaves = jax.tree_util.tree_leaves(scene)
+    few = sum(leaf.size for leaf in leaves) <= FORWARD_GRADIENT_SCALARS
+    if not (few and all(jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves)):
+        return jax.grad(surrogate)(scene)
+    flat, unravel = ravel_pytree(scene)
+
+    def derivative(tangent):
+        return jax.jvp(lambda v: surrogate(unravel(v)), (flat,), (tangent,))[1]
+
+    return unravel(jax.vmap(derivative)(jnp.eye(flat.size, dtype=flat.dtype)))
 
 
 def raw_nodes(raw):
