@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from . import _edge_march
+from . import _edge_march, _programs
 from ._curve_geometry import darboux, squared_length
 from ._discretisation import Samples
 from ._surface import midpoint_geometry, slice_geometry
@@ -282,7 +283,20 @@ def _loop_ends_in_primary(surface, tether, gradient, hessian, valley, path):
     return chart, q, g, h, d, held, _plain_in_chart(surface, 0, path, surface.period)
 
 
-loop_ends_in_primary = jax.jit(_loop_ends_in_primary)
+def loop_ends_stage(surface, starts: int, steps: int):
+    """`_loop_ends_in_primary` as a stage of `_programs.compile_chain`, with placeholders of
+    `starts` loops of `steps` steps: the tether loop compiles it beside its first programs,
+    and `loop_ends_in_primary` then finds it compiled."""
+    args = (surface, np.zeros((starts, 2)), np.zeros((starts, 2)), np.zeros((starts, 2, 2)), np.zeros((starts, 2)),
+            np.zeros((starts, steps, 2)))
+    return ("tether_ends", _loop_ends_in_primary, {}, lambda *_: args)
+
+
+def loop_ends_in_primary(surface, tether, gradient, hessian, valley, path):
+    """`_loop_ends_in_primary` compiled (once per surface structure and shapes)."""
+    args = (surface, tether, gradient, hessian, valley, path)
+    (program,), _, _ = _programs.compile_chain([("tether_ends", _loop_ends_in_primary, {}, lambda: args)])
+    return program(*args)
 
 
 def edge_stretch(surface, w, length):

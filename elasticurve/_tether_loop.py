@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _compilation, _programs, _solvers
+from . import _atlas, _compilation, _programs, _solvers
 from . import _status as inner_status
 from ._envelope import _tether_model, raw_nodes
 from ._objective import tether_mask
@@ -132,12 +132,14 @@ class _Loop(NamedTuple):
     path_fresh: jax.Array  # (max_steps,) bool: the solve started from the scene's own start
 
 
-def _inner(scene, p, start, options, atlas=False):
+def _inner(scene, p, start, options, atlas=False, beside=()):
     """One inner solve at tether p from nodes `start` (N, 3), through `solve`'s compiled
     stages, and the outer model there (corrected E*, dE*/dp, d2E*/dp2, dx*/dp, floor,
     noise) from one more compiled program. Returns (raw, nodes, *model): `nodes` are the
     inner solver's own (N, 3) (with `atlas`, each in its chart, encoded: the coordinates
-    dx*/dp is in); p may be in any chart (encoded)."""
+    dx*/dp is in); p may be in any chart (encoded). `beside` are stages (name, function,
+    static, make_args) lowered after the model and compiled beside it on the compile
+    threads; make_args receives (raw, nodes, model) with the model's output placeholders."""
     sc = eqx.tree_at(lambda s: s.tether, scene, p)
     raw, result, _ = run_stages(sc, start, options)
     nodes = result.x.reshape(options.nodes, 3) if atlas else raw_nodes(raw)
@@ -146,7 +148,11 @@ def _inner(scene, p, start, options, atlas=False):
     args = (sc, x, result.lam, result.objective, result.grad_full, result.hessian_full)
     # The model reads none of the solver's limits: one program for every rtol and budget.
     keyed = {"options": options_without_limits(options)}
-    (model,), _, _ = _programs.compile_chain([("tether_model", _tether_model, keyed, lambda: args)])
+    stages = [("tether_model", _tether_model, keyed, lambda: args)]
+    for name, function, static, make_args in beside:
+        stages.append((name, function, static,
+                       lambda model, *_, make_args=make_args: make_args(raw, nodes, tuple(model))))
+    model = _programs.compile_chain(stages)[0][0]
     return (raw, nodes) + tuple(model(*args))
 
 
@@ -365,9 +371,28 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
 
 
-def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loop:
+def _initial_loop(raw0, p0, x0, scene, settings: OuterSettings) -> _Loop:
+    """The outer loop's state before its first step (NumPy), `raw0` the placeholder of
+    the inner solution."""
+    nan = np.float64(np.nan)
+    steps, nodes = settings.max_steps, settings.inner.nodes
+    return _Loop(
+        step=np.int64(0), done=np.bool_(False), status=np.int64(MAX_STEPS),
+        radius=np.float64(settings.radius * float(scene.reference.length)), trial=np.asarray(p0),
+        trial_init=np.asarray(x0, dtype=np.float64), tether=np.asarray(p0), energy=nan, gradient=np.full((2,), nan),
+        hessian=np.full((2, 2), nan), tangent=np.zeros((3 * nodes, 2)), raw=raw0, nodes=np.full((nodes, 3), nan),
+        planned=np.zeros((2,)), path_tether=np.full((steps, 2), nan), path_energy=np.full((steps,), nan),
+        path_accepted=np.zeros((steps,), bool), decrement=np.float64(np.inf), active=np.zeros((2,), bool),
+        noise=np.float64(0.0), accuracy=np.float64(0.0), valley=np.zeros((2,)), checking=np.int32(0),
+        checked=np.bool_(False), fresh_here=np.bool_(False), fresh_energy=nan, switches=np.int64(0),
+        path_fresh=np.zeros((steps,), bool),
+    )
+
+
+def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings, beside=()) -> _Loop:
     """One outer loop, driven from Python: inner solves through the shared stages, the
-    outer step through one small compiled program."""
+    outer step through one small compiled program. `beside`: more stages for the first
+    model's compile (see `_inner`)."""
     options = settings.inner
     if init is None:  # the same start as `solve` (options.start), so the first inner solve is solve's
         start_options = _stage_options(options)[0]
@@ -388,30 +413,24 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
     if settings.atlas:  # a tether next to a pole of the surface's own chart starts in another
         p0 = _rechart_compiled(scene.surface, p0, periods)
         x0 = jnp.asarray(x0).at[0, :2].set(p0)
-    inner = _inner(scene, p0, x0, options, _charted(scene.surface, settings))
-    # The loop's first state on the host (NumPy): op by op in JAX every constant of a new
-    # shape would be a small compiled program of its own. Dtypes are those the compiled step
-    # returns (strong: float64, int64, int32 `checking`, bool), so its second call reuses it.
-    raw0 = jax.tree_util.tree_map(lambda a: np.full(a.shape, np.nan, a.dtype)
-                                  if jnp.issubdtype(a.dtype, jnp.floating) else np.zeros(a.shape, a.dtype),
-                                  inner[0])
-    nan = np.float64(np.nan)
-    steps, nodes = settings.max_steps, options.nodes
-    state = _Loop(
-        step=np.int64(0), done=np.bool_(False), status=np.int64(MAX_STEPS),
-        radius=np.float64(settings.radius * float(scene.reference.length)), trial=np.asarray(p0),
-        trial_init=np.asarray(x0, dtype=np.float64), tether=np.asarray(p0), energy=nan, gradient=np.full((2,), nan),
-        hessian=np.full((2, 2), nan), tangent=np.zeros((3 * nodes, 2)), raw=raw0, nodes=np.full((nodes, 3), nan),
-        planned=np.zeros((2,)), path_tether=np.full((steps, 2), nan), path_energy=np.full((steps,), nan),
-        path_accepted=np.zeros((steps,), bool), decrement=np.float64(np.inf), active=np.zeros((2,), bool),
-        noise=np.float64(0.0), accuracy=np.float64(0.0), valley=np.zeros((2,)), checking=np.int32(0),
-        checked=np.bool_(False), fresh_here=np.bool_(False), fresh_energy=nan, switches=np.int64(0),
-        path_fresh=np.zeros((steps,), bool),
-    )
-    state = jax.device_put(state)  # a transfer (jnp.asarray would compile a copy per shape)
     charted = _charted(scene.surface, settings)
-
     keyed, limits = settings_without_limits(settings)
+
+    def first_state(raw):
+        # The loop's first state on the host (NumPy): op by op in JAX every constant of a new
+        # shape would be a small compiled program of its own. Dtypes are those the compiled
+        # step returns (strong: float64, int64, int32 `checking`, bool), so its second call
+        # reuses it. Only the shapes of the inner solve's `raw` are read.
+        raw0 = jax.tree_util.tree_map(lambda a: np.full(a.shape, np.nan, a.dtype)
+                                      if jnp.issubdtype(a.dtype, jnp.floating) else np.zeros(a.shape, a.dtype), raw)
+        return _initial_loop(raw0, p0, x0, scene, settings)
+
+    # The step program is lowered with the first model and compiled beside it, on the other
+    # compile thread (the sphere's first loop: 0.57 s and 1.04 s of XLA, sequential before).
+    step_stage = ("tether_advance", advance_within, {"settings": keyed},
+                  lambda raw, nodes, model: (scene, lo, hi, periods, first_state(raw), (raw, nodes) + model, limits))
+    inner = _inner(scene, p0, x0, options, charted, beside=(step_stage, *beside))
+    state = jax.device_put(first_state(inner[0]))  # a transfer (jnp.asarray would compile a copy per shape)
 
     def advance(state, inner):
         args = (scene, lo, hi, periods, state, inner, limits)
@@ -478,8 +497,12 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings) -> _Loo
 
 def _optimize_many(scene, headings, init, lo, hi, periods, settings):
     """The outer loop from each heading in turn, results stacked along a leading axis."""
-    states = [_optimize_one(eqx.tree_at(lambda s: s.heading, scene, heading), init, lo, hi, periods, settings)
-              for heading in headings]
+    # With an atlas the result reports the loops' ends in the surface's own chart: that
+    # program compiles beside the first loop's model and step (`_inner`).
+    ends = (_atlas.loop_ends_stage(scene.surface, len(headings), settings.max_steps),) if settings.atlas else ()
+    states = [_optimize_one(eqx.tree_at(lambda s: s.heading, scene, heading), init, lo, hi, periods, settings,
+                            beside=ends if k == 0 else ())
+              for k, heading in enumerate(headings)]
     # Stacked on the host: op by op in JAX every leaf's shape would compile a program of its
     # own, here and in the result's indexing (about 60 small programs, 1 s of a first call).
     return jax.tree_util.tree_map(lambda *leaves: np.stack([np.asarray(leaf) for leaf in leaves]), *states)
