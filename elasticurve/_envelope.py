@@ -26,6 +26,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from . import _checks, _programs, _tether_kkt
@@ -126,27 +127,32 @@ def _forward(options, correction, scene, init):
         # compiled stages are keyed and called on arrays.
         scene, init = jax.tree_util.tree_map(jnp.asarray, (scene, init))
         raw, result, _ = run_stages(scene, init, options)
-        args = (scene, result.x, result.grad, result.hessian_full)
+        args = (scene, result.objective, result.grad, result.hessian_full)
         (correction_program,), _, _ = _programs.compile_chain(
             [("envelope_correction", _envelope_correction, {"options": options_without_limits(options)}, lambda: args)])
-        delta = correction_program(*args) if correction else jnp.zeros_like(result.x)
+        # Everything computed from the result is in the compiled program, or on the host:
+        # op by op each JAX operation would compile a program of its own (0.3 s of a first
+        # gradient, measured).
+        energy, delta = correction_program(*args) if correction else (result.objective, np.zeros(result.x.shape))
+        nodes = jax.device_put(np.stack([np.asarray(raw[k]) for k in ("u", "v", "phi")], axis=-1))  # a transfer
     else:
         raw, result = traced_stages(scene, init, options)
-        delta = (_envelope_correction(scene, result.x, result.grad, result.hessian_full, options)
-                 if correction else jnp.zeros_like(result.x))
-    energy = result.objective - 0.5 * result.grad @ delta
-    aux = dict(status=raw["status"], converged=raw["converged"], nodes=raw_nodes(raw),
+        energy, delta = (_envelope_correction(scene, result.objective, result.grad, result.hessian_full, options)
+                         if correction else (result.objective, jnp.zeros_like(result.x)))
+        nodes = raw_nodes(raw)
+    aux = dict(status=raw["status"], converged=raw["converged"], nodes=nodes,
                multipliers=raw["multipliers"], iterations=raw["iterations"],
                energy_error_estimate=raw["energy_error_estimate"])
     return (energy, aux), (result.x, result.lam, delta)
 
 
-def _envelope_correction(scene, x, grad, hessian_full, options):
-    """Delta = H^-1 grad_x L at the inner solver's last iterate, from its Hessian there
-    (a small program: linear algebra only)."""
+def _envelope_correction(scene, value, grad, hessian_full, options):
+    """(corrected E*, Delta = H^-1 grad_x L) at the inner solver's last iterate, from its
+    value, gradient and Hessian there (a small program: linear algebra only)."""
     mask = tether_mask(options.nodes, 3)  # E* keeps phi (no twist elimination)
     factor, ok = _factor(hessian_full.pinned(mask))
-    return jnp.where(ok, factor.solve(grad), 0.0)
+    delta = jnp.where(ok, factor.solve(grad), 0.0)
+    return value - 0.5 * grad @ delta, delta
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
@@ -169,21 +175,22 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
         # A stage program of its own: kept, and stored for later processes, like the solve's
         # (keyed and called on arrays: residuals may arrive as plain typed scalars). Neither
         # envelope program reads the solver's tolerances or budget: they are not in the key.
-        args = jax.tree_util.tree_map(jnp.asarray, args)
+        # The cotangent is an argument too: op by op its product with each leaf would be a
+        # small compiled program of its own.
+        args = jax.tree_util.tree_map(jnp.asarray, args + (energy_cotangent,))
         (program,), _, _ = _programs.compile_chain(
             [("envelope_gradient", _surrogate_gradient, {"options": options_without_limits(options)}, lambda: args)])
         gradient = program(*args)
     else:  # under the caller's trace: part of the caller's program
-        gradient = _surrogate_gradient(*args, options=options)
-    gradient = jax.tree_util.tree_map(lambda g: g * energy_cotangent, gradient)
-    return gradient, (None if init is None else jnp.zeros_like(init))
+        gradient = _surrogate_gradient(*args, energy_cotangent, options=options)
+    return gradient, (None if init is None else np.zeros(np.shape(init)))
 
 
 _equilibrium_energy.defvjp(_equilibrium_energy_fwd, _equilibrium_energy_bwd)
 
 
-def _surrogate_gradient(scene, x, lam, delta, options):
-    """d(surrogate)/d(scene), the scene's structure. A scene of at most
+def _surrogate_gradient(scene, x, lam, delta, cotangent, options):
+    """cotangent * d(surrogate)/d(scene), the scene's structure. A scene of at most
     FORWARD_GRADIENT_SCALARS traced scalars (every built-in one: some 10) takes it in
     forward mode, one directional derivative per scalar under vmap; larger ones in reverse
     mode."""
@@ -193,13 +200,13 @@ def _surrogate_gradient(scene, x, lam, delta, options):
     leaves = jax.tree_util.tree_leaves(scene)
     few = sum(leaf.size for leaf in leaves) <= FORWARD_GRADIENT_SCALARS
     if not (few and all(jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves)):
-        return jax.grad(surrogate)(scene)
+        return jax.tree_util.tree_map(lambda g: cotangent * g, jax.grad(surrogate)(scene))
     flat, unravel = ravel_pytree(scene)
 
     def derivative(tangent):
         return jax.jvp(lambda v: surrogate(unravel(v)), (flat,), (tangent,))[1]
 
-    return unravel(jax.vmap(derivative)(jnp.eye(flat.size, dtype=flat.dtype)))
+    return unravel(cotangent * jax.vmap(derivative)(jnp.eye(flat.size, dtype=flat.dtype)))
 
 
 def raw_nodes(raw):
