@@ -13,7 +13,6 @@ import time
 import warnings
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
@@ -77,7 +76,8 @@ def _box(scene, box, margin):
             raise ValueError(f"tether {k}0 = {tether[axis]} lies outside the box ({b_lo}, {b_hi}).")
         lo.append(b_lo)
         hi.append(b_hi)
-    return (jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(periods, dtype=float),
+    # NumPy: op by op in JAX each conversion would be a small compiled program of its own.
+    return (np.asarray(lo, dtype=float), np.asarray(hi, dtype=float), np.asarray(periods, dtype=float),
             tuple(zip(lo, hi, strict=True)))
 
 
@@ -98,7 +98,7 @@ def _chart_boxes(scene, margin):
         lo.append(row_lo)
         hi.append(row_hi)
         periods.append([0.0 if p is None else p for p in period])
-    return jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(periods, dtype=float)
+    return np.asarray(lo, dtype=float), np.asarray(hi, dtype=float), np.asarray(periods, dtype=float)
 
 
 def optimize_tether(scene, nodes: int = 64, solver="newton", *,
@@ -206,11 +206,11 @@ def optimize_tether(scene, nodes: int = 64, solver="newton", *,
         lo, hi, periods = lo[None], hi[None], periods[None]
     init = check_initial_nodes(init, nodes)
     if headings is None:
-        batch = jnp.asarray(scene.heading, dtype=float)[None]
+        batch = np.asarray(scene.heading, dtype=float)[None]  # NumPy, as the tables above
     else:
         if init is not None:
             raise ValueError("give init or headings, not both: headings choose geodesic starting curves.")
-        batch = jnp.asarray(_checks.as_real_array("headings", headings), dtype=float).reshape(-1)
+        batch = np.asarray(_checks.as_real_array("headings", headings), dtype=float).reshape(-1)
         if batch.shape[0] < 1:
             raise ValueError("headings must hold at least one heading.")
     settings = OuterSettings(options, int(max_steps), float(outer_rtol), float(valley_rtol), float(radius),

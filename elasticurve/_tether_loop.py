@@ -47,7 +47,7 @@ import numpy as np
 
 from . import _atlas, _compilation, _programs, _solvers
 from . import _status as inner_status
-from ._envelope import _tether_model, raw_nodes
+from ._envelope import _tether_model
 from ._objective import tether_mask
 from ._solve import _stage_options, options_without_limits, problem_and_start, run_stages, with_limits
 from ._trust_region import (
@@ -142,7 +142,9 @@ def _inner(scene, p, start, options, atlas=False, beside=()):
     threads; make_args receives (raw, nodes, model) with the model's output placeholders."""
     sc = eqx.tree_at(lambda s: s.tether, scene, p)
     raw, result, _ = run_stages(sc, start, options)
-    nodes = result.x.reshape(options.nodes, 3) if atlas else raw_nodes(raw)
+    # On the host (NumPy): op by op in JAX each reshape or stack would compile a program.
+    nodes = (np.asarray(result.x).reshape(options.nodes, 3) if atlas
+             else np.stack([np.asarray(raw[k]) for k in ("u", "v", "phi")], axis=-1))
     x = nodes.reshape(-1)
     # The multipliers Newton minimised the augmented Lagrangian with, from its state.
     args = (sc, x, result.lam, result.objective, result.grad_full, result.hessian_full)
@@ -412,7 +414,8 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings, beside=
     p0 = scene.tether
     if settings.atlas:  # a tether next to a pole of the surface's own chart starts in another
         p0 = _rechart_compiled(scene.surface, p0, periods)
-        x0 = jnp.asarray(x0).at[0, :2].set(p0)
+        x0 = np.array(x0, dtype=float)  # on the host, as above
+        x0[0, :2] = np.asarray(p0)
     charted = _charted(scene.surface, settings)
     keyed, limits = settings_without_limits(settings)
 
