@@ -198,8 +198,8 @@ def _surrogate_gradient(scene, x, lam, delta, cotangent, options):
         return _surrogate(sc, x, lam, delta, options)
 
     leaves = jax.tree_util.tree_leaves(scene)
-    few = sum(leaf.size for leaf in leaves) <= FORWARD_GRADIENT_SCALARS
-    if not (few and all(jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves)):
+    few = sum(np.size(leaf) for leaf in leaves) <= FORWARD_GRADIENT_SCALARS
+    if not (few and all(jnp.issubdtype(jnp.result_type(leaf), jnp.floating) for leaf in leaves)):
         return jax.tree_util.tree_map(lambda g: cotangent * g, jax.grad(surrogate)(scene))
     flat, unravel = ravel_pytree(scene)
 
