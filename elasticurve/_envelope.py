@@ -115,12 +115,14 @@ def _surrogate(scene, x, lam, delta, options):
     return value - correction + 0.5 * jax.lax.stop_gradient(correction)
 
 
-def _forward(options, correction, scene, init):
+def _forward(options, correction, scene, init, differentiated=False):
     """E* (corrected when `correction`), the aux dict, and what the derivative needs:
     the minimiser x, the multipliers Newton minimised with and the correction Delta.
 
     Concrete inputs run `solve`'s compiled stages (shared with it); traced ones (under
-    jit or vmap) trace the same stages."""
+    jit or vmap) trace the same stages. `differentiated` (the forward pass of a
+    derivative): the gradient's program is lowered with the correction's and compiled
+    beside it, on the other compile thread."""
     leaves = jax.tree_util.tree_leaves((scene, init))
     if all(_checks.is_concrete(leaf) for leaf in leaves):
         # Under jax.grad the concrete primals may arrive as plain typed scalars; the
@@ -128,8 +130,13 @@ def _forward(options, correction, scene, init):
         scene, init = jax.tree_util.tree_map(jnp.asarray, (scene, init))
         raw, result, _ = run_stages(scene, init, options)
         args = (scene, result.objective, result.grad, result.hessian_full)
-        (correction_program,), _, _ = _programs.compile_chain(
-            [("envelope_correction", _envelope_correction, {"options": options_without_limits(options)}, lambda: args)])
+        keyed = {"options": options_without_limits(options)}
+        stages = [("envelope_correction", _envelope_correction, keyed, lambda: args)]
+        if differentiated:  # the arguments `_equilibrium_energy_bwd` will call it with
+            stages.append(("envelope_gradient", _surrogate_gradient, keyed, lambda corrected: (
+                scene, result.x, result.lam, corrected[1] if correction else np.zeros(result.x.shape),
+                np.float64(0.0))))
+        correction_program = _programs.compile_chain(stages)[0][0]
         # Everything computed from the result is in the compiled program, or on the host:
         # op by op each JAX operation would compile a program of its own (0.3 s of a first
         # gradient, measured).
@@ -161,7 +168,7 @@ def _equilibrium_energy(options, correction, scene, init):
 
 
 def _equilibrium_energy_fwd(options, correction, scene, init):
-    out, (x, lam, delta) = _forward(options, correction, scene, init)
+    out, (x, lam, delta) = _forward(options, correction, scene, init, differentiated=True)
     return out, (scene, init, x, lam, delta)
 
 
@@ -177,7 +184,8 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
         # envelope program reads the solver's tolerances or budget: they are not in the key.
         # The cotangent is an argument too: op by op its product with each leaf would be a
         # small compiled program of its own.
-        args = jax.tree_util.tree_map(jnp.asarray, args + (energy_cotangent,))
+        # (A strong float64 scalar, as `_forward` lowered the program with.)
+        args = jax.tree_util.tree_map(jnp.asarray, args + (np.float64(energy_cotangent),))
         (program,), _, _ = _programs.compile_chain(
             [("envelope_gradient", _surrogate_gradient, {"options": options_without_limits(options)}, lambda: args)])
         gradient = program(*args)
