@@ -359,17 +359,27 @@ def _preamble(caveat):
             + caveat)
 
 
+def warm_table(rows, calls, status):
+    """Markdown lines of a warm table from `alternating_warm_rows`' rows: each variant's
+    minimum and median, and their ratios to fd2's on the same scene (`status`: a column of
+    the solve's status too)."""
+    status_head, status_rule = (" status |", "---|") if status else ("", "")
+    lines = [f"## Warm solves, 64 nodes (ms: minimum and median of {calls} alternating calls)", "",
+             f"| scene | variant | iterations |{status_head} energy | warm min | x fd2 | warm median | x fd2 |",
+             f"|---|---|---|{status_rule}---|---|---|---|---|"]
+    for r in rows:
+        fd2 = next(s for s in rows if s["scene"] == r["scene"] and s["variant"] == "fd2")
+        status_cell = f" {r['status']} |" if status else ""
+        lines.append(f"| {r['scene']} | {r['variant']} | {r['iterations']} |{status_cell} {r['energy']:.12e} "
+                     f"| {r['warm_min_ms']:.2f} | {r['warm_min_ms'] / fd2['warm_min_ms']:.2f} "
+                     f"| {r['warm_median_ms']:.2f} | {r['warm_median_ms'] / fd2['warm_median_ms']:.2f} |")
+    return lines
+
+
 def write_ab(ab_rows, torus_rows, stem):
     _write_csv(ab_rows + torus_rows, stem)
     lines = [_preamble("times may be a little high; the variants' calls alternate, so load falls on all alike."),
-             "", "## Warm solves, 64 nodes (ms: minimum and median of 100 alternating calls)", "",
-             "| scene | variant | iterations | status | energy | warm min | x fd2 | warm median | x fd2 |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in ab_rows:
-        fd2 = next(s for s in ab_rows if s["scene"] == r["scene"] and s["variant"] == "fd2")
-        lines.append(f"| {r['scene']} | {r['variant']} | {r['iterations']} | {r['status']} | {r['energy']:.12e} "
-                     f"| {r['warm_min_ms']:.2f} | {r['warm_min_ms'] / fd2['warm_min_ms']:.2f} "
-                     f"| {r['warm_median_ms']:.2f} | {r['warm_median_ms'] / fd2['warm_median_ms']:.2f} |")
+             "", *warm_table(ab_rows, 100, status=True)]
     if torus_rows:
         lines += _torus_table(torus_rows, "`ec.solve` as a user calls it", "setting", 8)
     with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:

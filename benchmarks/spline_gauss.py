@@ -239,14 +239,7 @@ def write(rows, stem, calls):
             lines.append(f"| {scene} | inextensible limit | E = {limit['energy']:.10e} ({limit['iterations']} it) "
                          "| | |")
     if warm:
-        lines += ["", f"## Warm solves, 64 nodes (ms: minimum and median of {calls} alternating calls)", "",
-                  "| scene | variant | iterations | energy | warm min | x fd2 | warm median | x fd2 |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for r in warm:
-            fd2 = next(s for s in warm if s["scene"] == r["scene"] and s["variant"] == "fd2")
-            lines.append(f"| {r['scene']} | {r['variant']} | {r['iterations']} | {r['energy']:.12e} "
-                         f"| {r['warm_min_ms']:.2f} | {r['warm_min_ms'] / fd2['warm_min_ms']:.2f} "
-                         f"| {r['warm_median_ms']:.2f} | {r['warm_median_ms'] / fd2['warm_median_ms']:.2f} |")
+        lines += ["", *spline_cost.warm_table(warm, calls, status=False)]
     with open(os.path.join(RESULTS, f"{stem}.md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
 
