@@ -253,9 +253,9 @@ class Newton(eqx.Module):
     rtol: converged when the predicted energy error delta^2 / 2 <= rtol (|E| + energy floor);
     ctol: inextensible rods, max |Lam^2 - 1| <= ctol; max_steps: iteration budget;
     linear_solver: "auto", "banded" (block-tridiagonal Cholesky) or "dense".
-    The options are static fields. `ec.solve` hands rtol, ctol and max_steps to its
-    compiled stages as values (`_solvers.LIMITS`), so they are not part of those programs'
-    keys; the sweep's and the tether loop's own programs keep them in theirs.
+    The options are static fields. Every compiled program (the solve's stages, the sweep's
+    and the tether loop's programs) takes rtol, ctol and max_steps as values
+    (`_solvers.LIMITS`), so they are not part of the programs' keys.
     """
 
     rtol: float = eqx.field(static=True)

@@ -410,8 +410,12 @@ def objective_at(problem, x, options: SolveOptions):
 def objective_from(problem, x0, options: SolveOptions):
     """The objective from node values x0 (a start or an init), in the discretisation's unknowns."""
     x0 = _atlas.chart_values(problem, x0.reshape(problem.nodes, 3))  # each node in its chart (issue 16)
-    x0 = problem.discretisation.unknowns_from_values(x0, problem.length)
-    return objective_at(problem, x0, options)
+    return objective_of_charted(problem, x0, options)
+
+
+def objective_of_charted(problem, nodes, options: SolveOptions):
+    """The objective from node values (N, 3) already in their charts."""
+    return objective_at(problem, problem.discretisation.unknowns_from_values(nodes, problem.length), options)
 
 
 def _objective_of(scene: Scene, x0, options: SolveOptions):
@@ -441,14 +445,11 @@ def minimise(problem, x0, options: SolveOptions):
     def charts(nodes):
         return surface.decode(nodes[:, 0])[0]
 
-    def objective_of_charted(nodes):
-        return objective_at(problem, problem.discretisation.unknowns_from_values(nodes, problem.length), options)
-
     def another_pass(carry):
         # The carried nodes are charted already: a pass's re-chart check is the next pass's
-        # charting, traced once (each chart_values is some 560 equations on the sphere).
+        # charting, traced once (some 440 jaxpr equations fewer on the sphere).
         nodes, lam, passes, iterations, _, _ = carry
-        pass_objective = objective_of_charted(nodes)
+        pass_objective = objective_of_charted(problem, nodes, options)
         result = solve_with(pass_objective, lam)
         out = pass_objective.nodes(result.x)
         charted = _atlas.chart_values(problem, out)
@@ -457,7 +458,7 @@ def minimise(problem, x0, options: SolveOptions):
                 moved & (result.status == _status.CONVERGED))
 
     charted = _atlas.chart_values(problem, jnp.asarray(x0, float).reshape(problem.nodes, 3))
-    objective = objective_of_charted(charted)
+    objective = objective_of_charted(problem, charted, options)
     lam0 = jnp.zeros(objective.n_constraints)
     shapes = jax.eval_shape(lambda: solver.result(objective, solver.init(objective, objective.tether_values, lam0)))
     placeholder = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
