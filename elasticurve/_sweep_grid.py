@@ -4,6 +4,8 @@ sweep's other array arguments (fields, init)."""
 
 from __future__ import annotations
 
+import inspect
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -65,10 +67,17 @@ _SCENE_PARAMETERS = {
 _CONFLICTS = (("gamma", "gamma_h"), ("gamma", "gamma_w"), ("tether", "u0"), ("tether", "v0"))
 
 
+def _public_surface_parameters(surface) -> list:
+    """The surface's parameters a sweep may name: names with a leading underscore are a
+    surface's own internal entries (the revolution surface's chart axis), not the user's."""
+    return [key for key in surface.params if not key.startswith("_")]
+
+
 def _surface_parameter(scene, name):
     """The surface-parameter key for a swept name ("radius" or "surface.radius"), or None."""
     key = name[len("surface."):] if name.startswith("surface.") else name
-    if key in scene.surface.params and (name.startswith("surface.") or name not in _SCENE_PARAMETERS):
+    if key in _public_surface_parameters(scene.surface) and (name.startswith("surface.")
+                                                              or name not in _SCENE_PARAMETERS):
         return key
     return None
 
@@ -79,7 +88,7 @@ def _check_name(scene, name):
     if _surface_parameter(scene, name) is not None:
         return
     if name not in _SCENE_PARAMETERS:
-        surface_names = [f"{k!r}" for k in scene.surface.params]
+        surface_names = [f"{k!r}" for k in _public_surface_parameters(scene.surface)]
         known = ", ".join(f"{k!r} ({entry[3]})" for k, entry in _SCENE_PARAMETERS.items())
         raise ValueError(
             f"unknown sweep parameter {name!r}; scene values are {known}; surface parameters of "
@@ -203,7 +212,9 @@ def check_surfaces_and_tethers(scene, batched, flat):
     surface_swept = [_surface_parameter(scene, n) for n in flat if _surface_parameter(scene, n)]
     if surface_swept and surface.position_fn.__module__ == builtin_surfaces.__name__:
         constructor = getattr(builtin_surfaces, surface.name, None)
-        if callable(constructor):
+        # Only constructors that take the parameters by name (sphere(radius=...)): a
+        # revolution surface's parameters belong to its radius function.
+        if callable(constructor) and set(surface.params) <= set(inspect.signature(constructor).parameters):
             combos = np.unique(np.stack([np.asarray(batched.surface.params[k], dtype=float)
                                          for k in surface.params], axis=1), axis=0)
             for combo in combos:
@@ -229,7 +240,7 @@ def check_surfaces_and_tethers(scene, batched, flat):
     bad = np.asarray(geometry.degenerate) | ~finite
     if np.any(bad):
         i = int(np.argmax(bad))
-        values = {k: float(np.asarray(v)[i]) for k, v in batched.surface.params.items()}
+        values = {k: float(np.asarray(batched.surface.params[k])[i]) for k in _public_surface_parameters(surface)}
         raise ValueError(f"sweep element {i}: tether ({tether[i, 0]}, {tether[i, 1]}) is a singular point "
                          f"of surface {surface.name!r} (or its derivatives are not finite there) with "
                          f"parameters {values}.")

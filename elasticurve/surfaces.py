@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 
 from . import _checks
@@ -347,14 +348,19 @@ def torus(R=2.0, r=1.0, closed_form: bool = True) -> Surface:
                    closed_form=_torus_geometry if closed_form else None)
 
 
-def _direction_z(u, v):
-    """The unit direction of the z-polar chart."""
-    return _sphere(u, v, 1.0)
+# A surface of revolution's charts differ only in the axis its radius reads the cosine
+# about: chart 0 reads d_z, the x-polar chart (cos u, sin u cos v, sin u sin v) = P d reads
+# (P d)_z = d_y. With that choice as a parameter of the primary chart, the x-polar chart is
+# the cyclic rotation of the primary at the other choice, X_1 = P X_0(u, v; d_y), a rotation
+# atlas like the sphere's and the ellipsoid's: one autodiff evaluation of X per point serves
+# both charts. (As a general chart, evaluated and differentiated in both charts at every
+# point, the first solve compiled 3x longer: benchmarks/README.md.) The weight is 0 or 1, so
+# c = (1 - w) d_z + w d_y is exact; it is no physical parameter, so it carries no gradient.
+_COSINE_AXIS = "_revolution_cosine_of_y"
 
 
-def _direction_x(u, v):
-    """The unit direction of the x-polar chart (poles on the x-axis)."""
-    return _rotated(_sphere(u, v, 1.0))
+def _revolution_x_params(**params):
+    return {**params, _COSINE_AXIS: 1.0}
 
 
 def revolution(radius, params=None, *, name="revolution", atlas: bool = True) -> Surface:
@@ -367,26 +373,26 @@ def revolution(radius, params=None, *, name="revolution", atlas: bool = True) ->
 
     Chart 0 is d = (sin u cos v, sin u sin v, cos u) (u the polar angle of the direction,
     v the azimuth, outward normal); with `atlas` (default) chart 1 takes d about the
-    x-axis, (cos u, sin u cos v, sin u sin v), for the nodes near the poles u = 0, pi.
-    Both charts invert by the direction's angles. Geometry by autodiff.
+    x-axis, (cos u, sin u cos v, sin u sin v), for the nodes near the poles u = 0, pi:
+    the cyclic rotation of chart 0, so both share one evaluation per point. Both charts
+    invert by the direction's angles. Geometry by autodiff. `surface.params` holds one
+    internal entry beside the given ones (which chart's axis the radius reads; no gradient).
     """
     if not callable(radius):
         raise ValueError(f"radius must be a callable radius(c, **params), got {radius!r}.")
+    given = {} if params is None else dict(params)
+    if _COSINE_AXIS in given:
+        raise ValueError(f"params of a revolution surface may not use the name {_COSINE_AXIS!r} "
+                         "(the surface's own entry).")
 
     def position(u, v, **p):
-        d = _direction_z(u, v)
-        return radius(d[2], **p) * d
-
-    def position_x(u, v, **p):
-        d = _direction_x(u, v)
-        return radius(d[2], **p) * d
+        weight = jax.lax.stop_gradient(p.pop(_COSINE_AXIS))
+        d = _sphere(u, v, 1.0)
+        return radius((1.0 - weight) * d[2] + weight * d[1], **p) * d
 
     def inverse(x, y, z, **p):
         return _polar_angles(x, y, z)
 
-    def inverse_x(x, y, z, **p):
-        return _polar_angles(y, z, x)
-
-    charts = (Chart(position_x, inverse_x, domain=((0.0, math.pi), None), period=(None, TWO_PI)),) if atlas else ()
-    return Surface(position, params, name=name, domain=((0.0, math.pi), None), period=(None, TWO_PI),
-                   inverse=inverse if atlas else None, charts=charts)
+    charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_revolution_x_params),) if atlas else ()
+    return Surface(position, {**given, _COSINE_AXIS: 0.0}, name=name, domain=((0.0, math.pi), None),
+                   period=(None, TWO_PI), inverse=inverse if atlas else None, charts=charts)

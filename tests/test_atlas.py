@@ -170,6 +170,38 @@ def test_surfaces_of_revolution_and_the_sphere_agree():
     assert float(ec.energy(scene, u1, v1, phi, chart=1)) == pytest.approx(e0, rel=1e-12)
 
 
+def test_the_revolution_surfaces_second_chart_is_its_x_polar_parametrisation():
+    """The x-polar chart is the cyclic rotation of the primary reading its cosine off d_y:
+    its geometry is that of X_1 = R((P d)_z) P d, d the z-polar direction, by autodiff of
+    X_1 itself, and the internal entry of surface.params carries no gradient."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    def radius(c, e):
+        return 1.0 + e * c**2 + 0.1 * e * c**3
+
+    pear = surfaces.revolution(radius, {"e": 0.3})
+
+    def x_polar(u, v):
+        d = jnp.stack([jnp.cos(u), jnp.sin(u) * jnp.cos(v), jnp.sin(u) * jnp.sin(v)])
+        return radius(d[2], 0.3) * d
+
+    u, v = jnp.array([0.3, 1.0, 2.0, 2.9]), jnp.array([0.1, 0.5, 4.0, -2.0])
+    mapped = pear.geometry(pear.encode(1, u), v)
+    direct = ec.Surface(x_polar).geometry(u, v)
+    for name in ("position", "x_u", "x_v", "normal", "a_uu", "a_uv", "a_vv", "b_uu", "b_uv", "b_vv"):
+        np.testing.assert_allclose(np.asarray(getattr(mapped, name)), np.asarray(getattr(direct, name)),
+                                   rtol=0, atol=1e-14, err_msg=name)
+    internal = next(key for key in pear.params if key != "e")
+    def curvature_sum(params):
+        surface = eqx.tree_at(lambda s: s.params, pear, params)
+        return jnp.sum(surface.geometry(surface.encode(1, u), v).b_uu)
+
+    grad = jax.grad(curvature_sum)(dict(pear.params))
+    assert float(grad[internal]) == 0.0 and float(grad["e"]) != 0.0
+
+
 def test_charts_are_checked_when_a_surface_is_built():
     with pytest.raises(ValueError, match="needs inverse"):
         ec.Surface(lambda u, v: jnp_stack(u, v), charts=(ec.Chart(matrix=lambda: np.eye(3)),),

@@ -255,6 +255,34 @@ def test_tethers_are_checked_on_the_swept_surface():
                  nodes=NODES, progress=False)
 
 
+def test_a_revolution_surface_sweeps_its_own_parameters_by_name():
+    """A revolution surface's parameters belong to its radius function: they are swept by
+    name (its constructor takes none of them, so it is not re-run per value), and the
+    surface's internal chart entry is neither listed nor sweepable."""
+    pear = surfaces.revolution(lambda c, e: 1.0 + e * c**2, {"e": 0.3})
+    scene = ec.Scene(pear, ec.ReferenceCurve(kappa=0.7), tether=(1.0, 0.0))
+    with pytest.raises(ValueError, match=r"surface parameters of 'revolution': \['e'\] "):
+        ec.sweep(scene, {"radius": [1.0]}, nodes=NODES, progress=False)
+    internal = next(key for key in pear.params if key != "e")
+    with pytest.raises(ValueError, match=f"unknown sweep parameter '{internal}'"):
+        ec.sweep(scene, {internal: [1.0]}, nodes=NODES, progress=False)
+    # the per-element checks run on the swept values and name only the user's parameters
+    with pytest.raises(ValueError, match=r"element 1: tether \(1e-14, 0.0\) is a singular point .* \{'e': 0.2\}"):
+        ec.sweep(scene, {"e": [0.1, 0.2], "u0": [1.0, 1e-14]}, mode="zip", nodes=NODES, progress=False)
+
+
+@pytest.mark.slow  # a revolution surface's own programs
+def test_a_sweep_over_a_revolution_parameter_equals_solve():
+    pear = surfaces.revolution(lambda c, e: 1.0 + e * c**2, {"e": 0.3})
+    scene = ec.Scene(pear, ec.ReferenceCurve(kappa=0.7, tau=0.2), ec.Rod(gamma=0.1), tether=(1.0, 0.0), heading=0.6)
+    values = np.array([0.1, 0.4])
+    result = ec.sweep(scene, {"e": values}, nodes=16, progress=False)
+    for i, e in enumerate(values):
+        sol = ec.solve(scene.replace(surface=surfaces.revolution(lambda c, e: 1.0 + e * c**2, {"e": e})), nodes=16)
+        assert bool(sol.converged) and bool(result.converged[i])
+        assert float(result.energy[i]) == pytest.approx(float(sol.energy), rel=1e-10)
+
+
 def test_phase_diagram_and_line_plot(grid, tmp_path):
     result, _, _ = grid
     for color in ("energy", "max_stretch", "status", "iterations"):
