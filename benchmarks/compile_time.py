@@ -2,7 +2,7 @@
 
 1. Program sizes: jaxpr equations (nested jaxprs included) of each stage of a solve, and of
    the pieces inside one Newton iteration, for two built-in surfaces (one with an atlas, the
-   sphere) and a user-defined one.
+   sphere), a user-defined one and a surface of revolution (autodiff geometry in two charts).
 2. First calls: each scene in its own Python process with no persistent cache (a first call
    is only first once): import, the first `ec.solve` (wall time, and the solution's own
    split into compiling and solving), `init=` from that solution, a solve with another
@@ -46,6 +46,10 @@ SCENES = {
                       "ec.Rod(gamma=0.1), tether=(math.pi / 2, 0.3), heading=math.pi / 2)",
     "inextensible (cylinder)": "ec.Scene(ec.surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), "
                                "ec.Rod(gamma=0.1, extensible=False), tether=(0.0, 0.0), heading=1.0)",
+    # a built-in surface with autodiff geometry in two charts: the pear rod over the pole
+    "pear (built-in revolution)": "ec.Scene(ec.surfaces.revolution(lambda c, e: 1.0 + e * c**2 + 0.1 * e * c**3, "
+                                  "{'e': 0.3}), ec.ReferenceCurve(kappa=0.5, length=2.0), ec.Rod(gamma=0.05), "
+                                  "tether=(0.05, 0.0), heading=math.pi)",
 }
 # (scene, solve keywords, extras measured after the solve)
 CASES = [
@@ -55,6 +59,7 @@ CASES = [
     ("user ellipsoid", {}, ("estar",)),
     ("user saddle", {"discretisation": "chebyshev", "nodes": 16}, ()),
     ("inextensible (cylinder)", {}, ()),
+    ("pear (built-in revolution)", {"nodes": 32}, ()),
 ]
 
 CHILD = r"""
@@ -167,7 +172,7 @@ def program_sizes():
     from elasticurve._fields import node_fields
 
     rows = []
-    for name in ("cylinder (built-in)", "sphere (built-in)", "user saddle"):
+    for name in ("cylinder (built-in)", "sphere (built-in)", "user saddle", "pear (built-in revolution)"):
         scene = eval(SCENES[name], {"ec": ec, "jnp": jnp, "math": math})
         rows += _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools, _compilation)
     return rows
