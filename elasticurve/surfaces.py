@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _checks
-from ._surface import DEGENERATE_AREA, Chart, Surface, SurfaceGeometry
+from ._surface import DEGENERATE_AREA, Chart, Surface, SurfaceGeometry, geometry_from_derivatives
 
 TWO_PI = 2.0 * math.pi
 
@@ -363,7 +363,79 @@ def _revolution_x_params(**params):
     return {**params, _COSINE_AXIS: 1.0}
 
 
-def revolution(radius, params=None, *, name="revolution", atlas: bool = True) -> Surface:
+def _revolution_point(radius, u, v, weight, params):
+    """At one point (scalars): r, r', r'' of the radius at c, the derivatives of c
+    (c_u, c_v, c_uu, c_uv, c_vv) and the direction with its own (d, d_u, d_v, d_uu, d_uv,
+    d_vv), for X = r(c) d."""
+    su, cu, sv, cv = jnp.sin(u), jnp.cos(u), jnp.sin(v), jnp.cos(v)
+    zero = jnp.zeros_like(su)
+    d = jnp.stack([su * cv, su * sv, cu])
+    d_u, d_v = jnp.stack([cu * cv, cu * sv, -su]), jnp.stack([-su * sv, su * cv, zero])
+    d_uv, d_vv = jnp.stack([-cu * sv, cu * cv, zero]), jnp.stack([-su * cv, -su * sv, zero])
+
+    def cosine(vector):  # c is linear in d: (1 - w) d_z + w d_y
+        return (1.0 - weight) * vector[2] + weight * vector[1]
+
+    def r_of(x):
+        return radius(x, **params)
+
+    c = cosine(d)
+    r = r_of(c)
+    r1, r2 = jax.jvp(jax.grad(r_of), (c,), (jnp.ones_like(c),))
+    directions = (d, d_u, d_v, -d, d_uv, d_vv)  # d_uu = -d
+    return r, r1, r2, tuple(cosine(x) for x in directions[1:]), directions
+
+
+def _revolution_geometry(radius):
+    """Closed-form geometry of X = r(c) d: X_a = r' c_a d + r d_a,
+    X_ab = r'' c_a c_b d + r' (c_ab d + c_a d_b + c_b d_a) + r d_ab (c is linear in d, so
+    c_ab is the cosine of d_ab); the radius's derivatives by scalar autodiff."""
+
+    def point(u, v, weight, params):
+        r, r1, r2, (c_u, c_v, c_uu, c_uv, c_vv), (d, d_u, d_v, d_uu, d_uv, d_vv) = _revolution_point(
+            radius, u, v, weight, params)
+        x_u, x_v = r1 * c_u * d + r * d_u, r1 * c_v * d + r * d_v
+
+        def second(c_a, c_b, c_ab, d_a, d_b, d_ab):
+            return r2 * c_a * c_b * d + r1 * (c_ab * d + c_a * d_b + c_b * d_a) + r * d_ab
+
+        return (r * d, x_u, x_v, second(c_u, c_u, c_uu, d_u, d_u, d_uu),
+                second(c_u, c_v, c_uv, d_u, d_v, d_uv), second(c_v, c_v, c_vv, d_v, d_v, d_vv))
+
+    def geometry(u, v, **params):
+        return geometry_from_derivatives(*_at_each_point(point, u, v, params))
+
+    return geometry
+
+
+def _revolution_first_form(radius):
+    """a_ab = r'^2 c_a c_b + r^2 d_a . d_b (d . d_a = 0): d_u . d_u = 1, d_u . d_v = 0,
+    d_v . d_v = sin^2 u."""
+
+    def point(u, v, weight, params):
+        r, r1, _, (c_u, c_v, *_), _ = _revolution_point(radius, u, v, weight, params)
+        return r1**2 * c_u**2 + r**2, r1**2 * c_u * c_v, r1**2 * c_v**2 + (r * jnp.sin(u)) ** 2
+
+    def first_form(u, v, **params):
+        return _at_each_point(point, u, v, params)
+
+    return first_form
+
+
+def _at_each_point(point, u, v, params):
+    """point(u, v, weight, params) of scalars, at arrays u, v and parameters of any shapes
+    that broadcast with them (one point at a time: the radius sees scalars)."""
+    params = dict(params)
+    weight = jax.lax.stop_gradient(params.pop(_COSINE_AXIS))
+    names = sorted(params)
+    shape = jnp.broadcast_shapes(jnp.shape(u), jnp.shape(v), jnp.shape(weight),
+                                 *(jnp.shape(params[k]) for k in names))
+    flat = [jnp.broadcast_to(x, shape).reshape(-1) for x in (u, v, weight, *(params[k] for k in names))]
+    out = jax.vmap(lambda a, b, w, *values: point(a, b, w, dict(zip(names, values, strict=True))))(*flat)
+    return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), out)
+
+
+def revolution(radius, params=None, *, name="revolution", closed_form: bool = True, atlas: bool = True) -> Surface:
     """A closed surface of revolution about the z-axis, star-shaped about the origin:
     X = R(d_z) d for unit directions d, with `radius(c, **params)` the distance from the
     origin in the direction whose polar angle has cosine c (a JAX function of c in
@@ -375,8 +447,10 @@ def revolution(radius, params=None, *, name="revolution", atlas: bool = True) ->
     v the azimuth, outward normal); with `atlas` (default) chart 1 takes d about the
     x-axis, (cos u, sin u cos v, sin u sin v), for the nodes near the poles u = 0, pi:
     the cyclic rotation of chart 0, so both share one evaluation per point. Both charts
-    invert by the direction's angles. Geometry by autodiff. `surface.params` holds one
-    internal entry beside the given ones (which chart's axis the radius reads; no gradient).
+    invert by the direction's angles. The geometry is in closed form in d and the
+    radius's first two derivatives (scalar autodiff; `closed_form=False`: autodiff of X).
+    `surface.params` holds one internal entry beside the given ones (which chart's axis
+    the radius reads; no gradient).
     """
     if not callable(radius):
         raise ValueError(f"radius must be a callable radius(c, **params), got {radius!r}.")
@@ -395,4 +469,6 @@ def revolution(radius, params=None, *, name="revolution", atlas: bool = True) ->
 
     charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_revolution_x_params),) if atlas else ()
     return Surface(position, {**given, _COSINE_AXIS: 0.0}, name=name, domain=((0.0, math.pi), None),
-                   period=(None, TWO_PI), inverse=inverse if atlas else None, charts=charts)
+                   period=(None, TWO_PI), closed_form=_revolution_geometry(radius) if closed_form else None,
+                   first_form=_revolution_first_form(radius) if closed_form else None,
+                   inverse=inverse if atlas else None, charts=charts)

@@ -137,6 +137,41 @@ def test_the_ellipsoids_closed_form_matches_autodiff_in_both_charts():
     np.testing.assert_allclose(gradient(axes, True), gradient(axes, False), rtol=1e-11)
 
 
+def test_the_revolution_surfaces_closed_form_matches_autodiff_in_both_charts():
+    """X = r(c) d in closed form (d's derivatives, r' and r'' by scalar autodiff) against
+    autodiff of X (`closed_form=False`), both charts in one call, at the poles and 1e-6
+    from one; the metric alone; and the radius's parameter traced through both."""
+    def radius(c, e):
+        return 1.0 + e * c**2 + 0.1 * e * c**3
+
+    closed_surface = surfaces.revolution(radius, {"e": 0.3})
+    autodiff = surfaces.revolution(radius, {"e": 0.3}, closed_form=False)
+    assert closed_surface.closed_form is not None and autodiff.closed_form is None
+    u, v = points(n=60, u=(0.05, math.pi - 0.05), v=(-4.0, 8.0))
+    u = np.concatenate([u, [0.0, math.pi, 1e-6]])
+    v = np.concatenate([v, [0.3, 1.0, 2.0]])
+    encoded = closed_surface.encode(np.arange(len(u)) % 2, u)
+    closed, expected = closed_surface.geometry(encoded, v), autodiff.geometry(encoded, v)
+    np.testing.assert_array_equal(closed.degenerate, expected.degenerate)
+    np.testing.assert_array_equal(closed.degenerate[-3:], [True, True, False])
+    regular = ~np.asarray(expected.degenerate)
+    for field in GEOMETRY_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(closed, field))[regular],
+                                   np.asarray(getattr(expected, field))[regular], rtol=1e-12, atol=1e-12,
+                                   err_msg=field)
+    assert all(np.all(np.isfinite(np.asarray(getattr(closed, f)))) for f in GEOMETRY_FIELDS)
+    for name, mine, theirs in zip(("a_uu", "a_uv", "a_vv"), closed_surface.first_form(encoded, v),
+                                  autodiff.first_form(encoded, v), strict=True):
+        np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=1e-12, err_msg=name)
+
+    def total(e, closed_form):
+        s = surfaces.revolution(radius, {"e": e}, closed_form=closed_form)
+        g = s.geometry(encoded[:-3], v[:-3])
+        return sum(jnp.sum(jnp.sin(getattr(g, f))) for f in GEOMETRY_FIELDS)
+
+    assert float(jax.grad(total)(0.3, True)) == pytest.approx(float(jax.grad(total)(0.3, False)), rel=1e-11)
+
+
 def test_user_surface_from_lambda_and_params_are_traced():
     saddle = ec.Surface(lambda u, v: jnp.array([u, v, 0.5 * (u**2 - v**2)]))
     u, v = points()
