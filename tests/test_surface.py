@@ -91,6 +91,20 @@ def test_builtin_closed_forms_match_autodiff(make):
                                    atol=1e-13, err_msg=field)
 
 
+def assert_same_geometry_off_the_poles(closed, expected):
+    """Closed-form geometry equals autodiff's at the regular points, and both flag the same
+    singular ones (the last three points: a pole, the other pole, 1e-6 from the first).
+    Returns the regular points' mask."""
+    np.testing.assert_array_equal(closed.degenerate, expected.degenerate)
+    np.testing.assert_array_equal(closed.degenerate[-3:], [True, True, False])
+    regular = ~np.asarray(expected.degenerate)
+    for field in GEOMETRY_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(closed, field))[regular],
+                                   np.asarray(getattr(expected, field))[regular], rtol=1e-12, atol=1e-12,
+                                   err_msg=field)
+    return regular
+
+
 def test_the_ellipsoids_closed_form_matches_autodiff_in_both_charts():
     """One closed-form evaluation per point, each with its chart's semi-axes (X_1 =
     P X_0(u, v; b, c, a)), against autodiff of A_k X_0 (`general()`) on points of both charts
@@ -105,13 +119,7 @@ def test_the_ellipsoids_closed_form_matches_autodiff_in_both_charts():
     k = np.arange(len(u)) % 2
     encoded = ellipsoid.encode(k, u)
     closed, expected = ellipsoid.geometry(encoded, v), general.geometry(encoded, v)
-    np.testing.assert_array_equal(closed.degenerate, expected.degenerate)
-    np.testing.assert_array_equal(closed.degenerate[-3:], [True, True, False])
-    regular = ~np.asarray(expected.degenerate)
-    for field in GEOMETRY_FIELDS:
-        np.testing.assert_allclose(np.asarray(getattr(closed, field))[regular],
-                                   np.asarray(getattr(expected, field))[regular], rtol=1e-12, atol=1e-12,
-                                   err_msg=field)
+    regular = assert_same_geometry_off_the_poles(closed, expected)
     # At the singular points: the same point and first form, finite curvatures.
     for field in ("position", "a_uu", "a_uv", "a_vv"):
         np.testing.assert_allclose(getattr(closed, field), getattr(expected, field), rtol=1e-12, atol=1e-12)
@@ -151,14 +159,8 @@ def test_the_revolution_surfaces_closed_form_matches_autodiff_in_both_charts():
     u = np.concatenate([u, [0.0, math.pi, 1e-6]])
     v = np.concatenate([v, [0.3, 1.0, 2.0]])
     encoded = closed_surface.encode(np.arange(len(u)) % 2, u)
-    closed, expected = closed_surface.geometry(encoded, v), autodiff.geometry(encoded, v)
-    np.testing.assert_array_equal(closed.degenerate, expected.degenerate)
-    np.testing.assert_array_equal(closed.degenerate[-3:], [True, True, False])
-    regular = ~np.asarray(expected.degenerate)
-    for field in GEOMETRY_FIELDS:
-        np.testing.assert_allclose(np.asarray(getattr(closed, field))[regular],
-                                   np.asarray(getattr(expected, field))[regular], rtol=1e-12, atol=1e-12,
-                                   err_msg=field)
+    assert_same_geometry_off_the_poles(closed_surface.geometry(encoded, v), autodiff.geometry(encoded, v))
+    closed = closed_surface.geometry(encoded, v)
     assert all(np.all(np.isfinite(np.asarray(getattr(closed, f)))) for f in GEOMETRY_FIELDS)
     for name, mine, theirs in zip(("a_uu", "a_uv", "a_vv"), closed_surface.first_form(encoded, v),
                                   autodiff.first_form(encoded, v), strict=True):
