@@ -107,11 +107,6 @@ def _sphere_inverse(x, y, z, radius):
 _CYCLE = ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
 
 
-def _rotated(vector):
-    """P vector: the axes permuted (x, y, z) -> (z, x, y)."""
-    return jnp.stack([vector[..., 2], vector[..., 0], vector[..., 1]], axis=-1)
-
-
 def _cycle_rotation(**params):
     """The cyclic rotation P as a chart's matrix (it reads none of the surface's parameters)."""
     del params
@@ -352,10 +347,11 @@ def torus(R=2.0, r=1.0, closed_form: bool = True) -> Surface:
 # about: chart 0 reads d_z, the x-polar chart (cos u, sin u cos v, sin u sin v) = P d reads
 # (P d)_z = d_y. With that choice as a parameter of the primary chart, the x-polar chart is
 # the cyclic rotation of the primary at the other choice, X_1 = P X_0(u, v; d_y), a rotation
-# atlas like the sphere's and the ellipsoid's: one autodiff evaluation of X per point serves
-# both charts. (As a general chart, evaluated and differentiated in both charts at every
-# point, the first solve compiled 3x longer: benchmarks/README.md.) The weight is 0 or 1, so
-# c = (1 - w) d_z + w d_y is exact; it is no physical parameter, so it carries no gradient.
+# atlas like the sphere's and the ellipsoid's: one evaluation of the geometry per point
+# serves both charts. (As a general chart, evaluated and differentiated in both charts at
+# every point, a first solve compiled about 1.5x longer and ran 2x slower:
+# benchmarks/README.md.) The weight is 0 or 1, so c = (1 - w) d_z + w d_y is exact; it is no
+# physical parameter, so it carries no gradient.
 _COSINE_AXIS = "_revolution_cosine_of_y"
 
 
