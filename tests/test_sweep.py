@@ -15,6 +15,7 @@ import sys
 import textwrap
 import warnings
 
+import equinox as eqx
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
@@ -277,8 +278,9 @@ def test_a_sweep_over_a_revolution_parameter_equals_solve():
     scene = ec.Scene(pear, ec.ReferenceCurve(kappa=0.7, tau=0.2), ec.Rod(gamma=0.1), tether=(1.0, 0.0), heading=0.6)
     values = np.array([0.1, 0.4])
     result = ec.sweep(scene, {"e": values}, nodes=16, progress=False)
-    for i, e in enumerate(values):
-        sol = ec.solve(scene.replace(surface=surfaces.revolution(lambda c, e: 1.0 + e * c**2, {"e": e})), nodes=16)
+    for i, e in enumerate(values):  # the same radius function: the sweep's own programs
+        surface = eqx.tree_at(lambda s: s.params["e"], pear, np.float64(e))
+        sol = ec.solve(scene.replace(surface=surface), nodes=16)
         assert bool(sol.converged) and bool(result.converged[i])
         assert float(result.energy[i]) == pytest.approx(float(sol.energy), rel=1e-10)
 
