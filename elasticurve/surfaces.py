@@ -382,7 +382,7 @@ def _revolution_point(radius, u, v, weight, params):
     return r, r1, r2, tuple(cosine(x) for x in directions[1:]), directions
 
 
-def _revolution_geometry(radius):
+def _revolution_geometry(radius, own_ndim):
     """Closed-form geometry of X = r(c) d: X_a = r' c_a d + r d_a,
     X_ab = r'' c_a c_b d + r' (c_ab d + c_a d_b + c_b d_a) + r d_ab (c is linear in d, so
     c_ab is the cosine of d_ab); the radius's derivatives by scalar autodiff."""
@@ -399,12 +399,12 @@ def _revolution_geometry(radius):
                 second(c_u, c_v, c_uv, d_u, d_v, d_uv), second(c_v, c_v, c_vv, d_v, d_v, d_vv))
 
     def geometry(u, v, **params):
-        return geometry_from_derivatives(*_at_each_point(point, u, v, params))
+        return geometry_from_derivatives(*_at_each_point(point, u, v, params, own_ndim))
 
     return geometry
 
 
-def _revolution_first_form(radius):
+def _revolution_first_form(radius, own_ndim):
     """a_ab = r'^2 c_a c_b + r^2 d_a . d_b (d . d_a = 0): d_u . d_u = 1, d_u . d_v = 0,
     d_v . d_v = sin^2 u."""
 
@@ -413,21 +413,26 @@ def _revolution_first_form(radius):
         return r1**2 * c_u**2 + r**2, r1**2 * c_u * c_v, r1**2 * c_v**2 + (r * jnp.sin(u)) ** 2
 
     def first_form(u, v, **params):
-        return _at_each_point(point, u, v, params)
+        return _at_each_point(point, u, v, params, own_ndim)
 
     return first_form
 
 
-def _at_each_point(point, u, v, params):
-    """point(u, v, weight, params) of scalars, at arrays u, v and parameters of any shapes
-    that broadcast with them (one point at a time: the radius sees scalars)."""
+def _at_each_point(point, u, v, params, own_ndim):
+    """point(u, v, weight, params) of scalars, at arrays u, v (...): each parameter either
+    of its own shape (`own_ndim` its rank) or per point, (...) + its own shape (as a linear
+    atlas hands them over), one point at a time, so the radius sees what `position` sees."""
     params = dict(params)
     weight = jax.lax.stop_gradient(params.pop(_COSINE_AXIS))
+    shape = jnp.broadcast_shapes(jnp.shape(u), jnp.shape(v), jnp.shape(weight))
     names = sorted(params)
-    shape = jnp.broadcast_shapes(jnp.shape(u), jnp.shape(v), jnp.shape(weight),
-                                 *(jnp.shape(params[k]) for k in names))
-    flat = [jnp.broadcast_to(x, shape).reshape(-1) for x in (u, v, weight, *(params[k] for k in names))]
-    out = jax.vmap(lambda a, b, w, *values: point(a, b, w, dict(zip(names, values, strict=True))))(*flat)
+    per_point = [jnp.ndim(params[k]) > own_ndim[k] for k in names]
+    flat = [jnp.broadcast_to(x, shape).reshape(-1) for x in (u, v, weight)]
+    flat += [jnp.reshape(params[k], (-1,) + jnp.shape(params[k])[len(shape):]) if batched else params[k]
+             for k, batched in zip(names, per_point, strict=True)]
+    axes = (0, 0, 0) + tuple(0 if batched else None for batched in per_point)
+    out = jax.vmap(lambda a, b, w, *values: point(a, b, w, dict(zip(names, values, strict=True))),
+                   in_axes=axes)(*flat)
     return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
 
@@ -464,7 +469,8 @@ def revolution(radius, params=None, *, name="revolution", closed_form: bool = Tr
         return _polar_angles(x, y, z)
 
     charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_revolution_x_params),) if atlas else ()
+    own_ndim = {key: jnp.ndim(value) for key, value in given.items()} | {_COSINE_AXIS: 0}  # each one's own rank
     return Surface(position, {**given, _COSINE_AXIS: 0.0}, name=name, domain=((0.0, math.pi), None),
-                   period=(None, TWO_PI), closed_form=_revolution_geometry(radius) if closed_form else None,
-                   first_form=_revolution_first_form(radius) if closed_form else None,
+                   period=(None, TWO_PI), closed_form=_revolution_geometry(radius, own_ndim) if closed_form else None,
+                   first_form=_revolution_first_form(radius, own_ndim) if closed_form else None,
                    inverse=inverse if atlas else None, charts=charts)

@@ -172,6 +172,14 @@ def test_the_revolution_surfaces_closed_form_matches_autodiff_in_both_charts():
         return sum(jnp.sum(jnp.sin(getattr(g, f))) for f in GEOMETRY_FIELDS)
 
     assert float(jax.grad(total)(0.3, True)) == pytest.approx(float(jax.grad(total)(0.3, False)), rel=1e-11)
+    # A parameter with a shape of its own (coefficients), handed over per point by the atlas.
+    def polynomial(c, coefficients):
+        return 1.0 + coefficients[0] * c**2 + coefficients[1] * c**3
+
+    coefficients = {"coefficients": jnp.array([0.3, 0.03])}
+    assert_same_geometry_off_the_poles(surfaces.revolution(polynomial, coefficients).geometry(encoded, v),
+                                       surfaces.revolution(polynomial, coefficients, closed_form=False).geometry(
+                                           encoded, v))
 
 
 def test_user_surface_from_lambda_and_params_are_traced():
