@@ -124,6 +124,18 @@ def geometry_from_derivatives(position, x_u, x_v, x_uu, x_uv, x_vv) -> SurfaceGe
     )
 
 
+def at_points(fn, u, v, params, own_ndim):
+    """fn(u, v, **params) of scalar u, v, vmapped over arrays u, v of one shape (...); its
+    outputs get the leading shape (...). Each parameter is of its own shape (its rank in
+    `own_ndim`) or per point (shape (...) + its own, as `Surface._params_at` gives them)."""
+    batched = {key: jnp.ndim(value) > own_ndim[key] for key, value in params.items()}
+    flat = {key: value.reshape((-1,) + jnp.shape(value)[u.ndim:]) if batched[key] else value
+            for key, value in params.items()}
+    axes = {key: 0 if batched[key] else None for key in params}
+    out = jax.vmap(lambda a, b, p: fn(a, b, **p), in_axes=(0, 0, axes))(u.reshape(-1), v.reshape(-1), flat)
+    return jax.tree_util.tree_map(lambda x: x.reshape(u.shape + x.shape[1:]), out)
+
+
 def slice_geometry(g: SurfaceGeometry, index) -> SurfaceGeometry:
     """The geometry at a subset of points (index applies to the leading axis)."""
     return SurfaceGeometry(*(field[index] for field in g))
@@ -400,16 +412,10 @@ class Surface(eqx.Module):
         return out
 
     def _at_points(self, fn, u, v, params=None):
-        """fn(u, v, **params) of scalar u, v, vmapped over arrays u, v of one shape (...);
-        its outputs get the leading shape (...). `params` (default the surface's): each of
-        its own shape, or per point (shape (...) + its own, as `_params_at` gives them)."""
-        params = self.params if params is None else params
-        batched = {key: jnp.ndim(value) > jnp.ndim(self.params[key]) for key, value in params.items()}
-        flat = {key: value.reshape((-1,) + jnp.shape(value)[u.ndim:]) if batched[key] else value
-                for key, value in params.items()}
-        axes = {key: 0 if batched[key] else None for key in params}
-        out = jax.vmap(lambda a, b, p: fn(a, b, **p), in_axes=(0, 0, axes))(u.reshape(-1), v.reshape(-1), flat)
-        return jax.tree_util.tree_map(lambda x: x.reshape(u.shape + x.shape[1:]), out)
+        """fn(u, v, **params) of scalar u, v at arrays u, v (`at_points`); `params` default
+        to the surface's own."""
+        own_ndim = {key: jnp.ndim(value) for key, value in self.params.items()}
+        return at_points(fn, u, v, self.params if params is None else params, own_ndim)
 
     def _chart_positions(self, k, u, v, params=None):
         """X of chart k at arrays u, v (...): (..., 3); `params` as in `_at_points` (chart 0)."""

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _checks
-from ._surface import DEGENERATE_AREA, Chart, Surface, SurfaceGeometry, geometry_from_derivatives
+from ._surface import DEGENERATE_AREA, Chart, Surface, SurfaceGeometry, at_points, geometry_from_derivatives
 
 TWO_PI = 2.0 * math.pi
 
@@ -359,27 +359,31 @@ def _revolution_x_params(**params):
     return {**params, _COSINE_AXIS: 1.0}
 
 
-def _revolution_point(radius, u, v, weight, params):
+def _revolution_cosine(vector, params):
+    """The cosine the radius reads off a direction (or its derivatives, c being linear in
+    d): (1 - w) d_z + w d_y, w the chart's entry of `params` (popped from them)."""
+    weight = jax.lax.stop_gradient(params.pop(_COSINE_AXIS))
+    return (1.0 - weight) * vector[..., 2] + weight * vector[..., 1]
+
+
+def _revolution_point(radius, u, v, params):
     """At one point (scalars): r, r', r'' of the radius at c, the derivatives of c
     (c_u, c_v, c_uu, c_uv, c_vv) and the direction with its own (d, d_u, d_v, d_uu, d_uv,
-    d_vv), for X = r(c) d."""
+    d_vv), for X = r(c) d. `params` include the chart's entry."""
     su, cu, sv, cv = jnp.sin(u), jnp.cos(u), jnp.sin(v), jnp.cos(v)
     zero = jnp.zeros_like(su)
     d = jnp.stack([su * cv, su * sv, cu])
     d_u, d_v = jnp.stack([cu * cv, cu * sv, -su]), jnp.stack([-su * sv, su * cv, zero])
     d_uv, d_vv = jnp.stack([-cu * sv, cu * cv, zero]), jnp.stack([-su * cv, -su * sv, zero])
-
-    def cosine(vector):  # c is linear in d: (1 - w) d_z + w d_y
-        return (1.0 - weight) * vector[2] + weight * vector[1]
+    directions = (d, d_u, d_v, -d, d_uv, d_vv)  # d_uu = -d
+    cosines = _revolution_cosine(jnp.stack(directions), params)  # (6,): c and its derivatives
 
     def r_of(x):
         return radius(x, **params)
 
-    c = cosine(d)
-    r = r_of(c)
-    r1, r2 = jax.jvp(jax.grad(r_of), (c,), (jnp.ones_like(c),))
-    directions = (d, d_u, d_v, -d, d_uv, d_vv)  # d_uu = -d
-    return r, r1, r2, tuple(cosine(x) for x in directions[1:]), directions
+    r = r_of(cosines[0])
+    r1, r2 = jax.jvp(jax.grad(r_of), (cosines[0],), (jnp.ones_like(r),))
+    return r, r1, r2, tuple(cosines[1:]), directions
 
 
 def _revolution_geometry(radius, own_ndim):
@@ -387,9 +391,9 @@ def _revolution_geometry(radius, own_ndim):
     X_ab = r'' c_a c_b d + r' (c_ab d + c_a d_b + c_b d_a) + r d_ab (c is linear in d, so
     c_ab is the cosine of d_ab); the radius's derivatives by scalar autodiff."""
 
-    def point(u, v, weight, params):
+    def point(u, v, **params):
         r, r1, r2, (c_u, c_v, c_uu, c_uv, c_vv), (d, d_u, d_v, d_uu, d_uv, d_vv) = _revolution_point(
-            radius, u, v, weight, params)
+            radius, u, v, params)
         x_u, x_v = r1 * c_u * d + r * d_u, r1 * c_v * d + r * d_v
 
         def second(c_a, c_b, c_ab, d_a, d_b, d_ab):
@@ -399,7 +403,7 @@ def _revolution_geometry(radius, own_ndim):
                 second(c_u, c_v, c_uv, d_u, d_v, d_uv), second(c_v, c_v, c_vv, d_v, d_v, d_vv))
 
     def geometry(u, v, **params):
-        return geometry_from_derivatives(*_at_each_point(point, u, v, params, own_ndim))
+        return geometry_from_derivatives(*at_points(point, u, v, params, own_ndim))
 
     return geometry
 
@@ -408,32 +412,14 @@ def _revolution_first_form(radius, own_ndim):
     """a_ab = r'^2 c_a c_b + r^2 d_a . d_b (d . d_a = 0): d_u . d_u = 1, d_u . d_v = 0,
     d_v . d_v = sin^2 u."""
 
-    def point(u, v, weight, params):
-        r, r1, _, (c_u, c_v, *_), _ = _revolution_point(radius, u, v, weight, params)
+    def point(u, v, **params):
+        r, r1, _, (c_u, c_v, *_), _ = _revolution_point(radius, u, v, params)
         return r1**2 * c_u**2 + r**2, r1**2 * c_u * c_v, r1**2 * c_v**2 + (r * jnp.sin(u)) ** 2
 
     def first_form(u, v, **params):
-        return _at_each_point(point, u, v, params, own_ndim)
+        return at_points(point, u, v, params, own_ndim)
 
     return first_form
-
-
-def _at_each_point(point, u, v, params, own_ndim):
-    """point(u, v, weight, params) of scalars, at arrays u, v (...): each parameter either
-    of its own shape (`own_ndim` its rank) or per point, (...) + its own shape (as a linear
-    atlas hands them over), one point at a time, so the radius sees what `position` sees."""
-    params = dict(params)
-    weight = jax.lax.stop_gradient(params.pop(_COSINE_AXIS))
-    shape = jnp.broadcast_shapes(jnp.shape(u), jnp.shape(v), jnp.shape(weight))
-    names = sorted(params)
-    per_point = [jnp.ndim(params[k]) > own_ndim[k] for k in names]
-    flat = [jnp.broadcast_to(x, shape).reshape(-1) for x in (u, v, weight)]
-    flat += [jnp.reshape(params[k], (-1,) + jnp.shape(params[k])[len(shape):]) if batched else params[k]
-             for k, batched in zip(names, per_point, strict=True)]
-    axes = (0, 0, 0) + tuple(0 if batched else None for batched in per_point)
-    out = jax.vmap(lambda a, b, w, *values: point(a, b, w, dict(zip(names, values, strict=True))),
-                   in_axes=axes)(*flat)
-    return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
 
 def revolution(radius, params=None, *, name="revolution", closed_form: bool = True, atlas: bool = True) -> Surface:
@@ -461,9 +447,8 @@ def revolution(radius, params=None, *, name="revolution", closed_form: bool = Tr
                          "(the surface's own entry).")
 
     def position(u, v, **p):
-        weight = jax.lax.stop_gradient(p.pop(_COSINE_AXIS))
         d = _sphere(u, v, 1.0)
-        return radius((1.0 - weight) * d[2] + weight * d[1], **p) * d
+        return radius(_revolution_cosine(d, p), **p) * d
 
     def inverse(x, y, z, **p):
         return _polar_angles(x, y, z)
