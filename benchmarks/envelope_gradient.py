@@ -1,0 +1,186 @@
+"""The gradient of E*: its correction term as a directional derivative against a central
+difference (issue 12, `_envelope._surrogate`).
+
+dE*/dtheta is d/dtheta [L(x) - grad_x L(x) . Delta] at fixed x and Delta. The term
+grad_x L . Delta was a directional derivative (`jax.jvp` in x), so the gradient in theta
+was a second derivative of the energy (forward over forward, or reverse over forward); it
+is now a central difference of fourth order along Delta (steps h Delta and 2 h Delta,
+Richardson-combined, |h Delta| of relative size `_envelope.CORRECTION_STEP`), so the gradient
+is a first derivative of L at five points. Both are run here in both modes (forward: one directional derivative per
+traced scalar under vmap, the library's choice for scenes of at most
+FORWARD_GRADIENT_SCALARS scalars; reverse: `jax.grad`).
+
+Each (scene, correction term, mode) runs in a fresh process without the persistent cache
+(fast-compilation flags, as compile_time.py): after `ec.solve` and `ec.equilibrium_energy`
+of the scene, the first `jax.grad(ec.equilibrium_energy)` (wall time, as a user sees it)
+and the second; then the gradient program alone: jaxpr equations (nested ones included),
+XLA kernels (fusions), its compile time, and its warm run time (minimum of 20 calls). The
+gradients are compared with the directional derivative's in forward mode. A solve stopped
+after 2 Newton iterations (`max_iterations=2`) shows that the correction still corrects:
+its gradient against the converged one, with and without it.
+Other sessions run JAX jobs on this 2-core machine: run it under `flock /work/bench.lock`.
+
+Run:  python benchmarks/envelope_gradient.py     # results/envelope_gradient.{md,csv}
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+sys.path.insert(0, HERE)
+from compile_time import SCENES  # noqa: E402  (the same scenes as the first-call table)
+
+CASES = ("cylinder (built-in)", "sphere (built-in)", "user saddle", "user ellipsoid", "inextensible (cylinder)")
+TERMS = ("directional derivative", "central difference")  # before / now
+MODES = ("forward", "reverse")
+
+
+def directional_surrogate(_envelope, jax):
+    """The library's surrogate before the central difference: grad_x L . Delta by jax.jvp."""
+    def surrogate(scene, x, lam, delta, options):
+        objective, _ = _envelope._objective(scene, x, options)
+        value, correction = jax.jvp(lambda y: objective.value(y, lam), (x,), (delta * objective.mask,))
+        return value - correction + 0.5 * jax.lax.stop_gradient(correction)
+    return surrogate
+
+
+def child(scene_name, term, mode):
+    import math
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from compile_time import count_equations
+    from jax.flatten_util import ravel_pytree
+
+    import elasticurve as ec
+    from elasticurve import _compilation, _envelope
+    from elasticurve._solve import entry_options, options_without_limits
+
+    ec.use_fast_compilation()
+    jax.config.update("jax_enable_x64", True)
+    if term == "directional derivative":
+        _envelope._surrogate = directional_surrogate(_envelope, jax)
+    if mode == "reverse":
+        _envelope.FORWARD_GRADIENT_SCALARS = 0
+    scene = eval(SCENES[scene_name], {"ec": ec, "jnp": jnp, "math": math})
+    ec.solve(scene, nodes=64, warn=False)
+    energy = float(ec.equilibrium_energy(scene, nodes=64))
+    grad = jax.grad(lambda sc: ec.equilibrium_energy(sc, nodes=64))
+    t = time.perf_counter()
+    gradient = jax.block_until_ready(grad(scene))
+    first = time.perf_counter() - t
+    t = time.perf_counter()
+    jax.block_until_ready(grad(scene))
+    second = time.perf_counter() - t
+
+    # The gradient program alone, at the converged solve's x, multipliers and Delta.
+    options = entry_options(scene, 64, "newton", None, "fd2", {})
+    concrete = jax.tree_util.tree_map(jnp.asarray, scene)
+    _, (x, lam, delta) = _envelope._forward(options, True, concrete, None)
+    args = (concrete, x, lam, delta, np.float64(1.0))
+    program = _compilation.jit(lambda *a: _envelope._surrogate_gradient(*a, options=options_without_limits(options)))
+    equations = count_equations(jax.make_jaxpr(program)(*args).jaxpr)
+    lowered = program.lower(*args)
+    t = time.perf_counter()
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t
+    kernels = compiled.as_text().count(" fusion(")
+    runs = []
+    for _ in range(20):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        runs.append(time.perf_counter() - t)
+
+    # A solve stopped short: the correction's gradient against the converged one.
+    loose = {}
+    if scene_name == "cylinder (built-in)":
+        for correction in (True, False):
+            g = jax.grad(lambda sc, c=correction: ec.equilibrium_energy(sc, nodes=64, max_iterations=2,
+                                                                          correction=c))(scene)
+            loose[str(correction)] = [float(a) for a in ravel_pytree(g)[0]]
+    return dict(scene=scene_name, term=term, mode=mode, energy=energy, first_grad_s=first, second_grad_s=second,
+                equations=equations, kernels=kernels, compile_s=compile_s, warm_ms=1e3 * min(runs),
+                grad=[float(a) for a in ravel_pytree(gradient)[0]], delta_max=float(np.max(np.abs(delta))),
+                loose=loose)
+
+
+def run_child(scene_name, term, mode):
+    env = dict(os.environ)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)  # no persistent cache: every first call compiles
+    proc = subprocess.run([sys.executable, __file__, "--child", scene_name, term, mode], capture_output=True,
+                          text=True, timeout=1200, cwd=HERE, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-3000:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def largest_difference(a, b):
+    """max |a - b| over the entries, and that relative to max |b|."""
+    scale = max(abs(y) for y in b) or 1.0
+    diff = max(abs(x - y) for x, y in zip(a, b, strict=True))
+    return diff, diff / scale
+
+
+def write(rows):
+    os.makedirs(RESULTS, exist_ok=True)
+    reference = {r["scene"]: r["grad"] for r in rows if r["term"] == TERMS[0] and r["mode"] == "forward"}
+    with open(os.path.join(RESULTS, "envelope_gradient.csv"), "w", newline="") as f:
+        keys = [k for k in rows[0] if k not in ("grad", "loose")]
+        writer = csv.DictWriter(f, fieldnames=keys + ["max_abs_difference", "max_relative_difference"])
+        writer.writeheader()
+        for r in rows:
+            diff, rel = largest_difference(r["grad"], reference[r["scene"]])
+            writer.writerow({k: r[k] for k in keys} | dict(max_abs_difference=diff, max_relative_difference=rel))
+    lines = ["# The gradient of E*: its correction term as a directional derivative or a central difference",
+             "", "64 nodes, Newton, fd2, each row a fresh process without the persistent cache; 2-core CPU.",
+             "First / second grad: `jax.grad(ec.equilibrium_energy)` after the scene's solve and E* (wall).",
+             "The program: the gradient's own (`_envelope._surrogate_gradient`), compiled alone; warm is the "
+             "minimum of 20 calls. Difference: the largest over the gradient's entries against the directional "
+             "derivative in forward mode (the library before), relative to its largest entry (the sphere's rod "
+             "is stress-free: its gradient is zero to rounding, and only the absolute difference means anything).", "",
+             "| scene | correction term | mode | first grad (s) | second (s) | jaxpr equations | XLA kernels | "
+             "compile (s) | warm (ms) | max abs gradient | max difference (abs / rel) | max abs Delta |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        diff, rel = largest_difference(r["grad"], reference[r["scene"]])
+        largest = max(abs(g) for g in reference[r["scene"]])
+        lines.append(f"| {r['scene']} | {r['term']} | {r['mode']} | {r['first_grad_s']:.2f} | "
+                     f"{r['second_grad_s']:.3f} | {r['equations']} | {r['kernels']} | {r['compile_s']:.2f} | "
+                     f"{r['warm_ms']:.2f} | {largest:.1e} | {diff:.1e} / {rel:.1e} | {r['delta_max']:.1e} |")
+    converged = {(r["term"], r["mode"]): r["grad"] for r in rows if r["scene"] == "cylinder (built-in)"}
+    lines += ["", "Stopped short: the default scene after 2 Newton iterations (`max_iterations=2`), its gradient "
+              "against the converged one (largest entry difference relative to the largest entry):", "",
+              "| correction term | mode | with the correction | without |", "|---|---|---|---|"]
+    for r in rows:
+        if r["loose"]:
+            exact = converged[(r["term"], r["mode"])]
+            with_c, without_c = (largest_difference(r["loose"][k], exact)[1] for k in ("True", "False"))
+            lines.append(f"| {r['term']} | {r['mode']} | {with_c:.1e} | {without_c:.1e} |")
+    with open(os.path.join(RESULTS, "envelope_gradient.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def main():
+    rows = []
+    for scene_name in CASES:
+        for term in TERMS:
+            for mode in MODES:
+                print(f"  {scene_name}, {term}, {mode} ...", flush=True)
+                rows.append(run_child(scene_name, term, mode))
+    write(rows)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        print(json.dumps(child(*sys.argv[2:5])))
+    else:
+        main()
