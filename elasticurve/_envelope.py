@@ -46,18 +46,14 @@ from ._solve import (
 
 # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
 HESSIAN_ROUNDING = 1e-12
-# The gradient of E* in forward mode (one directional derivative per traced scalar, under
-# vmap) for scenes of at most this many traced scalars: its program has more jaxpr
-# equations than reverse mode's but fewer XLA kernels, and compiles in 0.6-0.9 of the time
-# (64 nodes, benchmarks/envelope_gradient.py: sphere 129 -> 83 kernels, 1.27 -> 0.92 s;
-# user ellipsoid 170 -> 129, 1.71 -> 1.59 s), for 0.47 -> 0.68 / 0.53 -> 0.88 ms per call.
+# The gradient of E* in forward mode (forward over the correction's forward derivative)
+# for scenes of at most this many traced scalars: its program has more jaxpr equations
+# than reverse mode's but fewer XLA kernels, and compiles in about 3/4 of the time
+# (sphere, 64 nodes: 195 -> 151 kernels, 2.05 -> 1.52 s; user ellipsoid 292 -> 212,
+# 3.21 -> 2.34 s; rerun 2026-12-24 in benchmarks/envelope_gradient.py: 196 -> 151 and
+# 293 -> 212 kernels, 2.24 -> 1.54 s and 3.72 -> 2.63 s), for 0.38 -> 0.53 / 0.46 -> 0.51
+# ms per call (one per gradient).
 FORWARD_GRADIENT_SCALARS = 32
-# Size of the step h Delta of the surrogate's central difference, relative to max(1, |x|)
-# (`_surrogate`): between the difference's truncation, O(|h Delta|^4), and its rounding,
-# eps / |h Delta| amplified by the stencils' 1/ds^2. Measured on solves stopped short, the
-# error relative to dE*/dtheta: 1e-3 gives 6e-8 / 1e-11 / 1e-7 on the default scene at
-# 32 / 256 / 1024 nodes and 6e-11 on the saddle helix; 1e-4 gives 6e-11 / 1e-11 / 1e-6.
-CORRECTION_STEP = 1e-3
 
 
 def _objective(scene, x, options):
@@ -113,26 +109,12 @@ def _linearisation_from(scene, x, lam, value, grad_full, h_full, options):
 def _surrogate(scene, x, lam, delta, options):
     """A function of the scene whose value and first derivatives are those of E* to second
     order in the inner error: L(x) - g(x) . Delta, plus Delta-dependent constant so that
-    the value is L - g . Delta / 2. x, lam and Delta are constants.
-
-    g(x) . Delta is a central difference of L along Delta of fourth order (steps h Delta and
-    2 h Delta, Richardson-combined), with |h Delta| = CORRECTION_STEP max(1, |x|): its
-    derivative in theta is then a first derivative of L at five points, where the exact
-    directional derivative (forward over forward) was a second derivative with about 1.6x
-    the XLA kernels and twice the compile time (benchmarks/envelope_gradient.py). The
-    difference's own error is a small part of the correction, which is itself small:
-    1e-12 to 1e-11 of dE*/dtheta after a converged solve, <= 1e-7 after one stopped short
-    (where the surrogate's own error, O(|Delta|^2), is 1e-4 there)."""
+    the value is L - g . Delta / 2. x, lam and Delta are constants."""
     objective, _ = _objective(scene, x, options)
-    step = delta * objective.mask
-    size = jnp.max(jnp.abs(step))
-    # h = 0 when Delta = 0 (no correction asked, or no factor): the difference is then 0.
-    h = jnp.where(size > 0, CORRECTION_STEP * jnp.maximum(1.0, jnp.max(jnp.abs(x))) / jnp.where(size > 0, size, 1.0),
-                  0.0)
-    points = x + jnp.array([0.0, 1.0, -1.0, 2.0, -2.0])[:, None] * (h * step)
-    values = jax.vmap(lambda y: objective.value(y, lam))(points)
-    correction = (8.0 * (values[1] - values[2]) - (values[3] - values[4])) / jnp.where(h > 0, 12.0 * h, 1.0)
-    return values[0] - correction + 0.5 * jax.lax.stop_gradient(correction)
+    # grad_x L . Delta as a directional derivative (forward mode): its gradient in theta
+    # is then reverse-over-forward, a smaller program than reverse-over-reverse.
+    value, correction = jax.jvp(lambda y: objective.value(y, lam), (x,), (delta * objective.mask,))
+    return value - correction + 0.5 * jax.lax.stop_gradient(correction)
 
 
 def _forward(options, correction, scene, init, differentiated=False):

@@ -333,44 +333,27 @@ def test_single_start_equals_the_batched_start():
     np.testing.assert_allclose(single.tether, batched.starts.tether[1], rtol=1e-12)
 
 
-def directional_surrogate_gradient(scene, x, lam, delta, options):
-    """dE*/dtheta with grad_x L . Delta as the exact directional derivative (jax.jvp in x),
-    reverse over forward: the reference for the library's central difference."""
-    def surrogate(sc):
-        objective, _ = _envelope._objective(sc, x, options)
-        return jax.jvp(lambda y: objective.value(y, lam), (x,), (delta * objective.mask,))[1]
-
-    def value(sc):
-        objective, _ = _envelope._objective(sc, x, options)
-        return objective.value(x, lam)
-
-    return jax.tree_util.tree_map(lambda a, b: a - b, jax.grad(value)(scene), jax.grad(surrogate)(scene))
-
-
-@pytest.mark.parametrize("max_iterations, tolerance", [(200, 1e-9), (2, 1e-6)])
-def test_the_gradients_central_difference_is_the_directional_derivative(max_iterations, tolerance, monkeypatch):
-    """E*'s gradient takes grad_x L . Delta as a central difference along Delta
-    (`_envelope._surrogate`). At a converged inner solve and at one stopped after two
-    Newton iterations (Delta of 2e-5 there, where the correction matters), in forward and
-    in reverse mode, its derivative in every traced value of the default scene equals the
-    exact directional derivative's to `tolerance` of the largest entry (measured: 6e-13
-    and 6e-8; the stopped solve's gradient is itself 2e-4 off the converged one)."""
+@pytest.mark.parametrize("max_iterations", [200, 2])
+def test_the_gradients_forward_and_reverse_modes_agree(max_iterations, monkeypatch):
+    """E*'s gradient is taken in forward mode for scenes of few traced scalars and in
+    reverse mode for the others (`_envelope.FORWARD_GRADIENT_SCALARS`). At a converged
+    inner solve and at one stopped after two Newton iterations (Delta of 2e-5 there, where
+    the correction matters), both give the default scene's derivative in every traced value
+    to 1e-12 of the largest entry (measured: 4e-14)."""
     scene = jax.tree_util.tree_map(jnp.asarray, ec.Scene(
         surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), EXTENSIBLE, tether=(0.0, 0.0),
         heading=math.atan2(0.7, 0.4)))
-    options = make_options(N, "newton", "fd2", max_iterations=max_iterations, scene=scene)
+    options = make_options(N, "newton", "fd2", max_iterations=max_iterations)
     _, (x, lam, delta) = _envelope._forward(options, True, scene, None)
     assert float(jnp.max(jnp.abs(delta))) > (1e-5 if max_iterations == 2 else 0.0)
-    reference = jax.jit(directional_surrogate_gradient, static_argnames="options")(scene, x, lam, delta,
-                                                                                     options=options)
-    reference = ravel_pytree(reference)[0]
-    scale = float(jnp.max(jnp.abs(reference)))
+    gradients = []
     for scalars in (_envelope.FORWARD_GRADIENT_SCALARS, 0):  # forward mode, then reverse mode
         monkeypatch.setattr(_envelope, "FORWARD_GRADIENT_SCALARS", scalars)
         # A function of its own per mode: jit's cache is keyed by the function, not by the global.
         got = jax.jit(lambda *a: _envelope._surrogate_gradient(*a, options=options))(scene, x, lam, delta, 1.0)
-        got = ravel_pytree(got)[0]
-        assert float(jnp.max(jnp.abs(got - reference))) <= tolerance * scale, (scalars, got, reference)
+        gradients.append(ravel_pytree(got)[0])
+    forward, reverse = gradients
+    assert float(jnp.max(jnp.abs(forward - reverse))) <= 1e-12 * float(jnp.max(jnp.abs(forward)))
 
 
 @pytest.mark.slow
