@@ -34,7 +34,9 @@ WORKER_FAILED = 10  # sweeps on a Dask client: the chunk's worker failed (SweepR
 INNER = {s.code: s for s in (
     Status(RUNNING, "not run", "not run"),
     Status(CONVERGED, "converged", "converged to a local minimum"),
-    Status(MAX_ITERATIONS, "iteration limit", "iteration limit reached before the tolerance was met"),
+    Status(MAX_ITERATIONS, "iteration limit",
+           "iteration limit reached before the tolerance was met (to go on, solve again with "
+           "init=sol.nodes and a larger max_iterations: the compiled solve is reused)"),
     Status(STALLED, "stalled", "line search could not decrease the energy further; tolerance not met"),
     Status(NONFINITE, "non-finite", "energy or gradient became non-finite"),
     Status(SADDLE, "saddle", "stopped where the Hessian has negative curvature: a saddle, not a minimum"),
