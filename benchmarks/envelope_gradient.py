@@ -269,5 +269,7 @@ if __name__ == "__main__":
         print(json.dumps(child(*sys.argv[2:5])))
     elif len(sys.argv) > 1 and sys.argv[1] == "--accuracy":
         accuracy()
+    elif len(sys.argv) > 1:  # -h, --help or anything unknown
+        print(__doc__)
     else:
         main()
