@@ -16,6 +16,8 @@ _EXPORTS = {
     "surfaces": None,
     "default_cache_dir": "._compilation",
     "enable_cache": "._compilation",
+    "ConvergenceStudy": "._convergence",
+    "convergence_study": "._convergence",
     "use_fast_compilation": "._compilation",
     "Chebyshev": "._discretisation",
     "FiniteDifference": "._discretisation",
@@ -63,6 +65,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and readers
     from ._compilation import default_cache_dir as default_cache_dir
     from ._compilation import enable_cache as enable_cache
     from ._compilation import use_fast_compilation as use_fast_compilation
+    from ._convergence import ConvergenceStudy as ConvergenceStudy
+    from ._convergence import convergence_study as convergence_study
     from ._discretisation import Chebyshev as Chebyshev
     from ._discretisation import FiniteDifference as FiniteDifference
     from ._discretisation import Spline as Spline
