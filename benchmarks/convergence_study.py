@@ -98,6 +98,7 @@ def write(rows, studies):
 
 def plot(studies):
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -107,6 +108,9 @@ def plot(studies):
         for _, disc, follow, study, _ in (s for s in studies if s[0] == scene_name):
             style = "-o" if follow else ":x"
             ax.semilogx(study.nodes, study.energy, style, label=f"{disc}, {'followed' if follow else 'own start'}")
+        counts = sorted({int(n) for s in studies if s[0] == scene_name for n in s[3].nodes})
+        ax.set_xticks(counts, [str(n) for n in counts])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(scene_name, fontsize=10)
         ax.set_xlabel("nodes N")
         ax.set_ylabel("energy E/Sigma")
