@@ -27,6 +27,9 @@ from . import _discretisation as disc_mod
 
 # Observed orders are searched in this range; a ratio outside it has no order in it.
 ORDER_RANGE = (0.05, 30.0)
+# A refinement that moves the curve this many times as far as the next one does is a jump
+# between branches (on one branch a doubling shrinks the move about fourfold).
+JUMP_RATIO = 30.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,7 +41,8 @@ class ConvergenceStudy:
     curve_change: the largest distance in space between each curve and the previous node
         count's (that curve interpolated linearly in reference arc length to this one's
         nodes), NaN for the first. It shrinks with the discretisation error plus the
-        interpolation's O(h^2); a jump says the solve left the branch.
+        interpolation's O(h^2); one that grows, or towers JUMP_RATIO times over the next,
+        says a solve changed branch (a note and a warning; no order across it).
     order: observed order of convergence from the solves k-2, k-1, k; NaN where it is not
         defined (see `notes`).
     extrapolated_energy: Richardson's estimate of the converged energy from the last two
@@ -216,12 +220,18 @@ def study_of(solutions, disc, follow, warn=False) -> ConvergenceStudy:
                           f"(first: {message})", RuntimeWarning, stacklevel=3)
     change = np.array([math.nan] + [_curve_change(a, b) for a, b in pairwise(solutions)])
     jumps = []
-    for k in range(2, len(change)):
-        # On one branch the curve moves less at each refinement; a larger move is a jump.
-        if change[k] > change[k - 1]:
+    for k in range(1, len(change)):
+        # On one branch the curve moves less at each refinement, by a factor of about 4 per
+        # doubling (the discretisation's error and the linear interpolation's O(h^2)): a
+        # larger move than the refinement before, or one JUMP_RATIO times the next, is a jump.
+        grew = k >= 2 and change[k] > change[k - 1]
+        towers = k + 1 < len(change) and change[k] > JUMP_RATIO * change[k + 1]
+        if grew or towers:
             jumps.append(k)
+            other = (f"than at the refinement before ({change[k - 1]:.2e})" if grew
+                     else f"{change[k] / change[k + 1]:.0f} times as far as at the next one")
             notes.append(f"the curve moved more from {counts[k - 1]} to {counts[k]} nodes ({change[k]:.2e}) "
-                         f"than at the refinement before ({change[k - 1]:.2e}): a change of branch?")
+                         f"{other}: a change of branch?")
             if warn:
                 warnings.warn(f"elasticurve.convergence_study: {notes[-1]}", RuntimeWarning, stacklevel=3)
     h = np.array([spacing(disc, n) for n in counts])

@@ -2,6 +2,7 @@
 
 import math
 import warnings
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -53,6 +54,36 @@ def test_observed_order_of_an_exact_power_law():
     assert math.isnan(order) and "do not shrink" in reason
     order, reason = _convergence.observed_order(h, np.array([1.0, 2.0, 2.0]))
     assert math.isnan(order) and "equal" in reason
+
+
+def _synthetic_solutions(energies, shapes):
+    """Solution-like records for `study_of`: rods along x, bent out of line by `shape * h^2`,
+    so that on one branch each doubling moves the curve about fourfold less."""
+    out = []
+    for n, energy, shape in zip((16, 32, 64, 128), energies, shapes, strict=True):
+        s = np.linspace(0.0, 1.0, n)
+        h = 1.0 / (n - 1)
+        xyz = np.stack([s, shape * h**2 * np.sin(np.pi * s), np.zeros(n)], axis=1)
+        out.append(SimpleNamespace(u=np.zeros(n), s=s, xyz=xyz, energy=energy, converged=True, status=0,
+                                   iterations=3, time=1e-3, compile_time=0.0, message="converged"))
+    return out
+
+
+def test_a_first_refinement_that_changes_branch_is_flagged():
+    h = np.array([1 / 15, 1 / 31, 1 / 63, 1 / 127])
+    energies = 1.0 + 2.0 * h**2
+    one_branch = _convergence.study_of(_synthetic_solutions(energies, [1.0] * 4), ec.FiniteDifference(), False)
+    assert not one_branch.notes and np.all(np.abs(one_branch.order[2:] - 2.0) < 1e-6)
+    # The 16-node curve on another branch: a move 0.5 from it, then the h^2 trend.
+    solutions = _synthetic_solutions(energies + np.array([0.3, 0, 0, 0]), [1.0] * 4)
+    solutions[0].xyz[:, 1] += 0.5
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        jumped = _convergence.study_of(solutions, ec.FiniteDifference(), False, warn=True)
+    assert any("change of branch" in note and "from 16 to 32" in note for note in jumped.notes)
+    assert any("change of branch" in str(w.message) for w in caught)
+    # No order through the jump; the last three (32, 64, 128) still give one.
+    assert math.isnan(jumped.order[2]) and abs(jumped.order[3] - 2.0) < 1e-6 and jumped.extrapolated
 
 
 @pytest.mark.parametrize("nodes, message", [
