@@ -27,8 +27,8 @@ from . import _discretisation as disc_mod
 
 # Observed orders are searched in this range; a ratio outside it has no order in it.
 ORDER_RANGE = (0.05, 30.0)
-# A refinement that moves the curve this many times as far as the next one does is a jump
-# between branches (on one branch a doubling shrinks the move about fourfold).
+# A refinement that moves the curve (and the energy) this many times as far as the next one
+# does is out of their trend (on one branch a doubling shrinks the move 4 to 16-fold).
 JUMP_RATIO = 30.0
 
 
@@ -41,8 +41,9 @@ class ConvergenceStudy:
     curve_change: the largest distance in space between each curve and the previous node
         count's (that curve interpolated linearly in reference arc length to this one's
         nodes), NaN for the first. It shrinks with the discretisation error plus the
-        interpolation's O(h^2); one that grows, or towers JUMP_RATIO times over the next,
-        says a solve changed branch (a note and a warning; no order across it).
+        interpolation's O(h^2). Where it and the energy's change both grow, or both tower
+        JUMP_RATIO times over the next, a solve changed branch (a note and a warning, and
+        no order across it).
     order: observed order of convergence from the solves k-2, k-1, k; NaN where it is not
         defined (see `notes`).
     extrapolated_energy: Richardson's estimate of the converged energy from the last two
@@ -163,6 +164,16 @@ def observed_order(h, energy):
     return 0.5 * (low + high), None
 
 
+def _out_of_trend(moves, k):
+    """Whether refinement k's move (moves[k], from node count k-1 to k) breaks the trend:
+    on one branch each refinement moves less than the one before, by a factor of about
+    4 (h^2) to 16 (h^4) per doubling, so a larger move than the one before, or one
+    JUMP_RATIO times the next, is out of it."""
+    grew = k >= 2 and moves[k] > moves[k - 1]
+    towers = k + 1 < len(moves) and moves[k] > JUMP_RATIO * moves[k + 1]
+    return bool(grew or towers)
+
+
 def _curve_change(previous, solution):
     """Largest 3D distance between `solution`'s nodes and `previous`'s curve, the latter
     interpolated linearly in reference arc length."""
@@ -220,18 +231,17 @@ def study_of(solutions, disc, follow, warn=False) -> ConvergenceStudy:
                           f"(first: {message})", RuntimeWarning, stacklevel=3)
     change = np.array([math.nan] + [_curve_change(a, b) for a, b in pairwise(solutions)])
     jumps = []
+    moves = np.abs(np.diff(energy, prepend=math.nan))  # |E_k - E_{k-1}|, NaN for the first
     for k in range(1, len(change)):
-        # On one branch the curve moves less at each refinement, by a factor of about 4 per
-        # doubling (the discretisation's error and the linear interpolation's O(h^2)): a
-        # larger move than the refinement before, or one JUMP_RATIO times the next, is a jump.
-        grew = k >= 2 and change[k] > change[k - 1]
-        towers = k + 1 < len(change) and change[k] > JUMP_RATIO * change[k + 1]
-        if grew or towers:
+        # A change of branch moves the curve and the energy out of their trends at once.
+        # Either alone is no jump: on a sphere or a plane a curve may turn along a symmetry
+        # between node counts at the same energy, and energy differences at the solver's
+        # floor are noise.
+        if _out_of_trend(change, k) and _out_of_trend(moves, k):
             jumps.append(k)
-            other = (f"than at the refinement before ({change[k - 1]:.2e})" if grew
-                     else f"{change[k] / change[k + 1]:.0f} times as far as at the next one")
-            notes.append(f"the curve moved more from {counts[k - 1]} to {counts[k]} nodes ({change[k]:.2e}) "
-                         f"{other}: a change of branch?")
+            notes.append(f"from {counts[k - 1]} to {counts[k]} nodes the curve moved {change[k]:.2e} and the "
+                         f"energy {moves[k]:.2e}, both out of the trend of the other refinements: a change "
+                         f"of branch?")
             if warn:
                 warnings.warn(f"elasticurve.convergence_study: {notes[-1]}", RuntimeWarning, stacklevel=3)
     h = np.array([spacing(disc, n) for n in counts])
