@@ -1,8 +1,10 @@
-"""The command line, `python -m elasticurve`: one scene solved, or a sweep drawn.
+"""The command line, `python -m elasticurve`: one scene solved, a sweep drawn, or a
+convergence study over node counts.
 
     python -m elasticurve [scene options]               solve, print a summary, save a picture
     python -m elasticurve --scene rod.toml --json       the same scene from a file, numbers as JSON
     python -m elasticurve sweep --param kappa 0.3 1.3 10 --param tau 0 0.6 8 --output phase.png
+    python -m elasticurve converge --node-counts 16 32 64 128 --discretisation spline
 
 Parsing and checking import no JAX (nor the rest of the library): `--help` and bad input
 answer at once, and every error names its option (or scene-file key) before anything is
@@ -61,6 +63,8 @@ SCENE_KEYS = tuple(DEFAULTS)
 DEFAULT_PICTURE = "elasticurve_default_scene.png"
 SCENE_PICTURE = "elasticurve_scene.png"
 SWEEP_PICTURE = "elasticurve_sweep.png"
+CONVERGENCE_PICTURE = "elasticurve_convergence.png"
+CONVERGENCE_NODES = (16, 32, 64, 128, 256)
 
 
 def _float(text):
@@ -87,8 +91,9 @@ def _surface_param(text):
     return key.strip(), _float(value)
 
 
-def _scene_options(parser):
-    """The options that describe one scene and its solve (shared by both commands)."""
+def _scene_options(parser, nodes=True):
+    """The options that describe one scene and its solve (shared by the commands; `converge`
+    takes its node counts instead of --nodes)."""
     scene = parser.add_argument_group("scene (defaults: the README's helix on the unit cylinder)")
     scene.add_argument("--scene", metavar="FILE.toml",
                        help="read the scene from a TOML file with the same keys as these options "
@@ -117,7 +122,8 @@ def _scene_options(parser):
                        help="angle of the starting geodesic at the tether from e_u towards e_v, radians "
                             "(default atan2(kappa, tau), the reference helix's pitch on a cylinder)")
     solver = parser.add_argument_group("solver")
-    solver.add_argument("--nodes", type=_int, help="number of nodes, both ends included (default 64)")
+    if nodes:
+        solver.add_argument("--nodes", type=_int, help="number of nodes, both ends included (default 64)")
     solver.add_argument("--method", choices=METHODS, help="newton (exact Hessian, default) or lbfgs "
                                                           "(optax L-BFGS, preconditioned)")
     solver.add_argument("--discretisation", choices=DISCRETISATIONS,
@@ -134,13 +140,14 @@ def _scene_options(parser):
 
 
 def build_parsers():
-    """(solve parser, sweep parser)."""
+    """(solve parser, sweep parser, converge parser)."""
     solve = argparse.ArgumentParser(
         prog="python -m elasticurve", allow_abbrev=False,
         description="Solve one scene (by default the paper's incompatible helix kbar = 0.7, taubar = 0.4 "
                     "on the unit cylinder, gamma = 0.1, nu = 0.5, extensible, tethered at (0, 0)), print "
                     "a summary and save front, top and elevated views coloured by axial stress.",
-        epilog="Sweeps: python -m elasticurve sweep --help. Example: python -m elasticurve --surface sphere "
+        epilog="Sweeps: python -m elasticurve sweep --help; convergence studies: python -m elasticurve "
+               "converge --help. Example: python -m elasticurve --surface sphere "
                "--surface-param radius=2 --kappa 1.5 --tau 0 --tether 1 0 --heading 0 --output sphere.png")
     _scene_options(solve)
     solve.add_argument("--output", metavar="PNG",
@@ -175,7 +182,39 @@ def build_parsers():
     sweep.add_argument("--chunk-size", type=_int, help="elements solved together (default 16)")
     sweep.add_argument("--pass-iterations", type=_int,
                        help="iteration cap of one batched call before a slot is refilled (default 20)")
-    return solve, sweep
+
+    converge = argparse.ArgumentParser(
+        prog="python -m elasticurve converge", allow_abbrev=False,
+        description="Solve a scene at rising node counts (ec.convergence_study): each solve starts from "
+                    "the last one's curve, so all stay on one branch; print the energies, the observed "
+                    "orders and a Richardson estimate of the converged energy, and draw the estimated "
+                    "error against the node count.",
+        epilog="Example: python -m elasticurve converge --node-counts 8 16 32 64 --discretisation spline "
+               "--output spline.png")
+    study = converge.add_argument_group("study")
+    study.add_argument("--node-counts", type=_int, nargs="+", metavar="N",
+                       help="node counts, strictly increasing, at least two (default "
+                            f"{' '.join(map(str, CONVERGENCE_NODES))})")
+    study.add_argument("--own-starts", action="store_true",
+                       help="solve each node count from its own start, as separate solves would, instead "
+                            "of from the last one's curve")
+    _scene_options(converge, nodes=False)
+    converge.add_argument("--output", metavar="PNG", help=f"picture to write (default {CONVERGENCE_PICTURE})")
+    return solve, sweep, converge
+
+
+def resolve_node_counts(args, config):
+    """The study's node counts, checked before the library is imported."""
+    counts = list(args.node_counts or CONVERGENCE_NODES)
+    minimum = MIN_NODES[config["discretisation"]]
+    if len(counts) < 2:
+        raise ValueError(f"--node-counts: give at least two node counts, got {counts}")
+    if min(counts) < minimum:
+        raise ValueError(f"--node-counts: {config['discretisation']} needs at least {minimum} nodes, "
+                         f"got {min(counts)}")
+    if any(b <= a for a, b in zip(counts, counts[1:], strict=False)):
+        raise ValueError(f"--node-counts: the counts must increase strictly, got {counts}")
+    return counts
 
 
 # --- the scene file -------------------------------------------------------------------------
@@ -544,17 +583,59 @@ def run_sweep(args, config, axes) -> int:
     return 0 if bool(np.all(result.converged)) else 1
 
 
+def _finite_or_none(values):
+    """JSON has no NaN: an undefined order or estimate is null (the notes say why)."""
+    return [None if math.isnan(float(v)) else float(v) for v in values]
+
+
+def run_converge(args, config, counts) -> int:
+    import numpy as np
+
+    ec = _setup(args.cache_dir)
+    scene = build_scene(ec, config)
+    options = {} if config["max_iterations"] is None else {"max_iterations": config["max_iterations"]}
+    study = ec.convergence_study(scene, counts, config["method"], discretisation=config["discretisation"],
+                                 follow=not args.own_starts, progress=sys.stderr.isatty() and not args.json,
+                                 warn=not args.json, **options)
+    output = args.output or (None if args.json else CONVERGENCE_PICTURE)
+    if output:
+        ax = study.plot()
+        ax.set_title(describe(config), fontsize=8)
+        ax.figure.savefig(output, dpi=120, bbox_inches="tight")
+        import matplotlib.pyplot as plt
+
+        plt.close(ax.figure)
+    if args.json:
+        print(json.dumps({
+            "nodes": study.nodes.tolist(), "energy": study.energy.tolist(), "status": study.status.tolist(),
+            "converged": study.converged.tolist(), "iterations": study.iterations.tolist(),
+            "time": study.time.tolist(), "compile_time": study.compile_time.tolist(),
+            "curve_change": _finite_or_none(study.curve_change), "order": _finite_or_none(study.order),
+            "extrapolated_energy": _finite_or_none([study.extrapolated_energy])[0],
+            "extrapolated": study.extrapolated, "estimated_error": _finite_or_none(study.estimated_error),
+            "followed": study.followed, "discretisation": study.discretisation, "notes": list(study.notes),
+        }))
+    else:
+        print(f"elasticurve convergence study: {describe(config)}")
+        print(study.summary())
+        print(f"picture saved to {os.path.abspath(output)}")
+    return 0 if bool(np.all(study.converged)) else 1
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    solve_parser, sweep_parser = build_parsers()
-    command = "sweep" if argv[:1] == ["sweep"] else "solve"
-    parser = sweep_parser if command == "sweep" else solve_parser
-    args = parser.parse_args(argv[1:] if command == "sweep" else argv)
+    solve_parser, sweep_parser, converge_parser = build_parsers()
+    command = argv[0] if argv[:1] in (["sweep"], ["converge"]) else "solve"
+    parser = {"solve": solve_parser, "sweep": sweep_parser, "converge": converge_parser}[command]
+    args = parser.parse_args(argv if command == "solve" else argv[1:])
     try:
         config, origin = resolve_scene(args)
         axes = resolve_sweep(args, config) if command == "sweep" else None
+        counts = resolve_node_counts(args, config) if command == "converge" else None
     except ValueError as error:
         parser.error(str(error))  # exits with status 2 and the usage line
     if command == "sweep":
         return run_sweep(args, config, axes)
+    if command == "converge":
+        return run_converge(args, config, counts)
     return run_solve(args, config, origin)

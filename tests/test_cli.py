@@ -1,6 +1,6 @@
 """`python -m elasticurve`: the default scene, any built-in scene from options or a TOML file,
-JSON output equal to ec.solve of the same scene, a sweep drawn to a PNG, and checks and
---help that never import JAX.
+JSON output equal to ec.solve of the same scene, a sweep drawn to a PNG, a convergence study
+equal to ec.convergence_study, and checks and --help that never import JAX.
 
 In-process runs (`main(argv)`) reuse this process's compiled programs: the solves are the
 default 64-node scene with other values (traced, no new compilation). The sweeps run in a
@@ -44,20 +44,21 @@ def test_cli_runs_default_scene(tmp_path):
     assert out.exists() and out.stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["sweep", "--help"], ["--nu", "0.7"],
-                                  ["sweep", "--log-param", "gamma", "0", "0.3", "5"]],
-                         ids=["help", "sweep-help", "bad-nu", "bad-log-param"])
-def test_help_and_argument_errors_import_no_jax(argv):
+@pytest.mark.parametrize("argv, named", [
+    (["--help"], None), (["sweep", "--help"], None), (["converge", "--help"], None),
+    (["--nu", "0.7"], "--nu"), (["sweep", "--log-param", "gamma", "0", "0.3", "5"], "--log-param gamma"),
+    (["converge", "--node-counts", "32", "16"], "--node-counts")],
+    ids=["help", "sweep-help", "converge-help", "bad-nu", "bad-log-param", "bad-node-counts"])
+def test_help_and_argument_errors_import_no_jax(argv, named):
     result = subprocess.run([sys.executable, "-X", "importtime", "-m", "elasticurve", *argv],
                             capture_output=True, text=True, timeout=60)
     imported = _imported(result.stderr)
     assert "elasticurve._cli" in imported, result.stderr[-2000:]
     assert not [m for m in imported if m == "jax" or m.startswith(("jax.", "jaxlib"))], "JAX was imported"
-    if "--help" in argv:
+    if named is None:
         assert result.returncode == 0 and "usage: python -m elasticurve" in result.stdout
     else:
-        assert result.returncode == 2
-        assert ("--nu" if "--nu" in argv else "--log-param gamma") in result.stderr
+        assert result.returncode == 2 and named in result.stderr
 
 
 def test_every_option_has_help_text():
@@ -125,6 +126,30 @@ def test_options_build_the_scene_and_json_equals_ec_solve(capsys):
     np.testing.assert_allclose(out["xyz"], np.asarray(sol.xyz), atol=1e-12)
     assert out["scene"]["surface_params"] == {"radius": 1.5} and out["scene"]["tether"] == [0.1, 0.2]
     assert out["time"] > 0 and len(out["nodes"]["u"]) == 64
+
+
+def test_converge_prints_the_study_as_json_equal_to_ec_convergence_study(tmp_path, capsys):
+    picture = tmp_path / "study.png"
+    code, out = _json_run(["converge", "--node-counts", "16", "32", "64", "--output", str(picture)], capsys)
+    study = ec.convergence_study(ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4),
+                                          ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0),
+                                          heading=math.atan2(0.7, 0.4)), (16, 32, 64), progress=False)
+    assert code == 0 and out["nodes"] == [16, 32, 64] and out["followed"] and out["converged"] == [True] * 3
+    np.testing.assert_allclose(out["energy"], study.energy, rtol=1e-12)
+    assert out["order"][:2] == [None, None] and out["order"][2] == pytest.approx(2.0, abs=0.02)
+    assert out["curve_change"][0] is None and out["extrapolated"]
+    assert out["extrapolated_energy"] == pytest.approx(study.extrapolated_energy, rel=1e-9)
+    assert picture.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["converge", "--node-counts", "64"], "--node-counts: give at least two"),
+    (["converge", "--node-counts", "5", "8", "--discretisation", "spline"], "spline needs at least 6"),
+])
+def test_converge_refuses_bad_node_counts(argv, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        _cli.main(argv)
+    assert stop.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_scene_file_with_command_line_overrides(tmp_path, capsys):
@@ -208,7 +233,7 @@ def test_the_readmes_scene_file_reads(tmp_path):
     block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
     path = tmp_path / "readme.toml"
     path.write_text("\n".join(line.strip() for line in block.splitlines()) + "\n")
-    parser, _ = _cli.build_parsers()
+    parser, *_ = _cli.build_parsers()
     config, origin = _cli.resolve_scene(parser.parse_args(["--scene", str(path), "--nodes", "48"]))
     assert config["surface"] == "torus" and config["surface_params"] == {"R": 3.0, "r": 1.0}
     assert config["tether"] == (0.0, 1.0) and config["nodes"] == 48 and origin["nodes"] == "option"
