@@ -176,7 +176,9 @@ def _out_of_trend(moves, k):
 
 def _curve_change(previous, solution):
     """Largest 3D distance between `solution`'s nodes and `previous`'s curve, the latter
-    interpolated linearly in reference arc length."""
+    interpolated linearly in reference arc length (NaN when `fields=` left xyz out)."""
+    if previous.xyz is None or solution.xyz is None:
+        return math.nan
     s_old, s_new = np.asarray(previous.s), np.asarray(solution.s)
     old, new = np.asarray(previous.xyz), np.asarray(solution.xyz)
     carried = np.stack([np.interp(s_new, s_old, old[:, axis]) for axis in range(3)], axis=1)
