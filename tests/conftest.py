@@ -91,6 +91,8 @@ SHARED_PROGRAMS = {
     "tests/test_stability.py": "tests/test_solve.py",
     # the inextensible cylinder's L-BFGS at 24 nodes (its budget is an argument of the program)
     "tests/test_lbfgs.py": "tests/test_newton.py",
+    # the incompatible helix at 16-128 fd2 nodes and 24 Chebyshev nodes (the order tests)
+    "tests/test_convergence.py": "tests/test_discretisation.py",
 }
 
 
