@@ -62,7 +62,7 @@ def compile_chain(stages):
     the output shapes of the stages before it (placeholders from their lowering), so a
     chain is lowered without running any of it; its new programs then compile on parallel
     threads (XLA releases the Python lock while it compiles)."""
-    programs, outputs, pending = [], [], {}
+    programs, outputs, pending, futures = [], [], {}, {}
     start = time.perf_counter()
     for index, (name, function, static, make_args) in enumerate(stages):
         args = make_args(*outputs)
@@ -75,10 +75,16 @@ def compile_chain(stages):
             continue
         call = functools.partial(function, **static)
         path = _program_store.path_for(name, static, args, function)
+        stored = None
         if path is not None:  # a program a later process can load instead of tracing it
-            call = _program_store.load(path, args) or _program_store.store(path, call, args)
+            stored = _program_store.load(path, args)
+            call = stored or _program_store.store(path, call, args)
         lowered = _compilation.jit(call).lower(*args)
         pending[index] = (key, lowered)
+        if stored is not None:
+            # Nothing to trace: the compilation (a load from JAX's cache, where most of a
+            # stored stage's time goes) starts now, beside the lowering of the next stages.
+            futures[index] = _pool().submit(lowered.compile)
         outputs.append(lowered.out_info)
         programs.append(None)
     if not pending:
@@ -86,7 +92,8 @@ def compile_chain(stages):
     traced = time.perf_counter()
     # Compile only once everything is traced: a compilation running beside tracing slows
     # both, as they contend for the interpreter lock (benchmarks/README.md, design choices).
-    futures = {index: _pool().submit(lowered.compile) for index, (_, lowered) in pending.items()}
+    futures.update({index: _pool().submit(lowered.compile) for index, (_, lowered) in pending.items()
+                    if index not in futures})
     for index, (key, lowered) in pending.items():
         programs[index] = futures[index].result()
         with _LOCK:
