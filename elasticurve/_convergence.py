@@ -186,7 +186,7 @@ def _curve_change(previous, solution):
 
 
 def convergence_study(scene, nodes=(16, 32, 64, 128, 256), solver="newton", *,
-                      discretisation=disc_mod.DEFAULT_DISCRETISATION, follow: bool = True,
+                      discretisation=disc_mod.DEFAULT_DISCRETISATION, follow: bool = True, init=None,
                       progress: bool = True, warn: bool = True, **solver_options) -> ConvergenceStudy:
     """Solve `scene` at each node count of `nodes` (increasing) and estimate the
     discretisation error.
@@ -199,21 +199,29 @@ def convergence_study(scene, nodes=(16, 32, 64, 128, 256), solver="newton", *,
         follow: start each solve after the first from the previous solve's curve, so the
             study stays on one branch (default); False solves each node count from its own
             start, as separate `ec.solve` calls would.
+        init: starting nodes (nodes[0], 3) of the first solve, as `ec.solve`'s `init`: the
+            branch the study follows (default: the first solve's own start). With
+            follow=False only the first solve starts from it.
+        Other keywords (start=, fields=, ...) go to every `ec.solve`.
         progress: show a progress bar over the node counts.
         warn: emit a RuntimeWarning when a solve did not converge.
     """
     from tqdm.auto import tqdm
 
-    from ._solve import solve
+    from ._solve import check_initial_nodes, solve
 
     disc = disc_mod.as_discretisation(discretisation)
     counts = check_node_counts(nodes, disc.min_nodes)
+    first_init = check_initial_nodes(init, counts[0])
     solutions = []
     with tqdm(counts, disable=not progress, unit="solve", desc="convergence study") as bar:
         for n in bar:
             bar.set_postfix_str(f"N={n}")
-            init = disc_mod.resample(solutions[-1], n, disc.name) if follow and solutions else None
-            solutions.append(solve(scene, n, solver, discretisation=disc, init=init, warn=False,
+            if not solutions:
+                init_nodes = first_init
+            else:
+                init_nodes = disc_mod.resample(solutions[-1], n, disc.name) if follow else None
+            solutions.append(solve(scene, n, solver, discretisation=disc, init=init_nodes, warn=False,
                                    **solver_options))
     return study_of(solutions, disc, follow, warn)
 

@@ -102,6 +102,17 @@ def test_bad_node_counts_are_refused_before_compiling(nodes, message):
     assert _programs.compiled_count() == before
 
 
+def test_init_starts_the_first_solve_and_is_checked_before_compiling(fd2_study):
+    first = fd2_study.solutions[0]
+    again = ec.convergence_study(incompatible_helix(), (16, 32), init=np.asarray(first.nodes), progress=False)
+    assert again.energy[0] == pytest.approx(fd2_study.energy[0], rel=1e-12)
+    assert again.energy[1] == pytest.approx(fd2_study.energy[1], rel=1e-12)
+    before = _programs.compiled_count()
+    with pytest.raises(ValueError, match=r"init must have shape \(nodes, 3\) = \(16, 3\)"):
+        ec.convergence_study(incompatible_helix(), (16, 32), init=np.zeros((32, 3)), progress=False)
+    assert _programs.compiled_count() == before
+
+
 def test_a_study_whose_solves_stop_short_says_so():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -130,3 +141,7 @@ def test_a_followed_study_stays_on_one_branch_on_the_torus():
     assert own.energy[-1] > 1.2 * own.energy[-2] and own.curve_change[-1] > 100 * own.curve_change[-2]
     assert not own.extrapolated and any("change of branch" in note for note in own.notes)
     assert any("change of branch" in str(w.message) for w in caught)
+    # Started on the other branch (the 256-node solve carried to 32 nodes), the study stays there.
+    other = ec.convergence_study(scene, nodes, init=ec.resample(own.solutions[-1], 32), progress=False)
+    assert np.all(other.converged) and np.all(other.energy > 1.2 * followed.energy)
+    assert np.all(np.abs(other.order[2:] - 2.0) < 0.1) and not other.notes
