@@ -108,8 +108,12 @@ class ConvergenceStudy:
             n0, e0 = self.nodes[shown][0], self.estimated_error[shown][0]
             n1 = self.nodes[shown][-1]
             ax.loglog([n0, n1], [e0, e0 * (n1 / n0) ** -p], "--", color="0.5", label=f"slope -{p:.2f}")
+        import matplotlib.ticker
+
+        ax.set_xticks([int(n) for n in self.nodes], [str(int(n)) for n in self.nodes])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("nodes N")
-        ax.set_ylabel("estimated energy error")
+        ax.set_ylabel("estimated energy error (E/Sigma)")
         ax.legend(fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
         if path is not None:
