@@ -24,6 +24,7 @@ import numpy as np
 
 from . import _checks
 from . import _discretisation as disc_mod
+from ._solve import check_initial_nodes, solve
 
 # Observed orders are searched in this range; a ratio outside it has no order in it.
 ORDER_RANGE = (0.05, 30.0)
@@ -208,11 +209,10 @@ def convergence_study(scene, nodes=(16, 32, 64, 128, 256), solver="newton", *,
             follow=False only the first solve starts from it.
         Other keywords (start=, fields=, ...) go to every `ec.solve`.
         progress: show a progress bar over the node counts.
-        warn: emit a RuntimeWarning when a solve did not converge.
+        warn: emit a RuntimeWarning when a solve did not converge or the study changed
+            branch.
     """
-    from tqdm.auto import tqdm
-
-    from ._solve import check_initial_nodes, solve
+    from tqdm import tqdm  # as the sweep's bar, imported where it is used
 
     disc = disc_mod.as_discretisation(discretisation)
     counts = check_node_counts(nodes, disc.min_nodes)
