@@ -20,6 +20,7 @@ import math
 import warnings
 from itertools import pairwise
 
+import jax
 import numpy as np
 
 from . import _checks
@@ -214,6 +215,10 @@ def convergence_study(scene, nodes=(16, 32, 64, 128, 256), solver="newton", *,
     """
     from tqdm import tqdm  # as the sweep's bar, imported where it is used
 
+    if not all(_checks.is_concrete(leaf) for leaf in jax.tree_util.tree_leaves((scene, init))):
+        raise ValueError("convergence_study runs one concrete solve per node count and compares them in "
+                         "Python: call it outside jit, vmap and grad (differentiate ec.equilibrium_energy "
+                         "at one node count instead).")
     disc = disc_mod.as_discretisation(discretisation)
     counts = check_node_counts(nodes, disc.min_nodes)
     first_init = check_initial_nodes(init, counts[0])

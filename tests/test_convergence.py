@@ -113,6 +113,18 @@ def test_init_starts_the_first_solve_and_is_checked_before_compiling(fd2_study):
     assert _programs.compiled_count() == before
 
 
+def test_a_study_under_jit_is_refused_with_a_reason():
+    import jax
+
+    def study_energy(kappa):
+        scene = incompatible_helix()
+        scene = scene.replace(reference=ec.ReferenceCurve(kappa=kappa, tau=0.4, length=1.0))
+        return ec.convergence_study(scene, (16, 32), progress=False).extrapolated_energy
+
+    with pytest.raises(ValueError, match="outside jit, vmap and grad"):
+        jax.jit(study_energy)(0.7)
+
+
 def test_a_study_whose_solves_stop_short_says_so():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
