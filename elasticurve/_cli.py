@@ -593,10 +593,10 @@ def run_converge(args, config, counts) -> int:
 
     ec = _setup(args.cache_dir)
     scene = build_scene(ec, config)
-    options = {} if config["max_iterations"] is None else {"max_iterations": config["max_iterations"]}
-    study = ec.convergence_study(scene, counts, config["method"], discretisation=config["discretisation"],
-                                 follow=not args.own_starts, progress=sys.stderr.isatty() and not args.json,
-                                 warn=not args.json, **options)
+    options = solve_options(config)
+    del options["nodes"]  # the study's node counts instead
+    study = ec.convergence_study(scene, counts, options.pop("method"), follow=not args.own_starts,
+                                 progress=sys.stderr.isatty() and not args.json, warn=not args.json, **options)
     output = args.output or (None if args.json else CONVERGENCE_PICTURE)
     if output:
         ax = study.plot()
