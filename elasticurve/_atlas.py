@@ -16,8 +16,11 @@ stays local in the nodes, so the Hessian keeps its band.
 Node 0, the tether, stays in the primary chart it is pinned in; edges are evaluated in
 the chart of their second node, so node 0 is only read carried into node 1's chart.
 
-spline and chebyshev: their unknowns mix all nodes, so the whole curve stays in the
-primary chart (as on a surface without charts).
+spline and chebyshev: their unknowns mix all nodes, so the whole curve is in one chart:
+node 0's (the tether's), unless node 0 lies next to a singular point of it (quality below
+`KEEP_PRIMARY_QUALITY`), then the best chart at node 0 (`curve_chart`). The tether is
+pinned in that chart (`tether_in_curve_chart`), a function of the tether the envelope
+theorem differentiates through.
 
 Shapes: nodes (N, 3) with columns u (encoded), v, phi; w (N, 2).
 """
@@ -31,12 +34,38 @@ import numpy as np
 from . import _edge_march, _programs
 from ._curve_geometry import darboux, squared_length
 from ._discretisation import Samples
-from ._surface import midpoint_geometry, slice_geometry
+from ._surface import KEEP_PRIMARY_QUALITY, midpoint_geometry, slice_geometry
 
 
 def per_node(problem) -> bool:
-    """fd2 carries each node in its own chart; the other discretisations the primary chart."""
+    """fd2 carries each node in its own chart; the other discretisations one chart for the
+    whole curve (`curve_chart`)."""
     return problem.discretisation.name == "fd2"
+
+
+def curve_chart(surface, u0, v0):
+    """The chart of a whole spline or Chebyshev curve from its node 0 (encoded u0, v0):
+    node 0's own chart while its quality there is at least KEEP_PRIMARY_QUALITY, else the
+    best chart at that point (a tether next to a sphere's pole: the polar chart's
+    coordinates along a curve that circles it cannot be interpolated). A constant of the
+    point (no derivative)."""
+    u0, v0 = jax.lax.stop_gradient(u0), jax.lax.stop_gradient(v0)
+    own = surface.decode(u0)[0]
+    quality = surface.chart_qualities(surface.positions(u0, v0))
+    keep = jnp.take(quality, own) >= KEEP_PRIMARY_QUALITY
+    return jnp.where(keep, own, jnp.argmax(quality).astype(jnp.int32))
+
+
+def tether_in_curve_chart(surface, tether):
+    """The tether (2,) in its `curve_chart`, encoded: the tether itself where that is its
+    own chart. The transition map is only evaluated, and differentiated, where the chart
+    changes: elsewhere its input is a constant, so no derivative of another chart's inverse
+    (infinite at that chart's singular points) reaches the tether."""
+    k = curve_chart(surface, tether[0], tether[1])
+    changed = k != surface.decode(tether[0])[0]
+    point = jnp.where(changed, tether, jax.lax.stop_gradient(tether))
+    cu, cv = surface.to_chart(k, point[0], point[1], keep=False)
+    return jnp.where(changed, jnp.stack([cu, cv]), tether)
 
 
 def chart_values(problem, values, source_chart=0):
@@ -45,7 +74,8 @@ def chart_values(problem, values, source_chart=0):
     node 0 in the chart it is given in, where the tether is pinned; the other
     discretisations: the whole curve in node 0's chart). Node 0 keeps its periodic
     coordinates as given (a solve pins the tether's own values there, e.g. v0 = 4 on the
-    sphere, not 4 - 2 pi) and periodic coordinates are unwrapped from it along each run of
+    sphere, not 4 - 2 pi), unless the other discretisations move it to another chart
+    (`curve_chart`), and periodic coordinates are unwrapped from it along each run of
     nodes in one chart. Identity for surfaces without charts."""
     surface = problem.surface
     if not surface.atlas:
@@ -63,7 +93,7 @@ def chart_values(problem, values, source_chart=0):
         q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
         k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(k0)
     else:
-        k = jnp.full(u.shape, k0, jnp.int32)
+        k = jnp.full(u.shape, curve_chart(surface, u[0], v[0]), jnp.int32)
     k = jax.lax.stop_gradient(k)
     # Through the inverse even within one chart: canonical coordinates (a polar angle u < 0
     # is the point across the pole, where chart 0's own normal would point inwards).
@@ -71,7 +101,11 @@ def chart_values(problem, values, source_chart=0):
     # Node 0 back to its own periodic values (the inverse's canonical range is (-pi, pi]
     # for an azimuth; the tether may be given, or wrapped by the tether loop, in [0, 2 pi)).
     cu0, cv0 = _nearest_period(surface, k[:1], cu[:1], cv[:1], u[:1], v[:1])
-    cu, cv = cu.at[0].set(cu0[0]), cv.at[0].set(cv0[0])
+    # Moved to another chart (`curve_chart`), node 0 takes that chart's canonical values,
+    # as `tether_in_curve_chart` pins the tether.
+    moved = k[0] != k0
+    cu = cu.at[0].set(jnp.where(moved, cu[0], cu0[0]))
+    cv = cv.at[0].set(jnp.where(moved, cv[0], cv0[0]))
     cu, cv = _unwrap_runs(surface, k, cu, cv)
     return values.at[:, 0].set(cu).at[:, 1].set(cv)
 

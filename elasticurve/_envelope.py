@@ -31,7 +31,7 @@ from jax.flatten_util import ravel_pytree
 
 from . import _checks, _programs, _tether_kkt
 from . import _discretisation as disc_mod
-from ._energy import make_problem
+from ._energy import make_problem, problem_tether
 from ._linalg import BlockTridiagonal
 from ._newton import PD_SHIFT, scaling
 from ._objective import tether_mask
@@ -304,7 +304,25 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     else:
         dx = -z
         hessian = lin["l_pp"] - r.T @ z
+    if lin["problem"].surface.atlas and lin["problem"].discretisation.name != "fd2":
+        gradient, hessian, dx = _in_scene_tether(scene, lin["problem"].discretisation, gradient, hessian, dx)
     hessian = 0.5 * (hessian + hessian.T)
     # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
     noise = HESSIAN_ROUNDING * jnp.max(jnp.abs(lin["l_pp"]))
     return energy, gradient, hessian, dx, lin["problem"].energy_floor, noise
+
+
+def _in_scene_tether(scene, discretisation, gradient, hessian, dx):
+    """The outer model's derivatives in m, where node 0 is pinned (`problem_tether`: the
+    tether moved to the chart of the whole curve), carried to the scene's tether p:
+    dE*/dp = J^T dE*/dm, d2E*/dp2 = J^T (d2E*/dm2) J + sum_i dE*/dm_i d2m_i/dp2,
+    dx*/dp = dx*/dm J, with J = dm/dp (the identity where the chart does not change)."""
+    def pinned_at(p):
+        return problem_tether(eqx.tree_at(lambda s: s.tether, scene, p), discretisation)
+
+    p = scene.tether
+    jacobian = jax.jacfwd(pinned_at)(p)
+    curvature = jax.jacfwd(jax.jacfwd(pinned_at))(p)  # (2, 2, 2): d2m_i/dp_j dp_k
+    return (jacobian.T @ gradient,
+            jacobian.T @ hessian @ jacobian + jnp.einsum("i,ijk->jk", gradient, curvature),
+            dx @ jacobian)

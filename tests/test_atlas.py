@@ -268,3 +268,60 @@ def test_a_pear_rod_over_the_pole_converges():
     assert bool(sol.converged), sol.message
     assert int(sol.iterations) <= 80
     assert float(ec.energy(scene, sol.u, sol.v, sol.phi)) == pytest.approx(float(sol.energy), rel=1e-12)
+
+
+def sphere_rod(tether, heading=math.pi / 2, surface=None):
+    """kappa 1.2, tau 0.1, length 1, gamma 0.1: on the sphere E* is the same at every tether."""
+    return ec.Scene(surfaces.sphere() if surface is None else surface, ec.ReferenceCurve(kappa=1.2, tau=0.1),
+                    ec.Rod(gamma=0.1, nu=0.5), tether=tether, heading=heading)
+
+
+def test_a_chebyshev_curve_next_to_the_pole_lies_in_the_best_chart():
+    """Chebyshev keeps the whole curve in one chart. Leaving the sphere's pole sideways in
+    the polar chart, the curve winds round the pole in (u, v), which its polynomials cannot
+    follow: in that chart this solve converged to a wrong 1.09e-2 (2.42e-2 with 14 nodes,
+    against 1.175e-6). The tether's best chart holds it; E*, rotation invariant, then
+    matches a tether far from the pole, ec.energy of the nodes matches the solve, and u, v
+    come back in eq.51's chart."""
+    near = ec.solve(sphere_rod((0.01, 0.0)), nodes=16, discretisation="chebyshev")
+    far = ec.solve(sphere_rod((1.0, 0.0)), nodes=16, discretisation="chebyshev")
+    assert bool(near.converged), near.message
+    assert bool(far.converged), far.message
+    assert float(near.energy) == pytest.approx(float(far.energy), rel=1e-9)
+    again = ec.energy(sphere_rod((0.01, 0.0)), near.u, near.v, near.phi, discretisation="chebyshev")
+    assert float(again) == pytest.approx(float(near.energy), rel=1e-12)
+    assert (float(near.u[0]), float(near.v[0])) == pytest.approx((0.01, 0.0), abs=1e-12)
+
+
+@pytest.mark.slow  # an ellipsoid chebyshev program, E*, its gradient and the tether model (~25 s)
+def test_tether_derivatives_from_the_best_chart_are_in_the_scenes_coordinates():
+    """Near the ellipsoid's pole a Chebyshev curve is pinned in the other chart: the outer
+    model's gradient and Hessian (chain rule through the transition map) and jax.grad of
+    E* are derivatives in the scene's own tether coordinates, as central differences are."""
+    import jax
+
+    from elasticurve import _solve, _tether_loop
+
+    surface = surfaces.ellipsoid(1.0, 1.3, 0.8)
+    p = np.array([0.05, 0.3])
+
+    def scene(q):
+        return sphere_rod(q, heading=1.0, surface=surface)
+
+    def e_star(q):
+        return ec.equilibrium_energy(scene(q), nodes=16, discretisation="chebyshev")
+
+    options = _solve.entry_options(scene(p), 16, "newton", None, "chebyshev", {})
+
+    def model(q):  # (E*, dE*/dp, d2E*/dp2) from the tether loop's outer model
+        _, _, energy, gradient, hessian, *_ = _tether_loop._inner(scene(q), q, None, options)
+        return float(energy), np.asarray(gradient), np.asarray(hessian)
+
+    energy, gradient, hessian = model(p)
+    eps = 1e-4
+    steps = eps * np.eye(2)
+    central = np.array([(float(e_star(p + d)) - float(e_star(p - d))) / (2 * eps) for d in steps])
+    np.testing.assert_allclose(gradient, central, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.grad(e_star)(p)), gradient, rtol=1e-9, atol=1e-15)
+    second = np.stack([(model(p + d)[1] - model(p - d)[1]) / (2 * eps) for d in steps], axis=1)
+    np.testing.assert_allclose(hessian, second, rtol=1e-5, atol=1e-10)
