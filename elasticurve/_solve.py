@@ -122,7 +122,21 @@ class Solution(eqx.Module):
 
     @property
     def message(self) -> str:
-        return _status.describe(self.status)
+        text = _status.describe(self.status)
+        if self.slides_along_a_flat_direction:
+            text += FLAT_DIRECTION_NOTE.format(eigenvalue=float(self.min_eigenvalue),
+                                               error=float(self.energy_error_estimate))
+        return text
+
+    @property
+    def slides_along_a_flat_direction(self) -> bool:
+        """Newton ran out of iterations at a Hessian whose smallest scaled eigenvalue is at
+        rounding level (|lambda_min| <= PD_SHIFT, below the weakest physical mode up to
+        ~1000 nodes): the signature of a symmetry of the surface that the discrete energy
+        breaks only at its truncation error (README, Discretisations)."""
+        if np.ndim(self.status) or self.method != "newton" or int(self.status) != _status.MAX_ITERATIONS:
+            return False
+        return bool(abs(float(self.min_eigenvalue)) <= PD_SHIFT)
 
     @property
     def nodes(self):
@@ -151,6 +165,18 @@ class Solution(eqx.Module):
             f"status: {self.message}"
         )
 
+
+# Appended to the iteration limit's message when `Solution.slides_along_a_flat_direction`.
+# Measured on a sphere rod (README, Discretisations): the spline stopped so at 5 of 6 tethers
+# and headings, its energies within 4e-8 to 1.3e-7 of Chebyshev's where it converged; fd2
+# converged at all six in 3-6 iterations.
+FLAT_DIRECTION_NOTE = (
+    "; the Hessian's smallest scaled eigenvalue, {eigenvalue:.1e}, is at rounding level: a direction "
+    "of zero curvature, as a symmetry of the surface makes (rotating the rod about the tether on a "
+    "sphere). Where the discretisation breaks that symmetry at its truncation error, Newton slides "
+    "slowly along it (the spline and Chebyshev on spheres: hundreds of iterations while the energy "
+    "changes in its 7th digit; predicted remaining decrease {error:.1e}); fd2 converges on such "
+    "scenes in a few iterations")
 
 # Solves of a rod on a surface with an atlas, re-charted between them (`minimise`).
 MAX_CHART_PASSES = 3

@@ -291,6 +291,29 @@ def test_a_chebyshev_curve_next_to_the_pole_lies_in_the_best_chart():
     again = ec.energy(sphere_rod((0.01, 0.0)), near.u, near.v, near.phi, discretisation="chebyshev")
     assert float(again) == pytest.approx(float(near.energy), rel=1e-12)
     assert (float(near.u[0]), float(near.v[0])) == pytest.approx((0.01, 0.0), abs=1e-12)
+    # The iteration limit's message names a flat direction only at a rounding-level eigenvalue.
+    import equinox as eqx
+
+    def stopped(eigenvalue):
+        return eqx.tree_at(lambda sol: (sol.status, sol.min_eigenvalue), near, (np.asarray(1), np.asarray(eigenvalue)))
+
+    assert "zero curvature" in stopped(-3e-15).message and stopped(4e-14).slides_along_a_flat_direction
+    assert not stopped(5e-12).slides_along_a_flat_direction and "zero curvature" not in stopped(5e-12).message
+    assert not near.slides_along_a_flat_direction
+
+
+@pytest.mark.slow  # a spline program on the sphere (~10 s of compiling)
+def test_a_spline_rod_sliding_along_the_spheres_rotation_says_so():
+    """Rotation about the tether is a symmetry of the sphere that the spline breaks only at
+    its truncation error: Newton slides along it to the iteration limit, and the message
+    says why; fd2 converges on the same scene."""
+    scene = sphere_rod((0.5, 0.0), heading=1.0)
+    spline = ec.solve(scene, nodes=64, discretisation="spline", warn=False)
+    assert int(spline.status) == 1 and spline.slides_along_a_flat_direction
+    assert "zero curvature" in spline.message
+    fd2 = ec.solve(scene, nodes=64)
+    assert bool(fd2.converged), fd2.message
+    assert float(spline.energy) == pytest.approx(float(fd2.energy), rel=1e-3)
 
 
 @pytest.mark.slow  # an ellipsoid chebyshev program, E*, its gradient and the tether model (~25 s)
