@@ -130,13 +130,16 @@ class Solution(eqx.Module):
 
     @property
     def slides_along_a_flat_direction(self) -> bool:
-        """Newton ran out of iterations at a Hessian whose smallest scaled eigenvalue is at
-        rounding level (|lambda_min| <= PD_SHIFT, below the weakest physical mode up to
-        ~1000 nodes): the signature of a symmetry of the surface that the discrete energy
-        breaks only at its truncation error (README, Discretisations)."""
+        """Newton ran out of iterations at a Hessian whose smallest scaled eigenvalue is
+        nearly zero: |lambda_min| <= max(PD_SHIFT, FLAT_FACTOR N^-4), far below the weakest
+        physical mode of a soft rod (~N^-4). That is the signature of a symmetry of the
+        surface that the discrete energy breaks only at its truncation error (README,
+        Discretisations): on random sphere rods the spline stopped so with |lambda_min|
+        from 6e-13 to 6e-12 at 64 nodes (benchmarks/results/random_scenes_spline.md)."""
         if np.ndim(self.status) or self.method != "newton" or int(self.status) != _status.MAX_ITERATIONS:
             return False
-        return bool(abs(float(self.min_eigenvalue)) <= PD_SHIFT)
+        level = max(PD_SHIFT, FLAT_FACTOR * float(self.u.shape[-1]) ** -4)
+        return bool(abs(float(self.min_eigenvalue)) <= level)
 
     @property
     def nodes(self):
@@ -166,17 +169,21 @@ class Solution(eqx.Module):
         )
 
 
-# Appended to the iteration limit's message when `Solution.slides_along_a_flat_direction`.
-# Measured on a sphere rod (README, Discretisations): the spline stopped so at 5 of 6 tethers
-# and headings, its energies within 4e-8 to 1.3e-7 of Chebyshev's where it converged; fd2
-# converged at all six in 3-6 iterations.
+# `Solution.slides_along_a_flat_direction`: a smallest scaled eigenvalue below FLAT_FACTOR
+# N^-4 is taken for a symmetry's flat direction (the weakest physical mode of a soft rod on
+# N nodes is ~N^-4 relative, 6e-8 at 64 nodes).
+FLAT_FACTOR = 1e-3
+# Appended then to the iteration limit's message. Measured on random scenes at 64 nodes
+# (benchmarks/results/random_scenes_spline.md): the spline stopped so on 7 of 7 sphere rods
+# and one plane rod, within 3e-6 to 1.7e-5 of Chebyshev's energy (others 7e-9 to 2e-7);
+# fd2 converged on all of them in 4-37 iterations.
 FLAT_DIRECTION_NOTE = (
-    "; the Hessian's smallest scaled eigenvalue, {eigenvalue:.1e}, is at rounding level: a direction "
-    "of zero curvature, as a symmetry of the surface makes (rotating the rod about the tether on a "
-    "sphere). Where the discretisation breaks that symmetry at its truncation error, Newton slides "
-    "slowly along it (the spline and Chebyshev on spheres: hundreds of iterations while the energy "
-    "changes in its 7th digit; predicted remaining decrease {error:.1e}); fd2 converges on such "
-    "scenes in a few iterations")
+    "; the Hessian's smallest scaled eigenvalue, {eigenvalue:.1e}, is nearly zero. If the surface has "
+    "a symmetry that moves the rod with its tether fixed (rotation about the tether on a sphere or a "
+    "plane), the discretisation breaks it only at its truncation error, and Newton slides slowly along "
+    "it (the spline and Chebyshev on spheres: hundreds of iterations while the energy changes in its "
+    "6th or 7th digit; predicted remaining decrease {error:.1e}); fd2 converges on such scenes in a "
+    "few iterations")
 
 # Solves of a rod on a surface with an atlas, re-charted between them (`minimise`).
 MAX_CHART_PASSES = 3

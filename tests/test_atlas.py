@@ -297,8 +297,9 @@ def test_a_chebyshev_curve_next_to_the_pole_lies_in_the_best_chart():
     def stopped(eigenvalue):
         return eqx.tree_at(lambda sol: (sol.status, sol.min_eigenvalue), near, (np.asarray(1), np.asarray(eigenvalue)))
 
-    assert "zero curvature" in stopped(-3e-15).message and stopped(4e-14).slides_along_a_flat_direction
-    assert not stopped(5e-12).slides_along_a_flat_direction and "zero curvature" not in stopped(5e-12).message
+    # 16 nodes: nearly zero below 1e-3 16^-4 = 1.5e-8 (the weakest physical mode ~16^-4).
+    assert "nearly zero" in stopped(-3e-15).message and stopped(1e-9).slides_along_a_flat_direction
+    assert not stopped(1e-6).slides_along_a_flat_direction and "nearly zero" not in stopped(1e-6).message
     assert not near.slides_along_a_flat_direction
 
 
@@ -310,7 +311,7 @@ def test_a_spline_rod_sliding_along_the_spheres_rotation_says_so():
     scene = sphere_rod((0.5, 0.0), heading=1.0)
     spline = ec.solve(scene, nodes=64, discretisation="spline", warn=False)
     assert int(spline.status) == 1 and spline.slides_along_a_flat_direction
-    assert "zero curvature" in spline.message
+    assert "nearly zero" in spline.message
     fd2 = ec.solve(scene, nodes=64)
     assert bool(fd2.converged), fd2.message
     assert float(spline.energy) == pytest.approx(float(fd2.energy), rel=1e-3)
