@@ -304,8 +304,15 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     else:
         dx = -z
         hessian = lin["l_pp"] - r.T @ z
-    if lin["problem"].surface.atlas and lin["problem"].discretisation.name != "fd2":
-        gradient, hessian, dx = _in_scene_tether(scene, lin["problem"].discretisation, gradient, hessian, dx)
+    problem = lin["problem"]
+    if problem.discretisation.name != "fd2":
+        # The loop reads these in the scene's tether coordinates and adds dx*/dp to the
+        # nodes it reports (u, v, phi at the nodes, u and v in the primary chart); spline
+        # and Chebyshev unknowns are neither (control points; one chart for the curve).
+        jacobian = jnp.eye(2)
+        if problem.surface.atlas:
+            gradient, hessian, dx, jacobian = _in_scene_tether(scene, problem.discretisation, gradient, hessian, dx)
+        dx = _tangent_at_nodes(problem, x, dx, jacobian)
     hessian = 0.5 * (hessian + hessian.T)
     # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
     noise = HESSIAN_ROUNDING * jnp.max(jnp.abs(lin["l_pp"]))
@@ -325,4 +332,22 @@ def _in_scene_tether(scene, discretisation, gradient, hessian, dx):
     curvature = jax.jacfwd(jax.jacfwd(pinned_at))(p)  # (2, 2, 2): d2m_i/dp_j dp_k
     return (jacobian.T @ gradient,
             jacobian.T @ hessian @ jacobian + jnp.einsum("i,ijk->jk", gradient, curvature),
-            dx @ jacobian)
+            dx @ jacobian, jacobian)
+
+
+def _tangent_at_nodes(problem, x, dx, jacobian):
+    """dx*/dp (3N, 2) of the unknowns x (its tether rows zero: they are pinned) as the
+    derivative of the node values the tether loop holds, u, v in the primary chart: the
+    tether rows become dm/dp (`jacobian`, m where node 0 is pinned) and every column goes
+    through the linear map from unknowns to those node values at x."""
+    n = problem.nodes
+
+    def node_values(y):
+        values = problem.discretisation.values_at_nodes(y.reshape(n, 3), problem.length)
+        w = values[:, :2]
+        if problem.surface.atlas:
+            w = jnp.stack(problem.surface.in_primary(w[:, 0], w[:, 1]), axis=1)
+        return jnp.concatenate([w, values[:, 2:]], axis=1).reshape(-1)
+
+    full = dx.at[:2].set(jacobian)
+    return jax.vmap(lambda column: jax.jvp(node_values, (x,), (column,))[1], in_axes=1, out_axes=1)(full)

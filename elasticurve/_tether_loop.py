@@ -145,7 +145,9 @@ def _inner(scene, p, start, options, atlas=False, beside=()):
     # On the host (NumPy): op by op in JAX each reshape or stack would compile a program.
     nodes = (np.asarray(result.x).reshape(options.nodes, 3) if atlas
              else np.stack([np.asarray(raw[k]) for k in ("u", "v", "phi")], axis=-1))
-    x = nodes.reshape(-1)
+    # The model reads the solver's unknowns (spline control points, the curve's chart) to
+    # carry dx*/dp to `nodes`; for fd2 they are `nodes` with charts.
+    x = np.asarray(result.x).reshape(-1)
     # The multipliers Newton minimised the augmented Lagrangian with, from its state.
     args = (sc, x, result.lam, result.objective, result.grad_full, result.hessian_full)
     # The model reads none of the solver's limits: one program for every rtol and budget.

@@ -317,7 +317,7 @@ def test_a_spline_rod_sliding_along_the_spheres_rotation_says_so():
     assert float(spline.energy) == pytest.approx(float(fd2.energy), rel=1e-3)
 
 
-@pytest.mark.slow  # an ellipsoid chebyshev program, E*, its gradient and the tether model (~25 s)
+@pytest.mark.slow  # an ellipsoid chebyshev program, E*, its gradient and the tether model (~15 s)
 def test_tether_derivatives_from_the_best_chart_are_in_the_scenes_coordinates():
     """Near the ellipsoid's pole a Chebyshev curve is pinned in the other chart: the outer
     model's gradient and Hessian (chain rule through the transition map) and jax.grad of
@@ -349,3 +349,7 @@ def test_tether_derivatives_from_the_best_chart_are_in_the_scenes_coordinates():
     np.testing.assert_allclose(np.asarray(jax.grad(e_star)(p)), gradient, rtol=1e-9, atol=1e-15)
     second = np.stack([(model(p + d)[1] - model(p - d)[1]) / (2 * eps) for d in steps], axis=1)
     np.testing.assert_allclose(hessian, second, rtol=1e-5, atol=1e-10)
+    # dx*/dp in the loop's node values (eq.51's chart) though the curve is in the other one.
+    tangent = np.asarray(_tether_loop._inner(scene(p), p, None, options)[5])
+    nodes = [_tether_loop._inner(scene(q), q, None, options)[1].reshape(-1) for q in (p + steps[0], p - steps[0])]
+    np.testing.assert_allclose(tangent[:, 0], (nodes[0] - nodes[1]) / (2 * eps), rtol=2e-5, atol=1e-6)

@@ -689,3 +689,28 @@ def test_banded_outer_hessian_equals_the_dense_one():
     np.testing.assert_allclose(np.asarray(hessian), np.asarray(hessian_dense), rtol=0, atol=1e-2 * float(noise))
     assert abs(float(hessian[0, 0])) > 1e3 * float(noise)  # the u0 curvature is resolved, not noise
     np.testing.assert_allclose(np.asarray(dx), np.asarray(dx_dense), rtol=0, atol=1e-6 * float(jnp.max(jnp.abs(dx))))
+
+
+def test_the_spline_tangent_is_the_derivative_of_the_loops_nodes():
+    """The outer loop adds dx*/dp s to the node values it holds (u, v, phi at the nodes)
+    to warm-start the next inner solve and to test the branch. The spline's unknowns are
+    control points, so the model carries dx*/dp through the map to node values (and sets
+    the pinned tether rows): it matches central differences of the inner solutions' nodes
+    (before, the control points' derivative was used, 1.6e-3 off, and the tether rows were 0)."""
+    from elasticurve import _solve, _tether_loop
+
+    p = np.array([0.1, -0.2])
+
+    def scene(q):
+        return ec.Scene(surfaces.hyperbolic_paraboloid(), ec.ReferenceCurve(kappa=1.2, tau=0.1), EXTENSIBLE,
+                        tether=q, heading=1.0)
+
+    options = _solve.entry_options(scene(p), 16, "newton", None, "spline", {})
+
+    def nodes_at(q):
+        return _tether_loop._inner(scene(q), q, None, options)[1].reshape(-1)
+
+    tangent = np.asarray(_tether_loop._inner(scene(p), p, None, options)[5])
+    eps = 1e-5
+    central = np.stack([(nodes_at(p + eps * e) - nodes_at(p - eps * e)) / (2 * eps) for e in np.eye(2)], axis=1)
+    np.testing.assert_allclose(tangent, central, atol=1e-7)
