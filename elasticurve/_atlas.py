@@ -101,11 +101,12 @@ def chart_values(problem, values, source_chart=0):
     # Node 0 back to its own periodic values (the inverse's canonical range is (-pi, pi]
     # for an azimuth; the tether may be given, or wrapped by the tether loop, in [0, 2 pi)).
     cu0, cv0 = _nearest_period(surface, k[:1], cu[:1], cv[:1], u[:1], v[:1])
-    # Moved to another chart (`curve_chart`), node 0 takes that chart's canonical values,
-    # as `tether_in_curve_chart` pins the tether.
-    moved = k[0] != k0
-    cu = cu.at[0].set(jnp.where(moved, cu[0], cu0[0]))
-    cv = cv.at[0].set(jnp.where(moved, cv[0], cv0[0]))
+    if not per_node(problem):
+        # Moved to another chart (`curve_chart`), node 0 takes that chart's canonical
+        # values, as `tether_in_curve_chart` pins the tether (fd2's node 0 never moves).
+        moved = k[0] != k0
+        cu0, cv0 = jnp.where(moved, cu[:1], cu0), jnp.where(moved, cv[:1], cv0)
+    cu, cv = cu.at[0].set(cu0[0]), cv.at[0].set(cv0[0])
     cu, cv = _unwrap_runs(surface, k, cu, cv)
     return values.at[:, 0].set(cu).at[:, 1].set(cv)
 
