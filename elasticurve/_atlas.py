@@ -17,10 +17,12 @@ Node 0, the tether, stays in the primary chart it is pinned in; edges are evalua
 the chart of their second node, so node 0 is only read carried into node 1's chart.
 
 spline and chebyshev: their unknowns mix all nodes, so the whole curve is in one chart:
-node 0's (the tether's), unless node 0 lies next to a singular point of it (quality below
-`KEEP_PRIMARY_QUALITY`), then the best chart at node 0 (`curve_chart`). The tether is
-pinned in that chart (`tether_in_curve_chart`), a function of the tether the envelope
-theorem differentiates through.
+the primary chart, unless the curve comes near a singular point of it (quality below
+`KEEP_PRIMARY_QUALITY` at some node), then the chart whose worst quality along the curve
+is best (`curve_chart`; chosen again after each pass of the minimisation, as fd2's
+charts are). The chart is carried by the unknowns (node 0's encoded u), and the tether is
+pinned in it (`pinned_tether`), a function of the tether the envelope theorem
+differentiates through.
 
 Shapes: nodes (N, 3) with columns u (encoded), v, phi; w (N, 2).
 """
@@ -43,29 +45,39 @@ def per_node(problem) -> bool:
     return problem.discretisation.name == "fd2"
 
 
-def curve_chart(surface, u0, v0):
-    """The chart of a whole spline or Chebyshev curve from its node 0 (encoded u0, v0):
-    node 0's own chart while its quality there is at least KEEP_PRIMARY_QUALITY, else the
-    best chart at that point (a tether next to a sphere's pole: the polar chart's
-    coordinates along a curve that circles it cannot be interpolated). A constant of the
-    point (no derivative)."""
-    u0, v0 = jax.lax.stop_gradient(u0), jax.lax.stop_gradient(v0)
-    own = surface.decode(u0)[0]
-    quality = surface.chart_qualities(surface.positions(u0, v0))
-    keep = jnp.take(quality, own) >= KEEP_PRIMARY_QUALITY
-    return jnp.where(keep, own, jnp.argmax(quality).astype(jnp.int32))
+def curve_chart(surface, u, v):
+    """The chart of a whole spline or Chebyshev curve with nodes (u, v) (N,) (encoded): the
+    primary chart while its quality at every node is at least KEEP_PRIMARY_QUALITY, else
+    the chart whose worst quality over the nodes is the best (a curve that leaves a
+    sphere's pole sideways or passes next to it: the polar chart's coordinates along it
+    cannot be interpolated). A function of the curve's points alone, as
+    `Surface.best_charts` is of a point's, so a solve and `ec.energy` of its nodes agree;
+    a constant (no derivative)."""
+    u, v = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
+    worst = jnp.min(surface.chart_qualities(surface.positions(u, v)), axis=1)  # (K,)
+    return jnp.where(worst[0] >= KEEP_PRIMARY_QUALITY, 0, jnp.argmax(worst)).astype(jnp.int32)
 
 
-def tether_in_curve_chart(surface, tether):
-    """The tether (2,) in its `curve_chart`, encoded: the tether itself where that is its
+def tether_in_chart(surface, tether, chart):
+    """The tether (2,) in chart `chart` (int), encoded: the tether itself where that is its
     own chart. The transition map is only evaluated, and differentiated, where the chart
-    changes: elsewhere its input is a constant, so no derivative of another chart's inverse
+    differs: elsewhere its input is a constant, so no derivative of another chart's inverse
     (infinite at that chart's singular points) reaches the tether."""
-    k = curve_chart(surface, tether[0], tether[1])
-    changed = k != surface.decode(tether[0])[0]
+    changed = chart != surface.decode(tether[0])[0]
     point = jnp.where(changed, tether, jax.lax.stop_gradient(tether))
-    cu, cv = surface.to_chart(k, point[0], point[1], keep=False)
+    cu, cv = surface.to_chart(chart, point[0], point[1], keep=False)
     return jnp.where(changed, jnp.stack([cu, cv]), tether)
+
+
+def pinned_tether(problem, unknowns):
+    """Where node 0 of `unknowns` (N, >= 2) is pinned: the tether, in the chart of the
+    unknowns' node 0 where the whole curve is in one chart (`curve_chart`), which may not
+    be the tether's own; fd2 pins node 0 in the tether's own chart."""
+    surface = problem.surface
+    if not surface.atlas or per_node(problem):
+        return problem.tether
+    chart = jax.lax.stop_gradient(surface.decode(unknowns[0, 0])[0])
+    return tether_in_chart(surface, problem.tether, chart)
 
 
 def chart_values(problem, values, source_chart=0):
@@ -93,7 +105,7 @@ def chart_values(problem, values, source_chart=0):
         q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
         k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(k0)
     else:
-        k = jnp.full(u.shape, curve_chart(surface, u[0], v[0]), jnp.int32)
+        k = jnp.full(u.shape, curve_chart(surface, u, v), jnp.int32)
     k = jax.lax.stop_gradient(k)
     # Through the inverse even within one chart: canonical coordinates (a polar angle u < 0
     # is the point across the pole, where chart 0's own normal would point inwards).
@@ -103,7 +115,7 @@ def chart_values(problem, values, source_chart=0):
     cu0, cv0 = _nearest_period(surface, k[:1], cu[:1], cv[:1], u[:1], v[:1])
     if not per_node(problem):
         # Moved to another chart (`curve_chart`), node 0 takes that chart's canonical
-        # values, as `tether_in_curve_chart` pins the tether (fd2's node 0 never moves).
+        # values, as `tether_in_chart` pins the tether (fd2's node 0 never moves).
         moved = k[0] != k0
         cu0, cv0 = jnp.where(moved, cu[:1], cu0), jnp.where(moved, cv[:1], cv0)
     cu, cv = cu.at[0].set(cu0[0]), cv.at[0].set(cv0[0])

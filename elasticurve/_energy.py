@@ -87,14 +87,6 @@ class Problem(eqx.Module):
         return ENERGY_FLOOR * self.energy_scale
 
 
-def problem_tether(scene: Scene, discretisation):
-    """Where node 0 is pinned: the scene's tether, in the chart that holds the whole curve
-    for the discretisations that keep it in one (`_atlas.curve_chart`)."""
-    if scene.surface.atlas and discretisation.name != "fd2":
-        return _atlas.tether_in_curve_chart(scene.surface, scene.tether)
-    return scene.tether
-
-
 def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: bool = False) -> Problem:
     length = scene.reference.length
     h, w = scene.rod.cross_section(length)
@@ -111,7 +103,7 @@ def make_problem(scene: Scene, nodes: int, discretisation, twist_eliminated: boo
         kappa_second=scene.reference.kappa_at(s_second),
         kappa_nodes=scene.reference.kappa_at(s_nodes),
         tau_nodes=scene.reference.tau_at(s_nodes),
-        tether=problem_tether(scene, discretisation),
+        tether=scene.tether,
         heading=scene.heading,
         nu=scene.rod.nu,
         youngs_modulus=scene.rod.youngs_modulus,

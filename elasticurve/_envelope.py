@@ -29,9 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from . import _checks, _programs, _tether_kkt
+from . import _atlas, _checks, _programs, _tether_kkt
 from . import _discretisation as disc_mod
-from ._energy import make_problem, problem_tether
+from ._energy import make_problem
 from ._linalg import BlockTridiagonal
 from ._newton import PD_SHIFT, scaling
 from ._objective import tether_mask
@@ -311,7 +311,7 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
         # and Chebyshev unknowns are neither (control points; one chart for the curve).
         jacobian = jnp.eye(2)
         if problem.surface.atlas:
-            gradient, hessian, dx, jacobian = _in_scene_tether(scene, problem.discretisation, gradient, hessian, dx)
+            gradient, hessian, dx, jacobian = _in_scene_tether(scene, problem, x, gradient, hessian, dx)
         dx = _tangent_at_nodes(problem, x, dx, jacobian)
     hessian = 0.5 * (hessian + hessian.T)
     # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
@@ -319,13 +319,16 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     return energy, gradient, hessian, dx, lin["problem"].energy_floor, noise
 
 
-def _in_scene_tether(scene, discretisation, gradient, hessian, dx):
-    """The outer model's derivatives in m, where node 0 is pinned (`problem_tether`: the
-    tether moved to the chart of the whole curve), carried to the scene's tether p:
-    dE*/dp = J^T dE*/dm, d2E*/dp2 = J^T (d2E*/dm2) J + sum_i dE*/dm_i d2m_i/dp2,
-    dx*/dp = dx*/dm J, with J = dm/dp (the identity where the chart does not change)."""
+def _in_scene_tether(scene, problem, x, gradient, hessian, dx):
+    """The outer model's derivatives in m, where node 0 is pinned (`_atlas.pinned_tether`:
+    the tether in the chart that holds the whole curve, read from x's node 0), carried to
+    the scene's tether p: dE*/dp = J^T dE*/dm, d2E*/dp2 = J^T (d2E*/dm2) J +
+    sum_i dE*/dm_i d2m_i/dp2, dx*/dp = dx*/dm J, with J = dm/dp (the identity where the
+    chart is the tether's own). Returns them and J."""
+    chart = jax.lax.stop_gradient(problem.surface.decode(x[0])[0])
+
     def pinned_at(p):
-        return problem_tether(eqx.tree_at(lambda s: s.tether, scene, p), discretisation)
+        return _atlas.tether_in_chart(problem.surface, p, chart)
 
     p = scene.tether
     jacobian = jax.jacfwd(pinned_at)(p)

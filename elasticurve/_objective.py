@@ -320,5 +320,5 @@ def make_objective(problem, x0, *, rho, linear_solver, block_nodes):
     components = 2 if problem.twist_eliminated else 3
     x0 = x0.reshape(n, -1)[:, :components]
     mask = tether_mask(n, components)
-    pinned = x0.at[0, :2].set(problem.tether).reshape(-1)
+    pinned = x0.at[0, :2].set(_atlas.pinned_tether(problem, x0)).reshape(-1)
     return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), linear_solver, block_nodes)

@@ -326,11 +326,11 @@ def starting_nodes(scene: Scene, problem, options: SolveOptions):
     return best_start(scene, s_nodes, energy_of, kappa, tau, prepare=charted)
 
 
-def start_is_unresolved(problem, nodes, tether):
+def start_is_unresolved(problem, nodes):
     """A unit-speed start has discrete stretch close to 1; far from it (|Lam^2 - 1| >= 0.5)
     the chart is too singular for the node spacing, which then explains a failure."""
     unknowns = problem.discretisation.unknowns_from_values(nodes.reshape(problem.nodes, 3), problem.length)
-    c0, _ = constraint_values(problem, unknowns.at[0, :2].set(tether))
+    c0, _ = constraint_values(problem, unknowns.at[0, :2].set(_atlas.pinned_tether(problem, unknowns)))
     return ~(jnp.max(jnp.abs(c0)) < 0.5)
 
 
@@ -430,7 +430,7 @@ def problem_and_start(scene: Scene, options: SolveOptions):
     (`start_is_unresolved`, which then explains a failure)."""
     problem = problem_of(scene, options)
     start = starting_nodes(scene, problem, options)
-    return problem, start, start_is_unresolved(problem, start, problem.tether)
+    return problem, start, start_is_unresolved(problem, start)
 
 
 def objective_at(problem, x, options: SolveOptions):
@@ -465,7 +465,7 @@ def minimise(problem, x0, options: SolveOptions):
     def solve_with(objective, lam0):
         return solver.result(objective, _solvers.run(solver, objective, objective.tether_values, lam0))
 
-    if not (problem.surface.atlas and _atlas.per_node(problem)):
+    if not problem.surface.atlas:
         objective = objective_from(problem, x0, options)
         return solve_with(objective, jnp.zeros(objective.n_constraints))
     # With an atlas the solver's unknowns are coordinates in the charts chosen at the start
@@ -473,7 +473,10 @@ def minimise(problem, x0, options: SolveOptions):
     # its energy is that of another discretisation than `ec.energy` of the result gives
     # (0.7 % apart on a sphere rod at 32 nodes): solve again from the result, re-charted,
     # until the charts hold (a pass from a converged curve takes a step or two).
+    # spline and Chebyshev hold the whole curve in one chart, chosen from its points: a
+    # start that passes next to a pole takes the other chart, the minimum may not need it.
     surface = problem.surface
+    disc = problem.discretisation
 
     def charts(nodes):
         return surface.decode(nodes[:, 0])[0]
@@ -484,7 +487,8 @@ def minimise(problem, x0, options: SolveOptions):
         nodes, lam, passes, iterations, _, _ = carry
         pass_objective = objective_of_charted(problem, nodes, options)
         result = solve_with(pass_objective, lam)
-        out = pass_objective.nodes(result.x)
+        # Node values (the spline's unknowns are control points), in the pass's charts.
+        out = disc.values_at_nodes(pass_objective.nodes(result.x), problem.length)
         charted = _atlas.chart_values(problem, out)
         moved = jnp.any(charts(out) != charts(charted))
         return (charted, result.lam, passes + 1, iterations + result.iterations, result,

@@ -111,7 +111,7 @@ def sweep_start(scenes, init, cold, options):
         # Node values, from which the objective takes the discretisation's unknowns, as ec.solve does.
         objective = objective_from(problem, jnp.where(use_start, start, x0), options)
         state = solver.init(objective, objective.tether_values, jnp.zeros(objective.n_constraints))
-        return state, use_start & start_is_unresolved(problem, start, scene.tether)
+        return state, use_start & start_is_unresolved(problem, start)
 
     return jax.vmap(one)(scenes, init, cold)
 
