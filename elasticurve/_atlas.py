@@ -17,12 +17,10 @@ Node 0, the tether, stays in the primary chart it is pinned in; edges are evalua
 the chart of their second node, so node 0 is only read carried into node 1's chart.
 
 spline and chebyshev: their unknowns mix all nodes, so the whole curve is in one chart:
-the primary chart, unless the curve comes near a singular point of it (quality below
-`KEEP_PRIMARY_QUALITY` at some node), then the chart whose worst quality along the curve
-is best (`curve_chart`; chosen again after each pass of the minimisation, as fd2's
-charts are). The chart is carried by the unknowns (node 0's encoded u), and the tether is
-pinned in it (`pinned_tether`), a function of the tether the envelope theorem
-differentiates through.
+the chart whose worst quality along the curve is best (`curve_chart`; chosen again after
+each pass of the minimisation, as fd2's charts are). The chart is carried by the
+unknowns (node 0's encoded u), and the tether is pinned in it (`pinned_tether`), a
+function of the tether the envelope theorem differentiates through.
 
 Shapes: nodes (N, 3) with columns u (encoded), v, phi; w (N, 2).
 """
@@ -36,7 +34,7 @@ import numpy as np
 from . import _edge_march, _programs
 from ._curve_geometry import darboux, squared_length
 from ._discretisation import Samples
-from ._surface import KEEP_PRIMARY_QUALITY, midpoint_geometry, slice_geometry
+from ._surface import midpoint_geometry, slice_geometry
 
 
 def per_node(problem) -> bool:
@@ -47,15 +45,16 @@ def per_node(problem) -> bool:
 
 def curve_chart(surface, u, v):
     """The chart of a whole spline or Chebyshev curve with nodes (u, v) (N,) (encoded): the
-    primary chart while its quality at every node is at least KEEP_PRIMARY_QUALITY, else
-    the chart whose worst quality over the nodes is the best (a curve that leaves a
-    sphere's pole sideways or passes next to it: the polar chart's coordinates along it
-    cannot be interpolated). A function of the curve's points alone, as
-    `Surface.best_charts` is of a point's, so a solve and `ec.energy` of its nodes agree;
-    a constant (no derivative)."""
+    one whose worst quality over the nodes is the best, the primary chart on ties (a curve
+    that leaves a sphere's pole sideways or passes next to it takes the other chart: the
+    polar chart's coordinates along it cannot be interpolated). No threshold: a curve whose
+    primary chart is barely good enough there (worst quality 0.52) slid into the pole
+    region within a pass in it, where the other chart held it at 0.98 (random_scenes_spline
+    .py, seed 2, scene 14). A function of the curve's points alone, so a solve and
+    `ec.energy` of its nodes agree; a constant (no derivative)."""
     u, v = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
     worst = jnp.min(surface.chart_qualities(surface.positions(u, v)), axis=1)  # (K,)
-    return jnp.where(worst[0] >= KEEP_PRIMARY_QUALITY, 0, jnp.argmax(worst)).astype(jnp.int32)
+    return jnp.argmax(worst).astype(jnp.int32)
 
 
 def tether_in_chart(surface, tether, chart):

@@ -134,8 +134,9 @@ class Solution(eqx.Module):
         nearly zero: |lambda_min| <= max(PD_SHIFT, FLAT_FACTOR N^-4), far below the weakest
         physical mode of a soft rod (~N^-4). That is the signature of a symmetry of the
         surface that the discrete energy breaks only at its truncation error (README,
-        Discretisations): on random sphere rods the spline stopped so with |lambda_min|
-        from 6e-13 to 6e-12 at 64 nodes (benchmarks/results/random_scenes_spline.md)."""
+        Discretisations): on random sphere and plane rods the spline stopped so with
+        |lambda_min| from 6e-14 to 6e-12 at 64 nodes (benchmarks/results/
+        random_scenes_spline.md)."""
         if np.ndim(self.status) or self.method != "newton" or int(self.status) != _status.MAX_ITERATIONS:
             return False
         level = max(PD_SHIFT, FLAT_FACTOR * float(self.u.shape[-1]) ** -4)
@@ -174,9 +175,9 @@ class Solution(eqx.Module):
 # N nodes is ~N^-4 relative, 6e-8 at 64 nodes).
 FLAT_FACTOR = 1e-3
 # Appended then to the iteration limit's message. Measured on random scenes at 64 nodes
-# (benchmarks/results/random_scenes_spline.md): the spline stopped so on 7 of 7 sphere rods
-# and one plane rod, within 3e-6 to 1.7e-5 of Chebyshev's energy (others 7e-9 to 2e-7);
-# fd2 converged on all of them in 4-37 iterations.
+# (benchmarks/results/random_scenes_spline.md): the spline stopped so on 5 of 7 sphere rods
+# and one plane rod, 7e-9 to 1.7e-5 from Chebyshev's energy; fd2 converged on all six in
+# 4-37 iterations.
 FLAT_DIRECTION_NOTE = (
     "; the Hessian's smallest scaled eigenvalue, {eigenvalue:.1e}, is nearly zero. If the surface has "
     "a symmetry that moves the rod with its tether fixed (rotation about the tether on a sphere or a "

@@ -353,3 +353,24 @@ def test_tether_derivatives_from_the_best_chart_are_in_the_scenes_coordinates():
     tangent = np.asarray(_tether_loop._inner(scene(p), p, None, options)[5])
     nodes = [_tether_loop._inner(scene(q), q, None, options)[1].reshape(-1) for q in (p + steps[0], p - steps[0])]
     np.testing.assert_allclose(tangent[:, 0], (nodes[0] - nodes[1]) / (2 * eps), rtol=2e-5, atol=1e-6)
+
+
+@pytest.mark.slow  # ellipsoid programs of Chebyshev and fd2 (~20 s of compiling)
+def test_a_chebyshev_start_past_the_pole_takes_the_chart_its_whole_curve_needs():
+    """A random ellipsoid rod (random_scenes.py, seed 1, scene 16) whose start passes next
+    to the pole of eq.51's chart, though its tether and its minimum do not: the whole curve
+    takes the other chart for the start and the primary one again after the first pass.
+    Before, status 8 (the start not resolved in the primary chart). The result is the
+    minimum that Chebyshev reaches from fd2's solution."""
+    scene = ec.Scene(surfaces.ellipsoid(1.1534226551750766, 0.7150505394718394, 1.1442144039490567),
+                     ec.ReferenceCurve(kappa=-0.17163332978851487, tau=-0.3488627488586574,
+                                       length=2.7625064270453237),
+                     ec.Rod(gamma=0.02471163971045964, nu=-0.057192858720391426),
+                     tether=(2.7289960336172197, 1.7936309312162055), heading=6.277064745309887)
+    own = ec.solve(scene, nodes=16, discretisation="chebyshev")
+    assert bool(own.converged), own.message
+    fd2 = ec.solve(scene, nodes=64)
+    start = ec.resample(fd2, 16, discretisation="chebyshev")
+    seeded = ec.solve(scene, nodes=16, discretisation="chebyshev", init=start)
+    assert bool(seeded.converged), seeded.message
+    assert float(own.energy) == pytest.approx(float(seeded.energy), rel=1e-9)
