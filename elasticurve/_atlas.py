@@ -83,7 +83,7 @@ def chart_values(problem, values, source_chart=0):
     """Node values (N, 3) (u encoded, or plain in chart `source_chart` when that is > 0)
     re-charted by the problem's rule (fd2: `Surface.best_charts` per node over its stencil,
     node 0 in the chart it is given in, where the tether is pinned; the other
-    discretisations: the whole curve in node 0's chart). Node 0 keeps its periodic
+    discretisations: the whole curve in its `curve_chart`). Node 0 keeps its periodic
     coordinates as given (a solve pins the tether's own values there, e.g. v0 = 4 on the
     sphere, not 4 - 2 pi), unless the other discretisations move it to another chart
     (`curve_chart`), and periodic coordinates are unwrapped from it along each run of
