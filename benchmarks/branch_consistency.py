@@ -37,23 +37,20 @@ SEEDS = ((1, 20), (2, 25))  # as random_scenes.py
 
 def run():
     rows = []
-    for seed, count in SEEDS:
-        rng = np.random.default_rng(seed)
-        for index in range(count):
-            kind, scene = random_scenes.draw(rng)
-            for follow in (False, True):
-                began = time.perf_counter()
-                study = ec.convergence_study(scene, NODES, follow=follow, progress=False, warn=False)
-                changed = [note for note in study.notes if "change of branch" in note]
-                rows.append(dict(seed=seed, index=index, surface=kind, start="followed" if follow else "own",
-                                 changed_branch=bool(changed),
-                                 converged=int(np.sum(study.converged)),
-                                 iterations=int(np.sum(study.iterations)),
-                                 energies=" ".join(f"{e:.6e}" for e in study.energy),
-                                 statuses=" ".join(str(int(s)) for s in study.status),
-                                 curve_changes=" ".join(f"{c:.2e}" for c in study.curve_change[1:]),
-                                 seconds=time.perf_counter() - began))
-                print(rows[-1], flush=True)
+    for seed, index, kind, scene in random_scenes.drawn(SEEDS):
+        for follow in (False, True):
+            began = time.perf_counter()
+            study = ec.convergence_study(scene, NODES, follow=follow, progress=False, warn=False)
+            changed = [note for note in study.notes if "change of branch" in note]
+            rows.append(dict(seed=seed, index=index, surface=kind, start="followed" if follow else "own",
+                             changed_branch=bool(changed),
+                             converged=int(np.sum(study.converged)),
+                             iterations=int(np.sum(study.iterations)),
+                             energies=" ".join(f"{e:.6e}" for e in study.energy),
+                             statuses=" ".join(str(int(s)) for s in study.status),
+                             curve_changes=" ".join(f"{c:.2e}" for c in study.curve_change[1:]),
+                             seconds=time.perf_counter() - began))
+            print(rows[-1], flush=True)
     return rows
 
 

@@ -64,11 +64,18 @@ def draw(rng):
                           heading=float(rng.uniform(0, TWO_PI)))
 
 
+def drawn(seeds):
+    """(seed, index, surface kind, scene) for every draw of each (seed, count) in turn: the
+    scenes this script solves, for the scripts that solve them another way."""
+    for seed, count in seeds:
+        rng = np.random.default_rng(seed)
+        for index in range(count):
+            yield (seed, index, *draw(rng))
+
+
 def run(seed, count):
-    rng = np.random.default_rng(seed)
     rows = []
-    for index in range(count):
-        kind, scene = draw(rng)
+    for _, index, kind, scene in drawn([(seed, count)]):
         solutions = {run: ec.solve(scene, nodes=run[1], discretisation=run[0], warn=False) for run in RUNS}
         e64, e128, e_cheb = (float(solutions[run].energy) for run in RUNS)
         richardson = e128 + (e128 - e64) / 3.0

@@ -37,23 +37,20 @@ RUNS = (("fd2", 64), ("spline", 64), ("chebyshev", 32))
 
 def run():
     rows = []
-    for seed, count in SEEDS:
-        rng = np.random.default_rng(seed)
-        for index in range(count):
-            kind, scene = random_scenes.draw(rng)
-            row = dict(seed=seed, index=index, surface=kind)
-            for name, nodes in RUNS:
-                sol = ec.solve(scene, nodes=nodes, discretisation=name, warn=False)
-                row |= {f"{name}_status": int(sol.status), f"{name}_iterations": int(sol.iterations),
-                        f"{name}_energy": float(sol.energy)}
-                if name == "spline":
-                    row["spline_min_eigenvalue"] = float(sol.min_eigenvalue)
-                    row["spline_flat"] = bool(sol.slides_along_a_flat_direction)
-            reference = row["chebyshev_energy"] if row["chebyshev_status"] == 0 else float("nan")
-            for name in ("fd2", "spline"):
-                row[f"{name}_distance"] = abs(row[f"{name}_energy"] - reference) / abs(reference)
-            rows.append(row)
-            print(row, flush=True)
+    for seed, index, kind, scene in random_scenes.drawn(SEEDS):
+        row = dict(seed=seed, index=index, surface=kind)
+        for name, nodes in RUNS:
+            sol = ec.solve(scene, nodes=nodes, discretisation=name, warn=False)
+            row |= {f"{name}_status": int(sol.status), f"{name}_iterations": int(sol.iterations),
+                    f"{name}_energy": float(sol.energy)}
+            if name == "spline":
+                row["spline_min_eigenvalue"] = float(sol.min_eigenvalue)
+                row["spline_flat"] = bool(sol.slides_along_a_flat_direction)
+        reference = row["chebyshev_energy"] if row["chebyshev_status"] == 0 else float("nan")
+        for name in ("fd2", "spline"):
+            row[f"{name}_distance"] = abs(row[f"{name}_energy"] - reference) / abs(reference)
+        rows.append(row)
+        print(row, flush=True)
     return rows
 
 
