@@ -17,8 +17,9 @@ Node 0, the tether, stays in the primary chart it is pinned in; edges are evalua
 the chart of their second node, so node 0 is only read carried into node 1's chart.
 
 spline and chebyshev: their unknowns mix all nodes, so the whole curve is in one chart:
-the chart whose worst quality along the curve is best (`curve_chart`; chosen again after
-each pass of the minimisation, as fd2's charts are). The chart is carried by the
+the primary chart, or, where the curve comes near a singular point of it, the chart whose
+worst quality along the curve is best (`curve_chart`; chosen again after each pass of the
+minimisation, as fd2's charts are). The chart is carried by the
 unknowns (node 0's encoded u), and the tether is pinned in it (`pinned_tether`), a
 function of the tether the envelope theorem differentiates through.
 
@@ -43,18 +44,26 @@ def per_node(problem) -> bool:
     return problem.discretisation.name == "fd2"
 
 
+# A spline or Chebyshev curve stays in the primary chart while its worst quality there is
+# at least this (on the sphere: 30 degrees from a pole). At 0.5 a sphere rod whose worst
+# quality was 0.52 slid along the sphere's rotation into the pole region within a pass in
+# the primary chart (random_scenes_spline.py, seed 2, scene 14; the other chart held it at
+# 0.98). Always taking the chart of best worst quality moved curves far from any pole into
+# the second chart, where a latitude 36 degrees from the pole lost a digit of k_g to
+# rounding at the end nodes.
+KEEP_PRIMARY_CURVE_QUALITY = 0.8
+
+
 def curve_chart(surface, u, v):
     """The chart of a whole spline or Chebyshev curve with nodes (u, v) (N,) (encoded): the
-    one whose worst quality over the nodes is the best, the primary chart on ties (a curve
-    that leaves a sphere's pole sideways or passes next to it takes the other chart: the
-    polar chart's coordinates along it cannot be interpolated). No threshold: a curve whose
-    primary chart is barely good enough there (worst quality 0.52) slid into the pole
-    region within a pass in it, where the other chart held it at 0.98 (random_scenes_spline
-    .py, seed 2, scene 14). A function of the curve's points alone, so a solve and
+    primary chart while its quality at every node is at least KEEP_PRIMARY_CURVE_QUALITY,
+    else the chart whose worst quality over the nodes is the best (a curve that leaves a
+    sphere's pole sideways or passes next to it: the polar chart's coordinates along it
+    cannot be interpolated). A function of the curve's points alone, so a solve and
     `ec.energy` of its nodes agree; a constant (no derivative)."""
     u, v = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
     worst = jnp.min(surface.chart_qualities(surface.positions(u, v)), axis=1)  # (K,)
-    return jnp.argmax(worst).astype(jnp.int32)
+    return jnp.where(worst[0] >= KEEP_PRIMARY_CURVE_QUALITY, 0, jnp.argmax(worst)).astype(jnp.int32)
 
 
 def tether_in_chart(surface, tether, chart):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import surfaces
+from elasticurve import _discretisation, _initial_guess, surfaces
 
 
 def scene_on(surface, tether=(0.0, 0.0)):
@@ -17,7 +17,7 @@ def scene_on(surface, tether=(0.0, 0.0)):
 @pytest.mark.parametrize("t, radius", [(np.pi / 3, 1.0), (np.pi / 5, 2.5), (2.0, 0.7)])
 def test_latitude_geodesic_curvature_is_cot_over_radius(t, radius, discretisation):
     n = 33
-    disc = ec._discretisation.get(discretisation)
+    disc = _discretisation.get(discretisation)
     s = np.asarray(disc.nodes(1.0, n))
     u, v = np.full(n, t), s / (radius * np.sin(t))  # unit speed eastwards along the latitude
     f = ec.curve_fields(scene_on(surfaces.sphere(radius), (t, 0.0)), u, v, np.zeros(n), discretisation)
@@ -51,7 +51,7 @@ def test_integrated_geodesic_on_saddle_has_k_g_vanishing_at_second_order():
     errors = []
     for n in (33, 65, 129):
         s = np.linspace(0.0, 1.0, n)
-        w, _, _ = ec._initial_guess.shoot(scene.surface, scene.tether, scene.heading, s,
+        w, _, _ = _initial_guess.shoot(scene.surface, scene.tether, scene.heading, s,
                                           np.ones(n), 0.0)
         f = ec.curve_fields(scene, w[:, 0], w[:, 1], np.zeros(n))
         errors.append(float(np.max(np.abs(f["k_g"][1:-1]))))
