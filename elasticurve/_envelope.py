@@ -330,9 +330,12 @@ def _in_scene_tether(scene, problem, x, gradient, hessian, dx):
     def pinned_at(p):
         return _atlas.tether_in_chart(problem.surface, p, chart)
 
-    p = scene.tether
-    jacobian = jax.jacfwd(pinned_at)(p)
-    curvature = jax.jacfwd(jax.jacfwd(pinned_at))(p)  # (2, 2, 2): d2m_i/dp_j dp_k
+    def jacobian_twice(p):  # J as the value and as the aux output: one trace gives J and dJ/dp
+        jacobian = jax.jacfwd(pinned_at)(p)
+        return jacobian, jacobian
+
+    # curvature (2, 2, 2): d2m_i/dp_j dp_k (813 -> 563 jaxpr equations on the sphere)
+    curvature, jacobian = jax.jacfwd(jacobian_twice, has_aux=True)(scene.tether)
     return (jacobian.T @ gradient,
             jacobian.T @ hessian @ jacobian + jnp.einsum("i,ijk->jk", gradient, curvature),
             dx @ jacobian, jacobian)
