@@ -54,15 +54,14 @@ def per_node(problem) -> bool:
 KEEP_PRIMARY_CURVE_QUALITY = 0.8
 
 
-def curve_chart(surface, u, v):
-    """The chart of a whole spline or Chebyshev curve with nodes (u, v) (N,) (encoded): the
+def curve_chart(surface, xyz):
+    """The chart of a whole spline or Chebyshev curve with node points xyz (N, 3): the
     primary chart while its quality at every node is at least KEEP_PRIMARY_CURVE_QUALITY,
     else the chart whose worst quality over the nodes is the best (a curve that leaves a
     sphere's pole sideways or passes next to it: the polar chart's coordinates along it
     cannot be interpolated). A function of the curve's points alone, so a solve and
     `ec.energy` of its nodes agree; a constant (no derivative)."""
-    u, v = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
-    worst = jnp.min(surface.chart_qualities(surface.positions(u, v)), axis=1)  # (K,)
+    worst = jnp.min(surface.chart_qualities(jax.lax.stop_gradient(xyz)), axis=1)  # (K,)
     return jnp.where(worst[0] >= KEEP_PRIMARY_CURVE_QUALITY, 0, jnp.argmax(worst)).astype(jnp.int32)
 
 
@@ -113,7 +112,7 @@ def chart_values(problem, values, source_chart=0):
         q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
         k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(k0)
     else:
-        k = jnp.full(u.shape, curve_chart(surface, u, v), jnp.int32)
+        k = jnp.full(u.shape, curve_chart(surface, xyz), jnp.int32)
     k = jax.lax.stop_gradient(k)
     # Through the inverse even within one chart: canonical coordinates (a polar angle u < 0
     # is the point across the pole, where chart 0's own normal would point inwards).
