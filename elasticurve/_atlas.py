@@ -181,18 +181,39 @@ def neighbours(surface, w):
     return both[:m], both[m:]
 
 
-def window_in_centre_chart(surface, w, has_next):
+def window_transitions(surface, w, has_next):
     """An fd2 window's nodes w (3, 2) (encoded) with the outer two carried into the chart
-    of the centre node, periodic coordinates next to it: (prev, w_1, next) as `neighbours`
-    gives them to edge (i-1, i) and the k_g term at node i (`_energy.stencil_terms`).
-    Without a next node (`has_next` False: the last window, whose w_2 is padding) next is
-    2 w_1 - prev, read only by the absent k_g term, and w_2 never enters a transition."""
-    k = jnp.full((2,), surface.decode(w[1, 0])[0])
+    of the centre node, periodic coordinates next to it, and the derivatives of that map:
+    (carried (3, 2), jacobian (3, 2, 2), second derivatives (3, 2, 2, 2)), node by node
+    (each node's carried (u, v) depends on its own (u, v) alone: the centre's chart and
+    the period shift are piecewise constant in the centre). The window's Hessian is then
+    the chain rule on its Hessian in the centre's chart (`_hessian.stencil_hessian`), so
+    the transition is differentiated on two lanes per point instead of inside the window's
+    reverse pass and its 9 tangents. The carried nodes are (prev, w_1, next) as
+    `neighbours` gives them to edge (i-1, i) and the k_g term at node i
+    (`_energy.stencil_terms`). Without a next node (`has_next` False: the last window, whose
+    w_2 is padding) next is 2 w_1 - prev, read only by the absent k_g term (so its
+    derivatives are never used: they are given as the identity's), and w_2 never enters a
+    transition."""
+    centre = w[1]
+    target = surface.decode(centre[0])[0][None]
+
+    def carried(p):
+        cu, cv = surface.to_chart(target, p[:1], p[1:], centre[:1], centre[1:])
+        return jnp.concatenate([cu, cv])
+
+    def with_jacobian(p):
+        jacobian, value = jax.jacfwd(lambda q: (carried(q), carried(q)), has_aux=True)(p)
+        return jacobian, (jacobian, value)
+
     ahead = jnp.where(has_next, w[2], w[1])
-    cu, cv = surface.to_chart(k, jnp.stack([w[0, 0], ahead[0]]), jnp.stack([w[0, 1], ahead[1]]),
-                              jnp.full((2,), w[1, 0]), jnp.full((2,), w[1, 1]))
-    before, after = jnp.stack([cu[0], cv[0]]), jnp.stack([cu[1], cv[1]])
-    return jnp.stack([before, w[1], jnp.where(has_next, after, 2.0 * w[1] - before)])
+    second, (jacobian, value) = jax.vmap(jax.jacfwd(with_jacobian, has_aux=True))(jnp.stack([w[0], ahead]))
+    before, after = value[0], value[1]
+    identity, flat = jnp.eye(2), jnp.zeros((2, 2, 2))
+    carried_nodes = jnp.stack([before, centre, jnp.where(has_next, after, 2.0 * centre - before)])
+    jacobians = jnp.stack([jacobian[0], identity, jnp.where(has_next, jacobian[1], identity)])
+    seconds = jnp.stack([second[0], flat, jnp.where(has_next, second[1], flat)])
+    return carried_nodes, jacobians, seconds
 
 
 def _pair_midpoints(g_a, g_b):

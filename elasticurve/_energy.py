@@ -200,7 +200,7 @@ def _bend_g_density(problem: Problem, d2, second, lam2, kappa2):
 def has_stencil_terms(problem: Problem) -> bool:
     """fd2: the energy is a sum of edge terms (nodes i, i+1) and k_g terms (nodes i-1, i,
     i+1), which `stencil_terms` writes one at a time (on a surface with charts too: each
-    window in its centre node's chart, `_atlas.window_in_centre_chart`)."""
+    window in its centre node's chart, `_atlas.window_transitions`)."""
     return isinstance(problem.discretisation, disc_mod.FiniteDifference)
 
 
@@ -217,10 +217,12 @@ def stencil_terms(problem: Problem, lam, rho):
     `evaluate` and `densities`' on three nodes, the surface evaluated at x_i-1 and x_i.
     On a surface with charts the window is evaluated in the chart of its centre node
     x_i, with x_i-1 and x_i+1 carried into it, as `_atlas.fd2_samples` evaluates edge
-    (i-1, i) and the k_g term at node i (`_atlas.window_in_centre_chart`).
-    Returns (window, data): window(three (3, C), *row) is a scalar function, NaN where
-    `is_degenerate` finds the window's samples degenerate; the data arrays have one row
-    per window (N - 1); C is 3, or 2 with phi eliminated."""
+    (i-1, i) and the k_g term at node i.
+    Returns (window, data, carry): window(three (3, C), *row) is a scalar function of the
+    window's nodes in its centre's chart, NaN where `is_degenerate` finds the window's
+    samples degenerate; the data arrays have one row per window (N - 1); C is 3, or 2
+    with phi eliminated. carry(uv (3, 2), *row) is `_atlas.window_transitions` (the
+    window's (u, v) in the centre's chart, with their derivatives), None without charts."""
     length, n, surface = problem.length, problem.nodes, problem.surface
     ds = length / (n - 1)
     umbilic = surface.umbilic
@@ -229,8 +231,6 @@ def stencil_terms(problem: Problem, lam, rho):
         if problem.twist_eliminated:  # phi = 0, as Objective._node_array
             three = jnp.concatenate([three, jnp.zeros((3, 1))], axis=1)
         w, phi = three[:, :2], three[:, 2]
-        if surface.atlas:
-            w = _atlas.window_in_centre_chart(surface, w, centre_weight > 0)
         at_nodes = surface.geometry(w[:2, 0], w[:2, 1])
         first = disc_mod.Samples(s=None, w=None, dw=(w[1:2] - w[:1]) / ds, ddw=None,
                                  phi=0.5 * (phi[1:2] + phi[:1]), dphi=(phi[1:2] - phi[:1]) / ds, weight=ds)
@@ -258,7 +258,12 @@ def stencil_terms(problem: Problem, lam, rho):
     lam_edges = lam if not problem.extensible else jnp.zeros(n - 1)
     kappa2 = jnp.concatenate([problem.kappa_second, problem.kappa_second[-1:]])
     centre_weight = jnp.concatenate([jnp.ones(n - 2), jnp.zeros(1)])  # window N-1 has no k_g term
-    return window, (problem.kappa_first, problem.tau_first, lam_edges, kappa2, centre_weight)
+
+    def carry(uv, kappa1, tau1, lam_e, kappa2, centre_weight):
+        return _atlas.window_transitions(surface, uv, centre_weight > 0)
+
+    return (window, (problem.kappa_first, problem.tau_first, lam_edges, kappa2, centre_weight),
+            carry if surface.atlas else None)
 
 
 def is_degenerate(evaluated):

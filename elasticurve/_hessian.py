@@ -141,7 +141,7 @@ def _window_table(n, block_nodes, components):
     return table(0), table(g)[:-1], gradient, padded
 
 
-def stencil_hessian(window, data, x, block_nodes, components):
+def stencil_hessian(window, data, x, block_nodes, components, carry=None):
     """((value, gradient), block-tridiagonal Hessian) of sum_i window(x_i-1, x_i, x_i+1;
     data_i) over the windows i = 1..N-1 (`_energy.stencil_terms`; x_N is padding, which
     the last window must not read) at x (N C,), every unknown free: each window's value,
@@ -150,7 +150,11 @@ def stencil_hessian(window, data, x, block_nodes, components):
     (`_window_table`). Equal to `banded_hessian` of the same sum to rounding; where the
     coloured products push 5 C tangents through the whole energy, this pushes 3 C through
     one edge and one k_g term per window. (The same sum written for all windows at once,
-    without the vmap, has 6 % fewer jaxpr equations but took 1.1-2x the CPU time.)"""
+    without the vmap, has 6 % fewer jaxpr equations but took 1.1-2x the CPU time.)
+
+    With `carry` (a surface with charts), window i is window(carry(x's (u, v))) with the
+    window's nodes carried into its centre's chart: its derivatives are taken in that
+    chart and brought back by the chain rule (`_carried_back`)."""
     c = components
     n = x.shape[0] // c
     if block_nodes < 2:
@@ -161,8 +165,14 @@ def stencil_hessian(window, data, x, block_nodes, components):
     basis = jnp.eye(3 * c).reshape(3 * c, 3, c)
 
     def local(z, *row):
+        if carry is not None:
+            uv, jacobians, seconds = carry(z[:, :2], *row)
+            z = jnp.concatenate([uv, z[:, 2:]], axis=1)
         (value, grad), hvp = jax.linearize(jax.value_and_grad(lambda q: window(q, *row)), z)
-        return value, grad, jax.vmap(lambda t: hvp(t)[1])(basis)  # (), (3, C), (3 C, 3, C)
+        hessian = jax.vmap(lambda t: hvp(t)[1])(basis)  # (3 C, 3, C)
+        if carry is not None:
+            grad, hessian = _carried_back(grad, hessian, jacobians, seconds)
+        return value, grad, hessian  # (), (3, C), (3 C, 3, C)
 
     values, g, h = jax.vmap(local)(windows, *data)  # h symmetric: (N-1, 3, C, 3, C) as it is
     diag_idx, lower_idx, grad_idx, padded = _window_table(n, block_nodes, c)
@@ -172,6 +182,21 @@ def stencil_hessian(window, data, x, block_nodes, components):
     return (jnp.sum(values), grad), BlockTridiagonal(diag, jnp.sum(h[lower_idx], axis=-1), n * c)
 
 
+def _carried_back(grad, hessian, jacobians, seconds):
+    """A window's gradient (3, C) and Hessian (3 C, 3, C) in its centre's chart brought back
+    to its nodes' own charts, each node's (u, v) carried by its own map (jacobians (3, 2, 2),
+    seconds (3, 2, 2, 2)): g_z = J^T g_y and H_z = J^T H_y J + sum_c g_y,c d2y_c, J block
+    diagonal (phi is not carried)."""
+    c = grad.shape[1]
+    full = jnp.tile(jnp.eye(c), (3, 1, 1)).at[:, :2, :2].set(jacobians)  # (3, C, C): dy_ia / dz_ib
+    grad_z = jnp.einsum("ia,iab->ib", grad, full)
+    h_y = hessian.reshape(3, c, 3, c)
+    h_z = jnp.einsum("ica,icjd,jdb->iajb", full, h_y, full)
+    curvature = jnp.zeros((3, c, c)).at[:, :2, :2].set(jnp.einsum("ic,icab->iab", grad[:, :2], seconds))
+    h_z = h_z + jnp.einsum("iab,ij->iajb", curvature, jnp.eye(3))
+    return grad_z, h_z.reshape(3 * c, 3, c)
+
+
 def stencil_derivatives(objective, x, lam):
     """`Objective.derivatives` of fd2 (`_energy.has_stencil_terms`; with charts each window
     in its centre node's chart):
@@ -179,8 +204,9 @@ def stencil_derivatives(objective, x, lam):
     objective's to rounding (summed by window instead of by term), NaN where it is."""
     from . import _energy  # _energy does not import this module; the import is kept local anyway
 
-    window, data = _energy.stencil_terms(objective.problem, lam, objective.rho)
-    primal, hessian = stencil_hessian(window, data, x, max(objective.block_nodes, 2), objective.components)
+    window, data, carry = _energy.stencil_terms(objective.problem, lam, objective.rho)
+    primal, hessian = stencil_hessian(window, data, x, max(objective.block_nodes, 2), objective.components,
+                                      carry)
     if objective.linear_solver == "dense":
         return primal, Dense(hessian.to_dense())
     return primal, hessian
