@@ -12,6 +12,8 @@ the process, and the library never does it on import.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import importlib.metadata
 import os
 import threading
@@ -118,10 +120,32 @@ def _load_lapack_modules() -> None:
             sys.modules.pop(full, None)
 
 
+@contextlib.contextmanager
+def gc_paused():
+    """Python's cyclic garbage collector off for the block, as it was after it.
+
+    Tracing a stage allocates hundreds of thousands of small objects, so the collector
+    runs dozens of times, each pass scanning every object the process holds (JAX's own
+    modules are most of them): a third to half of a stage's tracing time (the default
+    scene's minimisation stage, 0.69-0.95 s traced with it, 0.44-0.46 s without;
+    benchmarks/README.md). Reference counting still frees nearly everything at once; the
+    few cycles wait for the next collection after the block. The collector is global, so a
+    block in one thread pauses it for all: each block restores the state it found, and a
+    thread that found it paused leaves it to the thread that paused it."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def jit(fun, **jit_keywords):
     """`jax.jit` with the library's compile options. JAX takes compile options only for a
     program of its own, so a call from inside a caller's trace (a user's jit, vmap or grad)
-    becomes part of the caller's program, which the caller compiles as it chooses."""
+    becomes part of the caller's program, which the caller compiles as it chooses. Calls
+    (whose first traces) and lowerings run with the garbage collector paused (`gc_paused`)."""
     import functools
 
     import jax
@@ -134,11 +158,13 @@ def jit(fun, **jit_keywords):
         traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
         if not traced:
             load_lapack_kernels()
-        return (nested if traced else own)(*args, **kwargs)
+        with gc_paused():
+            return (nested if traced else own)(*args, **kwargs)
 
     def lower(*args, **kwargs):
         load_lapack_kernels()
-        return own.lower(*args, **kwargs)
+        with gc_paused():
+            return own.lower(*args, **kwargs)
 
     call.lower = lower
     return call

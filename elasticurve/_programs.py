@@ -64,29 +64,31 @@ def compile_chain(stages):
     threads (XLA releases the Python lock while it compiles)."""
     programs, outputs, pending, futures = [], [], {}, {}
     start = time.perf_counter()
-    for index, (name, function, static, make_args) in enumerate(stages):
-        args = make_args(*outputs)
-        # The function is part of the key: two stages of one name never share a program.
-        key = (name, function, tuple(sorted(static.items())), _structure(args))
-        program = _COMPILED.get(key)
-        if program is not None:
-            programs.append(program)
-            outputs.append(_OUTPUTS[key])  # kept: Compiled.out_info rebuilds it per access
-            continue
-        call = functools.partial(function, **static)
-        path = _program_store.path_for(name, static, args, function)
-        stored = None
-        if path is not None:  # a program a later process can load instead of tracing it
-            stored = _program_store.load(path, args)
-            call = stored or _program_store.store(path, call, args)
-        lowered = _compilation.jit(call).lower(*args)
-        pending[index] = (key, lowered)
-        if stored is not None:
-            # Nothing to trace: the compilation (a load from JAX's cache, where most of a
-            # stored stage's time goes) starts now, beside the lowering of the next stages.
-            futures[index] = _pool().submit(lowered.compile)
-        outputs.append(lowered.out_info)
-        programs.append(None)
+    # Tracing, for the store's export as for the lowering, with the collector paused.
+    with _compilation.gc_paused():
+        for index, (name, function, static, make_args) in enumerate(stages):
+            args = make_args(*outputs)
+            # The function is part of the key: two stages of one name never share a program.
+            key = (name, function, tuple(sorted(static.items())), _structure(args))
+            program = _COMPILED.get(key)
+            if program is not None:
+                programs.append(program)
+                outputs.append(_OUTPUTS[key])  # kept: Compiled.out_info rebuilds it per access
+                continue
+            call = functools.partial(function, **static)
+            path = _program_store.path_for(name, static, args, function)
+            stored = None
+            if path is not None:  # a program a later process can load instead of tracing it
+                stored = _program_store.load(path, args)
+                call = stored or _program_store.store(path, call, args)
+            lowered = _compilation.jit(call).lower(*args)
+            pending[index] = (key, lowered)
+            if stored is not None:
+                # Nothing to trace: the compilation (a load from JAX's cache, where most of a
+                # stored stage's time goes) starts now, beside the lowering of the next stages.
+                futures[index] = _pool().submit(lowered.compile)
+            outputs.append(lowered.out_info)
+            programs.append(None)
     if not pending:
         return programs, 0.0, 0.0  # nothing traced or compiled: the store had every stage
     traced = time.perf_counter()
