@@ -127,9 +127,7 @@ def _forward(options, correction, scene, init, differentiated=False):
     beside it, on the other compile thread."""
     leaves = jax.tree_util.tree_leaves((scene, init))
     if all(_checks.is_concrete(leaf) for leaf in leaves):
-        # Under jax.grad the concrete primals may arrive as plain typed scalars; the
-        # compiled stages are keyed and called on arrays.
-        scene, init = jax.tree_util.tree_map(jnp.asarray, (scene, init))
+        scene, init = strong_arrays((scene, init))
         raw, result, _ = run_stages(scene, init, options)
         args = (scene, result.objective, result.grad, result.hessian_full)
         keyed = {"options": options_without_limits(options)}
@@ -153,6 +151,15 @@ def _forward(options, correction, scene, init, differentiated=False):
                multipliers=raw["multipliers"], iterations=raw["iterations"],
                energy_error_estimate=raw["energy_error_estimate"])
     return (energy, aux), (result.x, result.lam, delta)
+
+
+def strong_arrays(tree):
+    """The leaves as arrays of their own dtypes, none weakly typed. Under jax.grad the
+    concrete primals may arrive as plain typed scalars, and the differentiated ones as
+    weakly typed arrays; the compiled stages are keyed on the strong arrays `solve` passes,
+    so without this a first gradient after a solve compiled the start and the correction
+    again (2.5 s of the sphere's 5.2 s on a slow host)."""
+    return jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf, dtype=jnp.result_type(leaf)), tree)
 
 
 def _envelope_correction(scene, value, grad, hessian_full, options):
@@ -187,7 +194,7 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
         # The cotangent is an argument too: op by op its product with each leaf would be a
         # small compiled program of its own.
         # (A strong float64 scalar, as `_forward` lowered the program with.)
-        args = jax.tree_util.tree_map(jnp.asarray, args + (np.float64(energy_cotangent),))
+        args = strong_arrays(args + (np.float64(energy_cotangent),))
         (program,), _, _ = _programs.compile_chain(
             [("envelope_gradient", _surrogate_gradient, {"options": options_without_limits(options)}, lambda: args)])
         gradient = program(*args)

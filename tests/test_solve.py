@@ -187,6 +187,17 @@ def test_changing_values_does_not_recompile():
     before = compiled_count()
     ec.equilibrium_energy(default_scene(), nodes=32)
     assert compiled_names()[before:] in ([], ["envelope_correction"])
+    # Its gradient then compiles the gradient's program alone. Under jax.grad the
+    # differentiated value reaches the forward pass weakly typed; keyed as it came, it
+    # compiled the start and the correction a second time.
+    def energy_of(kappa):
+        scene = default_scene()
+        return ec.equilibrium_energy(ec.Scene(scene.surface, ec.ReferenceCurve(kappa=kappa, tau=0.4, length=1.0),
+                                              scene.rod, tether=scene.tether, heading=scene.heading), nodes=32)
+
+    before = compiled_count()
+    jax.grad(energy_of)(jnp.asarray(0.7))
+    assert compiled_names()[before:] in ([], ["envelope_gradient"])
 
 
 def test_new_tolerances_and_budgets_run_the_compiled_programs():
