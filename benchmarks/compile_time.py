@@ -19,7 +19,7 @@
 column of benchmarks/README.md); the child processes use only the public API.
 
 Writes benchmarks/results/compile_time.md and compile_time.csv (or compile_time_SUFFIX.*).
-Run:  python benchmarks/compile_time.py [--source DIR --suffix before]
+Run:  python benchmarks/compile_time.py [--source DIR --suffix before] [--only EXTRA --suffix NAME]
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ SCENES = {
 CASES = [
     ("cylinder (built-in)", {}, ("sweep", "tether")),
     ("sphere (built-in)", {}, ("estar", "tether")),  # an atlas: the tether is re-charted
+    ("sphere (built-in)", {}, ("estar_kappa",)),  # jax.grad of E*(kappa) from a Python float
     ("user saddle", {}, ()),
     ("user ellipsoid", {}, ("estar",)),
     ("user saddle", {"discretisation": "chebyshev", "nodes": 16}, ()),
@@ -109,6 +110,14 @@ def twice(label, fn):
 if "estar" in extras:
     twice("estar", lambda: float(ec.equilibrium_energy(scene, nodes=kw["nodes"])))
     twice("grad", lambda: jax.block_until_ready(jax.grad(ec.equilibrium_energy)(scene, nodes=kw["nodes"])))
+if "estar_kappa" in extras:  # a user's pattern: dE*/dkappa, kappa handed to jax.grad as a Python float
+    def energy_of(kappa):
+        ref = ec.ReferenceCurve(kappa=kappa, tau=scene.reference.tau, length=scene.reference.length)
+        return ec.equilibrium_energy(ec.Scene(scene.surface, ref, scene.rod, tether=scene.tether,
+                                              heading=scene.heading), nodes=kw["nodes"])
+    kappa = float(scene.reference.kappa)
+    twice("estar", lambda: float(energy_of(kappa)))
+    twice("grad", lambda: float(jax.grad(energy_of)(kappa)))
 if "sweep" in extras:
     import numpy as np
     twice("sweep", lambda: ec.sweep(scene, {"kappa": np.linspace(0.5, 0.9, 4)}, nodes=kw["nodes"],
@@ -226,12 +235,19 @@ def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools, ec
         return [dict(scene=name, piece=piece, equations=n) for piece, n in pieces.items()]
 
 
-def first_calls(source):
+def first_calls(source, only=""):
+    """Every case in a fresh process; with `only`, just the cases measuring that extra."""
     rows = []
     for scene, keywords, extras in CASES:
+        if only and only not in extras:
+            continue
         label = scene + ("".join(f", {k}={v}" for k, v in keywords.items()))
+        if "estar_kappa" in extras:
+            label += ", E*(kappa) and jax.grad of it from a Python float"
         print(f"  {label} ...", flush=True)
         rows.append(dict(case=label, **child(source, scene, keywords, extras)))
+    if only:
+        return rows
     if not source:  # the library's own compile options, with no XLA_FLAGS set by anyone
         print("  cylinder (built-in), no use_fast_compilation ...", flush=True)
         rows.append(dict(case="cylinder (built-in), a plain process (no use_fast_compilation, no XLA_FLAGS)",
@@ -300,9 +316,10 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--source", default="", help="another checkout to measure (its directory)")
     parser.add_argument("--suffix", default="", help="suffix of the result files")
+    parser.add_argument("--only", default="", help="only the cases measuring this extra (e.g. estar_kappa)")
     args = parser.parse_args()
-    sizes = [] if args.source else program_sizes()
-    write(first_calls(args.source), sizes, args.suffix)
+    sizes = [] if args.source or args.only else program_sizes()
+    write(first_calls(args.source, args.only), sizes, args.suffix)
 
 
 if __name__ == "__main__":
