@@ -35,7 +35,7 @@ import numpy as np
 from . import _edge_march, _programs
 from ._curve_geometry import darboux, squared_length
 from ._discretisation import Samples
-from ._surface import midpoint_geometry, slice_geometry
+from ._surface import midpoint_geometry, slice_geometry, value_and_two_derivatives
 
 
 def per_node(problem) -> bool:
@@ -202,12 +202,8 @@ def window_transitions(surface, w, has_next):
         cu, cv = surface.to_chart(target, p[:1], p[1:], centre[:1], centre[1:])
         return jnp.concatenate([cu, cv])
 
-    def with_jacobian(p):
-        jacobian, value = jax.jacfwd(lambda q: (carried(q), carried(q)), has_aux=True)(p)
-        return jacobian, (jacobian, value)
-
     ahead = jnp.where(has_next, w[2], w[1])
-    second, (jacobian, value) = jax.vmap(jax.jacfwd(with_jacobian, has_aux=True))(jnp.stack([w[0], ahead]))
+    value, jacobian, second = jax.vmap(lambda p: value_and_two_derivatives(carried, p))(jnp.stack([w[0], ahead]))
     before, after = value[0], value[1]
     identity, flat = jnp.eye(2), jnp.zeros((2, 2, 2))
     carried_nodes = jnp.stack([before, centre, jnp.where(has_next, after, 2.0 * centre - before)])
@@ -337,13 +333,9 @@ def _outer_in_primary(surface, p, gradient, hessian, valley):
         u, v = surface.to_chart(held[None], qq[0][None], qq[1][None])
         return jnp.concatenate([u, v])
 
-    def with_jacobian(qq):
-        jacobian = jax.jacfwd(to_held)(qq)
-        return jacobian, jacobian
-
     # Both derivatives forward over forward from one trace (with jax.hessian's reverse pass,
     # a second trace for J and LAPACK's solve below, this program was 58 XLA kernels, now 49).
-    curvature, jac = jax.jacfwd(with_jacobian, has_aux=True)(q)  # (2, 2, 2): d2 p_i / dq dq
+    _, jac, curvature = value_and_two_derivatives(to_held, q)  # curvature (2, 2, 2): d2 p_i / dq dq
     g = jac.T @ gradient
     h = jac.T @ hessian @ jac + jnp.einsum("i,ijk->jk", gradient, curvature)
     # J^-1 valley in closed form (2 x 2), not LAPACK's pivoted solve (three custom calls).

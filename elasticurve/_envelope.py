@@ -43,6 +43,7 @@ from ._solve import (
     run_stages,
     traced_stages,
 )
+from ._surface import value_and_two_derivatives
 
 # d2E*/dp2 is a difference of terms of the size of H[P, P]: its rounding level.
 HESSIAN_ROUNDING = 1e-12
@@ -337,12 +338,8 @@ def _in_scene_tether(scene, problem, x, gradient, hessian, dx):
     def pinned_at(p):
         return _atlas.tether_in_chart(problem.surface, p, chart)
 
-    def jacobian_twice(p):  # J as the value and as the aux output: one trace gives J and dJ/dp
-        jacobian = jax.jacfwd(pinned_at)(p)
-        return jacobian, jacobian
-
-    # curvature (2, 2, 2): d2m_i/dp_j dp_k (813 -> 563 jaxpr equations on the sphere)
-    curvature, jacobian = jax.jacfwd(jacobian_twice, has_aux=True)(scene.tether)
+    # curvature (2, 2, 2): d2m_i/dp_j dp_k, J and dJ/dp from one trace
+    _, jacobian, curvature = value_and_two_derivatives(pinned_at, scene.tether)
     return (jacobian.T @ gradient,
             jacobian.T @ hessian @ jacobian + jnp.einsum("i,ijk->jk", gradient, curvature),
             dx @ jacobian, jacobian)

@@ -88,6 +88,22 @@ def _apply(matrices, vectors):
     return jnp.einsum("...ij,...j->...i", matrices, vectors)
 
 
+def value_and_two_derivatives(fn, w):
+    """(fn(w), its Jacobian (out, in), its second derivatives (out, in, in)) of a small map
+    of a vector w: one nested forward pass, tangents batched, fn traced once (the surface's
+    autodiff geometry, and the transition maps the chart code carries derivatives through)."""
+    def value_twice(q):
+        value = fn(q)
+        return value, value
+
+    def jacobian_and_aux(q):
+        jacobian, value = jax.jacfwd(value_twice, has_aux=True)(q)
+        return jacobian, (value, jacobian)
+
+    second, (value, jacobian) = jax.jacfwd(jacobian_and_aux, has_aux=True)(w)
+    return value, jacobian, second
+
+
 def geometry_from_derivatives(position, x_u, x_v, x_uu, x_uv, x_vv) -> SurfaceGeometry:
     """Fundamental forms, Christoffel symbols, H and K from X and its derivatives (..., 3)."""
     a_uu, a_uv, a_vv = _dot(x_u, x_u), _dot(x_u, x_v), _dot(x_v, x_v)
@@ -644,16 +660,8 @@ class Surface(eqx.Module):
         position_fn = self._chart(k)[0]
 
         def derivatives(uu, vv, **p):
-            def x_of(w):
-                return position_fn(w[0], w[1], **p)
-
-            def jacobian_and_aux(w):
-                jacobian = jax.jacfwd(x_of)(w)
-                return jacobian, (x_of(w), jacobian)
-
-            # One nested forward pass, tangents batched: X, dX (3, 2) and d2X (3, 2, 2).
-            hessian, (x, jacobian) = jax.jacfwd(jacobian_and_aux, has_aux=True)(jnp.stack([uu, vv]))
-            return x, jacobian, hessian
+            # X, dX (3, 2) and d2X (3, 2, 2).
+            return value_and_two_derivatives(lambda w: position_fn(w[0], w[1], **p), jnp.stack([uu, vv]))
 
         x, d1, d2 = self._at_points(derivatives, u, v, params)
         return x, d1[..., 0], d1[..., 1], d2[..., 0, 0], d2[..., 0, 1], d2[..., 1, 1]
