@@ -92,6 +92,12 @@ class Dense(eqx.Module):
         """The matrix with the rows and columns where mask = 0 replaced by the identity."""
         return Dense(mask[:, None] * self.matrix * mask[None, :] + jnp.diag(1.0 - mask))
 
+    def congruent(self, t):
+        """T^T A T, where T is the identity but for `t` (m, m) on the first m unknowns."""
+        m = t.shape[0]
+        full = jnp.eye(self.matrix.shape[0]).at[:m, :m].set(t)
+        return Dense(full.T @ self.matrix @ full)
+
 
 class DenseFactor(eqx.Module):
     lower: jax.Array
@@ -144,6 +150,15 @@ class BlockTridiagonal(eqx.Module):
         m = jnp.concatenate([mask, jnp.ones(k * b - mask.shape[0])]).reshape(k, b)
         diag = m[:, :, None] * self.diag * m[:, None, :] + jax.vmap(jnp.diag)(1.0 - m)
         lower = m[1:, :, None] * self.lower * m[:-1, None, :]
+        return BlockTridiagonal(diag, lower, self.size)
+
+    def congruent(self, t):
+        """T^T A T, where T is the identity but for `t` (m, m) on the first m unknowns
+        (m no more than one block): only the first diagonal block and the block below it change."""
+        m, b = t.shape[0], self.diag.shape[1]
+        full = jnp.eye(b).at[:m, :m].set(t)
+        diag = self.diag.at[0].set(full.T @ self.diag[0] @ full)
+        lower = self.lower.at[0].set(self.lower[0] @ full) if self.lower.shape[0] else self.lower
         return BlockTridiagonal(diag, lower, self.size)
 
     def cholesky(self):

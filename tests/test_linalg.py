@@ -104,6 +104,22 @@ def test_matvec_and_add_diagonal(make, size):
 
 
 @pytest.mark.parametrize("make, size", MATRICES)
+def test_congruent_changes_the_first_unknowns_basis(make, size):
+    # T^T A T with T the identity but for a rotation on unknowns 2 and 3 (the change of node
+    # 1's (u, v) that holds the tether heading, `Objective.step_space`): the block type keeps
+    # its band, and both agree with the dense product.
+    matrix, m = make(size)
+    angle = 0.7
+    t = np.eye(4)
+    t[2:, 2:] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+    full = np.eye(size)
+    full[:4, :4] = t
+    turned = matrix.congruent(jnp.asarray(t))
+    assert type(turned) is type(matrix)
+    np.testing.assert_allclose(np.asarray(turned.to_dense()), full.T @ m @ full, rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("make, size", MATRICES)
 def test_cholesky_solve_matches_dense_solve(make, size):
     matrix, m = make(size)
     factor, ok = matrix.cholesky()
