@@ -34,7 +34,6 @@ from . import _discretisation as disc_mod
 from ._energy import make_problem
 from ._linalg import BlockTridiagonal
 from ._newton import PD_SHIFT, scaling
-from ._objective import tether_mask
 from ._solve import (
     check_initial_nodes,
     entry_options,
@@ -130,7 +129,7 @@ def _forward(options, correction, scene, init, differentiated=False):
     if all(_checks.is_concrete(leaf) for leaf in leaves):
         scene, init = strong_arrays((scene, init))
         raw, result, _ = run_stages(scene, init, options)
-        args = (scene, result.objective, result.grad, result.hessian_full)
+        args = (scene, result.x, result.objective, result.grad, result.hessian_full)
         keyed = {"options": options_without_limits(options)}
         stages = [("envelope_correction", _envelope_correction, keyed, lambda: args)]
         if differentiated:  # the arguments `_equilibrium_energy_bwd` will call it with
@@ -145,7 +144,8 @@ def _forward(options, correction, scene, init, differentiated=False):
         nodes = jax.device_put(np.stack([np.asarray(raw[k]) for k in ("u", "v", "phi")], axis=-1))  # a transfer
     else:
         raw, result = traced_stages(scene, init, options)
-        energy, delta = (_envelope_correction(scene, result.objective, result.grad, result.hessian_full, options)
+        energy, delta = (_envelope_correction(scene, result.x, result.objective, result.grad, result.hessian_full,
+                                              options)
                          if correction else (result.objective, jnp.zeros_like(result.x)))
         nodes = raw_nodes(raw)
     aux = dict(status=raw["status"], converged=raw["converged"], nodes=nodes,
@@ -163,13 +163,17 @@ def strong_arrays(tree):
     return jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf, dtype=jnp.result_type(leaf)), tree)
 
 
-def _envelope_correction(scene, value, grad, hessian_full, options):
-    """(corrected E*, Delta = H^-1 grad_x L) at the inner solver's last iterate, from its
-    value, gradient and Hessian there (a small program: linear algebra only)."""
-    mask = tether_mask(options.nodes, 3)  # E* keeps phi (no twist elimination)
-    factor, ok = _factor(hessian_full.pinned(mask))
-    delta = jnp.where(ok, factor.solve(grad), 0.0)
-    return value - 0.5 * grad @ delta, delta
+def _envelope_correction(scene, x, value, grad, hessian_full, options):
+    """(corrected E*, Delta = H^-1 grad_x L) at the inner solver's last iterate x, from its
+    value, gradient and Hessian there (a small program: linear algebra only). Delta lies in
+    the unknowns Newton stepped in (`Objective.step_space`): where it held the tether heading
+    (the spline on a sphere or a plane), a Delta along the free heading would be the
+    rounding-level eigenvalue's, not the solve's error (1.4e-7 of E* on a sphere rod)."""
+    objective, _ = _objective(scene, x, options)
+    g, hessian, _ = objective.step_space(grad, hessian_full)
+    factor, ok = _factor(hessian)
+    delta = jnp.where(ok, factor.solve(g), 0.0)
+    return value - 0.5 * g @ delta, objective.from_step_space(delta)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))

@@ -321,12 +321,12 @@ def _indefinite_mass_step(mask, start, hessian, g, scale, mass, factor, pd, stop
 
 def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     """One Newton iteration from `state`: evaluate, test, step (or stop at x)."""
-    mask = objective.mask
     max_iterations, rtol, ctol = solver.max_steps, solver.rtol, solver.ctol
     energy_floor = objective.problem.energy_floor
     x, lam = state.x, state.lam
     (f, g_full), hessian_full = objective.derivatives(x, lam)
-    g, hessian = g_full * mask, hessian_full.pinned(mask)  # Objective.value_grad_hessian
+    # The tether pinned (and, with Objective.holds_heading, the heading held): the step's unknowns.
+    g, hessian, mask = objective.step_space(g_full, hessian_full)
     finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
     scale = scaling(hessian)
     if INDEFINITE_SHIFT == "mass":
@@ -386,6 +386,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
 
     slope = g @ step
     curvature_along = step @ hessian.matvec(step)
+    step = objective.from_step_space(step)
     near_minimum = pd & ((0.5 * decrement_sq <= 1e-6 * (jnp.abs(f) + energy_floor))
                          | state.just_updated)
     rounding = 1e-13 * (jnp.abs(f) + energy_floor)
@@ -459,7 +460,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         done=stop,
         status=status,
         f=f,
-        g=g,
+        g=objective.from_step_space(g),
         decrement_sq=jnp.where(pd, decrement_sq, jnp.inf),
         pd=pd,
         min_eigenvalue=jnp.where(stop, scaled_curvature, state.min_eigenvalue),

@@ -51,6 +51,7 @@ class Objective(eqx.Module):
     tether_values: jax.Array  # (3N,) values that masked entries are pinned to
     mask: jax.Array  # (3N,)
     rho: jax.Array  # augmented-Lagrangian weight
+    heading: jax.Array  # (2,) unit chart direction from the tether to node 1's start (`holds_heading`)
     linear_solver: str = eqx.field(static=True)  # "banded" or "dense"
     block_nodes: int = eqx.field(static=True)
 
@@ -67,6 +68,58 @@ class Objective(eqx.Module):
         if not self.constrained:
             return 0
         return self.problem.discretisation.constraint_count(self.problem.nodes)
+
+    @property
+    def holds_heading(self) -> bool:
+        """Whether Newton keeps the tether heading: the spline on an umbilic surface.
+
+        On a sphere or a plane (umbilic everywhere, so b = H a with constant H) rotating the
+        rod about the tether's normal is a symmetry of eq.23a, and the heading at the
+        tether a flat direction of every equilibrium. The spline's discrete energy breaks
+        it below the Hessian's rounding (its smallest scaled eigenvalue there is 1e-15 to
+        5e-12, of either sign), so Newton slides along the orbit with steps its model
+        cannot size, to the iteration limit (benchmarks/README.md, issue 15). Holding the
+        heading picks one rod of the orbit, the start's, and leaves no flat direction. The
+        clamped spline's tangent at the tether is along P_1 - P_0, so the heading is held by
+        node 1's control point staying on the ray from the tether along `heading` (a linear
+        condition: `step_space`). fd2 does not slide there and keeps every unknown free."""
+        return self.problem.surface.umbilic and isinstance(self.problem.discretisation, disc_mod.Spline)
+
+    def _heading_basis(self):
+        """The orthogonal change of node 1's (u, v) to (along the heading, across it), as a
+        matrix on the first two nodes' unknowns."""
+        c = self.components
+        h_u, h_v = self.heading[0], self.heading[1]
+        rotation = jnp.stack([jnp.stack([h_u, -h_v]), jnp.stack([h_v, h_u])])
+        return jnp.eye(2 * c, dtype=self.heading.dtype).at[c:c + 2, c:c + 2].set(rotation)
+
+    def step_space(self, g_full, hessian_full):
+        """(gradient, Hessian, mask) in the unknowns Newton steps in: the tether pinned, and
+        with `holds_heading` node 1's (u, v) turned to (along, across) the heading, the
+        across one pinned too. A step there goes back by `from_step_space`."""
+        if not self.holds_heading:
+            return g_full * self.mask, hessian_full.pinned(self.mask), self.mask
+        basis = self._heading_basis()
+        m = basis.shape[0]
+        mask = self.mask.at[self.components + 1].set(0.0)
+        g = g_full.at[:m].set(basis.T @ g_full[:m]) * mask
+        return g, hessian_full.congruent(basis).pinned(mask), mask
+
+    def from_step_space(self, vector):
+        """A vector of `step_space`'s unknowns in x's."""
+        if not self.holds_heading:
+            return vector
+        basis = self._heading_basis()
+        m = basis.shape[0]
+        return vector.at[:m].set(basis @ vector[:m])
+
+    def _keep_heading(self, y):
+        """y with node 1's (u, v) put back on the tether's ray (a retraction moves it off
+        at second order)."""
+        c = self.components
+        tether = self.tether_values[:2]
+        along = (y[c:c + 2] - tether) @ self.heading
+        return y.at[c:c + 2].set(tether + along * self.heading)
 
     def nodes(self, x):
         # Pinned entries always come from tether_values, so no solver can move the tether.
@@ -190,7 +243,8 @@ class Objective(eqx.Module):
         if not disc.banded:  # collocation: every node moves every sample, nothing to march along
             return x + step
         if isinstance(disc, disc_mod.Spline):
-            return self._retract_spline(x, step)
+            retracted = self._retract_spline(x, step)
+            return self._keep_heading(retracted) if self.holds_heading else retracted
         if self.problem.surface.atlas:  # each edge in its second node's chart, as fd2 evaluates it (issue 16)
             return _atlas.retract(self, x, step)
         n, c = self.problem.nodes, self.components
@@ -320,5 +374,9 @@ def make_objective(problem, x0, *, rho, linear_solver, block_nodes):
     components = 2 if problem.twist_eliminated else 3
     x0 = x0.reshape(n, -1)[:, :components]
     mask = tether_mask(n, components)
-    pinned = x0.at[0, :2].set(_atlas.pinned_tether(problem, x0)).reshape(-1)
-    return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), linear_solver, block_nodes)
+    tether = _atlas.pinned_tether(problem, x0)
+    pinned = x0.at[0, :2].set(tether).reshape(-1)
+    towards = x0[1, :2] - tether
+    length = jnp.linalg.norm(towards)
+    heading = jnp.where(length > 0, towards / jnp.where(length > 0, length, 1.0), jnp.array([1.0, 0.0]))
+    return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), heading, linear_solver, block_nodes)

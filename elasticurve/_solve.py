@@ -136,7 +136,8 @@ class Solution(eqx.Module):
         surface that the discrete energy breaks only at its truncation error (README,
         Discretisations): on random sphere and plane rods the spline stopped so with
         |lambda_min| from 6e-14 to 6e-12 at 64 nodes (benchmarks/results/
-        random_scenes_spline.md)."""
+        random_scenes_spline_free_heading.md) until it held the tether heading on umbilic
+        surfaces."""
         if np.ndim(self.status) or self.method != "newton" or int(self.status) != _status.MAX_ITERATIONS:
             return False
         level = max(PD_SHIFT, FLAT_FACTOR * float(self.u.shape[-1]) ** -4)
@@ -175,16 +176,18 @@ class Solution(eqx.Module):
 # N nodes is ~N^-4 relative, 6e-8 at 64 nodes).
 FLAT_FACTOR = 1e-3
 # Appended then to the iteration limit's message. Measured on random scenes at 64 nodes
-# (benchmarks/results/random_scenes_spline.md): the spline stopped so on 5 of 7 sphere rods
-# and one plane rod, 7e-9 to 1.7e-5 from Chebyshev's energy; fd2 converged on all six in
-# 4-37 iterations.
+# (benchmarks/results/random_scenes_spline_free_heading.md): before the spline held the tether heading on
+# umbilic surfaces (`Objective.holds_heading`) it stopped so on 5 of 7 sphere rods and one
+# plane rod, 7e-9 to 1.7e-5 from Chebyshev's energy; fd2 converged on all six in 4-37
+# iterations. Chebyshev still can (its heading involves every node).
 FLAT_DIRECTION_NOTE = (
     "; the Hessian's smallest scaled eigenvalue, {eigenvalue:.1e}, is nearly zero. If the surface has "
     "a symmetry that moves the rod with its tether fixed (rotation about the tether on a sphere or a "
     "plane), the discretisation breaks it only at its truncation error, and Newton slides slowly along "
-    "it (the spline and Chebyshev on spheres: hundreds of iterations while the energy changes in its "
-    "6th or 7th digit; predicted remaining decrease {error:.1e}); fd2 converges on such scenes in a "
-    "few iterations")
+    "it (Chebyshev on spheres: hundreds of iterations while the energy changes in its 6th or 7th digit; "
+    "predicted remaining decrease {error:.1e}). fd2 converges on such scenes in a few iterations, and "
+    "the spline holds the tether heading on a surface declared umbilic (ec.Surface(..., umbilic=True), "
+    "as the built-in sphere and plane are) and so converges there too")
 
 # Solves of a rod on a surface with an atlas, re-charted between them (`minimise`).
 MAX_CHART_PASSES = 3

@@ -303,18 +303,43 @@ def test_a_chebyshev_curve_next_to_the_pole_lies_in_the_best_chart():
     assert not near.slides_along_a_flat_direction
 
 
-@pytest.mark.slow  # a spline program on the sphere (~10 s of compiling)
-def test_a_spline_rod_sliding_along_the_spheres_rotation_says_so():
-    """Rotation about the tether is a symmetry of the sphere that the spline breaks only at
-    its truncation error: Newton slides along it to the iteration limit, and the message
-    says why; fd2 converges on the same scene."""
+@pytest.mark.slow  # spline programs on the sphere at two node counts (~20 s of compiling)
+def test_a_spline_rod_on_the_sphere_holds_its_heading_and_converges_at_fourth_order():
+    """Rotation about the tether is a symmetry of the sphere that the spline's energy breaks
+    only below the Hessian's rounding; Newton slid along it to the iteration limit (200
+    iterations, status 1, on this scene). Holding the tether heading on an umbilic surface
+    (`Objective.holds_heading`) leaves no flat direction: the solve converges in a few
+    iterations, a continuation from its nodes does not move them, and E* converges at
+    fourth order to Chebyshev's, which is the same at every tether and heading."""
     scene = sphere_rod((0.5, 0.0), heading=1.0)
-    spline = ec.solve(scene, nodes=64, discretisation="spline", warn=False)
-    assert int(spline.status) == 1 and spline.slides_along_a_flat_direction
-    assert "nearly zero" in spline.message
+    limit = ec.solve(sphere_rod((1.0, 0.0)), nodes=16, discretisation="chebyshev")
+    assert bool(limit.converged), limit.message
+    errors = []
+    for nodes in (32, 64):
+        spline = ec.solve(scene, nodes=nodes, discretisation="spline")
+        assert bool(spline.converged) and int(spline.iterations) <= 20, spline.message
+        errors.append(abs(float(spline.energy) - float(limit.energy)) / float(limit.energy))
+    # Measured: 2.7e-5 and 1.3e-6 of an E* of 1.2e-6 (order 4.4; 7.1e-8 at 128 nodes).
+    assert errors[1] < 5e-6
+    assert math.log2(errors[0] / errors[1]) > 3.8, errors
+    again = ec.solve(scene, nodes=64, discretisation="spline", init=spline.nodes)
+    assert bool(again.converged) and int(again.iterations) <= 2, again.message
+    np.testing.assert_allclose(np.asarray(again.nodes), np.asarray(spline.nodes), rtol=0, atol=1e-9)
     fd2 = ec.solve(scene, nodes=64)
     assert bool(fd2.converged), fd2.message
     assert float(spline.energy) == pytest.approx(float(fd2.energy), rel=1e-3)
+    # E*'s correction and gradient work in the same unknowns: with Delta along the free
+    # heading the correction moved E* by 1.4e-7 of itself and dE*/dkappa was 3e-6 off.
+    import jax
+
+    def estar(kappa):
+        return ec.equilibrium_energy(scene.replace(reference=ec.ReferenceCurve(kappa=kappa, tau=0.1)), nodes=64,
+                                     discretisation="spline")
+
+    assert float(estar(1.2)) == pytest.approx(float(spline.energy), rel=1e-11)
+    step = 1e-4
+    central = (float(estar(1.2 + step)) - float(estar(1.2 - step))) / (2 * step)
+    assert float(jax.grad(estar)(1.2)) == pytest.approx(central, rel=1e-7)
 
 
 @pytest.mark.slow  # an ellipsoid chebyshev program, E*, its gradient and the tether model (~15 s)

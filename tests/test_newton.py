@@ -7,6 +7,8 @@ let a solve be stepped from Python, paused and resumed with exactly the steps of
 and L-BFGS (preconditioned, and plain) must reach the minimum Newton finds.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -75,6 +77,46 @@ def orthogonal(n, seed):
 
 
 EIGENVALUES = np.array([-0.5, 0.1, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+
+
+def test_holding_the_heading_moves_node_one_along_its_ray_only():
+    # Objective.step_space: the spline on a sphere (umbilic) steps with node 1's move across
+    # the tether heading pinned; the step is the quadratic model's minimum over the steps that
+    # keep node 1 on its ray. fd2 on the sphere, and the spline on a cylinder, keep all free.
+    def objective(surface, discretisation, build=build_objective):
+        scene = ec.Scene(surface, ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1), tether=(0.5, 0.0),
+                         heading=1.0)
+        return build(scene, _solve.make_options(8, "newton", discretisation, scene=scene, linear_solver="dense"))
+
+    held = objective(ec.surfaces.sphere(), "spline")
+    assert held.holds_heading
+    traced = functools.partial(eqx.filter_eval_shape, build_objective)  # the choice is static: no compile
+    assert not objective(ec.surfaces.sphere(), "fd2", traced).holds_heading
+    assert not objective(ec.surfaces.cylinder(), "spline", traced).holds_heading
+    c = held.components
+    heading = np.asarray(held.heading)
+    start_direction = np.asarray(held.tether_values[c:c + 2] - held.tether_values[:2])
+    np.testing.assert_allclose(heading, start_direction / np.linalg.norm(start_direction), atol=1e-15)
+    size = held.mask.shape[0]
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(size, size))
+    matrix = a @ a.T + size * np.eye(size)
+    g = rng.normal(size=size)
+    g_step, h_step, mask = held.step_space(jnp.asarray(g), Dense(jnp.asarray(matrix)))
+    assert float(mask[c + 1]) == 0.0 and float(jnp.sum(mask)) == size - 3
+    step = np.asarray(held.from_step_space(-h_step.cholesky()[0].solve(g_step)))
+    move = step[c:c + 2]
+    assert np.linalg.norm(move) > 1e-3
+    assert abs(move[0] * heading[1] - move[1] * heading[0]) < 1e-14 * np.linalg.norm(move)
+    assert np.all(step[:2] == 0.0)
+
+    def model(d):
+        return g @ d + 0.5 * d @ matrix @ d
+
+    for _ in range(5):  # any other step that keeps node 1 on its ray models higher
+        other = rng.normal(size=size) * np.asarray(held.mask)
+        other[c:c + 2] = rng.normal() * heading
+        assert model(step + 1e-3 * other) > model(step)
 
 
 def test_damped_factor_and_leftmost_direction_on_an_indefinite_matrix():
