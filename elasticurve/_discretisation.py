@@ -187,6 +187,11 @@ class Chebyshev:
     def unknowns_from_values(self, values, length):
         return values
 
+    def start_tangent_weights(self, n):
+        """(N,) weights whose sum with the unknowns is along the curve's tangent at s = 0:
+        row 0 of the differentiation matrix (every node enters)."""
+        return _chebyshev_unit_matrix(n)[0]
+
     def node_derivatives(self, w, length):
         diff = jnp.asarray(_chebyshev_unit_matrix(w.shape[0])) / length
         dw = diff @ w
@@ -413,6 +418,11 @@ class Spline:
         n = unknowns.shape[0]
         rows, first = self._rows(n, self._unit_nodes(n), 0)
         return _apply_rows(rows[0], first, unknowns)
+
+    def start_tangent_weights(self, n):
+        """(N,) weights whose sum with the unknowns is along the curve's tangent at s = 0:
+        a clamped spline leaves its first control point towards the second."""
+        return np.concatenate([[-1.0, 1.0], np.zeros(n - 2)])
 
     def unknowns_from_values(self, values, length):
         """Control points (N, C) of the spline through `values` (N, C) at the nodes: the

@@ -18,6 +18,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _atlas, _edge_march, _energy, _spline_hessian
 from . import _discretisation as disc_mod
@@ -51,7 +52,7 @@ class Objective(eqx.Module):
     tether_values: jax.Array  # (3N,) values that masked entries are pinned to
     mask: jax.Array  # (3N,)
     rho: jax.Array  # augmented-Lagrangian weight
-    heading: jax.Array  # (2,) unit chart direction from the tether to node 1's start (`holds_heading`)
+    heading: jax.Array  # (2,) unit chart direction of the start's tangent at the tether (`holds_heading`)
     linear_solver: str = eqx.field(static=True)  # "banded" or "dense"
     block_nodes: int = eqx.field(static=True)
 
@@ -71,32 +72,50 @@ class Objective(eqx.Module):
 
     @property
     def holds_heading(self) -> bool:
-        """Whether Newton keeps the tether heading: the spline on an umbilic surface.
+        """Whether Newton keeps the tether heading: the spline or Chebyshev on an umbilic
+        surface.
 
         On a sphere or a plane (umbilic everywhere, so b = H a with constant H) rotating the
         rod about the tether's normal is a symmetry of eq.23a, and the heading at the
-        tether a flat direction of every equilibrium. The spline's discrete energy breaks
-        it below the Hessian's rounding (its smallest scaled eigenvalue there is 1e-15 to
-        5e-12, of either sign), so Newton slides along the orbit with steps its model
-        cannot size, to the iteration limit (benchmarks/README.md, issue 15). Holding the
-        heading picks one rod of the orbit, the start's, and leaves no flat direction. The
-        clamped spline's tangent at the tether is along P_1 - P_0, so the heading is held by
-        node 1's control point staying on the ray from the tether along `heading` (a linear
-        condition: `step_space`). fd2 does not slide there and keeps every unknown free."""
-        return self.problem.surface.umbilic and isinstance(self.problem.discretisation, disc_mod.Spline)
+        tether a flat direction of every equilibrium. The spline's and Chebyshev's discrete
+        energies break it below the Hessian's rounding (the spline's smallest scaled
+        eigenvalue there is 1e-15 to 5e-12, of either sign), so Newton slides along the
+        orbit with steps its model cannot size, to the iteration limit (benchmarks/README.md,
+        issue 15). Holding the heading picks one rod of the orbit, the start's, and leaves
+        no flat direction. The tangent at the tether is a fixed sum of the unknowns
+        (`start_tangent_weights`: P_1 - P_0 for the clamped spline, row 0 of the
+        differentiation matrix for Chebyshev), so the heading is held by one linear
+        condition on the steps (`step_space`). fd2 does not slide there and keeps every
+        unknown free."""
+        disc = self.problem.discretisation
+        return self.problem.surface.umbilic and isinstance(disc, (disc_mod.Spline, disc_mod.Chebyshev))
+
+    def _heading_normal(self):
+        """The unit normal c of the steps' condition c . step = 0 (the tangent at the tether
+        keeps its direction `heading`), on the first m unknowns that enter it, m a multiple
+        of the components (two nodes for the spline, all for Chebyshev)."""
+        weights = self.problem.discretisation.start_tangent_weights(self.problem.nodes)
+        used = int(np.flatnonzero(weights)[-1]) + 1
+        weights = jnp.asarray(weights[:used]).at[0].set(0.0)  # the tether does not move
+        across = jnp.stack([-self.heading[1], self.heading[0]])
+        normal = jnp.zeros((used, self.components)).at[:, :2].set(weights[:, None] * across[None, :]).reshape(-1)
+        return normal / jnp.linalg.norm(normal)
 
     def _heading_basis(self):
-        """The orthogonal change of node 1's (u, v) to (along the heading, across it), as a
-        matrix on the first two nodes' unknowns."""
-        c = self.components
-        h_u, h_v = self.heading[0], self.heading[1]
-        rotation = jnp.stack([jnp.stack([h_u, -h_v]), jnp.stack([h_v, h_u])])
-        return jnp.eye(2 * c, dtype=self.heading.dtype).at[c:c + 2, c:c + 2].set(rotation)
+        """The Householder reflection T of the first m unknowns that swaps node 1's v with the
+        condition's normal: in T's coordinates the condition pins that one unknown. It is
+        the identity on the tether's and every phi entry."""
+        normal = self._heading_normal()
+        m = normal.shape[0]
+        pinned = jnp.zeros(m).at[self.components + 1].set(1.0)
+        mirror = normal - pinned
+        size = mirror @ mirror
+        return jnp.eye(m) - 2.0 * jnp.outer(mirror, mirror) / jnp.where(size > 0, size, 1.0)
 
     def step_space(self, g_full, hessian_full):
         """(gradient, Hessian, mask) in the unknowns Newton steps in: the tether pinned, and
-        with `holds_heading` node 1's (u, v) turned to (along, across) the heading, the
-        across one pinned too. A step there goes back by `from_step_space`."""
+        with `holds_heading` the first unknowns reflected so that one of them is along the
+        heading condition's normal, pinned too. A step there goes back by `from_step_space`."""
         if not self.holds_heading:
             return g_full * self.mask, hessian_full.pinned(self.mask), self.mask
         basis = self._heading_basis()
@@ -113,13 +132,12 @@ class Objective(eqx.Module):
         m = basis.shape[0]
         return vector.at[:m].set(basis @ vector[:m])
 
-    def _keep_heading(self, y):
-        """y with node 1's (u, v) put back on the tether's ray (a retraction moves it off
-        at second order)."""
-        c = self.components
-        tether = self.tether_values[:2]
-        along = (y[c:c + 2] - tether) @ self.heading
-        return y.at[c:c + 2].set(tether + along * self.heading)
+    def _keep_heading(self, x, y):
+        """y projected onto the steps from x that hold the heading (a retraction leaves it at
+        second order)."""
+        normal = self._heading_normal()
+        m = normal.shape[0]
+        return y.at[:m].add(-normal * (normal @ (y[:m] - x[:m])))
 
     def nodes(self, x):
         # Pinned entries always come from tether_values, so no solver can move the tether.
@@ -244,7 +262,7 @@ class Objective(eqx.Module):
             return x + step
         if isinstance(disc, disc_mod.Spline):
             retracted = self._retract_spline(x, step)
-            return self._keep_heading(retracted) if self.holds_heading else retracted
+            return self._keep_heading(x, retracted) if self.holds_heading else retracted
         if self.problem.surface.atlas:  # each edge in its second node's chart, as fd2 evaluates it (issue 16)
             return _atlas.retract(self, x, step)
         n, c = self.problem.nodes, self.components
@@ -283,8 +301,6 @@ class Objective(eqx.Module):
         r is O(step^2), so the change is second order and Newton's quadratic convergence is
         kept.
         """
-        import numpy as np
-
         from . import _spline_hessian
 
         problem = self.problem
@@ -375,8 +391,13 @@ def make_objective(problem, x0, *, rho, linear_solver, block_nodes):
     x0 = x0.reshape(n, -1)[:, :components]
     mask = tether_mask(n, components)
     tether = _atlas.pinned_tether(problem, x0)
-    pinned = x0.at[0, :2].set(tether).reshape(-1)
-    towards = x0[1, :2] - tether
-    length = jnp.linalg.norm(towards)
-    heading = jnp.where(length > 0, towards / jnp.where(length > 0, length, 1.0), jnp.array([1.0, 0.0]))
+    pinned = x0.at[0, :2].set(tether)
+    if hasattr(problem.discretisation, "start_tangent_weights"):  # the start's heading, in the chart
+        weights = jnp.asarray(problem.discretisation.start_tangent_weights(n))
+        tangent = weights @ pinned[:, :2]
+    else:
+        tangent = jnp.array([1.0, 0.0])
+    size = jnp.linalg.norm(tangent)
+    heading = jnp.where(size > 0, tangent / jnp.where(size > 0, size, 1.0), jnp.array([1.0, 0.0]))
+    pinned = pinned.reshape(-1)
     return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), heading, linear_solver, block_nodes)

@@ -79,24 +79,29 @@ def orthogonal(n, seed):
 EIGENVALUES = np.array([-0.5, 0.1, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
 
 
-def test_holding_the_heading_moves_node_one_along_its_ray_only():
-    # Objective.step_space: the spline on a sphere (umbilic) steps with node 1's move across
-    # the tether heading pinned; the step is the quadratic model's minimum over the steps that
-    # keep node 1 on its ray. fd2 on the sphere, and the spline on a cylinder, keep all free.
-    def objective(surface, discretisation, build=build_objective):
+# The Chebyshev case is slow (6 s of compiling); test_atlas's Chebyshev rods next to the
+# sphere's pole hold the heading in the default suite.
+@pytest.mark.parametrize("discretisation", ["spline", pytest.param("chebyshev", marks=pytest.mark.slow)])
+def test_holding_the_heading_keeps_the_tangent_at_the_tether(discretisation):
+    # Objective.step_space on a sphere (umbilic): the step changes the tangent at the tether,
+    # sum_j weights_j step_j, only along the heading (for the spline: node 1 moves along its
+    # ray), and it is the quadratic model's minimum over the steps that do so. fd2 on the
+    # sphere, and the spline on a cylinder, keep every unknown free.
+    def objective(surface, name, build=build_objective):
         scene = ec.Scene(surface, ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1), tether=(0.5, 0.0),
                          heading=1.0)
-        return build(scene, _solve.make_options(8, "newton", discretisation, scene=scene, linear_solver="dense"))
+        return build(scene, _solve.make_options(8, "newton", name, scene=scene, linear_solver="dense"))
 
-    held = objective(ec.surfaces.sphere(), "spline")
+    held = objective(ec.surfaces.sphere(), discretisation)
     assert held.holds_heading
     traced = functools.partial(eqx.filter_eval_shape, build_objective)  # the choice is static: no compile
     assert not objective(ec.surfaces.sphere(), "fd2", traced).holds_heading
-    assert not objective(ec.surfaces.cylinder(), "spline", traced).holds_heading
-    c = held.components
+    assert not objective(ec.surfaces.cylinder(), discretisation, traced).holds_heading
+    c, n = held.components, held.problem.nodes
+    weights = held.problem.discretisation.start_tangent_weights(n)
     heading = np.asarray(held.heading)
-    start_direction = np.asarray(held.tether_values[c:c + 2] - held.tether_values[:2])
-    np.testing.assert_allclose(heading, start_direction / np.linalg.norm(start_direction), atol=1e-15)
+    start_tangent = weights @ np.asarray(held.tether_values).reshape(n, c)[:, :2]
+    np.testing.assert_allclose(heading, start_tangent / np.linalg.norm(start_tangent), atol=1e-14)
     size = held.mask.shape[0]
     rng = np.random.default_rng(3)
     a = rng.normal(size=(size, size))
@@ -105,17 +110,20 @@ def test_holding_the_heading_moves_node_one_along_its_ray_only():
     g_step, h_step, mask = held.step_space(jnp.asarray(g), Dense(jnp.asarray(matrix)))
     assert float(mask[c + 1]) == 0.0 and float(jnp.sum(mask)) == size - 3
     step = np.asarray(held.from_step_space(-h_step.cholesky()[0].solve(g_step)))
-    move = step[c:c + 2]
-    assert np.linalg.norm(move) > 1e-3
-    assert abs(move[0] * heading[1] - move[1] * heading[0]) < 1e-14 * np.linalg.norm(move)
+    turn = weights @ step.reshape(n, c)[:, :2]
+    assert np.linalg.norm(turn) > 1e-3
+    assert abs(turn[0] * heading[1] - turn[1] * heading[0]) < 1e-13 * np.linalg.norm(turn)
     assert np.all(step[:2] == 0.0)
 
     def model(d):
         return g @ d + 0.5 * d @ matrix @ d
 
-    for _ in range(5):  # any other step that keeps node 1 on its ray models higher
+    across = np.zeros((n, c))
+    across[:, :2] = weights[:, None] * np.array([-heading[1], heading[0]])[None, :]
+    across = across.reshape(-1) * np.asarray(held.mask)
+    for _ in range(5):  # any other step that keeps the heading models higher
         other = rng.normal(size=size) * np.asarray(held.mask)
-        other[c:c + 2] = rng.normal() * heading
+        other -= across * (across @ other) / (across @ across)
         assert model(step + 1e-3 * other) > model(step)
 
 
