@@ -34,6 +34,7 @@ from . import _discretisation as disc_mod
 from ._energy import make_problem
 from ._linalg import BlockTridiagonal
 from ._newton import PD_SHIFT, scaling
+from ._objective import holds_heading, tether_mask
 from ._solve import (
     check_initial_nodes,
     entry_options,
@@ -169,6 +170,13 @@ def _envelope_correction(scene, x, value, grad, hessian_full, options):
     the unknowns Newton stepped in (`Objective.step_space`): where it held the tether heading
     (the spline on a sphere or a plane), a Delta along the free heading would be the
     rounding-level eigenvalue's, not the solve's error (1.4e-7 of E* on a sphere rod)."""
+    if not holds_heading(scene.surface, disc_mod.get(options.discretisation)):
+        # The tether alone is pinned: no objective to build (its tracing is 104 of the
+        # default scene's E* program's equations).
+        mask = tether_mask(options.nodes, 3)  # E* keeps phi (no twist elimination)
+        factor, ok = _factor(hessian_full.pinned(mask))
+        delta = jnp.where(ok, factor.solve(grad), 0.0)
+        return value - 0.5 * grad @ delta, delta
     objective, _ = _objective(scene, x, options)
     g, hessian, _ = objective.step_space(grad, hessian_full)
     factor, ok = _factor(hessian)

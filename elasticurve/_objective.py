@@ -87,8 +87,7 @@ class Objective(eqx.Module):
         differentiation matrix for Chebyshev), so the heading is held by one linear
         condition on the steps (`step_space`). fd2 does not slide there and keeps every
         unknown free."""
-        disc = self.problem.discretisation
-        return self.problem.surface.umbilic and isinstance(disc, (disc_mod.Spline, disc_mod.Chebyshev))
+        return holds_heading(self.problem.surface, self.problem.discretisation)
 
     def _heading_normal(self):
         """The unit normal c of the steps' condition c . step = 0 (the tangent at the tether
@@ -367,6 +366,11 @@ class Objective(eqx.Module):
         return lam + self.rho * c
 
 
+def holds_heading(surface, discretisation) -> bool:
+    """`Objective.holds_heading` from the surface and the discretisation alone (static)."""
+    return surface.umbilic and isinstance(discretisation, (disc_mod.Spline, disc_mod.Chebyshev))
+
+
 # Augmented-Lagrangian weight, relative to the bending energy scale of the scene. The
 # multiplier error shrinks by ~ bending / (rho + bending) per update, so a weight 1e3
 # times the bending scale converges the constraint in a few updates, and because it
@@ -392,12 +396,11 @@ def make_objective(problem, x0, *, rho, linear_solver, block_nodes):
     mask = tether_mask(n, components)
     tether = _atlas.pinned_tether(problem, x0)
     pinned = x0.at[0, :2].set(tether)
-    if hasattr(problem.discretisation, "start_tangent_weights"):  # the start's heading, in the chart
-        weights = jnp.asarray(problem.discretisation.start_tangent_weights(n))
-        tangent = weights @ pinned[:, :2]
-    else:
-        tangent = jnp.array([1.0, 0.0])
-    size = jnp.linalg.norm(tangent)
-    heading = jnp.where(size > 0, tangent / jnp.where(size > 0, size, 1.0), jnp.array([1.0, 0.0]))
+    heading = np.zeros(2)  # read only where the heading is held
+    if holds_heading(problem.surface, problem.discretisation):  # the start's, in the curve's chart
+        tangent = jnp.asarray(problem.discretisation.start_tangent_weights(n)) @ pinned[:, :2]
+        size = jnp.linalg.norm(tangent)
+        heading = jnp.where(size > 0, tangent / jnp.where(size > 0, size, 1.0), jnp.array([1.0, 0.0]))
     pinned = pinned.reshape(-1)
-    return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), heading, linear_solver, block_nodes)
+    return Objective(problem, pinned, mask, jnp.asarray(rho, dtype=float), jnp.asarray(heading), linear_solver,
+                     block_nodes)
