@@ -176,18 +176,18 @@ class Solution(eqx.Module):
 # N nodes is ~N^-4 relative, 6e-8 at 64 nodes).
 FLAT_FACTOR = 1e-3
 # Appended then to the iteration limit's message. Measured on random scenes at 64 nodes
-# (benchmarks/results/random_scenes_spline_free_heading.md): before the spline held the tether heading on
-# umbilic surfaces (`Objective.holds_heading`) it stopped so on 5 of 7 sphere rods and one
-# plane rod, 7e-9 to 1.7e-5 from Chebyshev's energy; fd2 converged on all six in 4-37
-# iterations. Chebyshev still can (its heading involves every node).
+# (benchmarks/results/random_scenes_spline_free_heading.md): before the spline and Chebyshev
+# held the tether heading on umbilic surfaces (`Objective.holds_heading`) the spline stopped so
+# on 5 of 7 sphere rods and one plane rod, 7e-9 to 1.7e-5 from Chebyshev's energy; fd2
+# converged on all six in 4-37 iterations. A sphere not declared umbilic still can.
 FLAT_DIRECTION_NOTE = (
     "; the Hessian's smallest scaled eigenvalue, {eigenvalue:.1e}, is nearly zero. If the surface has "
     "a symmetry that moves the rod with its tether fixed (rotation about the tether on a sphere or a "
     "plane), the discretisation breaks it only at its truncation error, and Newton slides slowly along "
-    "it (Chebyshev on spheres: hundreds of iterations while the energy changes in its 6th or 7th digit; "
-    "predicted remaining decrease {error:.1e}). fd2 converges on such scenes in a few iterations, and "
-    "the spline holds the tether heading on a surface declared umbilic (ec.Surface(..., umbilic=True), "
-    "as the built-in sphere and plane are) and so converges there too")
+    "it (the spline and Chebyshev on spheres: hundreds of iterations while the energy changes in its "
+    "6th or 7th digit; predicted remaining decrease {error:.1e}). fd2 converges on such scenes in a few "
+    "iterations, and the spline and Chebyshev hold the tether heading on a surface declared umbilic "
+    "(ec.Surface(..., umbilic=True), as the built-in sphere and plane are) and so converge there too")
 
 # Solves of a rod on a surface with an atlas, re-charted between them (`minimise`).
 MAX_CHART_PASSES = 3
