@@ -168,7 +168,7 @@ def _envelope_correction(scene, x, value, grad, hessian_full, options):
     """(corrected E*, Delta = H^-1 grad_x L) at the inner solver's last iterate x, from its
     value, gradient and Hessian there (a small program: linear algebra only). Delta lies in
     the unknowns Newton stepped in (`Objective.step_space`): where it held the tether heading
-    (the spline on a sphere or a plane), a Delta along the free heading would be the
+    (the spline or Chebyshev on a sphere or a plane), a Delta along the free heading would be the
     rounding-level eigenvalue's, not the solve's error (1.4e-7 of E* on a sphere rod)."""
     if not holds_heading(scene.surface, disc_mod.get(options.discretisation)):
         # The tether alone is pinned: no objective to build (its tracing is 104 of the

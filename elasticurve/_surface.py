@@ -258,7 +258,9 @@ class Surface(eqx.Module):
             alone in closed form, for callers that need no curvature (the retraction, the
             chart qualities); without it the metric comes from `closed_form` or autodiff.
         umbilic: declare that every point is umbilic (b = H a: spheres and planes), so the
-            solver takes k_N = H and tau_g = 0 without computing them.
+            solver takes k_N = H and tau_g = 0 without computing them. Rotating a rod about
+            its tether is then a symmetry, and the spline and Chebyshev hold the tether
+            heading (`Objective.holds_heading`), where they would otherwise slide along it.
         inverse: with `charts`: `inverse(x, y, z, **params) -> (u, v)`, the coordinates of
             a point in this (the primary) chart; the same contract as `Chart.inverse`.
         charts: further `Chart`s. Then each node of a curve (fd2) lives in its own chart:
