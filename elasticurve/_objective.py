@@ -366,9 +366,15 @@ class Objective(eqx.Module):
         return lam + self.rho * c
 
 
+# Whether the spline and Chebyshev hold the tether heading on umbilic surfaces (read at trace
+# time; False only for benchmarks/held_heading.py's free-heading runs, in a cache directory of
+# their own).
+HOLD_HEADING = True
+
+
 def holds_heading(surface, discretisation) -> bool:
     """`Objective.holds_heading` from the surface and the discretisation alone (static)."""
-    return surface.umbilic and isinstance(discretisation, (disc_mod.Spline, disc_mod.Chebyshev))
+    return HOLD_HEADING and surface.umbilic and isinstance(discretisation, (disc_mod.Spline, disc_mod.Chebyshev))
 
 
 # Augmented-Lagrangian weight, relative to the bending energy scale of the scene. The
