@@ -79,37 +79,49 @@ def orthogonal(n, seed):
 EIGENVALUES = np.array([-0.5, 0.1, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
 
 
-# The Chebyshev case is slow (6 s of compiling); test_atlas's Chebyshev rods next to the
-# sphere's pole hold the heading in the default suite.
-@pytest.mark.parametrize("discretisation", ["spline", pytest.param("chebyshev", marks=pytest.mark.slow)])
+@eqx.filter_jit
+def held_step(scene, options, nodes, g, matrix):
+    """The objective from node values (a smooth curve, not the solve's start: its program is
+    a quarter of the size), its step-space mask, and the Newton step of the quadratic model
+    (g, matrix) taken in its step space and carried back."""
+    objective = _solve.objective_of_charted(_solve.problem_of(scene, options), nodes, options)
+    g_step, h_step, mask = objective.step_space(g, Dense(matrix))
+    return objective, mask, objective.from_step_space(-h_step.cholesky()[0].solve(g_step))
+
+
+@pytest.mark.parametrize("discretisation", ["spline", "chebyshev"])
 def test_holding_the_heading_keeps_the_tangent_at_the_tether(discretisation):
     # Objective.step_space on a sphere (umbilic): the step changes the tangent at the tether,
     # sum_j weights_j step_j, only along the heading (for the spline: node 1 moves along its
     # ray), and it is the quadratic model's minimum over the steps that do so. fd2 on the
     # sphere, and the spline on a cylinder, keep every unknown free.
-    def objective(surface, name, build=build_objective):
-        scene = ec.Scene(surface, ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1), tether=(0.5, 0.0),
-                         heading=1.0)
-        return build(scene, _solve.make_options(8, "newton", name, scene=scene, linear_solver="dense"))
-
-    held = objective(ec.surfaces.sphere(), discretisation)
-    assert held.holds_heading
-    traced = functools.partial(eqx.filter_eval_shape, build_objective)  # the choice is static: no compile
-    assert not objective(ec.surfaces.sphere(), "fd2", traced).holds_heading
-    assert not objective(ec.surfaces.cylinder(), discretisation, traced).holds_heading
-    c, n = held.components, held.problem.nodes
-    weights = held.problem.discretisation.start_tangent_weights(n)
-    heading = np.asarray(held.heading)
-    start_tangent = weights @ np.asarray(held.tether_values).reshape(n, c)[:, :2]
-    np.testing.assert_allclose(heading, start_tangent / np.linalg.norm(start_tangent), atol=1e-14)
-    size = held.mask.shape[0]
+    n = 8
+    s = np.linspace(0.0, 1.0, n)
+    nodes = jnp.asarray(np.stack([0.5 + 0.3 * s * np.cos(0.7) + 0.05 * s**2, 0.3 * s * np.sin(0.7), 0.1 * s], axis=1))
+    size = 3 * n
     rng = np.random.default_rng(3)
     a = rng.normal(size=(size, size))
     matrix = a @ a.T + size * np.eye(size)
     g = rng.normal(size=size)
-    g_step, h_step, mask = held.step_space(jnp.asarray(g), Dense(jnp.asarray(matrix)))
+
+    def run(surface, name, call=held_step):
+        scene = ec.Scene(surface, ec.ReferenceCurve(kappa=1.2, tau=0.1), ec.Rod(gamma=0.1), tether=(0.5, 0.0),
+                         heading=1.0)
+        options = _solve.make_options(n, "newton", name, scene=scene, linear_solver="dense")
+        return call(scene, options, nodes, jnp.asarray(g), jnp.asarray(matrix))
+
+    held, mask, step = run(ec.surfaces.sphere(), discretisation)
+    assert held.holds_heading and held.components == 3
+    traced = functools.partial(eqx.filter_eval_shape, held_step)  # the choice is static: no compile
+    assert not run(ec.surfaces.sphere(), "fd2", traced)[0].holds_heading
+    assert not run(ec.surfaces.cylinder(), discretisation, traced)[0].holds_heading
+    c = held.components
+    weights = held.problem.discretisation.start_tangent_weights(n)
+    heading = np.asarray(held.heading)
+    start_tangent = weights @ np.asarray(held.tether_values).reshape(n, c)[:, :2]
+    np.testing.assert_allclose(heading, start_tangent / np.linalg.norm(start_tangent), atol=1e-14)
     assert float(mask[c + 1]) == 0.0 and float(jnp.sum(mask)) == size - 3
-    step = np.asarray(held.from_step_space(-h_step.cholesky()[0].solve(g_step)))
+    step = np.asarray(step)
     turn = weights @ step.reshape(n, c)[:, :2]
     assert np.linalg.norm(turn) > 1e-3
     assert abs(turn[0] * heading[1] - turn[1] * heading[0]) < 1e-13 * np.linalg.norm(turn)
