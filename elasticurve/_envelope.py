@@ -170,18 +170,16 @@ def _envelope_correction(scene, x, value, grad, hessian_full, options):
     the unknowns Newton stepped in (`Objective.step_space`): where it held the tether heading
     (the spline or Chebyshev on a sphere or a plane), a Delta along the free heading would be the
     rounding-level eigenvalue's, not the solve's error (1.4e-7 of E* on a sphere rod)."""
-    if not holds_heading(scene.surface, disc_mod.get(options.discretisation)):
-        # The tether alone is pinned: no objective to build (its tracing is 104 of the
-        # default scene's E* program's equations).
-        mask = tether_mask(options.nodes, 3)  # E* keeps phi (no twist elimination)
-        factor, ok = _factor(hessian_full.pinned(mask))
-        delta = jnp.where(ok, factor.solve(grad), 0.0)
-        return value - 0.5 * grad @ delta, delta
-    objective, _ = _objective(scene, x, options)
-    g, hessian, _ = objective.step_space(grad, hessian_full)
+    if holds_heading(scene.surface, disc_mod.get(options.discretisation)):
+        objective, _ = _objective(scene, x, options)
+        g, hessian, _ = objective.step_space(grad, hessian_full)
+        back = objective.from_step_space
+    else:  # the tether alone is pinned: no objective to build (104 of the default scene's E* equations)
+        g, hessian = grad, hessian_full.pinned(tether_mask(options.nodes, 3))  # E* keeps phi
+        back = lambda delta: delta  # noqa: E731
     factor, ok = _factor(hessian)
     delta = jnp.where(ok, factor.solve(g), 0.0)
-    return value - 0.5 * g @ delta, objective.from_step_space(delta)
+    return value - 0.5 * g @ delta, back(delta)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
