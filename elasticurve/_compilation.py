@@ -2,10 +2,14 @@
 
 XLA's CPU backend spends most of its compile time in its fusion emitters; turning them
 off shortens first solves with unchanged results and run times (benchmarks/README.md,
-design choices; compile_time.py). Every program the library compiles asks for that
+design choices; compile_time.py). Of XLA's HLO passes, loop-invariant code motion is the
+dearest for the library's nested loops (Newton, line search, factorisation, inverse
+iteration): XLA reruns it to a fixed point, 0.6 of the 1.2 serial seconds of HLO passes
+in the default scene's minimisation stage, to hoist invariants that are few and cheap
+there; it is skipped (`SKIPPED_PASSES`). Every program the library compiles asks for both
 through its own compile options (`jit`, `COMPILER_OPTIONS`): JAX's global configuration
 and the user's own programs are left as they are. `use_fast_compilation` extends the
-setting to the whole process through XLA_FLAGS (for a user's own jitted code); XLA reads
+fusion emitters' setting to the whole process through XLA_FLAGS (for a user's own jitted code); XLA reads
 its flags when the backend starts, so that must run before the first JAX computation of
 the process, and the library never does it on import.
 """
@@ -46,13 +50,17 @@ def _opt_level():
     return int(text)
 
 
+# HLO passes the library's programs skip (see the module's notes; compile_time.py measures it).
+SKIPPED_PASSES = "while-loop-invariant-code-motion"
+
+
 def _compiler_options() -> dict:
     """Options of every program the library compiles (an unknown option is refused by XLA,
     so only for jaxlib releases known to have it). They name CPU settings; no other backend
     reads them."""
     if not _jaxlib_tested():
         return {}
-    options = {"xla_cpu_use_fusion_emitters": False}
+    options = {"xla_cpu_use_fusion_emitters": False, "xla_disable_hlo_passes": SKIPPED_PASSES}
     level = _opt_level()
     if level is not None:
         options["xla_backend_optimization_level"] = level

@@ -103,8 +103,11 @@ def assert_matches(result, index, sol):
         assert not np.isfinite(result.energy[index])
         return
     # Batched and single solves differ at rounding level (batched LAPACK calls), which a
-    # converged solve forgets and an unfinished one carries along its path.
-    rel, atol = (1e-9, 1e-7) if bool(sol.converged) else (1e-6, 1e-4)
+    # converged solve forgets and an unfinished one carries along its path: the grid's
+    # unfinished kappa 0.1, tau -1 rod, solved alone under four sets of XLA options, ends
+    # its 12 iterations at energies up to 5e-7 apart (relative), and the batched one 1.5e-6
+    # from one of them.
+    rel, atol = (1e-9, 1e-7) if bool(sol.converged) else (1e-5, 1e-4)
     assert result.energy[index] == pytest.approx(float(sol.energy), rel=rel, abs=1e-300)
     # The parts are not stationary at the minimum, only their sum is: a node difference
     # dx moves them at first order, so they agree to sqrt(tolerance) ~ 1e-6, not 1e-9.
