@@ -150,7 +150,10 @@ class Solution(eqx.Module):
 
     @property
     def stretch_range(self):
-        return float(jnp.min(self.stretch)), float(jnp.max(self.stretch))
+        # numpy, not jnp: two reductions on the device compile two small programs (0.13 s of
+        # a first call's summary).
+        stretch = np.asarray(self.stretch)
+        return float(stretch.min()), float(stretch.max())
 
     def summary(self) -> str:
         parts = ", ".join(f"{k} {float(v):.6e}" for k, v in self.energy_parts.items())
