@@ -9,9 +9,9 @@ in the default scene's minimisation stage, to hoist invariants that are few and 
 there; it is skipped (`SKIPPED_PASSES`). Every program the library compiles asks for both
 through its own compile options (`jit`, `COMPILER_OPTIONS`): JAX's global configuration
 and the user's own programs are left as they are. `use_fast_compilation` extends the
-fusion emitters' setting to the whole process through XLA_FLAGS (for a user's own jitted code); XLA reads
-its flags when the backend starts, so that must run before the first JAX computation of
-the process, and the library never does it on import.
+fusion emitters' setting to the whole process through XLA_FLAGS (for a user's own jitted
+code); XLA reads its flags when the backend starts, so that must run before the first JAX
+computation of the process, and the library never does it on import.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def _opt_level():
     return int(text)
 
 
-# HLO passes the library's programs skip (see the module's notes; compile_time.py measures it).
+# HLO passes the library's programs skip (see the module's notes; benchmarks/xla_passes.py).
 SKIPPED_PASSES = "while-loop-invariant-code-motion"
 
 
