@@ -776,14 +776,19 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
         if not _checks.is_concrete(p):
             return
     u_f, v_f = float(u), float(v)
-    geometry = _geometry_at(surface, u_f, v_f)
-    derivatives = [geometry.x_u, geometry.x_v, geometry.second_form, geometry.christoffel]
+    # Evaluated now even inside a caller's trace (a Scene built inside jax.jit or make_jaxpr):
+    # the checks below read its values.
+    with jax.ensure_compile_time_eval():
+        geometry = _geometry_at(surface, u_f, v_f)
+        derivatives = [np.asarray(a) for a in (geometry.x_u, geometry.x_v, geometry.second_form,
+                                               geometry.christoffel)]
+        degenerate = bool(geometry.degenerate)
     if not all(bool(np.all(np.isfinite(np.asarray(a)))) for a in derivatives[:2]):
         raise ValueError(
             f"surface {surface.name!r} has non-finite derivatives at {name} ({u_f}, {v_f}); "
             "its position function must be twice differentiable there."
         )
-    if bool(geometry.degenerate):
+    if degenerate:
         raise ValueError(
             f"{name} ({u_f}, {v_f}) is a singular point of surface {surface.name!r}: "
             "X_u x X_v = 0 there, so the normal is undefined. Move the point off it."

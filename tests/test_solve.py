@@ -200,6 +200,32 @@ def test_changing_values_does_not_recompile():
     assert compiled_names()[before:] in ([], ["envelope_gradient"])
 
 
+def _energy_of_a_scene_built_inside(kappa, surface):
+    # The surface is made outside (its parameters concrete), as a user sweeping kappa would.
+    return ec.equilibrium_energy(ec.Scene(surface, ec.ReferenceCurve(kappa=kappa, tau=0.4, length=1.0),
+                                          ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0),
+                                          heading=math.atan2(0.7, 0.4)), nodes=32)
+
+
+def test_a_scene_built_inside_make_jaxpr_is_checked_and_traced():
+    """A Scene built inside a caller's trace checks its (concrete) tether there: the check's
+    small program is evaluated, not staged into the caller's program, where JAX refused its
+    compile options (`compiler_options can only be passed to top-level jax.jit`)."""
+    cylinder, sphere = surfaces.cylinder(), surfaces.sphere()
+    jaxpr = jax.make_jaxpr(lambda k: _energy_of_a_scene_built_inside(k, cylinder))(0.7)
+    assert len(jaxpr.jaxpr.eqns) > 0
+    with pytest.raises(ValueError, match="singular point"):  # the check still runs inside the trace
+        jax.make_jaxpr(lambda k: ec.Scene(sphere, ec.ReferenceCurve(kappa=k), ec.Rod(gamma=0.1),
+                                          tether=(0.0, 0.0), heading=0.0))(0.7)
+
+
+@pytest.mark.slow  # compiles the solve as one program
+def test_a_scene_built_inside_jit_gives_the_eager_energy():
+    cylinder = surfaces.cylinder()
+    jitted = float(jax.jit(lambda k: _energy_of_a_scene_built_inside(k, cylinder))(0.7))
+    assert jitted == pytest.approx(float(_energy_of_a_scene_built_inside(0.7, cylinder)), rel=1e-12)
+
+
 def test_new_tolerances_and_budgets_run_the_compiled_programs():
     """rtol, ctol and max_iterations are arguments of the compiled stages, not part of their
     keys: changing them compiles nothing, and each still acts (a looser rtol stops sooner,
