@@ -149,17 +149,6 @@ def gc_paused():
             gc.enable()
 
 
-def _inside_a_trace() -> bool:
-    """Is a JAX transformation (jit, make_jaxpr, grad, vmap) tracing now? JAX has no public
-    test; on a release without this one, only tracer arguments say so."""
-    try:
-        from jax._src import core
-    except ImportError:  # pragma: no cover - another JAX layout
-        return False
-    clean = getattr(core, "trace_state_clean", None)
-    return clean is not None and not clean()
-
-
 def jit(fun, **jit_keywords):
     """`jax.jit` with the library's compile options. JAX takes compile options only for a
     program of its own, so a call from inside a caller's trace (a user's jit, vmap or grad)
@@ -174,11 +163,7 @@ def jit(fun, **jit_keywords):
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        # Concrete arguments inside a caller's trace (a Scene built inside jax.jit or
-        # make_jaxpr checks its tether with concrete values) are staged into the caller's
-        # program too, where JAX refuses compile options.
-        traced = (_inside_a_trace()
-                  or any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs))))
+        traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((args, kwargs)))
         if not traced:
             load_lapack_kernels()
         with gc_paused():

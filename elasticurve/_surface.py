@@ -776,14 +776,15 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
         if not _checks.is_concrete(p):
             return
     u_f, v_f = float(u), float(v)
-    # Evaluated now even inside a caller's trace (a Scene built inside jax.jit or make_jaxpr):
-    # the checks below read its values.
+    # Evaluated now even inside a caller's trace (a Scene built inside jax.jit or make_jaxpr),
+    # not staged into the caller's program: the checks below read its values, and JAX
+    # refuses the library's compile options on a staged call.
     with jax.ensure_compile_time_eval():
         geometry = _geometry_at(surface, u_f, v_f)
         derivatives = [np.asarray(a) for a in (geometry.x_u, geometry.x_v, geometry.second_form,
                                                geometry.christoffel)]
         degenerate = bool(geometry.degenerate)
-    if not all(bool(np.all(np.isfinite(np.asarray(a)))) for a in derivatives[:2]):
+    if not all(bool(np.all(np.isfinite(a))) for a in derivatives[:2]):
         raise ValueError(
             f"surface {surface.name!r} has non-finite derivatives at {name} ({u_f}, {v_f}); "
             "its position function must be twice differentiable there."
@@ -793,7 +794,7 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
             f"{name} ({u_f}, {v_f}) is a singular point of surface {surface.name!r}: "
             "X_u x X_v = 0 there, so the normal is undefined. Move the point off it."
         )
-    if not all(bool(np.all(np.isfinite(np.asarray(a)))) for a in derivatives[2:]):
+    if not all(bool(np.all(np.isfinite(a))) for a in derivatives[2:]):
         raise ValueError(
             f"surface {surface.name!r} has non-finite derivatives at {name} ({u_f}, {v_f}); "
             "its position function must be twice differentiable there."
