@@ -19,6 +19,12 @@ GEOMETRY_FIELDS = [
 ]
 
 
+# One compiled program per surface and shape: the comparisons of many points in both charts
+# run eagerly op by op otherwise, a few seconds each (autodiff of X under vmap).
+geometry = jax.jit(lambda surface, u, v: surface.geometry(u, v))
+first_form = jax.jit(lambda surface, u, v: surface.first_form(u, v))
+
+
 def points(n=40, u=(-2.0, 2.0), v=(-2.0, 2.0)):
     return RNG.uniform(*u, n), RNG.uniform(*v, n)
 
@@ -118,14 +124,14 @@ def test_the_ellipsoids_closed_form_matches_autodiff_in_both_charts():
     v = np.concatenate([v, [0.3, 1.0, 2.0]])
     k = np.arange(len(u)) % 2
     encoded = ellipsoid.encode(k, u)
-    closed, expected = ellipsoid.geometry(encoded, v), general.geometry(encoded, v)
+    closed, expected = geometry(ellipsoid, encoded, v), geometry(general, encoded, v)
     regular = assert_same_geometry_off_the_poles(closed, expected)
     # At the singular points: the same point and first form, finite curvatures.
     for field in ("position", "a_uu", "a_uv", "a_vv"):
         np.testing.assert_allclose(getattr(closed, field), getattr(expected, field), rtol=1e-12, atol=1e-12)
     assert all(np.all(np.isfinite(np.asarray(getattr(closed, f)))) for f in GEOMETRY_FIELDS)
-    for name, mine, theirs in zip(("a_uu", "a_uv", "a_vv"), ellipsoid.first_form(encoded, v),
-                                  general.first_form(encoded, v), strict=True):
+    for name, mine, theirs in zip(("a_uu", "a_uv", "a_vv"), first_form(ellipsoid, encoded, v),
+                                  first_form(general, encoded, v), strict=True):
         np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=1e-12, err_msg=name)
     xyz = ellipsoid.positions(encoded, v)
     np.testing.assert_allclose(xyz, general.positions(encoded, v), atol=1e-14)
@@ -159,11 +165,11 @@ def test_the_revolution_surfaces_closed_form_matches_autodiff_in_both_charts():
     u = np.concatenate([u, [0.0, math.pi, 1e-6]])
     v = np.concatenate([v, [0.3, 1.0, 2.0]])
     encoded = closed_surface.encode(np.arange(len(u)) % 2, u)
-    assert_same_geometry_off_the_poles(closed_surface.geometry(encoded, v), autodiff.geometry(encoded, v))
-    closed = closed_surface.geometry(encoded, v)
+    closed = geometry(closed_surface, encoded, v)
+    assert_same_geometry_off_the_poles(closed, geometry(autodiff, encoded, v))
     assert all(np.all(np.isfinite(np.asarray(getattr(closed, f)))) for f in GEOMETRY_FIELDS)
-    for name, mine, theirs in zip(("a_uu", "a_uv", "a_vv"), closed_surface.first_form(encoded, v),
-                                  autodiff.first_form(encoded, v), strict=True):
+    for name, mine, theirs in zip(("a_uu", "a_uv", "a_vv"), first_form(closed_surface, encoded, v),
+                                  first_form(autodiff, encoded, v), strict=True):
         np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=1e-12, err_msg=name)
 
     def total(e, closed_form):
@@ -171,15 +177,16 @@ def test_the_revolution_surfaces_closed_form_matches_autodiff_in_both_charts():
         g = s.geometry(encoded[:-3], v[:-3])
         return sum(jnp.sum(jnp.sin(getattr(g, f))) for f in GEOMETRY_FIELDS)
 
-    assert float(jax.grad(total)(0.3, True)) == pytest.approx(float(jax.grad(total)(0.3, False)), rel=1e-11)
+    gradient = jax.jit(jax.grad(total), static_argnums=1)
+    assert float(gradient(0.3, True)) == pytest.approx(float(gradient(0.3, False)), rel=1e-11)
     # A parameter with a shape of its own (coefficients), handed over per point by the atlas.
     def polynomial(c, coefficients):
         return 1.0 + coefficients[0] * c**2 + coefficients[1] * c**3
 
     coefficients = {"coefficients": jnp.array([0.3, 0.03])}
-    assert_same_geometry_off_the_poles(surfaces.revolution(polynomial, coefficients).geometry(encoded, v),
-                                       surfaces.revolution(polynomial, coefficients, closed_form=False).geometry(
-                                           encoded, v))
+    assert_same_geometry_off_the_poles(geometry(surfaces.revolution(polynomial, coefficients), encoded, v),
+                                       geometry(surfaces.revolution(polynomial, coefficients, closed_form=False),
+                                                encoded, v))
 
 
 def test_user_surface_from_lambda_and_params_are_traced():
@@ -240,7 +247,7 @@ def test_the_second_charts_geometry_matches_autodiff_of_its_formula():
                                                    0.7 * jnp.sin(a) * jnp.sin(b)]))
     for atlas, plain in ((sphere, written), (sphere.general(), written), (ellipsoid, written_e),
                          (ellipsoid.general(), written_e)):
-        g, expected = atlas.geometry(atlas.encode(1, u), v), plain.geometry(u, v)
+        g, expected = geometry(atlas, atlas.encode(1, u), v), geometry(plain, u, v)
         for name in GEOMETRY_FIELDS:
             np.testing.assert_allclose(getattr(g, name), getattr(expected, name), rtol=1e-12, atol=1e-12,
                                        err_msg=name)
