@@ -776,15 +776,19 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
         if not _checks.is_concrete(p):
             return
     u_f, v_f = float(u), float(v)
-    # Evaluated now even inside a caller's trace (a Scene built inside jax.jit or make_jaxpr),
-    # not staged into the caller's program: the checks below read its values, and JAX
-    # refuses the library's compile options on a staged call.
-    with jax.ensure_compile_time_eval():
-        geometry = _geometry_at(surface, u_f, v_f)
-        derivatives = [np.asarray(a) for a in (geometry.x_u, geometry.x_v, geometry.second_form,
-                                               geometry.christoffel)]
-        degenerate = bool(geometry.degenerate)
-    if not all(bool(np.all(np.isfinite(a))) for a in derivatives[:2]):
+    # Run as a compiled program of its own, also inside a caller's trace (a Scene built inside
+    # jax.jit or make_jaxpr): a call there would be staged into the caller's program, whose
+    # values the checks below cannot read (and JAX refuses the library's compile options
+    # there). JAX keeps the lowering and the executable in memory, so a surface compiles
+    # once. (Under jax.ensure_compile_time_eval, which also reads the values, every constant
+    # of the trace ran as an operation of its own: 16 small programs, 0.7 s, on the sphere.)
+    geometry = _geometry_at.lower(surface, u_f, v_f).compile()(surface, u_f, v_f)
+    geometry = jax.tree_util.tree_map(np.asarray, geometry)
+    first = [geometry.x_u, geometry.x_v]
+    second = [geometry.b_uu, geometry.b_uv, geometry.b_vv, geometry.gamma_u_uu, geometry.gamma_u_uv,
+              geometry.gamma_u_vv, geometry.gamma_v_uu, geometry.gamma_v_uv, geometry.gamma_v_vv]
+    degenerate = bool(geometry.degenerate)
+    if not all(bool(np.all(np.isfinite(a))) for a in first):
         raise ValueError(
             f"surface {surface.name!r} has non-finite derivatives at {name} ({u_f}, {v_f}); "
             "its position function must be twice differentiable there."
@@ -794,7 +798,7 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
             f"{name} ({u_f}, {v_f}) is a singular point of surface {surface.name!r}: "
             "X_u x X_v = 0 there, so the normal is undefined. Move the point off it."
         )
-    if not all(bool(np.all(np.isfinite(a))) for a in derivatives[2:]):
+    if not all(bool(np.all(np.isfinite(a))) for a in second):
         raise ValueError(
             f"surface {surface.name!r} has non-finite derivatives at {name} ({u_f}, {v_f}); "
             "its position function must be twice differentiable there."
