@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _bspline, _checks
+from . import _bspline, _checks, _compilation
 from ._linalg import BlockTridiagonal
 from ._surface import midpoint_geometry, slice_geometry
 
@@ -279,12 +279,22 @@ def _constant_factor(n, degree, points_key, weights_key, derivative, pin_first):
     unknown pinned when `pin_first`): a constant of the node count, factorised once per
     process and embedded in the programs that use it rather than factorised in every call."""
     diag, lower = _bspline.normal_blocks(n, degree, points_key, weights_key, derivative, degree)
-    with jax.ensure_compile_time_eval():
-        matrix = BlockTridiagonal(jnp.asarray(diag), jnp.asarray(lower), n)
-        if pin_first:
-            matrix = matrix.pinned(jnp.ones(n).at[0].set(0.0))
-        factor, _ = matrix.cholesky()
+    # One small compiled program, run now even inside a stage's trace (JAX keeps its lowering
+    # and executable in memory); op by op, under jax.ensure_compile_time_eval, the
+    # factorisation was some 35 programs of its own, 1.1 s of a first spline solve.
+    return _factor_program.lower(diag, lower, n, pin_first).compile()(diag, lower)
+
+
+def _normal_factor(diag, lower, n, pin_first):
+    """`_constant_factor`'s factorisation: of the n x n matrix in blocks (padded past n)."""
+    matrix = BlockTridiagonal(diag, lower, n)
+    if pin_first:
+        matrix = matrix.pinned(jnp.ones(n).at[0].set(0.0))
+    factor, _ = matrix.cholesky()
     return factor
+
+
+_factor_program = _compilation.jit(_normal_factor, static_argnums=(2, 3))
 
 
 @dataclasses.dataclass(frozen=True)
