@@ -100,6 +100,30 @@ def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIO
     return y, y @ hessian.matvec(y)
 
 
+def step_and_leftmost(factor, hessian, g, scale, mask, iterations_after):
+    """The step -factor^-1 g, then `iterations_after(step)` (traced) inverse iterations with
+    the same factor (`leftmost_direction`'s, from its start): (step, direction, its
+    curvature y^T H y). One solve in one loop body serves both, so the block solve is
+    compiled once per Newton iteration instead of twice (some 14 XLA kernels; the
+    arithmetic is that of the two separate solves). With no inverse iteration the
+    direction is leftmost_direction's start and its curvature is still computed."""
+    start = jnp.sin(jnp.arange(scale.shape[0], dtype=float) * 1.234567 + 0.5) * mask
+    y0 = start / jnp.sqrt(jnp.sum(scale * start**2))
+
+    def body(carry):
+        i, count, step, y = carry
+        first = i == 0
+        z = factor.solve(jnp.where(first, g, scale * y))
+        y_next = z * mask
+        y_next = y_next / jnp.sqrt(jnp.sum(scale * y_next * y_next))
+        count = jnp.where(first, 1 + iterations_after(-z), count)
+        return i + 1, count, jnp.where(first, -z, step), jnp.where(first, y, y_next)
+
+    _, _, step, y = jax.lax.while_loop(lambda carry: carry[0] < carry[1], body,
+                                       (jnp.asarray(0), jnp.asarray(1), jnp.zeros_like(g), y0))
+    return step, y, y @ hessian.matvec(y)
+
+
 def damped_factor(hessian, scale, mass=None, start=PD_SHIFT, growth=10.0):
     """Factor H + shift D with the smallest shift in start * growth^k, k = 0, 1, ..., that
     succeeds. Returns (factor, positive definite at `start`?, shift).
@@ -335,11 +359,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         shift_index = state.shift_index
     else:  # the search from the last indefinite iteration's k: the same factor, fewer attempts
         factor, pd, shift, shift_index = warm_damped_factor(hessian, scale, state.shift_index)
-    step = -factor.solve(g)
-    decrement_sq = -g @ step
     tolerance = rtol * (jnp.abs(f) + energy_floor)
-    inner_converged = pd & (0.5 * decrement_sq <= tolerance)
-
     if objective.constrained:
         c, _ = objective.constraint(x)
         constraint_ok = jnp.max(jnp.abs(c)) <= ctol
@@ -347,31 +367,41 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     else:
         constraint_ok = jnp.asarray(True)
         lam_next = lam
-    converged = inner_converged & constraint_ok
     out_of_budget = state.iteration >= max_iterations
-    stop = converged | ~finite | out_of_budget | (state.failures >= MAX_FAILURES)
 
-    # Multipliers move when the inner problem has converged but the constraint has not;
-    # the iteration after an update always takes a Newton step at the new multipliers,
-    # because a decrement below tolerance says the energy is settled, not the constraint.
-    update_multipliers = (objective.constrained & inner_converged & ~constraint_ok
-                          & ~state.just_updated)
-    converged = converged & ~state.just_updated
-    stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
+    def decide(step):
+        """(decrement^2, inner problem converged, converged, stop, update the multipliers)."""
+        decrement_sq = -g @ step
+        inner_converged = pd & (0.5 * decrement_sq <= tolerance)
+        converged = inner_converged & constraint_ok
+        stop = converged | ~finite | out_of_budget | (state.failures >= MAX_FAILURES)
+        # Multipliers move when the inner problem has converged but the constraint has not;
+        # the iteration after an update always takes a Newton step at the new multipliers,
+        # because a decrement below tolerance says the energy is settled, not the constraint.
+        update_multipliers = (objective.constrained & inner_converged & ~constraint_ok
+                              & ~state.just_updated)
+        converged = converged & ~state.just_updated
+        stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
+        return decrement_sq, inner_converged, converged, stop, update_multipliers
 
     if INDEFINITE_SHIFT == "mass":
+        step = -factor.solve(g)
+        decrement_sq, _, converged, stop, update_multipliers = decide(step)
         step, direction, curvature, scaled_curvature = _indefinite_mass_step(
             mask, smooth_start(objective), hessian, g, scale, mass, factor, pd, stop, shift, step)
     else:
         # The leftmost direction: the escape when H is indefinite, and in the iteration that
-        # stops the certificate's smallest eigenvalue, with more inverse iterations. One
-        # inverse iteration in the program serves both (each copy is some 20 compiled kernels).
-        direction, curvature = jax.lax.cond(
-            pd & ~stop,
-            lambda: (jnp.zeros_like(x), jnp.asarray(0.0)),
-            lambda: leftmost_direction(factor, hessian, scale, mask,
-                                       jnp.where(stop, INVERSE_ITERATIONS, ESCAPE_ITERATIONS)),
-        )
+        # stops the certificate's smallest eigenvalue, with more inverse iterations; none when
+        # H is positive definite and the solve goes on. One loop solves for the step and
+        # then iterates (`step_and_leftmost`): one block solve in the program.
+        def iterations_after(step):
+            stop = decide(step)[3]
+            return jnp.where(pd & ~stop, 0, jnp.where(stop, INVERSE_ITERATIONS, ESCAPE_ITERATIONS))
+
+        step, direction, curvature = step_and_leftmost(factor, hessian, g, scale, mask, iterations_after)
+        decrement_sq, _, converged, stop, update_multipliers = decide(step)
+        skip = pd & ~stop
+        direction, curvature = jnp.where(skip, 0.0, direction), jnp.where(skip, 0.0, curvature)
         scaled_curvature = curvature
     # Negative curvature: add the leftmost direction, pointing downhill. Its length is a
     # trust radius in the pencil's norm (D, or M for "mass"): first the length whose
