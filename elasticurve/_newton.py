@@ -83,12 +83,17 @@ def scaling(hessian):
     return jnp.maximum(d, 1e-30 * jnp.max(d) + 1e-300)
 
 
+def fixed_start(size):
+    """Inverse iteration's default first vector: a fixed oscillation over the unknowns' index."""
+    return jnp.sin(jnp.arange(size, dtype=float) * 1.234567 + 0.5)
+
+
 def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIONS, start=None):
     """Inverse iteration with the factor of H + mu D: the direction of most negative
     curvature of the pencil (H, D), normalised in the D-norm, and its Rayleigh quotient.
-    `start`: the first vector (default: a fixed oscillation over the unknowns' index)."""
+    `start`: the first vector (default `fixed_start`)."""
     if start is None:
-        start = jnp.sin(jnp.arange(scale.shape[0], dtype=float) * 1.234567 + 0.5)
+        start = fixed_start(scale.shape[0])
     start = start * mask
 
     def body(_, y):
@@ -107,7 +112,7 @@ def step_and_leftmost(factor, hessian, g, scale, mask, iterations_after):
     compiled once per Newton iteration instead of twice (some 14 XLA kernels; the
     arithmetic is that of the two separate solves). With no inverse iteration the
     direction is leftmost_direction's start and its curvature is still computed."""
-    start = jnp.sin(jnp.arange(scale.shape[0], dtype=float) * 1.234567 + 0.5) * mask
+    start = fixed_start(scale.shape[0]) * mask
     y0 = start / jnp.sqrt(jnp.sum(scale * start**2))
 
     def body(carry):
