@@ -1,6 +1,7 @@
 """Darboux quantities of curves on surfaces: latitude and geodesic curvature, and the H and
 K constraints (eqs.24-25), which hold by construction."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -51,8 +52,7 @@ def test_integrated_geodesic_on_saddle_has_k_g_vanishing_at_second_order():
     errors = []
     for n in (33, 65, 129):
         s = np.linspace(0.0, 1.0, n)
-        w, _, _ = _initial_guess.shoot(scene.surface, scene.tether, scene.heading, s,
-                                          np.ones(n), 0.0)
+        w, _, _ = jax.jit(_initial_guess.shoot)(scene.surface, scene.tether, scene.heading, s, np.ones(n), 0.0)
         f = ec.curve_fields(scene, w[:, 0], w[:, 1], np.zeros(n))
         errors.append(float(np.max(np.abs(f["k_g"][1:-1]))))
     order = np.polyfit(np.log([33, 65, 129]), np.log(errors), 1)[0]
