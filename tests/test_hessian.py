@@ -47,12 +47,18 @@ def masked(hessian, mask):
     return mask[:, None] * hessian * mask[None, :] + jnp.diag(1.0 - mask)
 
 
+# The comparisons in numpy and the block matrices made dense by one compiled program per
+# shape: op by op, each would compile a dozen small programs per parametrisation.
+dense = jax.jit(lambda matrix: matrix.to_dense())
+
+
 reference_hessian = jax.jit(jax.hessian(local_objective), static_argnums=1)
 reference_gradient = jax.jit(jax.value_and_grad(local_objective), static_argnums=1)
 
 
 def max_relative_error(a, b):
-    return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
 
 
 @pytest.mark.parametrize("components", [2, 3])
@@ -79,13 +85,13 @@ def test_banded_hessian_matches_jax_hessian(components, bandwidth, block_nodes):
     assert isinstance(hessian, BlockTridiagonal)
     assert hessian.diag.shape == (-(-N // block_nodes), block_nodes * components, block_nodes * components)
     expected = masked(reference_hessian(x, components), mask)
-    assert max_relative_error(hessian.to_dense(), expected) < 1e-13
+    assert max_relative_error(dense(hessian), expected) < 1e-13
     reference_value, full_grad = reference_gradient(x, components)
     assert float(value) == pytest.approx(float(reference_value), rel=1e-14)
     np.testing.assert_allclose(np.asarray(grad), np.asarray(full_grad * mask), rtol=1e-13, atol=1e-13)
     assert float(grad[0]) == 0.0 and float(grad[1]) == 0.0 and float(jnp.abs(full_grad[0])) > 0.0
     # The padding rows (past N nodes) are identity: the block matrix itself is non-singular.
-    factor, ok = hessian.add_diagonal(jnp.full(x.shape[0], 100.0)).cholesky()
+    ok = jax.jit(lambda h: h.add_diagonal(jnp.full(h.size, 100.0)).cholesky()[1])(hessian)
     assert bool(ok)
 
 
@@ -103,7 +109,7 @@ def test_dense_hessian_matches_jax_hessian(components):
     (value, grad), hessian = jax.jit(dense_hessian, static_argnums=0)(fn, x, mask)
     assert isinstance(hessian, Dense)
     expected = masked(reference_hessian(x, components), mask)
-    assert max_relative_error(hessian.to_dense(), expected) < 1e-13
+    assert max_relative_error(dense(hessian), expected) < 1e-13
     reference_value, full_grad = reference_gradient(x, components)
     assert float(value) == pytest.approx(float(reference_value), rel=1e-14)
     np.testing.assert_allclose(np.asarray(grad), np.asarray(full_grad * mask), rtol=1e-13, atol=1e-13)
@@ -171,7 +177,7 @@ def test_energy_hessian_matches_jax_hessian(name):
     else:
         assert objective.n_constraints == 0
     assert isinstance(h, BlockTridiagonal)
-    assert max_relative_error(h.to_dense(), expected) < 1e-9
+    assert max_relative_error(dense(h), expected) < 1e-9
     assert float(f) == pytest.approx(float(value), rel=1e-13)
     np.testing.assert_allclose(np.asarray(g), np.asarray(full_grad * objective.mask), rtol=1e-10,
                                atol=1e-10 * float(jnp.max(jnp.abs(full_grad))))
@@ -183,7 +189,7 @@ def test_energy_hessian_chebyshev_is_dense():
     *_, h, expected, _, _, stencil = evaluate(*scene_and_options("inextensible", "dense", "chebyshev"))
     assert stencil is None
     assert isinstance(h, Dense)
-    assert max_relative_error(h.to_dense(), expected) < 1e-9
+    assert max_relative_error(dense(h), expected) < 1e-9
 
 
 # The same scenes' programs (evaluate is compiled once per scene): the window-by-window Hessian of
@@ -197,7 +203,7 @@ def test_stencil_hessian_matches_coloured_and_jax_hessian(name):
         charts = objective.problem.surface.decode(x.reshape(-1, objective.components)[:, 0])[0]
         assert len(set(np.asarray(charts).tolist())) == 2
     assert isinstance(h_s, BlockTridiagonal) and h_s.diag.shape == h_c.diag.shape
-    assert max_relative_error(h_s.to_dense(), h_c.to_dense()) < 1e-13
+    assert max_relative_error(dense(h_s), dense(h_c)) < 1e-13
     # Where the tether is pinned both equal jax.hessian of the objective (which sees the pin).
     assert max_relative_error(h_s.pinned(objective.mask).to_dense(), expected) < 1e-9
     assert float(f_s) == pytest.approx(float(value), rel=1e-14)
