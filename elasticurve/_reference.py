@@ -163,8 +163,19 @@ def _evaluate(fn, constant, s):
     s = jnp.asarray(s, dtype=float)
     if fn is None:
         return jnp.broadcast_to(constant, s.shape)
-    flat = jax.vmap(fn)(s.reshape(-1))
-    return flat.reshape(s.shape)
+    if _checks.is_concrete(s):  # a user's own call: one compiled program per function and shape
+        return _evaluate_compiled(fn, s)
+    return _evaluate_traced(fn, s)
+
+
+def _evaluate_traced(fn, s):
+    return jax.vmap(fn)(s.reshape(-1)).reshape(s.shape)
+
+
+# A plain jit (no library compile options: it may be staged into a caller's trace). Op by op,
+# a curvature from `from_space_curve` (Newton on the arc length, third derivatives
+# of the curve) compiled some 100 small programs at its first call (3 s).
+_evaluate_compiled = jax.jit(_evaluate_traced, static_argnums=0)
 
 
 def _float_struct():
