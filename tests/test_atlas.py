@@ -188,8 +188,9 @@ def test_the_revolution_surfaces_second_chart_is_its_x_polar_parametrisation():
         return radius(d[2], 0.3) * d
 
     u, v = jnp.array([0.3, 1.0, 2.0, 2.9]), jnp.array([0.1, 0.5, 4.0, -2.0])
-    mapped = pear.geometry(pear.encode(1, u), v)
-    direct = ec.Surface(x_polar).geometry(u, v)
+    geometry = jax.jit(lambda surface, u, v: surface.geometry(u, v))  # one program, not op by op
+    mapped = geometry(pear, pear.encode(1, u), v)
+    direct = geometry(ec.Surface(x_polar), u, v)
     for name in ("position", "x_u", "x_v", "normal", "a_uu", "a_uv", "a_vv", "b_uu", "b_uv", "b_vv"):
         np.testing.assert_allclose(np.asarray(getattr(mapped, name)), np.asarray(getattr(direct, name)),
                                    rtol=0, atol=1e-14, err_msg=name)
@@ -198,7 +199,7 @@ def test_the_revolution_surfaces_second_chart_is_its_x_polar_parametrisation():
         surface = eqx.tree_at(lambda s: s.params, pear, params)
         return jnp.sum(surface.geometry(surface.encode(1, u), v).b_uu)
 
-    grad = jax.grad(curvature_sum)(dict(pear.params))
+    grad = jax.jit(jax.grad(curvature_sum))(dict(pear.params))
     assert float(grad[internal]) == 0.0 and float(grad["e"]) != 0.0
 
 

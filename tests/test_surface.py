@@ -192,13 +192,13 @@ def test_the_revolution_surfaces_closed_form_matches_autodiff_in_both_charts():
 def test_user_surface_from_lambda_and_params_are_traced():
     saddle = ec.Surface(lambda u, v: jnp.array([u, v, 0.5 * (u**2 - v**2)]))
     u, v = points()
-    np.testing.assert_allclose(saddle.geometry(u, v).gaussian_curvature,
-                               surfaces.hyperbolic_paraboloid().geometry(u, v).gaussian_curvature, rtol=1e-13)
+    np.testing.assert_allclose(geometry(saddle, u, v).gaussian_curvature,
+                               geometry(surfaces.hyperbolic_paraboloid(), u, v).gaussian_curvature, rtol=1e-13)
     # A parameter is a traced leaf: the derivative of K with respect to it exists.
     def gauss(radius):
         return ec.Surface(lambda u, v, r: jnp.array([r * jnp.cos(v), r * jnp.sin(v), u]),
                           {"r": radius}).geometry(0.0, 0.0).mean_curvature
-    assert float(jax.grad(gauss)(2.0)) == pytest.approx(-0.5 / 4.0)
+    assert float(jax.jit(jax.grad(gauss))(2.0)) == pytest.approx(-0.5 / 4.0)
 
 
 @pytest.mark.parametrize("fn, needle", [
