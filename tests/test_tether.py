@@ -621,8 +621,9 @@ def test_block_kkt_solve_matches_a_dense_solve():
             else:
                 windows[j, o] = 0.0
     rhs_x, rhs_mu = rng.normal(size=(size, 2)), rng.normal(size=(m, 2))
-    dx, dmu = _tether_kkt.kkt_solve(matrix, jnp.asarray(windows), jnp.asarray(rhs_x), jnp.asarray(rhs_mu),
-                                    components, bandwidth)
+    # Compiled (one program each, not op by op); the shapes are static.
+    dx, dmu = jax.jit(_tether_kkt.kkt_solve, static_argnums=(4, 5))(
+        matrix, jnp.asarray(windows), jnp.asarray(rhs_x), jnp.asarray(rhs_mu), components, bandwidth)
     kkt = np.block([[h, jac.T], [jac, np.zeros((m, m))]])
     expected = np.linalg.solve(kkt, np.concatenate([rhs_x, rhs_mu]))
     np.testing.assert_allclose(np.asarray(dx), expected[:size], rtol=1e-9, atol=1e-11)
@@ -638,10 +639,10 @@ def test_block_kkt_solve_matches_a_dense_solve():
         return jnp.sum(coupling * jnp.sin(stacked), axis=(1, 2))
 
     x = jnp.asarray(rng.normal(size=size))
-    got = _tether_kkt.banded_jacobian(constraint, x, nodes, components, bandwidth)
-    dense = np.asarray(jax.jacfwd(constraint)(x))
-    np.testing.assert_allclose(np.asarray(_tether_kkt.window_matvec(got, jnp.eye(size), components, bandwidth)),
-                               dense, atol=1e-13)
+    got = jax.jit(lambda y: _tether_kkt.banded_jacobian(constraint, y, nodes, components, bandwidth))(x)
+    dense = np.asarray(jax.jit(jax.jacfwd(constraint))(x))
+    entries = jax.jit(lambda w: _tether_kkt.window_matvec(w, jnp.eye(size), components, bandwidth))(got)
+    np.testing.assert_allclose(np.asarray(entries), dense, atol=1e-13)
 
 
 def _dense_outer_hessian(lin, h_dense):
