@@ -3,6 +3,7 @@ derivative and quadrature rules they are built from."""
 
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -115,8 +116,9 @@ def test_spline_node_values_and_control_points_convert_exactly(n):
     disc = disc_mod.get("spline")
     s = np.asarray(disc.nodes(2.0, n))
     values = np.stack([np.sin(3 * s), s**2, np.cos(s)], axis=1)
-    control = disc.unknowns_from_values(values, 2.0)
-    np.testing.assert_allclose(disc.values_at_nodes(control, 2.0), values, atol=1e-13)
+    # Compiled, as a solve runs them (op by op each would compile some 50 small programs).
+    control = jax.jit(disc.unknowns_from_values, static_argnums=1)(values, 2.0)
+    np.testing.assert_allclose(jax.jit(disc.values_at_nodes, static_argnums=1)(control, 2.0), values, atol=1e-13)
     # The first control point is the curve's start: pinning it pins the tether.
     np.testing.assert_allclose(control[0], values[0], atol=1e-14)
 
@@ -126,8 +128,8 @@ def test_spline_rules_are_exact_on_cubics():
     n, length = 9, 1.5
     s = np.asarray(disc.nodes(length, n))
     w = np.stack([s**3 - s, 2 * s**2], axis=1)
-    control = disc.unknowns_from_values(np.concatenate([w, s[:, None]], axis=1), length)
-    both, _ = disc.samples(control[:, :2], control[:, 2], length)
+    control = jax.jit(disc.unknowns_from_values, static_argnums=1)(np.concatenate([w, s[:, None]], axis=1), length)
+    both, _ = jax.jit(disc.samples, static_argnums=2)(control[:, :2], control[:, 2], length)
     t = np.asarray(both.s)
     np.testing.assert_allclose(both.w[:, 0], t**3 - t, atol=1e-12)
     np.testing.assert_allclose(both.dw[:, 0], 3 * t**2 - 1, atol=1e-12)
@@ -162,8 +164,6 @@ def test_spline_equilibrium_energy_gradient_matches_finite_differences():
                          ec.Rod(gamma=0.1, nu=0.5), tether=(0.0, 0.0), heading=0.3)
         return ec.equilibrium_energy(scene, nodes=32, discretisation="spline")
 
-    import jax
-
     grad = float(jax.grad(e_star)(-1.2))
     h = 1e-5
     fd = (float(e_star(-1.2 + h)) - float(e_star(-1.2 - h))) / (2 * h)
@@ -175,8 +175,6 @@ def mass_shift(monkeypatch, tmp_path):
     """Newton's "mass" shift and the spline's frame moves, read when a solve is traced: with
     programs of their own (the process's compiled programs and the persistent store are
     keyed by the source, not by module constants)."""
-    import jax
-
     from elasticurve import _newton, _objective, _programs
 
     monkeypatch.setattr(_newton, "INDEFINITE_SHIFT", "mass")
@@ -223,7 +221,6 @@ def test_spline_convergence_study_follows_one_branch_on_the_torus():
 # where Lam = 1 is imposed; not the control polygon's.
 def _spline_stretch_after_retraction(extensible, sizes):
     import equinox as eqx
-    import jax
     import jax.numpy as jnp
 
     from elasticurve import _energy, _solve
