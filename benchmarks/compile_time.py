@@ -4,7 +4,8 @@
    the pieces inside one Newton iteration, for two built-in surfaces (one with an atlas, the
    sphere), a user-defined one and a surface of revolution (autodiff geometry in two charts).
 2. First calls: each scene in its own Python process with no persistent cache (a first call
-   is only first once): import, the first `ec.solve` (wall time, and the solution's own
+   is only first once): import, the first Scene (the lazy import of the surfaces and the
+   tether's check), the first `ec.solve` (wall time, and the solution's own
    split into compiling and solving), `init=` from that solution, a solve with another
    rtol and max_iterations (arguments of the compiled stages), the warm solve, and for
    some scenes the first `equilibrium_energy`, its `jax.grad`, the first `sweep` and the first
@@ -280,12 +281,12 @@ def write(rows, sizes, suffix):
         writer.writeheader()
         writer.writerows(rows)
     lines = ["# First calls, each case in a fresh process (2-core CPU, no GPU, 64 nodes unless said)", "",
-             "| case | import (s) | first solve (s) | of which compiling (s) | init= after it (s) "
+             "| case | import (s) | first Scene (s) | first solve (s) | of which compiling (s) | init= after it (s) "
              "| new rtol and max_iterations after it (s) | warm (ms) "
              "| E* first / second (s) | grad E* first / second (s) | sweep first / second (s) "
              "| batched sweep first / new rtol and max_iterations (s) "
              "| tether first / second / new rtol and outer_rtol (s) | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     def pair(r, k):
         return f"{fmt(r.get(k + '_first_s'))} / {fmt(r.get(k + '_second_s'))}" if k + "_first_s" in r else ""
 
@@ -293,7 +294,7 @@ def write(rows, sizes, suffix):
         return f" / {fmt(r.get(k + '_limits_s'), digits=3)}" if k + "_limits_s" in r else ""
 
     for r in rows:
-        lines.append(f"| {r['case']} | {fmt(r['import_s'])} | {fmt(r['first_solve_s'])} | "
+        lines.append(f"| {r['case']} | {fmt(r['import_s'])} | {fmt(r.get('scene_s'))} | {fmt(r['first_solve_s'])} | "
                      f"{fmt(r.get('first_solve_compile_s'))} | {fmt(r['init_solve_s'], digits=3)} | "
                      f"{fmt(r.get('limits_solve_s'), digits=3)} | "
                      f"{fmt(r['warm_ms'], digits=2)} | {pair(r, 'estar')} | {pair(r, 'grad')} | {pair(r, 'sweep')} | "
