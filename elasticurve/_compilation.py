@@ -178,6 +178,19 @@ def jit(fun, **jit_keywords):
     return call
 
 
+def run_now(program, *args, static_argnums=()):
+    """`program` (a `jit` of this module) on concrete `args`, run at once as a compiled
+    program of its own, also inside a caller's trace (a Scene built inside `jax.jit` or
+    `make_jaxpr`, a constant made while a stage is traced): a plain call there would be
+    staged into the caller's program, whose values the library cannot read. JAX keeps the
+    lowering and the executable in memory, so each shape compiles once. (Under
+    `jax.ensure_compile_time_eval`, which also reads the values, every constant of the
+    program's trace ran as an operation of its own: 16 small programs, 0.5-0.7 s, for the
+    sphere's tether check.)"""
+    dynamic = [a for i, a in enumerate(args) if i not in static_argnums]
+    return program.lower(*args).compile()(*dynamic)
+
+
 def use_fast_compilation() -> bool:
     """Add FLAG to XLA_FLAGS if it is safe and still in time; True when it is in effect."""
     flags = os.environ.get("XLA_FLAGS", "")

@@ -279,10 +279,9 @@ def _constant_factor(n, degree, points_key, weights_key, derivative, pin_first):
     unknown pinned when `pin_first`): a constant of the node count, factorised once per
     process and embedded in the programs that use it rather than factorised in every call."""
     diag, lower = _bspline.normal_blocks(n, degree, points_key, weights_key, derivative, degree)
-    # One small compiled program, run now even inside a stage's trace (JAX keeps its lowering
-    # and executable in memory); op by op, under jax.ensure_compile_time_eval, the
-    # factorisation was some 35 programs of its own, 1.1 s of a first spline solve.
-    return _factor_program.lower(diag, lower, n, pin_first).compile()(diag, lower)
+    # Run now, also inside a stage's trace (op by op the factorisation was some 35 small
+    # programs, 1.1 s of a first spline solve).
+    return _compilation.run_now(_factor_program, diag, lower, n, pin_first, static_argnums=(2, 3))
 
 
 def _normal_factor(diag, lower, n, pin_first):

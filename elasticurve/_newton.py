@@ -94,15 +94,23 @@ def leftmost_direction(factor, hessian, scale, mask, iterations=INVERSE_ITERATIO
     `start`: the first vector (default `fixed_start`)."""
     if start is None:
         start = fixed_start(scale.shape[0])
-    start = start * mask
-
-    def body(_, y):
-        y = factor.solve(scale * y) * mask
-        return y / jnp.sqrt(jnp.sum(scale * y * y))
-
     # `iterations` may be traced (the Newton step picks the count per iteration).
-    y = jax.lax.fori_loop(0, iterations, body, start / jnp.sqrt(jnp.sum(scale * start**2)))
+    y = jax.lax.fori_loop(0, iterations, lambda _, y: _d_normalised(factor.solve(scale * y) * mask, scale),
+                          _first_vector(start, scale, mask))
     return y, y @ hessian.matvec(y)
+
+
+def _d_normalised(y, scale):
+    """y / |y|_D: inverse iteration's vectors are normalised in the D-norm."""
+    return y / jnp.sqrt(jnp.sum(scale * y * y))
+
+
+def _first_vector(start, scale, mask):
+    """Inverse iteration's first vector: `start` masked, D-normalised. (Written with y**2,
+    not `_d_normalised`'s y * y: XLA fuses the two differently, and the solves' rounding,
+    which a zero-energy rod's rotation orbit shows, is kept as it was.)"""
+    start = start * mask
+    return start / jnp.sqrt(jnp.sum(scale * start**2))
 
 
 def step_and_leftmost(factor, hessian, g, scale, mask, iterations_after):
@@ -112,18 +120,14 @@ def step_and_leftmost(factor, hessian, g, scale, mask, iterations_after):
     compiled once per Newton iteration instead of twice (some 14 XLA kernels; the
     arithmetic is that of the two separate solves). With no inverse iteration the
     direction is leftmost_direction's start and its curvature is still computed."""
-    start = fixed_start(scale.shape[0]) * mask
-    y0 = start / jnp.sqrt(jnp.sum(scale * start**2))
-
     def body(carry):
         i, count, step, y = carry
         first = i == 0
         z = factor.solve(jnp.where(first, g, scale * y))
-        y_next = z * mask
-        y_next = y_next / jnp.sqrt(jnp.sum(scale * y_next * y_next))
         count = jnp.where(first, 1 + iterations_after(-z), count)
-        return i + 1, count, jnp.where(first, -z, step), jnp.where(first, y, y_next)
+        return i + 1, count, jnp.where(first, -z, step), jnp.where(first, y, _d_normalised(z * mask, scale))
 
+    y0 = _first_vector(fixed_start(scale.shape[0]), scale, mask)
     _, _, step, y = jax.lax.while_loop(lambda carry: carry[0] < carry[1], body,
                                        (jnp.asarray(0), jnp.asarray(1), jnp.zeros_like(g), y0))
     return step, y, y @ hessian.matvec(y)
@@ -375,7 +379,7 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
     out_of_budget = state.iteration >= max_iterations
 
     def decide(step):
-        """(decrement^2, inner problem converged, converged, stop, update the multipliers)."""
+        """(decrement^2, converged, stop, update the multipliers)."""
         decrement_sq = -g @ step
         inner_converged = pd & (0.5 * decrement_sq <= tolerance)
         converged = inner_converged & constraint_ok
@@ -387,11 +391,11 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
                               & ~state.just_updated)
         converged = converged & ~state.just_updated
         stop = stop & ~(state.just_updated & ~(~finite | out_of_budget))
-        return decrement_sq, inner_converged, converged, stop, update_multipliers
+        return decrement_sq, converged, stop, update_multipliers
 
     if INDEFINITE_SHIFT == "mass":
         step = -factor.solve(g)
-        decrement_sq, _, converged, stop, update_multipliers = decide(step)
+        decrement_sq, converged, stop, update_multipliers = decide(step)
         step, direction, curvature, scaled_curvature = _indefinite_mass_step(
             mask, smooth_start(objective), hessian, g, scale, mass, factor, pd, stop, shift, step)
     else:
@@ -400,11 +404,11 @@ def newton_step(objective, state: NewtonState, solver: Newton) -> NewtonState:
         # H is positive definite and the solve goes on. One loop solves for the step and
         # then iterates (`step_and_leftmost`): one block solve in the program.
         def iterations_after(step):
-            stop = decide(step)[3]
+            stop = decide(step)[2]
             return jnp.where(pd & ~stop, 0, jnp.where(stop, INVERSE_ITERATIONS, ESCAPE_ITERATIONS))
 
         step, direction, curvature = step_and_leftmost(factor, hessian, g, scale, mask, iterations_after)
-        decrement_sq, _, converged, stop, update_multipliers = decide(step)
+        decrement_sq, converged, stop, update_multipliers = decide(step)
         skip = pd & ~stop
         direction, curvature = jnp.where(skip, 0.0, direction), jnp.where(skip, 0.0, curvature)
         scaled_curvature = curvature

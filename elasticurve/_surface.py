@@ -776,14 +776,8 @@ def check_regular_point(surface: Surface, u, v, *, name: str = "tether") -> None
         if not _checks.is_concrete(p):
             return
     u_f, v_f = float(u), float(v)
-    # Run as a compiled program of its own, also inside a caller's trace (a Scene built inside
-    # jax.jit or make_jaxpr): a call there would be staged into the caller's program, whose
-    # values the checks below cannot read (and JAX refuses the library's compile options
-    # there). JAX keeps the lowering and the executable in memory, so a surface compiles
-    # once. (Under jax.ensure_compile_time_eval, which also reads the values, every constant
-    # of the trace ran as an operation of its own: 16 small programs, 0.7 s, on the sphere.)
-    geometry = _geometry_at.lower(surface, u_f, v_f).compile()(surface, u_f, v_f)
-    geometry = jax.tree_util.tree_map(np.asarray, geometry)
+    # Run now, also inside a caller's trace: the checks below read its values.
+    geometry = jax.tree_util.tree_map(np.asarray, _compilation.run_now(_geometry_at, surface, u_f, v_f))
     first = [geometry.x_u, geometry.x_v]
     second = [geometry.b_uu, geometry.b_uv, geometry.b_vv, geometry.gamma_u_uu, geometry.gamma_u_uv,
               geometry.gamma_u_vv, geometry.gamma_v_uu, geometry.gamma_v_uv, geometry.gamma_v_vv]
