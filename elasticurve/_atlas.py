@@ -107,7 +107,7 @@ def chart_values(problem, values, source_chart=0):
     if per_node(problem):
         # A node's chart must serve its whole stencil (i-1, i, i+1): each node takes the worst
         # quality over its stencil.
-        q = surface.chart_qualities(xyz)
+        q = surface.chart_qualities(xyz, surface.node_chart_count)
         q_prev = jnp.concatenate([q[:, :1], q[:, :-1]], axis=1)
         q_next = jnp.concatenate([q[:, 1:], q[:, -1:]], axis=1)
         k = surface.best_charts(xyz, jnp.minimum(q, jnp.minimum(q_prev, q_next))).at[0].set(k0)

@@ -199,6 +199,13 @@ class Chart(eqx.Module):
     A chart must give the normal X_u x X_v the same side as the primary chart (so phi
     and k_g keep their meaning), and its u-domain must be finite (chart indices are
     encoded in u); domain and period default to the primary's for linear charts.
+
+    `curves_only=True`: a chart for whole spline and Chebyshev curves alone
+    (`_atlas.curve_chart`), which nodes, the starting shots and the tether loop never take
+    one by one (`Surface.best_charts`). It must come after the charts without it. A
+    sphere rod from near one pole to near the other polar chart's needs a third chart to
+    lie in one regular chart (benchmarks/README.md, issue 15); fd2 does not, and keeps its
+    charts.
     """
 
     position_fn: Callable | None = eqx.field(static=True)
@@ -209,9 +216,10 @@ class Chart(eqx.Module):
     matrix_fn: Callable | None = eqx.field(static=True)
     rotation: bool = eqx.field(static=True)
     params_fn: Callable | None = eqx.field(static=True, default=None)
+    curves_only: bool = eqx.field(static=True, default=False)
 
     def __init__(self, position=None, inverse=None, *, matrix=None, rotation=False, params=None, domain=None,
-                 period=None, closed_form=None):
+                 period=None, closed_form=None, curves_only=False):
         if matrix is None and not (callable(position) and callable(inverse)):
             raise ValueError("a Chart needs matrix(**params) -> (3, 3), or callables "
                              "position(u, v, **params) and inverse(x, y, z, **params).")
@@ -228,6 +236,9 @@ class Chart(eqx.Module):
         self.domain = None if domain is None and matrix is not None else _normalise_domain(domain)
         self.period = None if period is None and matrix is not None else _normalise_period(period)
         self.closed_form = closed_form
+        if not isinstance(curves_only, bool):
+            raise ValueError(f"curves_only must be True or False, got {curves_only!r}.")
+        self.curves_only = curves_only
 
 
 # A node's chart index is carried in its u coordinate: chart k stores u + k * offset, with
@@ -311,8 +322,13 @@ class Surface(eqx.Module):
         charts = tuple(
             Chart(c.position_fn, c.inverse_fn, matrix=c.matrix_fn, rotation=c.rotation, params=c.params_fn,
                   domain=self.domain if c.domain is None else c.domain,
-                  period=self.period if c.period is None else c.period, closed_form=c.closed_form)
+                  period=self.period if c.period is None else c.period, closed_form=c.closed_form,
+                  curves_only=c.curves_only)
             if c.domain is None or c.period is None else c for c in charts)
+        for i in range(1, len(charts)):
+            if charts[i - 1].curves_only and not charts[i].curves_only:
+                raise ValueError(f"charts[{i}] of surface {self.name!r} must have curves_only=True: charts for "
+                                 "whole curves alone come after the others.")
         if charts:
             if not callable(inverse):
                 raise ValueError("a Surface with charts needs inverse(x, y, z, **params) -> (u, v) "
@@ -340,6 +356,12 @@ class Surface(eqx.Module):
     @property
     def chart_count(self) -> int:
         return 1 + len(self.charts)
+
+    @property
+    def node_chart_count(self) -> int:
+        """The charts a point may take on its own (`best_charts`): all but the ones for whole
+        curves alone (`Chart(curves_only=True)`), which come last (static)."""
+        return 1 + sum(not c.curves_only for c in self.charts)
 
     @property
     def chart_offset(self) -> float:
@@ -460,16 +482,18 @@ class Surface(eqx.Module):
         det = a_uu * a_vv - a_uv**2
         return 2.0 * jnp.sqrt(jnp.where(det > 0, det, 0.0)) / jnp.maximum(a_uu + a_vv, 1e-300)
 
-    def chart_qualities(self, xyz):
-        """`chart_quality` of every chart at points xyz (..., 3): shape (K, ...)."""
-        return jnp.stack([self.chart_quality(j, *self.inverse(j, xyz)) for j in range(self.chart_count)])
+    def chart_qualities(self, xyz, charts=None):
+        """`chart_quality` of the first `charts` charts (default every one) at points xyz
+        (..., 3): shape (charts, ...)."""
+        charts = self.chart_count if charts is None else charts
+        return jnp.stack([self.chart_quality(j, *self.inverse(j, xyz)) for j in range(charts)])
 
     def best_charts(self, xyz, quality=None):
         """The chart of each point xyz (..., 3): the primary chart while its quality is at
-        least KEEP_PRIMARY_QUALITY, else the best chart (int array (...)). `quality` (K, ...)
-        replaces the points' own qualities (a curve passes each node's worst over its
-        stencil)."""
-        quality = self.chart_qualities(xyz) if quality is None else quality
+        least KEEP_PRIMARY_QUALITY, else the best of the charts a point may take on its own
+        (`node_chart_count`; int array (...)). `quality` (node_chart_count, ...) replaces the
+        points' own qualities (a curve passes each node's worst over its stencil)."""
+        quality = self.chart_qualities(xyz, self.node_chart_count) if quality is None else quality
         best = jnp.argmax(quality, axis=0)
         return jnp.where(quality[0] >= KEEP_PRIMARY_QUALITY, 0, best).astype(jnp.int32)
 

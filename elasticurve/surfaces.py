@@ -113,18 +113,35 @@ def _cycle_rotation(**params):
     return jnp.asarray(_CYCLE)
 
 
+# The third polar chart, for whole spline and Chebyshev curves alone (`Chart(curves_only=True)`):
+# X_2 = P^2 X_0, poles on the y-axis. A curve from near the z-axis pole to near the x-axis
+# one (a meridian from a pole to the equator) comes near a singular point of both other
+# charts and lies in this one with quality above 0.9; held in the better of the other two,
+# the spline and Chebyshev stopped with NaN or tore there (benchmarks/README.md, issue 15).
+_CYCLE_TWICE = ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+
+
+def _cycle_rotation_twice(**params):
+    """P^2, the y-polar chart's matrix."""
+    del params
+    return jnp.asarray(_CYCLE_TWICE)
+
+
 def sphere(radius=1.0, closed_form: bool = True, atlas: bool = True) -> Surface:
     """eq.51: X = R (sin u cos v, sin u sin v, cos u); u the polar angle, v the azimuth.
 
     The normal X_u x X_v points outwards, so k_N = -1/R for every curve; the poles u = 0, pi
     are singular points of the parametrisation. With `atlas` (default) a second polar chart
     X_1 = R (cos u, sin u cos v, sin u sin v), poles on the x-axis, takes the nodes within
-    15.5 degrees of a pole, so curves cross the poles; `atlas=False` is the single chart.
+    15.5 degrees of a pole, so curves cross the poles, and a third, X_2 = R (sin u sin v,
+    cos u, sin u cos v) with poles on the y-axis, holds whole spline and Chebyshev curves
+    that come near the poles of both; `atlas=False` is the single chart.
     """
     radius = _checks.positive("radius", radius)
     charts = ()
     if atlas:
-        charts = (Chart(matrix=_cycle_rotation, rotation=True),)
+        charts = (Chart(matrix=_cycle_rotation, rotation=True),
+                  Chart(matrix=_cycle_rotation_twice, rotation=True, curves_only=True))
     return Surface(_sphere, {"radius": radius}, name="sphere",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
                    closed_form=_sphere_geometry if closed_form else None,
@@ -189,18 +206,26 @@ def _ellipsoid_axes_x(a, b, c):
     return {"a": b, "b": c, "c": a}
 
 
+def _ellipsoid_axes_y(a, b, c):
+    # X_2 = (a sin u sin v, b cos u, c sin u cos v) = P^2 X_0(u, v; c, a, b)
+    return {"a": c, "b": a, "c": b}
+
+
 def ellipsoid(a=1.0, b=1.0, c=1.0, closed_form: bool = True, atlas: bool = True) -> Surface:
     """X = (a sin u cos v, b sin u sin v, c cos u): semi-axes a, b, c along x, y, z; u the
     polar angle from +z, v the azimuth; the normal points outwards. With `atlas`
     (default) a second polar chart about the x-axis, X_1 = (a cos u, b sin u cos v,
     c sin u sin v), takes the nodes near the poles u = 0, pi: it is the sphere's rotation
     P (x, y, z) -> (z, x, y) of chart 0 with the semi-axes cycled, X_1 = P X_0(u, v; b, c, a),
-    so both charts share one closed-form evaluation per point (`closed_form=False`: autodiff).
+    so both charts share one closed-form evaluation per point (`closed_form=False`: autodiff);
+    a third about the y-axis, X_2 = P^2 X_0(u, v; c, a, b), holds whole spline and Chebyshev
+    curves that come near the poles of both (as the sphere's).
     """
     a, b, c = (_checks.positive(name, value) for name, value in (("a", a), ("b", b), ("c", c)))
     charts = ()
     if atlas:
-        charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_ellipsoid_axes_x),)
+        charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_ellipsoid_axes_x),
+                  Chart(matrix=_cycle_rotation_twice, rotation=True, params=_ellipsoid_axes_y, curves_only=True))
     return Surface(_ellipsoid, {"a": a, "b": b, "c": c}, name="ellipsoid",
                    domain=((0.0, math.pi), None), period=(None, TWO_PI),
                    closed_form=_ellipsoid_geometry if closed_form else None,
@@ -350,8 +375,9 @@ def torus(R=2.0, r=1.0, closed_form: bool = True) -> Surface:
 # atlas like the sphere's and the ellipsoid's: one evaluation of the geometry per point
 # serves both charts. (As a general chart, evaluated and differentiated in both charts at
 # every point, a first solve compiled about 1.5x longer and ran 2x slower:
-# benchmarks/README.md.) The weight is 0 or 1, so c = (1 - w) d_z + w d_y is exact; it is no
-# physical parameter, so it carries no gradient.
+# benchmarks/README.md.) The y-polar chart for whole spline and Chebyshev curves, P^2 d,
+# reads (P^2 d)_z = d_x. The entry is 0, 1 or 2 (d_z, d_y, d_x), so the cosine is one of them
+# exactly; it is no physical parameter, so it carries no gradient.
 _COSINE_AXIS = "_revolution_cosine_of_y"
 
 
@@ -359,11 +385,15 @@ def _revolution_x_params(**params):
     return {**params, _COSINE_AXIS: 1.0}
 
 
+def _revolution_y_params(**params):
+    return {**params, _COSINE_AXIS: 2.0}
+
+
 def _revolution_cosine(vector, params):
     """The cosine the radius reads off a direction (or its derivatives, c being linear in
-    d): (1 - w) d_z + w d_y, w the chart's entry of `params` (popped from them)."""
-    weight = jax.lax.stop_gradient(params.pop(_COSINE_AXIS))
-    return (1.0 - weight) * vector[..., 2] + weight * vector[..., 1]
+    d): d_z, d_y or d_x where the chart's entry of `params` (popped from them) is 0, 1 or 2."""
+    axis = jax.lax.stop_gradient(params.pop(_COSINE_AXIS))
+    return jnp.where(axis > 1.5, vector[..., 0], jnp.where(axis > 0.5, vector[..., 1], vector[..., 2]))
 
 
 def _revolution_point(radius, u, v, params):
@@ -433,8 +463,9 @@ def revolution(radius, params=None, *, name="revolution", closed_form: bool = Tr
     Chart 0 is d = (sin u cos v, sin u sin v, cos u) (u the polar angle of the direction,
     v the azimuth, outward normal); with `atlas` (default) chart 1 takes d about the
     x-axis, (cos u, sin u cos v, sin u sin v), for the nodes near the poles u = 0, pi:
-    the cyclic rotation of chart 0, so both share one evaluation per point. Both charts
-    invert by the direction's angles. The geometry is in closed form in d and the
+    the cyclic rotation of chart 0, so both share one evaluation per point; chart 2, about
+    the y-axis (its square), holds whole spline and Chebyshev curves that come near the
+    poles of both. The charts invert by the direction's angles. The geometry is in closed form in d and the
     radius's first two derivatives (scalar autodiff; `closed_form=False`: autodiff of X).
     `surface.params` holds one internal entry beside the given ones (which chart's axis
     the radius reads; no gradient).
@@ -453,7 +484,9 @@ def revolution(radius, params=None, *, name="revolution", closed_form: bool = Tr
     def inverse(x, y, z, **p):
         return _polar_angles(x, y, z)
 
-    charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_revolution_x_params),) if atlas else ()
+    charts = (Chart(matrix=_cycle_rotation, rotation=True, params=_revolution_x_params),
+              Chart(matrix=_cycle_rotation_twice, rotation=True, params=_revolution_y_params, curves_only=True)
+              ) if atlas else ()
     own_ndim = {key: jnp.ndim(value) for key, value in given.items()} | {_COSINE_AXIS: 0}  # each one's own rank
     return Surface(position, {**given, _COSINE_AXIS: 0.0}, name=name, domain=((0.0, math.pi), None),
                    period=(None, TWO_PI), closed_form=_revolution_geometry(radius, own_ndim) if closed_form else None,

@@ -6,6 +6,7 @@ curvatures); expected values are the closed forms of PHYSICS.md.
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -214,12 +215,15 @@ def test_charts_are_checked_when_a_surface_is_built():
         ec.Surface(lambda u, v: jnp_stack(u, v), inverse=lambda x, y, z: (x, y), charts=("x",),
                    domain=((0.0, 1.0), None))
     with pytest.raises(ValueError, match="chart must be a chart index"):
-        surfaces.sphere().chart_coordinates(0.5, 0.0, chart=2)
+        surfaces.sphere().chart_coordinates(0.5, 0.0, chart=3)
+    with pytest.raises(ValueError, match="charts\\[1\\] of surface .* must have curves_only=True"):
+        ec.Surface(lambda u, v: jnp_stack(u, v), inverse=lambda x, y, z: (x, y), domain=((0.0, 1.0), None),
+                   charts=(ec.Chart(matrix=lambda: np.eye(3), curves_only=True), ec.Chart(matrix=lambda: np.eye(3))))
+    with pytest.raises(ValueError, match="curves_only must be True or False"):
+        ec.Chart(matrix=lambda: np.eye(3), curves_only=1)
 
 
 def jnp_stack(u, v):
-    import jax.numpy as jnp
-
     return jnp.stack([u, v, 0.0 * u])
 
 
@@ -269,6 +273,43 @@ def test_a_pear_rod_over_the_pole_converges():
     assert bool(sol.converged), sol.message
     assert int(sol.iterations) <= 80
     assert float(ec.energy(scene, sol.u, sol.v, sol.phi)) == pytest.approx(float(sol.energy), rel=1e-12)
+
+
+def test_a_whole_curve_from_the_pole_to_the_equator_lies_in_the_third_chart():
+    """The issue's rod heading over the pole (it ends 22 degrees from the x-axis): a whole
+    Chebyshev or spline curve comes near a singular point of both polar charts, and lies in
+    the sphere's third chart (poles on the y-axis) with every node's quality above 0.9.
+    Held in the better of the other two, Chebyshev at 16 nodes stopped with status 8 and NaN,
+    the spline at 32 nodes converged to a wrong energy (5 % high) and at 64 stopped with
+    status 8. Now each is the great circle of PHYSICS.md to rounding in two iterations; the
+    nodes come back in eq.51's chart, and `ec.energy` of them is the solve's. fd2's nodes
+    never take the third chart (`Chart(curves_only=True)`)."""
+    from elasticurve import _atlas
+
+    scene = issue_scene()
+    surface = scene.surface
+    assert surface.chart_count == 3 and surface.node_chart_count == 2
+    sol = ec.solve(scene, nodes=16, discretisation="chebyshev")
+    assert bool(sol.converged), sol.message
+    assert float(sol.energy) == pytest.approx(great_circle_energy(0.5, 0.1), rel=1e-12)
+    xyz = jnp.asarray(sol.xyz)
+    assert int(_atlas.curve_chart(surface, xyz)) == 2
+    assert float(jnp.min(surface.chart_qualities(xyz)[2])) > 0.9
+    assert float(jnp.max(jnp.min(surface.chart_qualities(xyz)[:2], axis=1))) < 0.5  # both others poor
+    assert (float(sol.u[0]), float(sol.v[0])) == pytest.approx((0.05, 0.0), abs=1e-12)
+    again = ec.energy(scene, sol.u, sol.v, sol.phi, discretisation="chebyshev")
+    assert float(again) == pytest.approx(float(sol.energy), rel=1e-12)
+    assert int(jnp.max(surface.best_charts(xyz))) <= 1
+
+
+@pytest.mark.slow  # spline programs on the sphere (~10 s of compiling)
+@pytest.mark.parametrize("nodes", [32, 64])
+def test_a_spline_from_the_pole_to_the_equator_is_the_great_circle(nodes):
+    """The spline on the rod of the test above (before the third chart: 5 % high at 32
+    nodes with a converged status, status 8 at 64)."""
+    sol = ec.solve(issue_scene(), nodes=nodes, discretisation="spline")
+    assert bool(sol.converged), sol.message
+    assert float(sol.energy) == pytest.approx(great_circle_energy(0.5, 0.1), rel=1e-12)
 
 
 def sphere_rod(tether, heading=math.pi / 2, surface=None):
