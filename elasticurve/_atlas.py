@@ -19,7 +19,9 @@ the chart of their second node, so node 0 is only read carried into node 1's cha
 spline and chebyshev: their unknowns mix all nodes, so the whole curve is in one chart:
 the primary chart, or, where the curve comes near a singular point of it, the chart whose
 worst quality along the curve is best (`curve_chart`; chosen again after each pass of the
-minimisation, as fd2's charts are). The chart is carried by the
+minimisation, as fd2's charts are). Charts for whole curves alone (`Chart(curves_only=True)`,
+the built-in polar surfaces' third chart) are among those it chooses from; nodes one by one
+never take them. The chart is carried by the
 unknowns (node 0's encoded u), and the tether is pinned in it (`pinned_tether`), a
 function of the tether the envelope theorem differentiates through.
 
