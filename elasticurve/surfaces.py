@@ -378,7 +378,7 @@ def torus(R=2.0, r=1.0, closed_form: bool = True) -> Surface:
 # benchmarks/README.md.) The y-polar chart for whole spline and Chebyshev curves, P^2 d,
 # reads (P^2 d)_z = d_x. The entry is 0, 1 or 2 (d_z, d_y, d_x), so the cosine is one of them
 # exactly; it is no physical parameter, so it carries no gradient.
-_COSINE_AXIS = "_revolution_cosine_of_y"
+_COSINE_AXIS = "_revolution_cosine_axis"
 
 
 def _revolution_x_params(**params):
