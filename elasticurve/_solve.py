@@ -482,22 +482,13 @@ def minimise(problem, x0, options: SolveOptions):
     # until the charts hold (a pass from a converged curve takes a step or two).
     # spline and Chebyshev hold the whole curve in one chart, chosen from its points: a
     # start that passes next to a pole takes the other chart, the minimum may not need it.
-    surface = problem.surface
-    disc = problem.discretisation
-
-    def charts(nodes):
-        return surface.decode(nodes[:, 0])[0]
-
     def another_pass(carry):
         # The carried nodes are charted already: a pass's re-chart check is the next pass's
         # charting, traced once (some 440 jaxpr equations fewer on the sphere).
         nodes, lam, passes, iterations, _, _ = carry
         pass_objective = objective_of_charted(problem, nodes, options)
         result = solve_with(pass_objective, lam)
-        # Node values (the spline's unknowns are control points), in the pass's charts.
-        out = disc.values_at_nodes(pass_objective.nodes(result.x), problem.length)
-        charted = _atlas.chart_values(problem, out)
-        moved = jnp.any(charts(out) != charts(charted))
+        charted, moved = rechart(problem, pass_objective, result.x)
         return (charted, result.lam, passes + 1, iterations + result.iterations, result,
                 moved & (result.status == _status.CONVERGED))
 
@@ -508,7 +499,19 @@ def minimise(problem, x0, options: SolveOptions):
     placeholder = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
     carry = (charted, lam0, jnp.asarray(0), jnp.asarray(0), placeholder, jnp.asarray(True))
     carry = jax.lax.while_loop(lambda c: c[5] & (c[2] < MAX_CHART_PASSES), another_pass, carry)
-    return carry[4]._replace(iterations=carry[3])
+    return carry[4]._replace(iterations=carry[3])  # charts still moving: `report` says so
+
+
+def rechart(problem, objective, x):
+    """The node values (N, 3) of unknowns x of `objective` re-charted by the problem's rule
+    (`_atlas.chart_values`), and whether any node's chart differs from the one x holds it
+    in (then x's energy is not `ec.energy`'s of its curve)."""
+    surface = problem.surface
+    # Node values (the spline's unknowns are control points), in x's charts.
+    out = problem.discretisation.values_at_nodes(objective.nodes(x), problem.length)
+    charted = _atlas.chart_values(problem, out)
+    moved = jnp.any(surface.decode(out[:, 0])[0] != surface.decode(charted[:, 0])[0])
+    return charted, moved
 
 
 def report(problem, start_unresolved, result, options: SolveOptions):
@@ -539,6 +542,15 @@ def report(problem, start_unresolved, result, options: SolveOptions):
     status = jnp.where((status == _status.CONVERGED) & ~minimum, _status.SADDLE, status)
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
+    if problem.surface.atlas:
+        # A minimum in charts the rule no longer gives its curve: `minimise`'s passes ran out
+        # with the charts still moving, or a batched sweep's single pass ended there. Its
+        # energy is not `ec.energy`'s of the result, and in a chart that resolves the curve
+        # poorly it can be a spurious minimum (a Chebyshev pear rod's first pass stopped 11 %
+        # high in the chart whose pole it had slid towards). Not converged: a solve from
+        # sol.nodes re-charts and goes on, as the iteration limit's message says.
+        _, moved = rechart(problem, objective, result.x)
+        status = jnp.where((status == _status.CONVERGED) & moved, _status.MAX_ITERATIONS, status)
     if problem.extensible:
         torn = jnp.max(c) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
         status = jnp.where(torn & (status != _status.NONFINITE) & (status != _status.DEGENERATE), _status.TORN, status)

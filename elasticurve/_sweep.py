@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks, _compilation, _programs, _solvers, _sweep_pool
+from . import _checks, _compilation, _programs, _solvers, _status, _sweep_pool
 from . import _discretisation as disc_mod
 from ._energy import ENERGY_PARTS
 from ._scene import Scene
@@ -351,6 +351,10 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
             stats["cpu"] = time.process_time() - cpu  # compilation included, if any
         compile_time, compilations = monitor.seconds, monitor.compilations
         workers, cap = 1, steps
+    if engine != "solves" and method == "newton" and scene.surface.atlas:
+        extra = _finish_recharted(out, batched, options, max(workers, 1), fields, budget)
+        elapsed, compile_time = elapsed + extra[0], compile_time + extra[1]
+        compilations += extra[2]
 
     def shaped(a):
         return a.reshape(shape + a.shape[1:])
@@ -386,6 +390,39 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
         warnings.warn(f"elasticurve.sweep: {failed} of {n} elements did not converge: {result.message}",
                       RuntimeWarning, stacklevel=2)
     return result
+
+
+def _finish_recharted(out, batched, options, workers, fields, budget):
+    """The batched Newton engines run each element in the charts of its start, one pass of
+    `_solve.minimise`; where the minimum lies in charts the rule no longer gives its curve,
+    the report says the iteration limit (status 1, before the element's budget). Those
+    elements go on as `ec.solve`'s next pass does: solved from their nodes by its own
+    programs (which re-chart them), their iterations added to the pass's. Updates `out` in
+    place (its fields always hold the nodes); returns (seconds solving, seconds compiling,
+    programs compiled)."""
+    moved = np.flatnonzero((out["status"] == _status.MAX_ITERATIONS) & (out["iterations"] < budget))
+    if moved.size == 0:
+        return 0.0, 0.0, 0
+    subset = jax.tree_util.tree_map(lambda leaf: leaf[moved], batched)
+    nodes = np.stack([out["u"][moved], out["v"][moved], out["phi"][moved]], axis=-1)
+    again, _, elapsed, compile_time, compilations = _run_solves(subset, moved.size, nodes, options, workers, False,
+                                                                fields, None)
+    iterations = out["iterations"][moved] + again["iterations"]
+    _store_finished(out, again, moved)
+    out["iterations"][moved] = iterations
+    return elapsed, compile_time, compilations
+
+
+def _store_finished(out, again, elements):
+    """`again` (result arrays of the elements, as `_run_solves` gives them) into `out`."""
+    for k, value in again.items():
+        if k not in out:
+            continue
+        if isinstance(value, dict):
+            for part, v in value.items():
+                out[k][part][elements] = v
+        else:
+            out[k][elements] = value
 
 
 def _pass_cap(pass_iterations, method, budget):

@@ -6,12 +6,13 @@ curvatures); expected values are the closed forms of PHYSICS.md.
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import surfaces
+from elasticurve import _atlas, surfaces
 
 NODES = 64
 
@@ -255,6 +256,66 @@ def test_a_sweep_over_headings_crosses_the_pole_as_solve_does():
         np.testing.assert_allclose(np.asarray(result.fields["u"][i]), np.asarray(sol.u), atol=1e-9)
 
 
+def test_a_curve_held_in_a_stale_chart_is_reported_and_finished():
+    """`_solve.rechart` (the report's check, and the test between `ec.solve`'s passes): the
+    issue rod's Chebyshev curve held in its own chart is settled; held in the x-polar chart,
+    which the rule does not give it, it would move. The sweep's finishing step solves such
+    an element again from its nodes with `ec.solve`'s programs (the programs of the test
+    above): the solve's own energy."""
+    from elasticurve import _solve, _sweep
+
+    scene = issue_scene()
+    sol = ec.solve(scene, nodes=16, discretisation="chebyshev")
+    options = _solve.make_options(16, "newton", "chebyshev", scene=scene)
+    problem = _solve.problem_of(scene, options)
+    nodes = jnp.asarray(sol.nodes)
+
+    def moved(chart):
+        held = _atlas.chart_values(problem, nodes)
+        if chart is not None:  # every node carried into `chart`, the tether's too
+            u, v = problem.surface.to_chart(jnp.full(16, chart, jnp.int32), held[:, 0], held[:, 1], keep=False)
+            held = held.at[:, 0].set(u).at[:, 1].set(v)
+        objective = _solve.objective_of_charted(problem, held, options)
+        return bool(_solve.rechart(problem, objective, objective.tether_values)[1])
+
+    assert not moved(None) and moved(1)
+    out = {k: np.array(v)[None] for k, v in (("u", sol.u), ("v", sol.v), ("phi", sol.phi))}  # writable
+    out.update(status=np.array([1]), iterations=np.array([5]), energy=np.array([0.0]))
+    batched = jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[None], scene)
+    _sweep._finish_recharted(out, batched, options, 1, ("u", "v", "phi"), 200)
+    again = ec.solve(scene, nodes=16, discretisation="chebyshev", init=sol.nodes)
+    assert int(out["status"][0]) == 0 and float(out["energy"][0]) == float(again.energy)
+    assert float(again.energy) == pytest.approx(float(sol.energy), rel=1e-12)
+    assert int(out["iterations"][0]) == 5 + int(again.iterations)  # the pass's and the finish's
+
+
+@pytest.mark.slow  # the batched engine's own programs (~15 s of compiling)
+def test_a_batched_sweep_re_charts_as_solve_does(monkeypatch):
+    """The batched engine runs each element in the charts of its start (one pass of
+    `ec.solve`'s minimisation). Two of these Chebyshev rods end in charts the rule no longer
+    gives their curves; their report says so (status 1 before the budget, as a solve whose
+    passes ran out), and the sweep finishes them from their nodes with ec.solve's programs.
+    Before, they stayed converged in the stale chart, 1.3e-7 from ec.solve's energy (on a
+    pear rod, 11 % above it)."""
+    scene = issue_scene().replace(reference=ec.ReferenceCurve(kappa=0.5, tau=0.3, length=2.0))
+    headings = np.array([0.0, 3 * math.pi / 4, 7 * math.pi / 4])
+    batched = ec.sweep(scene, {"heading": headings}, nodes=16, discretisation="chebyshev", engine="batched",
+                       progress=False)
+    for i, heading in enumerate(headings):
+        sol = ec.solve(scene.replace(heading=heading), nodes=16, discretisation="chebyshev")
+        assert bool(sol.converged) and bool(batched.converged[i]), sol.message
+        assert float(batched.energy[i]) == pytest.approx(float(sol.energy), rel=1e-12)
+        assert int(batched.iterations[i]) == int(sol.iterations)
+    # The report alone, without the sweep's finishing step: the two rods' status.
+    from elasticurve import _sweep
+
+    monkeypatch.setattr(_sweep, "_finish_recharted", lambda *args: (0.0, 0.0, 0))
+    bare = ec.sweep(scene, {"heading": headings}, nodes=16, discretisation="chebyshev", engine="batched",
+                    progress=False, warn=False)
+    assert list(np.asarray(bare.status)) == [0, 1, 1]
+    assert np.all(np.asarray(bare.iterations)[1:] < np.asarray(batched.iterations)[1:])
+
+
 def _pear_radius(c, e):
     return 1.0 + e * c**2 + 0.1 * e * c**3
 
@@ -284,8 +345,6 @@ def test_a_whole_curve_from_the_pole_to_the_equator_lies_in_the_third_chart():
     status 8. Now each is the great circle of PHYSICS.md to rounding in two iterations; the
     nodes come back in eq.51's chart, and `ec.energy` of them is the solve's. fd2's nodes
     never take the third chart (`Chart(curves_only=True)`)."""
-    from elasticurve import _atlas
-
     scene = issue_scene()
     surface = scene.surface
     assert surface.chart_count == 3 and surface.node_chart_count == 2
