@@ -499,7 +499,19 @@ def minimise(problem, x0, options: SolveOptions):
     placeholder = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
     carry = (charted, lam0, jnp.asarray(0), jnp.asarray(0), placeholder, jnp.asarray(True))
     carry = jax.lax.while_loop(lambda c: c[5] & (c[2] < MAX_CHART_PASSES), another_pass, carry)
-    return carry[4]._replace(iterations=carry[3])  # charts still moving: `report` says so
+    # The passes ran out with the charts still moving (see `stale_charts_status`).
+    status = stale_charts_status(carry[4].status, carry[5])
+    return carry[4]._replace(iterations=carry[3], status=status)
+
+
+def stale_charts_status(status, moved):
+    """The status of a minimum held in charts the rule no longer gives its curve (`moved`):
+    `minimise`'s passes ran out with the charts still moving, or a batched sweep's single
+    pass ended there. Its energy is not `ec.energy`'s of the result, and in a chart that
+    resolves the curve poorly it can be a spurious minimum (a Chebyshev pear rod's first
+    pass stopped 11 % high in the chart whose pole it had slid towards). Not converged: a
+    solve from sol.nodes re-charts and goes on, as the iteration limit's message says."""
+    return jnp.where((status == _status.CONVERGED) & moved, _status.MAX_ITERATIONS, status)
 
 
 def rechart(problem, objective, x):
@@ -514,10 +526,13 @@ def rechart(problem, objective, x):
     return charted, moved
 
 
-def report(problem, start_unresolved, result, options: SolveOptions):
+def report(problem, start_unresolved, result, options: SolveOptions, check_charts: bool = False):
     """Stage 3: certificate, one status classification and the fields, as a dict of arrays.
     `start_unresolved` (a bool, traced) says the solve began from the solver's own start
-    and the nodes did not resolve it (`problem_and_start`): that then explains a failure."""
+    and the nodes did not resolve it (`problem_and_start`): that then explains a failure.
+    `check_charts` (static): on a surface with an atlas, test whether the result's charts
+    are the rule's (`rechart`), for results of one pass (the batched sweep engines);
+    `minimise` has tested its own last pass."""
     objective = objective_at(problem, result.x, options)  # x0 is not converted twice
     disc = problem.discretisation
     nodes_out = objective.nodes(result.x)
@@ -542,15 +557,8 @@ def report(problem, start_unresolved, result, options: SolveOptions):
     status = jnp.where((status == _status.CONVERGED) & ~minimum, _status.SADDLE, status)
     status = jnp.where((status == _status.CONVERGED) & (violation > options.ctol), _status.CONSTRAINT, status)
     status = jnp.where((status == _status.CONVERGED) & ~certified, _status.TOLERANCE, status)
-    if problem.surface.atlas:
-        # A minimum in charts the rule no longer gives its curve: `minimise`'s passes ran out
-        # with the charts still moving, or a batched sweep's single pass ended there. Its
-        # energy is not `ec.energy`'s of the result, and in a chart that resolves the curve
-        # poorly it can be a spurious minimum (a Chebyshev pear rod's first pass stopped 11 %
-        # high in the chart whose pole it had slid towards). Not converged: a solve from
-        # sol.nodes re-charts and goes on, as the iteration limit's message says.
-        _, moved = rechart(problem, objective, result.x)
-        status = jnp.where((status == _status.CONVERGED) & moved, _status.MAX_ITERATIONS, status)
+    if check_charts and problem.surface.atlas:
+        status = stale_charts_status(status, rechart(problem, objective, result.x)[1])
     if problem.extensible:
         torn = jnp.max(c) > 0.99 * (CONVEX_STRETCH_SQ - 1.0)
         status = jnp.where(torn & (status != _status.NONFINITE) & (status != _status.DEGENERATE), _status.TORN, status)

@@ -154,7 +154,8 @@ def sweep_finish(scenes, states, unresolved, limits, options):
     def one(scene, state, start_unresolved):
         problem = problem_of(scene, options)
         objective = objective_at(problem, _point(state), options)
-        return report(problem, start_unresolved, solver.result(objective, state), options)
+        # One pass in the start's charts: whether they still hold (`_sweep._finish_recharted`).
+        return report(problem, start_unresolved, solver.result(objective, state), options, check_charts=True)
 
     return jax.vmap(one)(scenes, states, unresolved)
 
