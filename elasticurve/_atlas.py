@@ -21,9 +21,9 @@ the primary chart, or, where the curve comes near a singular point of it, the ch
 worst quality along the curve is best (`curve_chart`; chosen again after each pass of the
 minimisation, as fd2's charts are). Charts for whole curves alone (`Chart(curves_only=True)`,
 the built-in polar surfaces' third chart) are among those it chooses from; nodes one by one
-never take them. The chart is carried by the
-unknowns (node 0's encoded u), and the tether is pinned in it (`pinned_tether`), a
-function of the tether the envelope theorem differentiates through.
+never take them. The chart is carried by the unknowns (node 0's encoded u), and the tether
+is pinned in it (`pinned_tether`), a function of the tether the envelope theorem
+differentiates through.
 
 Shapes: nodes (N, 3) with columns u (encoded), v, phi; w (N, 2).
 """

@@ -465,8 +465,9 @@ def revolution(radius, params=None, *, name="revolution", closed_form: bool = Tr
     x-axis, (cos u, sin u cos v, sin u sin v), for the nodes near the poles u = 0, pi:
     the cyclic rotation of chart 0, so both share one evaluation per point; chart 2, about
     the y-axis (its square), holds whole spline and Chebyshev curves that come near the
-    poles of both. The charts invert by the direction's angles. The geometry is in closed form in d and the
-    radius's first two derivatives (scalar autodiff; `closed_form=False`: autodiff of X).
+    poles of both. The charts invert by the direction's angles. The geometry is in closed
+    form in d and the radius's first two derivatives (scalar autodiff; `closed_form=False`:
+    autodiff of X).
     `surface.params` holds one internal entry beside the given ones (which chart's axis
     the radius reads; no gradient).
     """
