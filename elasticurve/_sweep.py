@@ -352,7 +352,7 @@ def sweep(scene: Scene, params: dict, nodes: int = 64, solver="newton", *, mode:
         compile_time, compilations = monitor.seconds, monitor.compilations
         workers, cap = 1, steps
     if engine != "solves" and method == "newton" and scene.surface.atlas:
-        extra = _finish_recharted(out, batched, options, max(workers, 1), fields, budget)
+        extra = _finish_recharted(out, batched, options, workers, fields, budget)
         elapsed, compile_time = elapsed + extra[0], compile_time + extra[1]
         compilations += extra[2]
 
