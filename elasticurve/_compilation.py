@@ -128,6 +128,16 @@ def _load_lapack_modules() -> None:
             sys.modules.pop(full, None)
 
 
+def initialize_lapack() -> None:
+    """Have jaxlib read its LAPACK kernels' addresses, as it does when it lowers a
+    linear-algebra call: a program loaded without lowering (`_program_store`) needs them
+    before it runs."""
+    load_lapack_kernels()
+    from jaxlib import lapack
+
+    lapack._lapack.initialize()  # idempotent: jaxlib calls it at every such lowering
+
+
 @contextlib.contextmanager
 def gc_paused():
     """Python's cyclic garbage collector off for the block, as it was after it.

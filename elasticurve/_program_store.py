@@ -19,6 +19,12 @@ values patched into its modules at run time (an experiment that sets a module co
 must use a cache directory of its own). The store lives in `<jax_compilation_cache_dir>/
 elasticurve-programs` and is used only while that directory is set.
 
+Beside each exported program the store keeps its compiled executable, for this jaxlib,
+backend, compile options, XLA flags and host CPU (`executable_path`). A later process on
+the same machine loads that directly: no lowering of the export, no cache key to hash, no
+read of JAX's cache. What is left is XLA's deserialisation, which grows with the program
+(benchmarks/README.md, compile_time.py --cache-only).
+
 Shapes: programs take and return the flat leaves of their pytree arguments and results;
 the result's tree structure is kept beside each program.
 """
@@ -260,6 +266,91 @@ def path_for(name, static, args, function=None):
     return os.path.join(directory, f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.jaxexport")
 
 
+def executable_path(path: str) -> str:
+    """The file of the compiled executable of the program stored at `path` (`path_for`),
+    for this process's backend and compile settings."""
+    return f"{path[:-len('.jaxexport')]}-{_backend_digest()}.xlaexec"
+
+
+@functools.lru_cache(maxsize=1)
+def _backend_digest() -> str:
+    """What an executable depends on beyond its program: jaxlib (XLA), the backend and its
+    devices, the library's compile options, XLA's flags and the host CPU (XLA compiles for
+    its instruction set), so an executable is only ever loaded where it was compiled."""
+    import jaxlib
+    from jax.extend.backend import get_backend
+
+    from . import _compilation
+
+    backend = get_backend()
+    devices = backend.devices()
+    parts = [jaxlib.__version__, backend.platform, backend.platform_version, devices[0].device_kind,
+             str(len(devices)), os.environ.get("XLA_FLAGS", ""), repr(sorted(_compilation.COMPILER_OPTIONS.items())),
+             _host_cpu()]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
+
+
+def _host_cpu() -> str:
+    """The CPU's model and feature flags (Linux), else what `platform` knows of it."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as handle:
+            lines = [line for line in handle if line.startswith(("model name", "flags", "Features"))]
+        return "".join(sorted(set(lines)))
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+
+
+def load_executable(path, args):
+    """The compiled program whose executable is stored for the export at `path`, called
+    with the stage's structured args as a compiled stage is, or None."""
+    from jax.experimental import serialize_executable
+
+    from . import _compilation
+
+    file = executable_path(path)
+    if not os.path.exists(file):
+        return None
+    try:
+        with open(file, "rb") as handle:
+            payload, in_tree, out_tree = _loads(handle.read(), _argument_functions(args))
+        # jaxlib reads its LAPACK kernels' addresses while it lowers a linear-algebra call;
+        # nothing is lowered here, and a program run without them crashes the process.
+        _compilation.initialize_lapack()
+        return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except Exception as error:  # a stale or foreign file: compile instead, and store anew
+        warnings.warn(f"ignoring unreadable stored executable {file}: {error}", RuntimeWarning, stacklevel=3)
+        return None
+
+
+def store_executable(path, compiled, args) -> None:
+    """Write `compiled` (the program of the export at `path`) for a later process. A program
+    JAX cannot serialise, or whose tree structures do not survive pickling, is not stored."""
+    from jax.experimental import serialize_executable
+
+    functions = _argument_functions(args)
+    try:
+        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        data = _dumps((payload, in_tree, out_tree), functions)
+        _, in_back, out_back = _loads(data, functions)
+        if in_back != in_tree or out_back != out_tree:
+            return
+    except Exception:
+        return
+    _write(executable_path(path), data)
+
+
+def _write(path, data: bytes) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    # One name per thread: two threads of one process may store the same program at once
+    # (the solves engine's workers meeting a stage neither has compiled).
+    temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+    with open(temporary, "wb") as handle:
+        handle.write(data)
+    os.replace(temporary, path)  # atomic: a concurrent reader sees all of it or nothing
+
+
 def _call(exported, out_treedef, *args):
     return jax.tree_util.tree_unflatten(out_treedef, exported.call(*jax.tree_util.tree_leaves(args)))
 
@@ -299,11 +390,5 @@ def store(path, function, args):
     except Exception:  # a result structure that does not survive pickling: keep it in memory
         storable = False
     if storable:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        # One name per thread: two threads of one process may store the same program at once
-        # (the solves engine's workers meeting a stage neither has compiled).
-        temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
-        with open(temporary, "wb") as handle:
-            handle.write(data)
-        os.replace(temporary, path)  # atomic: a concurrent reader sees all of it or nothing
+        _write(path, data)
     return functools.partial(_call, exported, out_treedef)

@@ -10,8 +10,8 @@ same structure run the compiled programs without tracing.
 The stages of one call are traced one after another (tracing holds the Python lock) and
 then compiled by XLA on parallel threads, one per core, which is where most of a first
 call's time goes. With the persistent compilation cache enabled (`enable_cache`), later
-processes load the compiled programs, and for scenes built from elasticurve's own parts
-also the exported programs (`_program_store`), so they neither trace nor compile.
+processes load the compiled programs, and for scenes whose parts the store can describe
+(`_program_store`) their executables directly, so they neither trace nor compile.
 """
 
 from __future__ import annotations
@@ -41,6 +41,32 @@ def _structure(args):
 
 
 _POOL = None  # compile threads, made on first use
+# Whether the compile on this thread was served by JAX's persistent cache (`_note_cache_hit`).
+_SERVED_BY_CACHE = threading.local()
+_LISTENING = []  # the listener is registered once, on the first compile
+
+
+def _note_cache_hit(event, **_):
+    if event == "/jax/compilation_cache/cache_hits":
+        _SERVED_BY_CACHE.hit = True
+
+
+def _compile(lowered, path, args):
+    """Compile a lowered stage; one compiled here (not read from JAX's persistent cache)
+    is written to the store when it has a `path`. jaxlib serialises a program it
+    deserialised without all its kernels ("Function iota.17_kernel not found" when a later
+    process runs it), so only freshly compiled executables are stored."""
+    if not _LISTENING:
+        with _LOCK:
+            if not _LISTENING:
+                jax.monitoring.register_event_listener(_note_cache_hit)
+                _LISTENING.append(True)
+    _SERVED_BY_CACHE.hit = False
+    program = lowered.compile()
+    if path is not None and not _SERVED_BY_CACHE.hit:
+        # Before anything runs it (serialising while it runs is not known to be safe).
+        _program_store.store_executable(path, program, args)
+    return program
 
 
 def _pool():
@@ -55,14 +81,15 @@ def _pool():
 
 def compile_chain(stages):
     """Compiled programs for a chain of stages, from the store where they were compiled
-    before; returns (programs, seconds until the last stage was traced and lowered,
-    seconds more until every program was compiled).
+    before; returns (programs, seconds until the last stage was traced and lowered or
+    loaded, seconds more until every program was compiled).
 
     `stages` is a list of (name, function, static keywords, make_args): make_args receives
     the output shapes of the stages before it (placeholders from their lowering), so a
     chain is lowered without running any of it; its new programs then compile on parallel
     threads (XLA releases the Python lock while it compiles)."""
     programs, outputs, pending, futures = [], [], {}, {}
+    loaded = False  # an executable read from the store (its time counts as compiling)
     start = time.perf_counter()
     # Tracing, for the store's export as for the lowering, with the collector paused.
     with _compilation.gc_paused():
@@ -79,24 +106,33 @@ def compile_chain(stages):
             path = _program_store.path_for(name, static, args, function)
             stored = None
             if path is not None:  # a program a later process can load instead of tracing it
+                program = _program_store.load_executable(path, args)
+                if program is not None:  # compiled here before: nothing to lower or compile
+                    out_info = program.out_info
+                    with _LOCK:
+                        _COMPILED[key], _OUTPUTS[key] = program, out_info
+                    programs.append(program)
+                    outputs.append(out_info)
+                    loaded = True
+                    continue
                 stored = _program_store.load(path, args)
                 call = stored or _program_store.store(path, call, args)
             lowered = _compilation.jit(call).lower(*args)
-            pending[index] = (key, lowered)
+            pending[index] = (key, lowered, path, args)
             if stored is not None:
                 # Nothing to trace: the compilation (a load from JAX's cache, where most of a
                 # stored stage's time goes) starts now, beside the lowering of the next stages.
-                futures[index] = _pool().submit(lowered.compile)
+                futures[index] = _pool().submit(_compile, lowered, path, args)
             outputs.append(lowered.out_info)
             programs.append(None)
-    if not pending:
-        return programs, 0.0, 0.0  # nothing traced or compiled: the store had every stage
+    if not pending:  # nothing traced or compiled: in memory, or the store had every stage
+        return programs, (time.perf_counter() - start if loaded else 0.0), 0.0
     traced = time.perf_counter()
     # Compile only once everything is traced: a compilation running beside tracing slows
     # both, as they contend for the interpreter lock (benchmarks/README.md, design choices).
-    futures.update({index: _pool().submit(lowered.compile) for index, (_, lowered) in pending.items()
-                    if index not in futures})
-    for index, (key, lowered) in pending.items():
+    futures.update({index: _pool().submit(_compile, lowered, path, args)
+                    for index, (_, lowered, path, args) in pending.items() if index not in futures})
+    for index, (key, lowered, _, _) in pending.items():
         programs[index] = futures[index].result()
         with _LOCK:
             _COMPILED[key] = programs[index]

@@ -116,7 +116,7 @@ class Solution(eqx.Module):
     constraint_violation: jax.Array
     multipliers: jax.Array
     time: float  # seconds solving (the compiled programs running)
-    compile_time: float  # seconds tracing and compiling before that (0 when reused)
+    compile_time: float  # seconds tracing and compiling (or loading stored programs) before that; 0 when reused
     method: str = eqx.field(static=True)
     discretisation: str = eqx.field(static=True)
 

@@ -12,37 +12,65 @@ from elasticurve import _program_store
 
 CHILD = r"""
 import json, sys
+if sys.argv[3] == "scipy":  # scipy.linalg already imported, as in many a user's session
+    import scipy.linalg
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import elasticurve as ec
+from elasticurve import _program_store
 ec.enable_cache(sys.argv[1])
+loads = []  # per stage: was its executable read from the store?
+read = _program_store.load_executable
+_program_store.load_executable = lambda path, args: loads.append(read(path, args)) or loads[-1]
 surface = eval(sys.argv[2])
 scene = ec.Scene(surface, ec.ReferenceCurve(kappa=0.7, tau=0.4), ec.Rod(gamma=0.1), heading=1.0)
 sol = ec.solve(scene, nodes=24)
-print(json.dumps(dict(energy=float(sol.energy), u=[float(x) for x in sol.u], status=int(sol.status))))
+print(json.dumps(dict(energy=float(sol.energy), u=[float(x) for x in sol.u], status=int(sol.status),
+                      loaded=[program is not None for program in loads])))
 """
 # A built-in surface, and a user's own function (the unit cylinder again, as a lambda).
 SURFACES = ["ec.surfaces.cylinder()", "ec.Surface(lambda u, v: jnp.stack([jnp.cos(v), jnp.sin(v), u]))"]
 
 
-def _solve_in_new_process(cache, surface):
-    out = subprocess.run([sys.executable, "-c", CHILD, str(cache), surface], capture_output=True, text=True,
-                         timeout=300)
+def _solve_in_new_process(cache, surface, stderr=None, scipy_first=False):
+    out = subprocess.run([sys.executable, "-c", CHILD, str(cache), surface, "scipy" if scipy_first else "-"],
+                         capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    if stderr is not None:
+        stderr.append(out.stderr)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    return result.pop("loaded"), result
+
+
+def _stored(cache, suffix):
+    return {p: p.stat().st_mtime_ns for p in (cache / "elasticurve-programs").glob(f"*{suffix}")}
 
 
 @pytest.mark.parametrize("surface", SURFACES, ids=["built-in", "user function"])
 def test_a_later_process_loads_the_stored_programs_and_gets_the_same_solution(tmp_path, surface):
-    first = _solve_in_new_process(tmp_path, surface)
-    stored = sorted(p.name.split("-")[0] for p in (tmp_path / "elasticurve-programs").glob("*.jaxexport"))
-    assert stored == ["minimise", "report", "start"]
-    modified = {p: p.stat().st_mtime_ns for p in (tmp_path / "elasticurve-programs").glob("*.jaxexport")}
-    second = _solve_in_new_process(tmp_path, surface)
+    loaded, first = _solve_in_new_process(tmp_path, surface)
+    assert loaded == [False, False, False]
+    for suffix in (".jaxexport", ".xlaexec"):  # each stage's export and its executable
+        assert sorted(p.name.split("-")[0] for p in _stored(tmp_path, suffix)) == ["minimise", "report", "start"]
+    modified = _stored(tmp_path, "")
+    # With scipy.linalg imported first, jaxlib's LAPACK kernels (the start and minimisation
+    # call them) are not read at import: loading them is the store's part, or the run crashes.
+    loaded, second = _solve_in_new_process(tmp_path, surface, scipy_first=True)
     assert second == first and first["status"] == 0
-    # The second process loaded the programs: it wrote none anew.
-    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "elasticurve-programs").glob("*.jaxexport")} == modified
+    # The second process loaded the executables (nothing lowered or compiled) and wrote nothing.
+    assert loaded == [True, True, True]
+    assert _stored(tmp_path, "") == modified
+    if surface != SURFACES[0]:
+        return
+    # An unreadable executable is compiled again, with a warning, to the same solution.
+    (minimise,) = [p for p in _stored(tmp_path, ".xlaexec") if p.name.startswith("minimise")]
+    minimise.write_bytes(b"not an executable")
+    stderr = []
+    loaded, third = _solve_in_new_process(tmp_path, surface, stderr)
+    assert loaded == [True, False, True] and third == first
+    assert "ignoring unreadable stored executable" in stderr[0]
+    assert minimise.read_bytes() != b"not an executable"  # stored anew
 
 
 def test_user_functions_are_stored_by_what_they_compute():
