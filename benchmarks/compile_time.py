@@ -21,6 +21,7 @@ column of benchmarks/README.md); the child processes use only the public API.
 
 Writes benchmarks/results/compile_time.md and compile_time.csv (or compile_time_SUFFIX.*).
 Run:  python benchmarks/compile_time.py [--source DIR --suffix before] [--only EXTRA --suffix NAME]
+      [--cache-only --suffix NAME]
 """
 
 from __future__ import annotations
@@ -236,10 +237,11 @@ def _sizes_of(name, scene, jax, jnp, _newton, _solve, node_fields, functools, ec
         return [dict(scene=name, piece=piece, equations=n) for piece, n in pieces.items()]
 
 
-def first_calls(source, only=""):
-    """Every case in a fresh process; with `only`, just the cases measuring that extra."""
+def first_calls(source, only="", cache_only=False):
+    """Every case in a fresh process; with `only`, just the cases measuring that extra;
+    with `cache_only`, just the persistent cache's cases, each later process three times."""
     rows = []
-    for scene, keywords, extras in CASES:
+    for scene, keywords, extras in ([] if cache_only else CASES):
         if only and only not in extras:
             continue
         label = scene + ("".join(f", {k}={v}" for k, v in keywords.items()))
@@ -249,20 +251,20 @@ def first_calls(source, only=""):
         rows.append(dict(case=label, **child(source, scene, keywords, extras)))
     if only:
         return rows
-    if not source:  # the library's own compile options, with no XLA_FLAGS set by anyone
+    if not source and not cache_only:  # the library's own compile options, with no XLA_FLAGS set by anyone
         print("  cylinder (built-in), no use_fast_compilation ...", flush=True)
         rows.append(dict(case="cylinder (built-in), a plain process (no use_fast_compilation, no XLA_FLAGS)",
                          **child(source, "cylinder (built-in)", {}, (), plain=True)))
-    with tempfile.TemporaryDirectory() as cache:
-        filled = child(source, "cylinder (built-in)", {}, (), cache)
-        again = child(source, "cylinder (built-in)", {}, (), cache)
-    rows.append(dict(case="cylinder (built-in), persistent cache: first process", **filled))
-    rows.append(dict(case="cylinder (built-in), persistent cache: second process", **again))
-    with tempfile.TemporaryDirectory() as cache:  # a user's function: stored by what it computes
-        filled = child(source, "user saddle", {}, (), cache)
-        again = child(source, "user saddle", {}, (), cache)
-    rows.append(dict(case="user saddle, persistent cache: first process", **filled))
-    rows.append(dict(case="user saddle, persistent cache: second process", **again))
+    later = 3 if cache_only else 1
+    # the built-in cylinder, and a user's function (stored by what it computes)
+    for scene in ("cylinder (built-in)", "user saddle"):
+        print(f"  {scene}, persistent cache ...", flush=True)
+        with tempfile.TemporaryDirectory() as cache:
+            rows.append(dict(case=f"{scene}, persistent cache: first process",
+                             **child(source, scene, {}, (), cache)))
+            for k in range(later):
+                rows.append(dict(case=f"{scene}, persistent cache: {('second', 'third', 'fourth')[k]} process",
+                                 **child(source, scene, {}, (), cache)))
     return rows
 
 
@@ -318,9 +320,11 @@ def main():
     parser.add_argument("--source", default="", help="another checkout to measure (its directory)")
     parser.add_argument("--suffix", default="", help="suffix of the result files")
     parser.add_argument("--only", default="", help="only the cases measuring this extra (e.g. estar_kappa)")
+    parser.add_argument("--cache-only", action="store_true",
+                        help="only the persistent cache's cases, each later process three times")
     args = parser.parse_args()
-    sizes = [] if args.source or args.only else program_sizes()
-    write(first_calls(args.source, args.only), sizes, args.suffix)
+    sizes = [] if args.source or args.only or args.cache_only else program_sizes()
+    write(first_calls(args.source, args.only, args.cache_only), sizes, args.suffix)
 
 
 if __name__ == "__main__":
