@@ -507,7 +507,7 @@ def run_solve(args, config, origin) -> int:
         output = output or (DEFAULT_PICTURE if default else SCENE_PICTURE)
         print(f"elasticurve {'default scene' if default else 'scene'}: {describe(config)}, heading {heading:.4f}")
         print(sol.summary())
-        print(f"first call {first_time[0]:.2f} s ({first_time[1]:.2f} s tracing and compiling, "
+        print(f"first call {first_time[0]:.2f} s ({first_time[1]:.2f} s compiling or loading compiled programs, "
               f"{first.time * 1e3:.1f} ms solving); warm solve {sol.time * 1e3:.1f} ms")
         print(f"largest H / K constraint residual: {float(sol.h_residual):.1e} / {float(sol.k_residual):.1e}")
     if output:

@@ -116,7 +116,7 @@ class Solution(eqx.Module):
     constraint_violation: jax.Array
     multipliers: jax.Array
     time: float  # seconds solving (the compiled programs running)
-    compile_time: float  # seconds tracing and compiling (or loading stored programs) before that; 0 when reused
+    compile_time: float  # seconds tracing and compiling (or loading stored programs) first; 0 if reused
     method: str = eqx.field(static=True)
     discretisation: str = eqx.field(static=True)
 
@@ -358,7 +358,8 @@ def run_stages(scene: Scene, init, options: SolveOptions):
     """`solve_raw` for concrete inputs, as compiled stages (the problem, the start, the
     minimisation, the report) shared with every other solve of the same structure (see
     `_programs`). Returns (raw dict, MinimiseResult,
-    {"time": seconds solving, "compile_time": seconds tracing and compiling})."""
+    {"time": seconds solving, "compile_time": seconds tracing and compiling, or loading
+    the stored programs})."""
     start_options, minimise_options, report_options = _stage_options(options)
     problem_options = start_options._replace(start="auto")  # the problem depends on nodes and the twist flag
     # An init is the caller's: its resolution never explains a failure (numpy: no device call).
