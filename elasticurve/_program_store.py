@@ -305,14 +305,14 @@ def _host_cpu() -> str:
 def load_executable(path, args):
     """The compiled program whose executable is stored for the export at `path`, called
     with the stage's structured args as a compiled stage is, or None."""
-    from jax.experimental import serialize_executable
-
     from . import _compilation
 
     file = executable_path(path)
     if not os.path.exists(file):
         return None
     try:
+        from jax.experimental import serialize_executable  # experimental: any failure compiles instead
+
         with open(file, "rb") as handle:
             payload, in_tree, out_tree = _loads(handle.read(), _argument_functions(args))
         # jaxlib reads its LAPACK kernels' addresses while it lowers a linear-algebra call;
@@ -327,10 +327,10 @@ def load_executable(path, args):
 def store_executable(path, compiled, args) -> None:
     """Write `compiled` (the program of the export at `path`) for a later process. A program
     JAX cannot serialise, or whose tree structures do not survive pickling, is not stored."""
-    from jax.experimental import serialize_executable
-
     functions = _argument_functions(args)
     try:
+        from jax.experimental import serialize_executable
+
         payload, in_tree, out_tree = serialize_executable.serialize(compiled)
         data = _dumps((payload, in_tree, out_tree), functions)
         _, in_back, out_back = _loads(data, functions)
