@@ -43,7 +43,6 @@ def _structure(args):
 _POOL = None  # compile threads, made on first use
 # Whether the compile on this thread was served by JAX's persistent cache (`_note_cache_hit`).
 _SERVED_BY_CACHE = threading.local()
-_LISTENING = []  # the listener is registered once, on the first compile
 
 
 def _note_cache_hit(event, **_):
@@ -55,12 +54,8 @@ def _compile(lowered, path, args):
     """Compile a lowered stage; one compiled here (not read from JAX's persistent cache)
     is written to the store when it has a `path`. jaxlib serialises a program it
     deserialised without all its kernels ("Function iota.17_kernel not found" when a later
-    process runs it), so only freshly compiled executables are stored."""
-    if not _LISTENING:
-        with _LOCK:
-            if not _LISTENING:
-                jax.monitoring.register_event_listener(_note_cache_hit)
-                _LISTENING.append(True)
+    process runs it), so only freshly compiled executables are stored. Runs on the
+    compile threads (`_pool`), which listen for JAX's cache hits."""
     _SERVED_BY_CACHE.hit = False
     program = lowered.compile()
     if path is not None and not _SERVED_BY_CACHE.hit:
@@ -71,11 +66,15 @@ def _compile(lowered, path, args):
 
 def _pool():
     """One compile thread per core, or $ELASTICURVE_COMPILE_THREADS (the tests set 1: their
-    two worker processes already keep both cores busy)."""
+    two worker processes already keep both cores busy). Made with it: the listener for
+    JAX's cache hits that `_compile` reads."""
     global _POOL
     if _POOL is None:
-        threads = int(os.environ.get("ELASTICURVE_COMPILE_THREADS", 0)) or max(1, os.cpu_count() or 1)
-        _POOL = ThreadPoolExecutor(threads, thread_name_prefix="elasticurve-compile")
+        with _LOCK:
+            if _POOL is None:
+                jax.monitoring.register_event_listener(_note_cache_hit)
+                threads = int(os.environ.get("ELASTICURVE_COMPILE_THREADS", 0)) or max(1, os.cpu_count() or 1)
+                _POOL = ThreadPoolExecutor(threads, thread_name_prefix="elasticurve-compile")
     return _POOL
 
 
