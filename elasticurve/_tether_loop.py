@@ -228,15 +228,18 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     """The outer loop's step after the inner solve at `st.trial`: acceptance, trust radius,
     convergence test and the next trial with its warm start (one compiled program).
     lo_table, hi_table, period_table: (charts, 2) box of each chart (one row without an
-    atlas)."""
+    atlas). `inner` is `_inner`'s output with the inner solution's status code in place of
+    its raw dict, and the state's `raw` is None: the caller keeps the accepted solution's
+    dict (`_with_accepted_raw`), which as some 30 selects would be a quarter of this
+    program's XLA kernels."""
     length = scene.reference.length
     n = settings.inner.nodes
     surface = scene.surface
     charted = _charted(surface, settings)
 
-    def metric_at(p):
-        g = scene.surface.geometry(p[0], p[1])
-        return jnp.array([[g.a_uu, g.a_uv], [g.a_uv, g.a_vv]])
+    def metric_at(p):  # the first form alone: no curvature of the surface is read here
+        a_uu, a_uv, a_vv = scene.surface.first_form(p[0], p[1])
+        return jnp.array([[a_uu, a_uv], [a_uv, a_vv]])
 
     def model_step(p, g, h, radius, noise, reach, lo, hi):
         # With an atlas the box is a chart's domain, a guard and no face of the problem.
@@ -260,9 +263,9 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
         return s, predicted, active, gf, hf
 
     first = st.step == 0
-    raw, nodes, energy, gradient, hessian, tangent, floor, noise = inner
+    inner_code, nodes, energy, gradient, hessian, tangent, floor, noise = inner
     finite = jnp.isfinite(energy) & jnp.all(jnp.isfinite(gradient))
-    ok = (raw["status"] == inner_status.CONVERGED) & finite
+    ok = (inner_code == inner_status.CONVERGED) & finite
     hessian = jnp.where(ok, hessian, jnp.nan)
     # Acceptance: the first solve if it converged; later ones by the trust-region ratio.
     s_taken = st.planned  # in the accepted tether's chart (the trial may be held in another)
@@ -307,9 +310,9 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     def pick(new, old):
         return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
 
-    tether, e_acc, g_acc, h_acc, t_acc, raw_acc, nodes_acc, noise_acc = pick(
-        (st.trial, energy, gradient, hessian, tangent, raw, nodes, noise),
-        (st.tether, st.energy, st.gradient, st.hessian, st.tangent, st.raw, st.nodes, st.noise))
+    tether, e_acc, g_acc, h_acc, t_acc, nodes_acc, noise_acc = pick(
+        (st.trial, energy, gradient, hessian, tangent, nodes, noise),
+        (st.tether, st.energy, st.gradient, st.hessian, st.tangent, st.nodes, st.noise))
     lo, hi, periods = _box_of(surface, lo_table, hi_table, period_table, _chart_of(surface, tether))
 
     # Convergence at the accepted point: Newton decrement on the free coordinates, against
@@ -356,7 +359,7 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     state = _Loop(
         step=st.step + 1, done=done, status=status, radius=radius, trial=wrapped,
         trial_init=start, tether=tether, energy=e_acc, gradient=g_acc, hessian=h_acc,
-        tangent=t_acc, raw=raw_acc, nodes=nodes_acc, planned=planned,
+        tangent=t_acc, raw=None, nodes=nodes_acc, planned=planned,
         path_tether=st.path_tether.at[st.step].set(st.trial),
         path_energy=st.path_energy.at[st.step].set(energy),
         path_accepted=st.path_accepted.at[st.step].set(accept),
@@ -373,6 +376,20 @@ def _advance(scene, lo_table, hi_table, period_table, st: _Loop, inner, settings
     # Strong dtypes throughout (a select over Python ints is weakly typed), so the state it
     # returns has the structure it was given and the next call reuses this program.
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), state)
+
+
+def _step_arguments(scene, lo, hi, periods, state: _Loop, inner, limits):
+    """The arguments of the compiled step (`advance_within`) for `state` and the inner
+    solve `inner` (raw, nodes, *model): the raw dicts stay on the caller's side."""
+    raw, *rest = inner
+    return (scene, lo, hi, periods, state._replace(raw=None), (raw["status"], *rest), limits)
+
+
+def _with_accepted_raw(new: _Loop, old: _Loop, raw) -> _Loop:
+    """The compiled step's state `new` with the raw dict of the solution it accepted: the
+    inner solve's `raw` if the step took it, else `old`'s."""
+    accepted = bool(np.asarray(new.path_accepted)[int(old.step)])
+    return new._replace(raw=raw if accepted else old.raw)
 
 
 def _initial_loop(raw0, p0, x0, scene, settings: OuterSettings) -> _Loop:
@@ -433,15 +450,16 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings, beside=
     # The step program is lowered with the first model and compiled beside it, on the other
     # compile thread (the sphere's first loop: 0.57 s and 1.04 s of XLA, sequential before).
     step_stage = ("tether_advance", advance_within, {"settings": keyed},
-                  lambda raw, nodes, model: (scene, lo, hi, periods, first_state(raw), (raw, nodes) + model, limits))
+                  lambda raw, nodes, model: _step_arguments(scene, lo, hi, periods, first_state(raw),
+                                                            (raw, nodes) + model, limits))
     inner = _inner(scene, p0, x0, options, charted, beside=(step_stage, *beside))
     state = jax.device_put(first_state(inner[0]))  # a transfer (jnp.asarray would compile a copy per shape)
 
     def advance(state, inner):
-        args = (scene, lo, hi, periods, state, inner, limits)
+        args = _step_arguments(scene, lo, hi, periods, state, inner, limits)
         (program,), _, _ = _programs.compile_chain(
             [("tether_advance", advance_within, {"settings": keyed}, lambda: args)])
-        return program(*args)
+        return _with_accepted_raw(program(*args), state, inner[0])
 
     def fresh_round(state):
         """At a claimed minimum: fresh solves (from the scene's own start) at the tether
