@@ -38,6 +38,7 @@ from . import _edge_march, _programs
 from ._curve_geometry import darboux, squared_length
 from ._discretisation import Samples
 from ._surface import midpoint_geometry, slice_geometry, value_and_two_derivatives
+from ._trust_region import wrap
 
 
 def per_node(problem) -> bool:
@@ -357,6 +358,30 @@ def _loop_ends_in_primary(surface, tether, gradient, hessian, valley, path):
     chart, q, g, h, d = jax.vmap(lambda *a: _outer_in_primary(surface, *a))(tether, gradient, hessian, valley)
     held = surface.decode(tether[:, 0])[0]
     return chart, q, g, h, d, held, _plain_in_chart(surface, 0, path, surface.period)
+
+
+def charts_on_host(surface, u):
+    """The chart index of every encoded u (NumPy, on the host): `Surface.decode`'s, whose
+    offset and chart count are static. NaN entries (unused path slots) give chart 0."""
+    u = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0)
+    return np.clip(np.round(u / surface.chart_offset), 0, surface.chart_count - 1).astype(np.int32)
+
+
+def ends_in_primary_on_host(surface, tether, gradient, hessian, valley, path):
+    """`_loop_ends_in_primary` of loops that held their tether in the surface's own chart
+    at every step (`charts_on_host` all 0), in NumPy: there the transition is the identity
+    (J = I, no curvature), so the reported values are the loop's own, its coordinates
+    wrapped into [0, period) and its valley direction signed as the program signs it. The
+    ends program (49 XLA kernels, 0.3 s to trace and 0.6-0.8 s to compile) is then not
+    needed; a loop that visited another chart still takes it."""
+    periods = np.array([0.0 if p is None else p for p in surface.period])
+    plain = lambda q: wrap(np.asarray(q, dtype=float), periods, xp=np)  # noqa: E731
+    valley = np.asarray(valley, dtype=float)
+    largest = np.take_along_axis(valley, np.argmax(np.abs(valley), axis=-1)[:, None], axis=-1)
+    hessian = np.asarray(hessian, dtype=float)
+    zeros = np.zeros(np.shape(tether)[0], np.int32)
+    return (zeros, plain(tether), np.asarray(gradient, dtype=float), 0.5 * (hessian + np.swapaxes(hessian, 1, 2)),
+            valley * np.where(largest < 0, -1.0, 1.0), zeros, plain(path))
 
 
 def loop_ends_stage(surface, starts: int, steps: int):

@@ -520,9 +520,15 @@ def _optimize_one(scene, init, lo, hi, periods, settings: OuterSettings, beside=
 
 def _optimize_many(scene, headings, init, lo, hi, periods, settings):
     """The outer loop from each heading in turn, results stacked along a leading axis."""
-    # With an atlas the result reports the loops' ends in the surface's own chart: that
-    # program compiles beside the first loop's model and step (`_inner`).
-    ends = (_atlas.loop_ends_stage(scene.surface, len(headings), settings.max_steps),) if settings.atlas else ()
+    # With an atlas the result reports the loops' ends in the surface's own chart. A loop
+    # that holds its tether there throughout needs no program for it
+    # (`_atlas.ends_in_primary_on_host`); one whose first tether is held in another chart
+    # (next to a pole) compiles it beside the first loop's model and step (`_inner`). A loop
+    # that reaches another chart only later compiles it at its end.
+    ends = ()
+    if settings.atlas and _atlas.charts_on_host(scene.surface, _rechart_compiled(scene.surface, scene.tether,
+                                                                                  periods)[0]) != 0:
+        ends = (_atlas.loop_ends_stage(scene.surface, len(headings), settings.max_steps),)
     states = [_optimize_one(eqx.tree_at(lambda s: s.heading, scene, heading), init, lo, hi, periods, settings,
                             beside=ends if k == 0 else ())
               for k, heading in enumerate(headings)]

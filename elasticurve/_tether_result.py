@@ -234,8 +234,14 @@ def _in_primary(scene, states, atlas):
     if not atlas:
         return fields | dict(chart=zeros, held_chart=zeros)
     # On the host (NumPy), as the states are: the result's indexing then compiles nothing.
-    chart, tether, gradient, hessian, valley, held, path = (np.asarray(a) for a in _atlas.loop_ends_in_primary(
-        scene.surface, states.tether, states.gradient, states.hessian, states.valley, states.path_tether))
+    ends = (scene.surface, states.tether, states.gradient, states.hessian, states.valley, states.path_tether)
+    surface = scene.surface
+    if not (np.any(_atlas.charts_on_host(surface, np.asarray(states.tether)[..., 0]))
+            or np.any(_atlas.charts_on_host(surface, np.asarray(states.path_tether)[..., 0]))):
+        ends_in_primary = _atlas.ends_in_primary_on_host(*ends)  # every loop stayed in the surface's own chart
+    else:
+        ends_in_primary = _atlas.loop_ends_in_primary(*ends)
+    chart, tether, gradient, hessian, valley, held, path = (np.asarray(a) for a in ends_in_primary)
     return fields | dict(chart=chart, held_chart=held, tether=tether, gradient=gradient, hessian=hessian,
                          valley=valley, path_tether=path)
 
