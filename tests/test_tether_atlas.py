@@ -278,6 +278,35 @@ def test_the_reported_chart_transform_is_exact():
     assert np.max(np.abs(first_order - np.asarray(h0))) > 1e3 * np.max(np.abs(np.asarray(h - h0)))
 
 
+def test_ends_held_in_the_own_chart_are_reported_on_the_host_as_the_program_reports_them():
+    """Loops that held their tether in the surface's own chart throughout are reported in
+    NumPy (`_atlas.ends_in_primary_on_host`, the transition being the identity): the same
+    chart, coordinates (wrapped into [0, 2 pi)), gradient, Hessian, valley direction and path
+    as the ends program gives them."""
+    from elasticurve import _atlas
+
+    surface = scene().surface
+    rng = np.random.default_rng(7)
+    starts, steps = 3, 5
+    tether = np.stack([rng.uniform(0.3, 2.8, starts), rng.uniform(-1.0, 7.0, starts)], axis=1)
+    gradient = rng.normal(size=(starts, 2))
+    hessian = rng.normal(size=(starts, 2, 2))
+    valley = np.array([[0.6, -0.8], [-0.6, 0.8], [0.0, 0.0]])
+    path = np.stack([rng.uniform(0.3, 2.8, (starts, steps)), rng.uniform(-1.0, 7.0, (starts, steps))], axis=2)
+    path[:, -2:] = np.nan  # unused slots
+    ends = (surface, tether, gradient, hessian, valley, path)
+    assert not np.any(_atlas.charts_on_host(surface, tether[:, 0]))
+    assert not np.any(_atlas.charts_on_host(surface, path[..., 0]))
+    on_host = _atlas.ends_in_primary_on_host(*ends)
+    by_program = [np.asarray(a) for a in _atlas.loop_ends_in_primary(*ends)]
+    for mine, theirs in zip(on_host, by_program, strict=True):
+        assert mine.shape == theirs.shape
+        np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=1e-12)
+    assert np.all((on_host[1][:, 1] >= 0) & (on_host[1][:, 1] < 2 * math.pi))
+    # A tether held in the x-polar chart is not in the own chart: the program reports it.
+    assert _atlas.charts_on_host(surface, np.array([float(surface.encode(1, 1.0))]))[0] == 1
+
+
 def test_a_tether_on_the_pole_is_reported_in_the_chart_it_is_held_in():
     """The surface's own chart is singular on its pole: a tether there keeps the held
     chart's coordinates (and says so); next to the pole it is reported in the own chart."""
