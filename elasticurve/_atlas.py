@@ -372,7 +372,7 @@ def ends_in_primary_on_host(surface, tether, gradient, hessian, valley, path):
     at every step (`charts_on_host` all 0), in NumPy: there the transition is the identity
     (J = I, no curvature), so the reported values are the loop's own, its coordinates
     wrapped into [0, period) and its valley direction signed as the program signs it. The
-    ends program (49 XLA kernels, 0.3 s to trace and 0.6-0.8 s to compile) is then not
+    ends program (48 XLA kernels on the sphere, 0.3 s to trace and 0.6-0.8 s to compile) is then not
     needed; a loop that visited another chart still takes it."""
     periods = np.array([0.0 if p is None else p for p in surface.period])
     plain = lambda q: wrap(np.asarray(q, dtype=float), periods, xp=np)  # noqa: E731

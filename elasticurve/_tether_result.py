@@ -234,14 +234,13 @@ def _in_primary(scene, states, atlas):
     if not atlas:
         return fields | dict(chart=zeros, held_chart=zeros)
     # On the host (NumPy), as the states are: the result's indexing then compiles nothing.
-    ends = (scene.surface, states.tether, states.gradient, states.hessian, states.valley, states.path_tether)
     surface = scene.surface
-    if not (np.any(_atlas.charts_on_host(surface, np.asarray(states.tether)[..., 0]))
-            or np.any(_atlas.charts_on_host(surface, np.asarray(states.path_tether)[..., 0]))):
-        ends_in_primary = _atlas.ends_in_primary_on_host(*ends)  # every loop stayed in the surface's own chart
-    else:
-        ends_in_primary = _atlas.loop_ends_in_primary(*ends)
-    chart, tether, gradient, hessian, valley, held, path = (np.asarray(a) for a in ends_in_primary)
+    ends = (surface, states.tether, states.gradient, states.hessian, states.valley, states.path_tether)
+    stayed = not (np.any(_atlas.charts_on_host(surface, np.asarray(states.tether)[..., 0]))
+                  or np.any(_atlas.charts_on_host(surface, np.asarray(states.path_tether)[..., 0])))
+    # Every loop held its tether in the surface's own chart: no transition to apply.
+    report = _atlas.ends_in_primary_on_host if stayed else _atlas.loop_ends_in_primary
+    chart, tether, gradient, hessian, valley, held, path = (np.asarray(a) for a in report(*ends))
     return fields | dict(chart=chart, held_chart=held, tether=tether, gradient=gradient, hessian=hessian,
                          valley=valley, path_tether=path)
 
