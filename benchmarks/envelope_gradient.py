@@ -51,7 +51,7 @@ STEPS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7)  # the accuracy runs'
 
 def central_difference_surrogate(_envelope, jax, jnp, step):
     """`_envelope._surrogate` with grad_x L . Delta as a fourth-order central difference."""
-    def surrogate(scene, x, lam, delta, options):
+    def surrogate(scene, x, lam, delta, reaction, options):
         objective, _ = _envelope._objective(scene, x, options)
         along = delta * objective.mask
         size = jnp.max(jnp.abs(along))
@@ -60,7 +60,8 @@ def central_difference_surrogate(_envelope, jax, jnp, step):
         points = x + jnp.array([0.0, 1.0, -1.0, 2.0, -2.0])[:, None] * (h * along)
         values = jax.vmap(lambda y: objective.value(y, lam))(points)
         correction = (8.0 * (values[1] - values[2]) - (values[3] - values[4])) / jnp.where(h > 0, 12.0 * h, 1.0)
-        return values[0] - correction + 0.5 * jax.lax.stop_gradient(correction)
+        held = reaction * objective.heading_condition(x) if objective.holds_heading else 0.0  # as the library's
+        return values[0] + held - correction + 0.5 * jax.lax.stop_gradient(correction)
     return surrogate
 
 
@@ -97,8 +98,8 @@ def child(scene_name, term, mode):
     # The gradient program alone, at the converged solve's x, multipliers and Delta.
     options = entry_options(scene, 64, "newton", None, "fd2", {})
     concrete = jax.tree_util.tree_map(jnp.asarray, scene)
-    _, (x, lam, delta) = _envelope._forward(options, True, concrete, None)
-    args = (concrete, x, lam, delta, np.float64(1.0))
+    _, (x, lam, delta, reaction) = _envelope._forward(options, True, concrete, None)
+    args = (concrete, x, lam, delta, reaction, np.float64(1.0))
     program = _compilation.jit(lambda *a: _envelope._surrogate_gradient(*a, options=options_without_limits(options)))
     equations = count_equations(jax.make_jaxpr(program)(*args).jaxpr)
     lowered = program.lower(*args)
@@ -233,13 +234,13 @@ def accuracy():
         print(f"  {label} ...", flush=True)
         scene = jax.tree_util.tree_map(jnp.asarray, scene)
         options = entry_options(scene, nodes, "newton", None, discretisation, dict(limits))
-        (_, aux), (x, lam, delta) = _envelope._forward(options, True, scene, None)
+        (_, aux), (x, lam, delta, reaction) = _envelope._forward(options, True, scene, None)
         errors = []
         for step in (None,) + STEPS:
             _envelope._surrogate = exact if step is None else central_difference_surrogate(_envelope, jax, jnp, step)
             # A function of its own per step: jit's cache is keyed by the function.
             gradient = jax.jit(lambda *a, o=options: _envelope._surrogate_gradient(*a, options=o))(
-                scene, x, lam, delta, 1.0)
+                scene, x, lam, delta, reaction, 1.0)
             gradient = ravel_pytree(gradient)[0]
             if step is None:
                 reference, scale = gradient, float(jnp.max(jnp.abs(gradient)))

@@ -32,6 +32,7 @@ from jax.flatten_util import ravel_pytree
 from . import _atlas, _checks, _programs, _tether_kkt
 from . import _discretisation as disc_mod
 from ._energy import make_problem
+from ._initial_guess import initial_tangent
 from ._linalg import BlockTridiagonal
 from ._newton import PD_SHIFT, scaling
 from ._objective import holds_heading, tether_mask
@@ -107,15 +108,34 @@ def _linearisation_from(scene, x, lam, value, grad_full, h_full, options):
                 l_pp=columns[pinned], factor=factor, ok=ok, delta=delta)
 
 
-def _surrogate(scene, x, lam, delta, options):
+def _surrogate(scene, x, lam, delta, reaction, options):
     """A function of the scene whose value and first derivatives are those of E* to second
     order in the inner error: L(x) - g(x) . Delta, plus Delta-dependent constant so that
-    the value is L - g . Delta / 2. x, lam and Delta are constants."""
+    the value is L - g . Delta / 2. x, lam, Delta and the held heading's multiplier
+    `reaction` are constants. Where the inner solve held the tether heading, E* is the
+    minimum under that condition, which moves with the tether: the multiplier times the
+    condition (zero at x) adds its reaction to the derivative (a Lagrangian's envelope)."""
     objective, _ = _objective(scene, x, options)
     # grad_x L . Delta as a directional derivative (forward mode): its gradient in theta
     # is then reverse-over-forward, a smaller program than reverse-over-reverse.
     value, correction = jax.jvp(lambda y: objective.value(y, lam), (x,), (delta * objective.mask,))
+    if objective.holds_heading:
+        value = value + reaction * objective.heading_condition(x, held_direction(scene, x))
     return value - correction + 0.5 * jax.lax.stop_gradient(correction)
+
+
+def held_direction(scene, x):
+    """The direction the inner solve holds the tether heading along, as a function of the
+    scene: the start's tangent at the tether (`initial_tangent`: the scene's heading in
+    the surface's metric there), in the chart that holds x's curve, unit in that chart's
+    coordinates. (The solve holds its start's tangent, which matches this to the start's
+    sampling; the held value is its own, only the derivative is taken from here.)"""
+    surface = scene.surface
+    direction = initial_tangent(surface, scene.tether, scene.heading)
+    if surface.atlas:
+        chart = jax.lax.stop_gradient(surface.decode(x[0])[0])
+        _, direction = jax.jvp(lambda p: _atlas.tether_in_chart(surface, p, chart), (scene.tether,), (direction,))
+    return direction / jnp.linalg.norm(direction)
 
 
 def _forward(options, correction, scene, init, differentiated=False):
@@ -130,29 +150,33 @@ def _forward(options, correction, scene, init, differentiated=False):
     if all(_checks.is_concrete(leaf) for leaf in leaves):
         scene, init = strong_arrays((scene, init))
         raw, result, _ = run_stages(scene, init, options)
-        args = (scene, result.x, result.objective, result.grad, result.hessian_full)
+        args = (scene, result.x, result.objective, result.grad_full, result.hessian_full)
         keyed = {"options": options_without_limits(options)}
         stages = [("envelope_correction", _envelope_correction, keyed, lambda: args)]
         if differentiated:  # the arguments `_equilibrium_energy_bwd` will call it with
             stages.append(("envelope_gradient", _surrogate_gradient, keyed, lambda corrected: (
                 scene, result.x, result.lam, corrected[1] if correction else np.zeros(result.x.shape),
-                np.float64(0.0))))
+                corrected[2], np.float64(0.0))))
         correction_program = _programs.compile_chain(stages)[0][0]
         # Everything computed from the result is in the compiled program, or on the host:
         # op by op each JAX operation would compile a program of its own (0.3 s of a first
-        # gradient, measured).
-        energy, delta = correction_program(*args) if correction else (result.objective, np.zeros(result.x.shape))
+        # gradient, measured). The held heading's reaction is first order: it is used with
+        # or without the correction.
+        energy, delta, reaction = correction_program(*args)
+        if not correction:
+            energy, delta = result.objective, np.zeros(result.x.shape)
         nodes = jax.device_put(np.stack([np.asarray(raw[k]) for k in ("u", "v", "phi")], axis=-1))  # a transfer
     else:
         raw, result = traced_stages(scene, init, options)
-        energy, delta = (_envelope_correction(scene, result.x, result.objective, result.grad, result.hessian_full,
-                                              options)
-                         if correction else (result.objective, jnp.zeros_like(result.x)))
+        energy, delta, reaction = _envelope_correction(scene, result.x, result.objective, result.grad_full,
+                                                       result.hessian_full, options)
+        if not correction:
+            energy, delta = result.objective, jnp.zeros_like(result.x)
         nodes = raw_nodes(raw)
     aux = dict(status=raw["status"], converged=raw["converged"], nodes=nodes,
                multipliers=raw["multipliers"], iterations=raw["iterations"],
                energy_error_estimate=raw["energy_error_estimate"])
-    return (energy, aux), (result.x, result.lam, delta)
+    return (energy, aux), (result.x, result.lam, delta, reaction)
 
 
 def strong_arrays(tree):
@@ -164,22 +188,32 @@ def strong_arrays(tree):
     return jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf, dtype=jnp.result_type(leaf)), tree)
 
 
-def _envelope_correction(scene, x, value, grad, hessian_full, options):
-    """(corrected E*, Delta = H^-1 grad_x L) at the inner solver's last iterate x, from its
-    value, gradient and Hessian there (a small program: linear algebra only). Delta lies in
-    the unknowns Newton stepped in (`Objective.step_space`): where it held the tether heading
-    (the spline or Chebyshev on a sphere or a plane), a Delta along the free heading would be the
-    rounding-level eigenvalue's, not the solve's error (1.4e-7 of E* on a sphere rod)."""
-    if holds_heading(scene.surface, disc_mod.get(options.discretisation)):
+def _envelope_correction(scene, x, value, grad_full, hessian_full, options):
+    """(corrected E*, Delta = H^-1 grad_x L, the held heading's multiplier) at the inner
+    solver's last iterate x, from its value, gradient and Hessian there with every unknown
+    free (a small program: linear algebra only). Delta lies in the unknowns Newton stepped
+    in (`Objective.step_space`): where it held the tether heading (the spline or Chebyshev
+    on a sphere or a plane), a Delta along the free heading would be the rounding-level
+    eigenvalue's, not the solve's error (1.4e-7 of E* on a sphere rod). The held heading
+    is a condition on the tether too, so E*'s derivative in the tether has its reaction
+    (`Objective.heading_reaction`; zero where no heading is held)."""
+    held = holds_heading(scene.surface, disc_mod.get(options.discretisation))
+    if held:
         objective, _ = _objective(scene, x, options)
-        g, hessian, _ = objective.step_space(grad, hessian_full)
+        g, hessian, _ = objective.step_space(grad_full, hessian_full)
         back = objective.from_step_space
     else:  # the tether alone is pinned: no objective to build (104 of the default scene's E* equations)
-        g, hessian = grad, hessian_full.pinned(tether_mask(options.nodes, 3))  # E* keeps phi
+        mask = tether_mask(options.nodes, 3)  # E* keeps phi
+        g, hessian = grad_full * mask, hessian_full.pinned(mask)
         back = lambda delta: delta  # noqa: E731
     factor, ok = _factor(hessian)
     delta = jnp.where(ok, factor.solve(g), 0.0)
-    return value - 0.5 * g @ delta, back(delta)
+    reaction = jnp.zeros((), grad_full.dtype)
+    if held:
+        # The multiplier at x - Delta, the corrected minimiser (at x it is first-order off,
+        # by the gradient's change along the condition's normal over Delta).
+        reaction = objective.heading_reaction(x, grad_full - hessian_full.matvec(back(delta)))
+    return value - 0.5 * g @ delta, back(delta), reaction
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
@@ -188,16 +222,17 @@ def _equilibrium_energy(options, correction, scene, init):
 
 
 def _equilibrium_energy_fwd(options, correction, scene, init):
-    out, (x, lam, delta) = _forward(options, correction, scene, init, differentiated=True)
-    return out, (scene, init, x, lam, delta)
+    out, (x, lam, delta, reaction) = _forward(options, correction, scene, init, differentiated=True)
+    return out, (scene, init, x, lam, delta, reaction)
 
 
 def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
     # The envelope theorem: dE*/dtheta = d/dtheta [L(x) - grad_x L(x) . Delta] at fixed x,
-    # lam and Delta (see the module docstring); one compiled program per scene structure.
-    scene, init, x, lam, delta = residuals
+    # lam and Delta, plus the held heading's reaction (see the module docstring); one
+    # compiled program per scene structure.
+    scene, init, x, lam, delta, reaction = residuals
     energy_cotangent, _ = cotangents
-    args = (scene, x, lam, delta)
+    args = (scene, x, lam, delta, reaction)
     if all(_checks.is_concrete(leaf) for leaf in jax.tree_util.tree_leaves(args)):
         # A stage program of its own: kept, and stored for later processes, like the solve's
         # (keyed and called on arrays: residuals may arrive as plain typed scalars). Neither
@@ -217,13 +252,13 @@ def _equilibrium_energy_bwd(options, correction, residuals, cotangents):
 _equilibrium_energy.defvjp(_equilibrium_energy_fwd, _equilibrium_energy_bwd)
 
 
-def _surrogate_gradient(scene, x, lam, delta, cotangent, options):
+def _surrogate_gradient(scene, x, lam, delta, reaction, cotangent, options):
     """cotangent * d(surrogate)/d(scene), the scene's structure. A scene of at most
     FORWARD_GRADIENT_SCALARS traced scalars (every built-in one: some 10) takes it in
     forward mode, one directional derivative per scalar under vmap; larger ones in reverse
     mode."""
     def surrogate(sc):
-        return _surrogate(sc, x, lam, delta, options)
+        return _surrogate(sc, x, lam, delta, reaction, options)
 
     leaves = jax.tree_util.tree_leaves(scene)
     few = sum(np.size(leaf) for leaf in leaves) <= FORWARD_GRADIENT_SCALARS
@@ -315,6 +350,14 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     factor, r, delta = lin["factor"], lin["r"], lin["delta"]
     energy = lin["value"] - 0.5 * lin["grad"] @ delta
     gradient = lin["grad_p"] - r.T @ delta  # d/dp [L - grad_x L . Delta]
+    if lin["objective"].holds_heading:
+        # The held heading's reaction on the tether (see `_surrogate`). The Hessian and the
+        # tangent below are those of the free heading.
+        def condition(p):
+            sc = eqx.tree_at(lambda s: s.tether, scene, p)
+            return _objective(sc, x, options)[0].heading_condition(x, held_direction(sc, x))
+
+        gradient = gradient + lin["objective"].heading_reaction(x, grad_full) * jax.grad(condition)(scene.tether)
     z = jax.vmap(factor.solve, in_axes=1, out_axes=1)(r)
     if lin["objective"].constrained:
         dx, _, constraint_part = _constrained_tangent(lin, h_full, z)

@@ -100,6 +100,28 @@ class Objective(eqx.Module):
         normal = jnp.zeros((used, self.components)).at[:, :2].set(weights[:, None] * across[None, :]).reshape(-1)
         return normal / jnp.linalg.norm(normal)
 
+    def heading_condition(self, x, direction=None):
+        """The held heading's condition on unknowns x with the tether's own values (traced):
+        zero where the tangent at the tether points along `direction` (unit, in the curve's
+        chart; default the held `heading`, as a constant). Its gradient in the free
+        unknowns is `_heading_normal`; its derivative in the scene (through the tether and
+        the direction the scene gives) is what the envelope theorem needs with the held
+        heading's multiplier (`heading_reaction`)."""
+        weights = np.asarray(self.problem.discretisation.start_tangent_weights(self.problem.nodes))
+        used = int(np.flatnonzero(weights)[-1]) + 1
+        heading = jax.lax.stop_gradient(self.heading) if direction is None else direction
+        across = jnp.stack([-heading[1], heading[0]])
+        tangent = jnp.asarray(weights[:used]) @ self.nodes(x)[:used, :2]
+        # scaled as `_heading_normal` (unit over the free unknowns: |across| = 1)
+        return across @ tangent / np.linalg.norm(weights[1:used])
+
+    def heading_reaction(self, x, g_full):
+        """The multiplier mu of the held heading at x from the gradient with every unknown
+        free, g_full: at a minimum of the held problem the free gradient is -mu along the
+        condition's normal, so mu = -normal . g_full (the normal is zero on the tether)."""
+        normal = self._heading_normal()
+        return -(normal @ g_full[:normal.shape[0]])
+
     def _heading_basis(self):
         """The Householder reflection T of the first m unknowns that swaps node 1's v with the
         condition's normal: in T's coordinates the condition pins that one unknown. It is

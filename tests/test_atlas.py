@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import elasticurve as ec
-from elasticurve import _atlas, surfaces
+from elasticurve import _atlas, _tether, surfaces
 
 NODES = 64
 
@@ -441,6 +441,35 @@ def test_a_spline_rod_on_the_sphere_holds_its_heading_and_converges_at_fourth_or
     step = 1e-4
     central = (float(estar(1.2 + step)) - float(estar(1.2 - step))) / (2 * step)
     assert float(jax.grad(estar)(1.2)) == pytest.approx(central, rel=1e-7)
+
+
+@pytest.mark.slow  # spline programs on the sphere: E*, its gradient and the tether model (~15 s)
+def test_the_held_heading_s_reaction_is_in_the_tether_gradient():
+    """Where the spline holds the tether heading (an umbilic surface), E* is a minimum under
+    a condition that moves with the tether: its tether derivative has the condition's
+    reaction (the multiplier times the condition's derivative, `_envelope._surrogate`).
+    Without it, on this sphere rod, dE*/du0 was -9.6e-8 and dE*/dv0 9.4e-8, where central
+    differences give -1.077e-9 and 0 (E* does not change with v0: a rotation about the
+    sphere's axis at a fixed heading). The tether loop then wandered for 29 inner solves
+    and stalled; now it stops at its first solve."""
+    def scene(u0, v0):
+        return ec.Scene(ec.surfaces.sphere(), ec.ReferenceCurve(kappa=0.8, tau=0.3, length=1.5), ec.Rod(gamma=0.1),
+                        tether=(u0, v0), heading=0.7)
+
+    def estar(sc):
+        return ec.equilibrium_energy(sc, 32, discretisation="spline", rtol=1e-15, max_iterations=400)
+
+    gradient = np.asarray(jax.grad(estar)(scene(1.0, 0.4)).tether)
+    h = 1e-3  # fourth-order central differences (at 3e-4 the same to 1e-16)
+    along_u = [float(estar(scene(1.0 + k * h, 0.4))) for k in (-2, -1, 1, 2)]
+    along_v = [float(estar(scene(1.0, 0.4 + k * h))) for k in (-2, -1, 1, 2)]
+    central = [(8 * (e[2] - e[1]) - (e[3] - e[0])) / (12 * h) for e in (along_u, along_v)]
+    # Measured: -1.07635e-9 against -1.07690e-9 (the held direction's derivative is the
+    # start's shot's, which the solve's fitted start matches to its sampling), and 4.5e-13.
+    assert gradient[0] == pytest.approx(central[0], rel=2e-3)
+    assert abs(central[1]) < 1e-15 and abs(gradient[1]) < 1e-3 * abs(central[0])
+    result = ec.optimize_tether(scene(1.0, 0.4), 32, discretisation="spline", warn=False)
+    assert result.inner_solves <= 3 and int(result.status) in (_tether.CONVERGED, _tether.VALLEY), result.message
 
 
 @pytest.mark.slow  # an ellipsoid chebyshev program, E*, its gradient and the tether model (~15 s)

@@ -180,7 +180,7 @@ def correction_program():
     def gradients(scene, x, lam, switch):
         objective, _ = _envelope._objective(scene, x, options)
         delta = switch * _envelope._linearisation(scene, x, lam, options)["delta"]
-        return jax.grad(lambda s: _envelope._surrogate(s, x, lam, delta, options))(scene)
+        return jax.grad(lambda s: _envelope._surrogate(s, x, lam, delta, 0.0, options))(scene)  # fd2: no held heading
 
     def solve(scene):  # the library's stages, shared with the file's other cylinder solves
         return run_stages(scene, None, options)[0]
@@ -344,13 +344,14 @@ def test_the_gradients_forward_and_reverse_modes_agree(max_iterations, monkeypat
         surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), EXTENSIBLE, tether=(0.0, 0.0),
         heading=math.atan2(0.7, 0.4)))
     options = make_options(N, "newton", "fd2", max_iterations=max_iterations)
-    _, (x, lam, delta) = _envelope._forward(options, True, scene, None)
+    _, (x, lam, delta, reaction) = _envelope._forward(options, True, scene, None)
     assert float(jnp.max(jnp.abs(delta))) > (1e-5 if max_iterations == 2 else 0.0)
     gradients = []
     for scalars in (_envelope.FORWARD_GRADIENT_SCALARS, 0):  # forward mode, then reverse mode
         monkeypatch.setattr(_envelope, "FORWARD_GRADIENT_SCALARS", scalars)
         # A function of its own per mode: jit's cache is keyed by the function, not by the global.
-        got = jax.jit(lambda *a: _envelope._surrogate_gradient(*a, options=options))(scene, x, lam, delta, 1.0)
+        got = jax.jit(lambda *a: _envelope._surrogate_gradient(*a, options=options))(
+            scene, x, lam, delta, reaction, 1.0)
         gradients.append(ravel_pytree(got)[0])
     forward, reverse = gradients
     assert float(jnp.max(jnp.abs(forward - reverse))) <= 1e-12 * float(jnp.max(jnp.abs(forward)))
