@@ -162,7 +162,10 @@ def _forward(options, correction, scene, init, differentiated=False):
         # op by op each JAX operation would compile a program of its own (0.3 s of a first
         # gradient, measured). The held heading's reaction is first order: it is used with
         # or without the correction.
-        energy, delta, reaction = correction_program(*args)
+        if correction or holds_heading(scene.surface, disc_mod.get(options.discretisation)):
+            energy, delta, reaction = correction_program(*args)
+        else:
+            reaction = np.float64(0.0)
         if not correction:
             energy, delta = result.objective, np.zeros(result.x.shape)
         nodes = jax.device_put(np.stack([np.asarray(raw[k]) for k in ("u", "v", "phi")], axis=-1))  # a transfer
