@@ -286,7 +286,9 @@ def equilibrium_energy(scene, nodes: int = 64, solver="newton", *,
 
     `jax.grad(equilibrium_energy)(scene, ...)` gives dE*/d(every traced scene value):
     tether, kappa, tau, length, sizes, nu and surface parameters (the heading only picks
-    the branch: its derivative is zero). The inner solve is `ec.solve`'s, behind
+    the branch: its derivative is zero, except where the spline holds it on a sphere or a
+    plane, where E* depends on it at the discretisation's level: -2.5e-9 on a sphere rod at
+    32 nodes, as central differences give). The inner solve is `ec.solve`'s, behind
     `stop_gradient`; derivatives come from the envelope theorem at the minimiser, with one
     extra Hessian solve that corrects a loosely converged inner solve to second order
     (`correction=True`). For inextensible rods the envelope is that of the Lagrangian, so
