@@ -356,8 +356,9 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     energy = lin["value"] - 0.5 * lin["grad"] @ delta
     gradient = lin["grad_p"] - r.T @ delta  # d/dp [L - grad_x L . Delta]
     if lin["objective"].holds_heading:
-        # The held heading's reaction on the tether (see `_surrogate`). The Hessian and the
-        # tangent below are those of the free heading.
+        # The held heading's reaction on the tether (see `_surrogate`), its multiplier at x
+        # (the loop's inner solves are converged; `_envelope_correction` takes it at
+        # x - Delta). The Hessian and the tangent below are those of the free heading.
         def condition(p):
             sc = eqx.tree_at(lambda s: s.tether, scene, p)
             return _objective(sc, x, options)[0].heading_condition(x, held_direction(sc, x))
