@@ -361,10 +361,9 @@ def _loop_ends_in_primary(surface, tether, gradient, hessian, valley, path):
 
 
 def charts_on_host(surface, u):
-    """The chart index of every encoded u (NumPy, on the host): `Surface.decode`'s, whose
-    offset and chart count are static. NaN entries (unused path slots) give chart 0."""
-    u = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0)
-    return np.clip(np.round(u / surface.chart_offset), 0, surface.chart_count - 1).astype(np.int32)
+    """The chart index of every encoded u, on the host (`Surface.decode` in NumPy). NaN
+    entries (unused path slots) give chart 0."""
+    return surface.decode(np.nan_to_num(np.asarray(u, dtype=float), nan=0.0), xp=np)[0]
 
 
 def ends_in_primary_on_host(surface, tether, gradient, hessian, valley, path):

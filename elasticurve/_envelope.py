@@ -215,7 +215,7 @@ def _envelope_correction(scene, x, value, grad_full, hessian_full, options):
     if held:
         # The multiplier at x - Delta, the corrected minimiser (at x it is first-order off,
         # by the gradient's change along the condition's normal over Delta).
-        reaction = objective.heading_reaction(x, grad_full - hessian_full.matvec(back(delta)))
+        reaction = objective.heading_reaction(grad_full - hessian_full.matvec(back(delta)))
     return value - 0.5 * g @ delta, back(delta), reaction
 
 
@@ -363,7 +363,7 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
             sc = eqx.tree_at(lambda s: s.tether, scene, p)
             return _objective(sc, x, options)[0].heading_condition(x, held_direction(sc, x))
 
-        gradient = gradient + lin["objective"].heading_reaction(x, grad_full) * jax.grad(condition)(scene.tether)
+        gradient = gradient + lin["objective"].heading_reaction(grad_full) * jax.grad(condition)(scene.tether)
     z = jax.vmap(factor.solve, in_axes=1, out_axes=1)(r)
     if lin["objective"].constrained:
         dx, _, constraint_part = _constrained_tangent(lin, h_full, z)

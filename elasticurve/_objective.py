@@ -89,35 +89,37 @@ class Objective(eqx.Module):
         unknown free."""
         return holds_heading(self.problem.surface, self.problem.discretisation)
 
+    def _tangent_weights(self):
+        """The weights (m,) of the first m nodes' unknowns whose sum is along the tangent at
+        the tether (`start_tangent_weights`, up to its last nonzero one), NumPy."""
+        weights = np.asarray(self.problem.discretisation.start_tangent_weights(self.problem.nodes))
+        return weights[:int(np.flatnonzero(weights)[-1]) + 1]
+
     def _heading_normal(self):
         """The unit normal c of the steps' condition c . step = 0 (the tangent at the tether
         keeps its direction `heading`), on the first m unknowns that enter it, m a multiple
         of the components (two nodes for the spline, all for Chebyshev)."""
-        weights = self.problem.discretisation.start_tangent_weights(self.problem.nodes)
-        used = int(np.flatnonzero(weights)[-1]) + 1
-        weights = jnp.asarray(weights[:used]).at[0].set(0.0)  # the tether does not move
+        weights = jnp.asarray(self._tangent_weights()).at[0].set(0.0)  # the tether does not move
+        used = weights.shape[0]
         across = jnp.stack([-self.heading[1], self.heading[0]])
         normal = jnp.zeros((used, self.components)).at[:, :2].set(weights[:, None] * across[None, :]).reshape(-1)
         return normal / jnp.linalg.norm(normal)
 
-    def heading_condition(self, x, direction=None):
+    def heading_condition(self, x, direction):
         """The held heading's condition on unknowns x with the tether's own values (traced):
         zero where the tangent at the tether points along `direction` (unit, in the curve's
-        chart; default the held `heading`, as a constant). Its gradient in the free
-        unknowns is `_heading_normal`; its derivative in the scene (through the tether and
-        the direction the scene gives) is what the envelope theorem needs with the held
-        heading's multiplier (`heading_reaction`)."""
-        weights = np.asarray(self.problem.discretisation.start_tangent_weights(self.problem.nodes))
-        used = int(np.flatnonzero(weights)[-1]) + 1
-        heading = jax.lax.stop_gradient(self.heading) if direction is None else direction
-        across = jnp.stack([-heading[1], heading[0]])
-        tangent = jnp.asarray(weights[:used]) @ self.nodes(x)[:used, :2]
+        chart). Its gradient in the free unknowns is `_heading_normal`; its derivative in
+        the scene (through the tether and the direction the scene gives) is what the
+        envelope theorem needs with the held heading's multiplier (`heading_reaction`)."""
+        weights = self._tangent_weights()
+        across = jnp.stack([-direction[1], direction[0]])
+        tangent = jnp.asarray(weights) @ self.nodes(x)[:weights.shape[0], :2]
         # scaled as `_heading_normal` (unit over the free unknowns: |across| = 1)
-        return across @ tangent / np.linalg.norm(weights[1:used])
+        return across @ tangent / np.linalg.norm(weights[1:])
 
-    def heading_reaction(self, x, g_full):
-        """The multiplier mu of the held heading at x from the gradient with every unknown
-        free, g_full: at a minimum of the held problem the free gradient is -mu along the
+    def heading_reaction(self, g_full):
+        """The multiplier mu of the held heading from the gradient with every unknown free,
+        g_full: at a minimum of the held problem the free gradient is -mu along the
         condition's normal, so mu = -normal . g_full (the normal is zero on the tether)."""
         normal = self._heading_normal()
         return -(normal @ g_full[:normal.shape[0]])

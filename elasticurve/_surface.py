@@ -429,13 +429,14 @@ class Surface(eqx.Module):
                                 for m, c in zip(mats[1:], self.charts, strict=True)]
         return jnp.take(jnp.stack(mats), k, axis=0)
 
-    def decode(self, u):
-        """(chart index (int array), u in that chart) of encoded u."""
-        u = jnp.asarray(u, dtype=float)
+    def decode(self, u, xp=jnp):
+        """(chart index (int array), u in that chart) of encoded u. xp=np for host arrays
+        (the offset and the chart count are static)."""
+        u = xp.asarray(u, dtype=float)
         if not self.atlas:
-            return jnp.zeros(u.shape, jnp.int32), u
-        k = jnp.clip(jnp.round(u / self.chart_offset), 0, self.chart_count - 1)
-        return k.astype(jnp.int32), u - k * self.chart_offset
+            return xp.zeros(u.shape, xp.int32), u
+        k = xp.clip(xp.round(u / self.chart_offset), 0, self.chart_count - 1)
+        return k.astype(xp.int32), u - k * self.chart_offset
 
     def encode(self, k, u):
         """Encoded u of chart-k coordinate u."""
