@@ -92,20 +92,68 @@ def _linearisation_from(scene, x, lam, value, grad_full, h_full, options):
     Returns a dict with the objective, value, masked gradient g, dL/dp, the (3N, 2)
     columns r = H[:, P] restricted to F, H[P, P], a factor of the pinned Hessian and the
     correction Delta = H[F, F]^-1 g (zero when the factorisation fails).
+
+    Where the inner solve held the tether heading, these are in `Objective.step_space`'s
+    unknowns, the held one pinned too, and the tether's directions D (3N, 2) move it along
+    (`_held_heading`): dL/dp = D^T g, r = (H D)[F] and d2L/dp2 = D^T H D, each with the
+    held condition's own terms; "directions" is D and "mask" the free unknowns.
     """
     objective, problem = _objective(scene, x, options)
-    mask = objective.mask
     x_full = objective.tether_values  # x with the tether in node 0's (u, v)
-    free = eqx.tree_at(lambda o: o.mask, objective, jnp.ones_like(mask))
-    pinned = jnp.flatnonzero(mask == 0, size=2)
-    columns = jax.vmap(h_full.matvec, out_axes=1)(jnp.eye(mask.shape[0])[pinned])  # (3N, 2)
-    hessian = h_full.pinned(mask)
+    free = eqx.tree_at(lambda o: o.mask, objective, jnp.ones_like(objective.mask))
+    pinned = jnp.flatnonzero(objective.mask == 0, size=2)
+    grad_step, h_step, mask = objective.step_coordinates(grad_full, h_full)
+    if objective.holds_heading:
+        directions, held_r, held_pp = _held_heading(scene, objective, free, pinned, grad_full)
+        columns = jax.vmap(h_step.matvec, in_axes=1, out_axes=1)(directions)  # (3N, 2)
+        grad_p, r, l_pp = directions.T @ grad_step, (columns + held_r) * mask[:, None], directions.T @ columns + held_pp
+    else:
+        directions = None
+        columns = jax.vmap(h_step.matvec, out_axes=1)(jnp.eye(mask.shape[0])[pinned])  # (3N, 2)
+        grad_p, r, l_pp = grad_step[pinned], columns * mask[:, None], columns[pinned]
+    hessian = h_step.pinned(mask)
     factor, ok = _factor(hessian)
-    grad = grad_full * mask
+    grad = grad_step * mask
     delta = jnp.where(ok, factor.solve(grad), 0.0)
-    return dict(objective=objective, problem=problem, free=free, x_full=x_full, pinned=pinned,
-                value=value, grad=grad, grad_p=grad_full[pinned], r=columns * mask[:, None],
-                l_pp=columns[pinned], factor=factor, ok=ok, delta=delta)
+    return dict(objective=objective, problem=problem, free=free, x_full=x_full, pinned=pinned, mask=mask,
+                directions=directions, hessian=hessian, value=value, grad=grad, grad_p=grad_p, r=r, l_pp=l_pp,
+                factor=factor, ok=ok, delta=delta)
+
+
+def _held_heading(scene, objective, free, pinned, grad_full):
+    """Where the inner solve held the tether heading: E* is then the minimum under the
+    condition c(x, m) = 0 as well as the pinned tether m (node 0's u, v), and c moves with
+    m (through the tether itself and the direction it holds, `held_direction`). In
+    `step_space`'s unknowns y the condition's gradient is e_k, k the held unknown, so c
+    pins y_k as m pins the tether: a tether move s moves y_k by -h s, h = dc/dm at fixed
+    y. That is the bordered (KKT) elimination of the condition, exactly. Its multiplier
+    mu (`Objective.heading_reaction`) adds mu c's second derivatives along that path to
+    the Lagrangian's, which the outer Hessian needs.
+
+    Returns D (3N, 2), the unknowns' move per unit tether move (e_P, and -h in row k), and
+    mu's terms of d(grad_y L)/dm (3N, 2) and of d2L/dm2 (2, 2). The tether m is in x's
+    chart, as `_in_scene_tether` expects."""
+    surface, k = scene.surface, objective.heading_unknown
+    own_chart = jax.lax.stop_gradient(surface.decode(scene.tether[0])[0])
+    y0 = objective.from_step_space(objective.tether_values)  # the reflection is its own inverse
+    m0 = objective.tether_values[pinned]
+
+    def condition(y, m):  # with the tether read from y's own entries
+        x_full = objective.from_step_space(y).at[pinned].set(m)
+        tether = _atlas.tether_in_chart(surface, m, own_chart) if surface.atlas else m
+        return held_condition(free, eqx.tree_at(lambda s: s.tether, scene, tether), x_full)
+
+    h = jax.grad(condition, argnums=1)(y0, m0)
+    directions = jnp.eye(y0.shape[0])[:, pinned].at[k].set(-h)
+
+    def along(y, s):  # c on the path of a tether move s
+        return condition(y + directions @ s, m0 + s)
+
+    mu = objective.heading_reaction(grad_full)
+    s0 = jnp.zeros(2, y0.dtype)
+    held_r = mu * jax.jacfwd(lambda s: jax.grad(along)(y0, s))(s0)
+    held_pp = mu * jax.hessian(lambda s: along(y0, s))(s0)
+    return directions, held_r, held_pp
 
 
 def _surrogate(scene, x, lam, delta, reaction, options):
@@ -120,8 +168,20 @@ def _surrogate(scene, x, lam, delta, reaction, options):
     # is then reverse-over-forward, a smaller program than reverse-over-reverse.
     value, correction = jax.jvp(lambda y: objective.value(y, lam), (x,), (delta * objective.mask,))
     if objective.holds_heading:
-        value = value + reaction * objective.heading_condition(x, held_direction(scene, x))
+        value = value + reaction * held_condition(objective, scene, x)
     return value - correction + 0.5 * jax.lax.stop_gradient(correction)
+
+
+def held_condition(objective, scene, x):
+    """The held heading's condition (`Objective.heading_condition`) at unknowns x, as a
+    function of the scene: along the direction the solve held (`objective.heading`, x's
+    own tangent), which moves with the scene as `held_direction` does. (That direction's
+    value differs from the solve's at the start's sampling; with its value in the
+    condition, E*'s derivative along a symmetry of the surface was 6e-11 instead of 0, on
+    a sphere rod at 16 nodes.)"""
+    moved = held_direction(scene, x)
+    direction = jax.lax.stop_gradient(objective.heading) + moved - jax.lax.stop_gradient(moved)
+    return objective.heading_condition(x, direction)
 
 
 def held_direction(scene, x):
@@ -312,7 +372,7 @@ def equilibrium_energy(scene, nodes: int = 64, solver="newton", *,
     return (energy, aux) if has_aux else energy
 
 
-def _constrained_tangent(lin, h_full, z):
+def _constrained_tangent(lin, z):
     """(dx/dp (3N, 2), dmu/dp (M, 2), c_p (M, 2), the constraint's part of d2E*/dp2) of an
     inextensible rod, from the KKT system [[H, J^T], [J, 0]] [dx; dmu] = -[r; c_p] of the
     inner problem, H the augmented Lagrangian's Hessian (definite at a minimum; its
@@ -324,21 +384,28 @@ def _constrained_tangent(lin, h_full, z):
     L_pp (the stiff rho term), which Cholesky resolves; the second term is of the size of
     the result, so an indefinite elimination is accurate enough for it. Banded Hessians:
     the KKT matrix eliminated block by block, O(N) (`_tether_kkt`); dense ones: through the
-    Schur complement S = J H^-1 J^T."""
-    objective, mask, pinned = lin["objective"], lin["objective"].mask, lin["pinned"]
-    constraint = lambda y: lin["free"].constraint(y)[0]  # noqa: E731
+    Schur complement S = J H^-1 J^T. Where the heading is held, all of it is in
+    `step_space`'s unknowns and c_p = J D (`_linearisation_from`)."""
+    objective, mask, pinned, directions = lin["objective"], lin["mask"], lin["pinned"], lin["directions"]
+    from_step = objective.from_step_space  # the identity unless the heading is held
+    constraint = lambda y: lin["free"].constraint(from_step(y))[0]  # noqa: E731
+    point = from_step(lin["x_full"])
     bandwidth = objective.problem.discretisation.bandwidth
-    if isinstance(h_full, BlockTridiagonal):
+    if isinstance(lin["hessian"], BlockTridiagonal):
         components = objective.components
-        windows = _tether_kkt.banded_jacobian(constraint, lin["x_full"], objective.problem.nodes, components,
-                                              bandwidth)
-        c_p = _tether_kkt.window_columns(windows, pinned, components, bandwidth)
+        windows = _tether_kkt.banded_jacobian(constraint, point, objective.problem.nodes, components, bandwidth)
+        if directions is None:
+            c_p = _tether_kkt.window_columns(windows, pinned, components, bandwidth)
+        else:  # J D: D is e_P but for its row k (the held unknown)
+            k = objective.heading_unknown
+            moved = _tether_kkt.window_columns(windows, jnp.append(pinned, k), components, bandwidth)
+            c_p = moved[:, :2] + moved[:, 2:] * directions[k][None, :]
         windows = _tether_kkt.mask_windows(windows, mask, components, bandwidth)
         w = c_p - _tether_kkt.window_matvec(windows, z, components, bandwidth)
-        a, b = _tether_kkt.kkt_solve(h_full.pinned(mask), windows, jnp.zeros_like(z), w, components, bandwidth)
+        a, b = _tether_kkt.kkt_solve(lin["hessian"], windows, jnp.zeros_like(z), w, components, bandwidth)
         return -z - a, -b, w.T @ -b
-    jac_full = jax.jacfwd(constraint)(lin["x_full"])  # (m, 3N)
-    c_p = jac_full[:, pinned]
+    jac_full = jax.jacfwd(constraint)(point)  # (m, 3N)
+    c_p = jac_full[:, pinned] if directions is None else jac_full @ directions
     jac = jac_full * mask[None, :]
     y = jax.vmap(lin["factor"].solve, in_axes=0, out_axes=1)(jac)  # (3N, m)
     w = c_p - jac @ z
@@ -354,23 +421,21 @@ def _tether_model(scene, x, lam, value, grad_full, h_full, options):
     lin = _linearisation_from(scene, x, lam, value, grad_full, h_full, options)
     factor, r, delta = lin["factor"], lin["r"], lin["delta"]
     energy = lin["value"] - 0.5 * lin["grad"] @ delta
-    gradient = lin["grad_p"] - r.T @ delta  # d/dp [L - grad_x L . Delta]
-    if lin["objective"].holds_heading:
-        # The held heading's reaction on the tether (see `_surrogate`), its multiplier at x
-        # (the loop's inner solves are converged; `_envelope_correction` takes it at
-        # x - Delta). The Hessian and the tangent below are those of the free heading.
-        def condition(p):
-            sc = eqx.tree_at(lambda s: s.tether, scene, p)
-            return _objective(sc, x, options)[0].heading_condition(x, held_direction(sc, x))
-
-        gradient = gradient + lin["objective"].heading_reaction(grad_full) * jax.grad(condition)(scene.tether)
+    # d/dp [L - grad_x L . Delta]; where the heading is held, grad_p = D^T g holds its
+    # reaction, with the multiplier at x - Delta as `_envelope_correction`'s
+    gradient = lin["grad_p"] - r.T @ delta
     z = jax.vmap(factor.solve, in_axes=1, out_axes=1)(r)
     if lin["objective"].constrained:
-        dx, _, constraint_part = _constrained_tangent(lin, h_full, z)
+        dx, _, constraint_part = _constrained_tangent(lin, z)
         hessian = (lin["l_pp"] - r.T @ z) + constraint_part
     else:
         dx = -z
         hessian = lin["l_pp"] - r.T @ z
+    if lin["directions"] is not None:
+        # the held unknown moves with the tether too (D's row k; D's tether rows are added
+        # where the loop reads the tangent), then back to x's unknowns
+        dx = dx + lin["directions"] * lin["objective"].mask[:, None]
+        dx = jax.vmap(lin["objective"].from_step_space, in_axes=1, out_axes=1)(dx)
     problem = lin["problem"]
     if problem.discretisation.name != "fd2":
         # The loop reads these in the scene's tether coordinates and adds dx*/dp to the

@@ -124,31 +124,45 @@ class Objective(eqx.Module):
         normal = self._heading_normal()
         return -(normal @ g_full[:normal.shape[0]])
 
+    @property
+    def heading_unknown(self) -> int:
+        """The unknown of `step_space` that the held heading pins: node 1's v, which the
+        reflection swaps with the condition's normal."""
+        return self.components + 1
+
     def _heading_basis(self):
         """The Householder reflection T of the first m unknowns that swaps node 1's v with the
         condition's normal: in T's coordinates the condition pins that one unknown. It is
-        the identity on the tether's and every phi entry."""
+        the identity on the tether's and every phi entry, and its own inverse."""
         normal = self._heading_normal()
         m = normal.shape[0]
-        pinned = jnp.zeros(m).at[self.components + 1].set(1.0)
+        pinned = jnp.zeros(m).at[self.heading_unknown].set(1.0)
         mirror = normal - pinned
         size = mirror @ mirror
         return jnp.eye(m) - 2.0 * jnp.outer(mirror, mirror) / jnp.where(size > 0, size, 1.0)
 
-    def step_space(self, g_full, hessian_full):
-        """(gradient, Hessian, mask) in the unknowns Newton steps in: the tether pinned, and
-        with `holds_heading` the first unknowns reflected so that one of them is along the
-        heading condition's normal, pinned too. A step there goes back by `from_step_space`."""
+    def step_coordinates(self, g_full, hessian_full):
+        """(gradient, Hessian, mask) in the unknowns Newton steps in, with nothing pinned
+        yet: with `holds_heading` the first unknowns reflected so that one of them is along
+        the heading condition's normal, and the mask zero there as on the tether. (The
+        outer loop over the tether needs the pinned rows; `step_space` pins them.)"""
         if not self.holds_heading:
-            return g_full * self.mask, hessian_full.pinned(self.mask), self.mask
+            return g_full, hessian_full, self.mask
         basis = self._heading_basis()
         m = basis.shape[0]
-        mask = self.mask.at[self.components + 1].set(0.0)
-        g = g_full.at[:m].set(basis.T @ g_full[:m]) * mask
-        return g, hessian_full.congruent(basis).pinned(mask), mask
+        mask = self.mask.at[self.heading_unknown].set(0.0)
+        return g_full.at[:m].set(basis.T @ g_full[:m]), hessian_full.congruent(basis), mask
+
+    def step_space(self, g_full, hessian_full):
+        """(gradient, Hessian, mask) in the unknowns Newton steps in: `step_coordinates`
+        with the masked rows of the gradient zero and of the Hessian the identity. A step
+        there goes back by `from_step_space`."""
+        g, hessian, mask = self.step_coordinates(g_full, hessian_full)
+        return g * mask, hessian.pinned(mask), mask
 
     def from_step_space(self, vector):
-        """A vector of `step_space`'s unknowns in x's."""
+        """A vector of `step_space`'s unknowns in x's (and, the reflection being its own
+        inverse, one of x's in `step_space`'s)."""
         if not self.holds_heading:
             return vector
         basis = self._heading_basis()
