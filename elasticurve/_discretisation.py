@@ -157,7 +157,7 @@ class Chebyshev:
     banded: bool = False  # every node couples to every other: dense Hessian
     min_nodes: int = 5
     bandwidth: int | None = None  # dense Hessian
-    constraints_at_first_samples: bool = False  # constrained at the nodes
+    constraints_at_first_samples: bool = False  # constrained at N - 1 Gauss points of their own
     oversampling: int = 2
     stretch_at_constraints = False  # the stretch term is at the Gauss points
 
@@ -203,21 +203,27 @@ class Chebyshev:
         return g, g
 
     def constraint_geometry(self, surface, w, points):
-        del points
-        return surface.geometry(w[:, 0], w[:, 1])
+        del w
+        return surface.geometry(points.w[:, 0], points.w[:, 1])
 
     def constraint_samples(self, w, phi, length):
-        """Where inextensibility is imposed: the N nodes. The curve's 2N - 2 free coordinates
-        can meet N conditions; Lam = 1 at all 2N quadrature points would overdetermine a
-        polynomial curve."""
+        """Where inextensibility is imposed: the N - 1 Gauss-Legendre points of the rod, N - 1
+        conditions on the curve's 2N - 2 free coordinates (Lam = 1 at all 2N quadrature points
+        would overdetermine a polynomial curve). At the N nodes themselves the conditions
+        are nearly dependent on a curved surface: the stretch's error settled on the
+        alternating pattern of the highest polynomial, which the multipliers reduced by
+        0.25 % per update, and inextensible rods on the sphere, an ellipsoid and the torus
+        stopped at the iteration limit at 8-16 nodes (benchmarks/README.md, Chebyshev)."""
         n = w.shape[0]
-        diff = jnp.asarray(_chebyshev_unit_matrix(n)) / length
-        s = self.nodes(length, n)
-        return Samples(s=s, w=w, dw=diff @ w, ddw=None, phi=phi, dphi=diff @ phi,
-                       weight=length * jnp.asarray(_clenshaw_curtis_unit_weights(n)))
+        t, weights = _gauss_legendre_unit(n - 1)
+        interp, d1, _ = (jnp.asarray(m) for m in _chebyshev_to_points(n, tuple(t)))
+        no_phi = phi is None  # callers that need the stretch alone
+        return Samples(s=length * jnp.asarray(t), w=interp @ w, dw=(d1 @ w) / length, ddw=None,
+                       phi=None if no_phi else interp @ phi, dphi=None if no_phi else (d1 @ phi) / length,
+                       weight=length * jnp.asarray(weights))
 
     def constraint_count(self, n):
-        return n
+        return n - 1
 
     def integrate_rate(self, rate, length, n):
         """Node values phi (phi_0 = 0) of the polynomial whose derivative best matches `rate`
@@ -230,7 +236,9 @@ class Chebyshev:
         return jnp.concatenate([jnp.zeros(1), rest])
 
     def constraint_to_nodes(self, values):
-        return values
+        """Values at the N - 1 constraint points to the N nodes: their interpolating
+        polynomial (degree N - 2) there."""
+        return jnp.asarray(_gauss_to_chebyshev_nodes(values.shape[0])) @ values
 
 
 def _apply_rows(rows, first, c):
@@ -625,6 +633,16 @@ def _barycentric_matrix(nodes, weights, points):
     rows = exact.any(axis=1)
     matrix[rows] = exact[rows].astype(float)
     return matrix
+
+
+@functools.lru_cache(maxsize=None)
+def _gauss_to_chebyshev_nodes(m):
+    """(m + 1, m): Lagrange interpolation from the m Gauss-Legendre points of [0, 1] to the
+    m + 1 points of `_chebyshev_unit_nodes`."""
+    points, _ = _gauss_legendre_unit(m)
+    x = 2.0 * points - 1.0  # on [-1, 1], where the products below stay in range
+    weights = 1.0 / np.prod(np.where(np.eye(m, dtype=bool), 1.0, x[:, None] - x[None, :]), axis=1)
+    return _barycentric_matrix(points, weights / np.max(np.abs(weights)), _chebyshev_unit_nodes(m + 1))
 
 
 @functools.lru_cache(maxsize=None)
