@@ -5,11 +5,16 @@ Writes benchmarks/results/chebyshev_constraints.md, .csv and .png. For inextensi
 (kappa 0.8, tau 0.3, length 1.5, gamma 0.1, tether (1.0, 0.4), heading 0.7) on the sphere,
 an ellipsoid (1, 1.3, 0.8), the torus (2, 1), the cylinder and the plane, Chebyshev at 8-32
 nodes from the default start: status, Newton iterations, the largest |Lam - 1| at the
-constraint points, and the relative energy error against a reference from fd2 (Richardson
-from 256 and 512 nodes: second order, so (4 E_512 - E_256) / 3), which neither Chebyshev
-rule enters. Each rule runs in a process of its own (the compiled stages are keyed by the
-scene's structure, not by the rule); the nodes rule is patched into that process only, as
-it was in `elasticurve/_discretisation.py` before.
+nodes, and the relative energy error against fd2 extrapolated from 256, 512 and 1024 nodes,
+which neither Chebyshev rule enters. fd2's inextensible rods carry an h^3 term beside h^2
+(the residual of the usual Richardson step falls eightfold per doubling: 6.3e-6, 7.8e-7,
+9.7e-8, 1.2e-8 on the cylinder rod from 64-128 to 512-1024 nodes), so the extrapolation
+removes both: R(h) = (4 E(h/2) - E(h)) / 3, then (8 R(h/2) - R(h)) / 7; its last step's
+size is in the table's footer. (The spline at 256 nodes was tried as the reference: on the
+torus its line search stalls there.) Each rule runs in a process of its own, with a
+cache directory of its own (the compiled and stored stages are keyed by the scene's
+structure and the package's source, not by the rule); the nodes rule is patched into that
+process only, as it was in `elasticurve/_discretisation.py` before.
 
 Run:  python benchmarks/chebyshev_constraints.py
 """
@@ -66,7 +71,7 @@ def run_rule(rule):
     jax.config.update("jax_enable_x64", True)
     import elasticurve as ec
 
-    ec.enable_cache()
+    ec.enable_cache(os.path.join(os.path.dirname(ec.default_cache_dir()), f"chebyshev_constraints_{rule}"))
     for name in SURFACES:
         for n in NODES:
             sol = ec.solve(_scene(name), n, discretisation="chebyshev", warn=False)
@@ -76,6 +81,7 @@ def run_rule(rule):
 
 
 def references():
+    """{surface: (fd2 extrapolated from 256, 512 and 1024 nodes, the last step's relative size)}."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -84,9 +90,13 @@ def references():
     ec.enable_cache()
     out = {}
     for name in SURFACES:
-        coarse, fine = (ec.solve(_scene(name), n) for n in (256, 512))
-        assert bool(coarse.converged) and bool(fine.converged), name
-        out[name] = (4.0 * float(fine.energy) - float(coarse.energy)) / 3.0
+        solutions = [ec.solve(_scene(name), n) for n in (256, 512, 1024)]
+        if not all(bool(sol.converged) for sol in solutions):
+            raise RuntimeError(f"fd2 on the {name} did not converge: {[sol.message for sol in solutions]}")
+        e = [float(sol.energy) for sol in solutions]
+        second = [(4.0 * e[i + 1] - e[i]) / 3.0 for i in range(2)]  # h^2 removed
+        value = (8.0 * second[1] - second[0]) / 7.0  # h^3 removed
+        out[name] = (value, abs(value - second[1]) / abs(value))
     return out
 
 
@@ -104,7 +114,7 @@ def main():
         rows += [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
     reference = references()
     for row in rows:
-        row["error"] = abs(row["energy"] - reference[row["surface"]]) / abs(reference[row["surface"]])
+        row["error"] = abs(row["energy"] - reference[row["surface"]][0]) / abs(reference[row["surface"]][0])
     write(rows, reference)
 
 
@@ -122,8 +132,9 @@ def write(rows, reference):
             f.write(",".join(str(row[k]) for k in keys) + "\n")
     lines = ["# Chebyshev's inextensibility: N - 1 Gauss points against the N nodes", "",
              "Inextensible rod kappa 0.8, tau 0.3, length 1.5, gamma 0.1, tether (1.0, 0.4), heading 0.7, "
-             "default start. Error: relative to fd2's Richardson value from 256 and 512 nodes "
-             "(itself good to about 1e-9). Status 0 converged, 1 iteration limit (200).", "",
+             "default start. Error: relative to fd2 extrapolated from 256, 512 and 1024 nodes. "
+             "Status 0 converged, 1 iteration limit (200). max abs(Lam - 1): at the nodes "
+             "(the Gauss rule's stretch interpolated there).", "",
              "| surface | nodes | Gauss points: status, iterations, max abs(Lam - 1), error "
              "| nodes: status, iterations, max abs(Lam - 1), error |", "|---|---|---|---|"]
     by = {(r["rule"], r["surface"], r["nodes"]): r for r in rows}
@@ -134,8 +145,8 @@ def write(rows, reference):
                 r = by[(rule, name, n)]
                 cells.append(f"{r['status']}, {r['iterations']}, {r['stretch']:.1e}, {r['error']:.1e}")
             lines.append(f"| {name} | {n} | {cells[0]} | {cells[1]} |")
-    lines += ["", "References (fd2, Richardson 256/512): "
-              + ", ".join(f"{k} {v:.12e}" for k, v in reference.items()), ""]
+    lines += ["", "References (fd2 extrapolated; in brackets the size of its h^3 step): "
+              + ", ".join(f"{k} {v:.12e} ({d:.1e})" for k, (v, d) in reference.items()), ""]
     with open(os.path.join(RESULTS, "chebyshev_constraints.md"), "w") as f:
         f.write("\n".join(lines))
     fig, axes = plt.subplots(1, len(SURFACES), figsize=(3.2 * len(SURFACES), 3.2), sharey=True)

@@ -43,6 +43,23 @@ def test_chebyshev_converges_spectrally():
     assert abs(energies[12] / reference - 1) < 1e-11
 
 
+def test_an_inextensible_chebyshev_rod_on_the_sphere_converges_spectrally():
+    """Chebyshev imposes Lam = 1 at N - 1 Gauss-Legendre points. At the N nodes the
+    conditions were nearly dependent on a curved surface: the stretch's error stayed on the
+    highest polynomial's alternating pattern (1e-7 at 12 nodes), the multipliers reduced it
+    by 0.25 % per update, and this rod stopped at the iteration limit at 8, 12 and 16 nodes
+    (benchmarks/chebyshev_constraints.py)."""
+    scene = ec.Scene(surfaces.sphere(), ec.ReferenceCurve(kappa=0.8, tau=0.3, length=1.5),
+                     ec.Rod(gamma=0.1, extensible=False), tether=(1.0, 0.4), heading=0.7)
+    solutions = {n: ec.solve(scene, nodes=n, discretisation="chebyshev") for n in (12, 16)}
+    for n, sol in solutions.items():
+        assert bool(sol.converged) and int(sol.iterations) <= 20, (n, sol.message)
+        assert np.max(np.abs(np.asarray(sol.stretch) - 1.0)) < 1e-9  # interpolated to the nodes
+        assert np.asarray(sol.multipliers).shape == (n - 1,)
+    # measured 2.2e-10 apart (fd2's Richardson value from 256 and 512 nodes is 3e-9 off both)
+    assert float(solutions[12].energy) == pytest.approx(float(solutions[16].energy), rel=1e-9)
+
+
 def test_finite_difference_rules_are_exact_on_quadratics():
     disc = disc_mod.get("fd2")
     n, length = 9, 2.0
