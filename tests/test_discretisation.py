@@ -56,7 +56,7 @@ def test_an_inextensible_chebyshev_rod_on_the_sphere_converges_spectrally():
         assert bool(sol.converged) and int(sol.iterations) <= 20, (n, sol.message)
         assert np.max(np.abs(np.asarray(sol.stretch) - 1.0)) < 1e-9  # interpolated to the nodes
         assert np.asarray(sol.multipliers).shape == (n - 1,)
-    # measured 2.2e-10 apart (fd2's Richardson value from 256 and 512 nodes is 3e-9 off both)
+    # measured 2.2e-10 apart (fd2 extrapolated from 256-1024 nodes: 2.2e-10 and 8e-13 from them)
     assert float(solutions[12].energy) == pytest.approx(float(solutions[16].energy), rel=1e-9)
 
 
