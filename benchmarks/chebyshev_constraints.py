@@ -150,7 +150,7 @@ def write(rows, reference):
     with open(os.path.join(RESULTS, "chebyshev_constraints.md"), "w") as f:
         f.write("\n".join(lines))
     fig, axes = plt.subplots(1, len(SURFACES), figsize=(3.2 * len(SURFACES), 3.2), sharey=True)
-    for ax, name in zip(axes, SURFACES):
+    for ax, name in zip(axes, SURFACES, strict=True):
         for rule, marker in (("gauss", "o-"), ("nodes", "s--")):
             pts = [by[(rule, name, n)] for n in NODES]
             label = "N - 1 Gauss points" if rule == "gauss" else "the N nodes (before)"
