@@ -27,6 +27,8 @@ import os
 import subprocess
 import sys
 
+import numpy as np
+
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 NODES = (8, 12, 16, 24, 32)
 SURFACES = ("sphere", "ellipsoid", "torus", "cylinder", "plane")
@@ -42,6 +44,27 @@ def _scene(name):
                     ec.Rod(gamma=0.1, extensible=False), tether=(1.0, 0.4), heading=0.7)
 
 
+def _clenshaw_curtis_unit_weights(n):
+    """Clenshaw-Curtis weights for the N Chebyshev nodes on [0, 1]: the old rule's constraint
+    weights (the library no longer uses them)."""
+    m = n - 1
+    theta = np.pi * np.arange(n) / m
+    w = np.zeros(n)
+    v = np.ones(m - 1)
+    interior = np.arange(1, m)
+    if m % 2 == 0:
+        w[0] = w[m] = 1.0 / (m**2 - 1)
+        for k in range(1, m // 2):
+            v -= 2.0 * np.cos(2 * k * theta[interior]) / (4 * k**2 - 1)
+        v -= np.cos(m * theta[interior]) / (m**2 - 1)
+    else:
+        w[0] = w[m] = 1.0 / m**2
+        for k in range(1, (m - 1) // 2 + 1):
+            v -= 2.0 * np.cos(2 * k * theta[interior]) / (4 * k**2 - 1)
+    w[interior] = 2.0 * v / m
+    return 0.5 * w  # [-1, 1] -> [0, 1]
+
+
 def _at_the_nodes():
     """The rule before: Lam = 1 at the N Chebyshev-Gauss-Lobatto nodes (this process only)."""
     import jax.numpy as jnp
@@ -53,7 +76,7 @@ def _at_the_nodes():
         diff = jnp.asarray(disc_mod._chebyshev_unit_matrix(n)) / length
         return disc_mod.Samples(s=self.nodes(length, n), w=w, dw=diff @ w, ddw=None, phi=phi,
                                 dphi=None if phi is None else diff @ phi,
-                                weight=length * jnp.asarray(disc_mod._clenshaw_curtis_unit_weights(n)))
+                                weight=length * jnp.asarray(_clenshaw_curtis_unit_weights(n)))
 
     disc_mod.Chebyshev.constraint_samples = constraint_samples
     disc_mod.Chebyshev.constraint_geometry = lambda self, surface, w, points: surface.geometry(w[:, 0], w[:, 1])
@@ -66,7 +89,6 @@ def run_rule(rule):
     if rule == "nodes":
         _at_the_nodes()
     import jax
-    import numpy as np
 
     jax.config.update("jax_enable_x64", True)
     import elasticurve as ec

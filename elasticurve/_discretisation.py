@@ -597,26 +597,6 @@ def _chebyshev_unit_matrix(n):
     return -2.0 * d
 
 
-def _clenshaw_curtis_unit_weights(n):
-    """Clenshaw-Curtis weights for the points of `_chebyshev_unit_nodes` on [0, 1]."""
-    m = n - 1
-    theta = np.pi * np.arange(n) / m
-    w = np.zeros(n)
-    v = np.ones(m - 1)
-    interior = np.arange(1, m)
-    if m % 2 == 0:
-        w[0] = w[m] = 1.0 / (m**2 - 1)
-        for k in range(1, m // 2):
-            v -= 2.0 * np.cos(2 * k * theta[interior]) / (4 * k**2 - 1)
-        v -= np.cos(m * theta[interior]) / (m**2 - 1)
-    else:
-        w[0] = w[m] = 1.0 / m**2
-        for k in range(1, (m - 1) // 2 + 1):
-            v -= 2.0 * np.cos(2 * k * theta[interior]) / (4 * k**2 - 1)
-    w[interior] = 2.0 * v / m
-    return 0.5 * w  # [-1, 1] -> [0, 1]
-
-
 @functools.lru_cache(maxsize=None)
 def _gauss_legendre_unit(m):
     x, w = np.polynomial.legendre.leggauss(m)
