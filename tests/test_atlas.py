@@ -518,7 +518,7 @@ def test_the_held_heading_s_reaction_is_in_the_tether_gradient():
     differences = np.stack([(np.asarray(a[3]) - np.asarray(b[3])) / (2 * eps) for a, b in moved], axis=1)
     # measured 2.8704e-9 against 2.8795e-9: the held direction's derivative again
     assert float(hessian[0, 0]) == pytest.approx(differences[0, 0], rel=1e-2)
-    others = ~np.eye(2, dtype=bool) | np.array([[False, False], [False, True]])  # all but [0, 0]: rounding
+    others = np.array([[False, True], [True, True]])  # all but [0, 0], at rounding
     np.testing.assert_allclose(np.asarray(hessian)[others], differences[others], rtol=0,
                                atol=1e-3 * abs(differences[0, 0]))
     nodes = np.stack([(a[1] - b[1]).reshape(-1) / (2 * eps) for a, b in moved], axis=1)
