@@ -15,8 +15,9 @@ import numpy as np
 
 
 def is_concrete(x) -> bool:
-    """True when `x` holds a value we can look at now (not a tracer)."""
-    return not isinstance(x, jax.core.Tracer)
+    """True when `x` (an array, a number, or a tuple or other container of them) holds values
+    we can look at now: no tracer in it (a tether (u0, 0.4) with u0 traced is not)."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
 
 
 def require_x64() -> None:

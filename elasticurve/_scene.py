@@ -48,11 +48,17 @@ class Scene(eqx.Module):
             raise ValueError(f"rod must be an elasticurve Rod, got {type(rod).__name__}.")
         tether = _checks.as_real_array("tether", tether, shape=(2,)) if _checks.is_concrete(tether) else tether
         heading = _checks.as_real_array("heading", heading, shape=()) if _checks.is_concrete(heading) else heading
+        # Traced values (under jit, grad or vmap), a tuple with one traced entry included,
+        # become one array; their shapes are known, so a wrong one fails here too.
+        tether, heading = jnp.asarray(tether, dtype=float), jnp.asarray(heading, dtype=float)
+        for name, value, shape in (("tether", tether, (2,)), ("heading", heading, ())):
+            if value.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got shape {value.shape}.")
         self.surface = surface
         self.reference = reference
         self.rod = rod
-        self.tether = jnp.asarray(tether, dtype=float) if _checks.is_concrete(tether) else tether
-        self.heading = jnp.asarray(heading, dtype=float) if _checks.is_concrete(heading) else heading
+        self.tether = tether
+        self.heading = heading
         if _checks.is_concrete(tether):
             check_regular_point(surface, np.asarray(tether)[0], np.asarray(tether)[1], name="tether")
 

@@ -20,3 +20,23 @@ def test_a_node_count_that_would_not_fit_is_refused_before_compiling():
     _checks.program_fits(64, available=8e9)  # the default fits
     # A dense Hessian counts its (3N)^2 floats.
     assert _checks.memory_estimate(4096, dense=True) > _checks.memory_estimate(4096) + 4e9
+
+
+def test_a_tether_tuple_with_a_traced_entry_is_one_array():
+    """`Scene(..., tether=(u0, 0.4))` inside a function that `jax.grad` or `jax.jit` traces:
+    the tuple holds a tracer, so it cannot be checked as numbers now, and it becomes one
+    traced array (it raised a NumPy conversion error of JAX's before). A traced value of the
+    wrong shape is refused by name."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    def tether_of(u0):
+        return ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), tether=(u0, 0.4)).tether
+
+    np.testing.assert_allclose(np.asarray(jax.jit(tether_of)(0.3)), [0.3, 0.4])
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(tether_of)(0.3)), [1.0, 0.0])
+    assert _checks.is_concrete((0.1, np.zeros(2))) and _checks.is_concrete(None)
+    with pytest.raises(ValueError, match=r"tether must have shape \(2,\)"):
+        jax.jit(lambda t: ec.Scene(surfaces.cylinder(), ec.ReferenceCurve(kappa=0.7, tau=0.4), tether=t).tether)(
+            jnp.zeros(3))
