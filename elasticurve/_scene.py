@@ -10,7 +10,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import _checks
 from ._reference import ReferenceCurve
@@ -46,8 +45,11 @@ class Scene(eqx.Module):
         rod = Rod() if rod is None else rod
         if not isinstance(rod, Rod):
             raise ValueError(f"rod must be an elasticurve Rod, got {type(rod).__name__}.")
-        tether = _checks.as_real_array("tether", tether, shape=(2,)) if _checks.is_concrete(tether) else tether
+        concrete_tether = _checks.is_concrete(tether)
+        tether = _checks.as_real_array("tether", tether, shape=(2,)) if concrete_tether else tether
         heading = _checks.as_real_array("heading", heading, shape=()) if _checks.is_concrete(heading) else heading
+        if concrete_tether:  # NumPy values: inside a caller's trace jnp would stage them
+            check_regular_point(surface, tether[0], tether[1], name="tether")
         # Traced values (under jit, grad or vmap), a tuple with one traced entry included,
         # become one array; their shapes are known, so a wrong one fails here too.
         tether, heading = jnp.asarray(tether, dtype=float), jnp.asarray(heading, dtype=float)
@@ -59,8 +61,6 @@ class Scene(eqx.Module):
         self.rod = rod
         self.tether = tether
         self.heading = heading
-        if _checks.is_concrete(tether):
-            check_regular_point(surface, np.asarray(tether)[0], np.asarray(tether)[1], name="tether")
 
     def replace(self, **changes) -> "Scene":
         """A copy with some fields changed, e.g. `scene.replace(tether=(0.1, 0.0))`."""
