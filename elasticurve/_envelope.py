@@ -107,7 +107,7 @@ def _linearisation_from(scene, x, lam, value, grad_full, h_full, options):
         directions, held_r, held_pp = _held_heading(scene, objective, free, pinned, grad_full)
         columns = jax.vmap(h_step.matvec, in_axes=1, out_axes=1)(directions)  # (3N, 2)
         grad_p, r, l_pp = directions.T @ grad_step, (columns + held_r) * mask[:, None], directions.T @ columns + held_pp
-    else:
+    else:  # D = e_P: read by index, not by products with D (fd2's programs as they were)
         directions = None
         columns = jax.vmap(h_step.matvec, out_axes=1)(jnp.eye(mask.shape[0])[pinned])  # (3N, 2)
         grad_p, r, l_pp = grad_step[pinned], columns * mask[:, None], columns[pinned]
